@@ -1,0 +1,41 @@
+"""Range model d_ij = |t + C p_i - a_j| (eq. 2-3) and its Jacobian (eq. 2-7, 3-1, 3-12)."""
+
+import numpy as np
+
+
+def tag_positions_in_host(tags: np.ndarray, position: np.ndarray, rotation: np.ndarray):
+    """Return t + C p_i for all tags: (..., m, 3)."""
+    return position[..., None, :] + np.einsum('...ab,mb->...ma', rotation, tags)
+
+
+def predict_ranges(tags: np.ndarray, anchors: np.ndarray, position: np.ndarray,
+                   rotation: np.ndarray) -> np.ndarray:
+    """Return the noiseless ranges f(theta) as (..., m, n) (eq. 2-3, 2-4)."""
+    host_tags = tag_positions_in_host(tags, np.asarray(position, float),
+                                      np.asarray(rotation, float))
+    diff = host_tags[..., :, None, :] - anchors
+    return np.linalg.norm(diff, axis=-1)
+
+
+def ranges_and_jacobian(tags: np.ndarray, anchors: np.ndarray, position: np.ndarray,
+                        rotation: np.ndarray):
+    """Return (f, J): ranges (..., m, n) and Jacobian (..., m, n, 6).
+
+    Columns of J are [dt_x, dt_y, dt_z, dtheta_x, dtheta_y, dtheta_z] with the rotation error
+    a left (host-frame) perturbation C = exp([dtheta]x) C_hat, as on the wire (DESIGN.md).
+    Row (i, j): [u_ij^T, (C p_i x u_ij)^T] with u_ij the unit vector of eq. 3-2; the rotation
+    part is eq. 3-11/3-12 written for the left perturbation.
+    """
+    q = rotation @ tags.T                                          # (..., 3, m)
+    q = np.swapaxes(q, -1, -2)                                      # C p_i, (..., m, 3)
+    diff = (position[..., None, :] + q)[..., :, None, :] - anchors  # (..., m, n, 3)
+    f = np.sqrt(np.sum(diff * diff, axis=-1))
+    jac = np.empty(diff.shape[:-1] + (6,))
+    u = np.divide(diff, np.maximum(f, 1e-12)[..., None], out=jac[..., :3])
+    # q x u written out: np.cross costs more than the whole Jacobian at these sizes.
+    q0, q1, q2 = (q[..., :, None, k] for k in range(3))
+    u0, u1, u2 = u[..., 0], u[..., 1], u[..., 2]
+    jac[..., 3] = q1 * u2 - q2 * u1
+    jac[..., 4] = q2 * u0 - q0 * u2
+    jac[..., 5] = q0 * u1 - q1 * u0
+    return f, jac

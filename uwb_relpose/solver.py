@@ -1,0 +1,624 @@
+"""NLLS pose solver (eq. 2-9): batched Levenberg-Marquardt on SE(3) with a global start.
+
+Every public call goes through one batched LM (`_levenberg_marquardt`): a single solve is a
+batch of one, and the uninformed start is a batch of hypotheses per epoch, so there is one
+implementation of the iteration and its convergence tests.
+"""
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+from uwb_relpose import geometry
+from uwb_relpose.crlb import (AXIS_NAMES, UNOBSERVABLE_RCOND, UnobservableError,
+                              invert_information, sigma_grid)
+from uwb_relpose.layout import Layout
+from uwb_relpose.model import ranges_and_jacobian
+
+FREE_6DOF = (0, 1, 2, 3, 4, 5)
+FREE_4DOF = (0, 1, 2, 5)        # x, y, z, yaw: roll and pitch held at the given tilt
+
+# Convergence: stop when the step is below STEP_TOL standard deviations (Mahalanobis length
+# in the metric of the information matrix, so one test serves metres and radians at any
+# distance), the accepted step lowers the cost by less than FTOL relative, or the gradient of
+# the normalised cost is below GTOL. A ten-thousandth of a sigma is far below
+# any noise that matters (it changes the error variance by ~1e-8 relative).
+STEP_TOL = 1e-4
+FTOL = 1e-12
+GTOL = 1e-10
+MAX_ITERATIONS = 100
+# Alternative start hypotheses get this many iterations before only the competitive ones are
+# finished: in 3,000 trials at the paper's setup, 6 left 2 epochs off the best minimum of all
+# hypotheses (4 at 4 iterations, 1 at 8) for a quarter of the cost of finishing every start.
+SCREEN_ITERATIONS = 6
+LAMBDA_INIT = 1e-3
+LAMBDA_MAX = 1e12
+# Two minima closer than this in chi-square are not told apart by the data: a likelihood ratio
+# below e^(4/2) ~ 7 is weak evidence, so such a pair is reported as an ambiguity.
+AMBIGUITY_CHI2 = 4.0
+
+_EYE3 = np.eye(3)
+
+STATUS_CONVERGED = 0
+STATUS_MAX_ITER = 1
+STATUS_STALLED = 2
+STATUS_TEXT = {STATUS_CONVERGED: 'converged', STATUS_MAX_ITER: 'iteration cap reached',
+               STATUS_STALLED: 'stalled (damping overflow)'}
+
+
+@dataclass
+class PoseResult:
+    """One epoch's estimate: pose of FB in FG, CRLB at it and solver diagnostics."""
+
+    position: np.ndarray
+    rotation: np.ndarray
+    covariance: Optional[np.ndarray]
+    converged: bool
+    iterations: int
+    cost: float
+    residuals: np.ndarray
+    status: str = 'converged'
+    used_ranges: int = 0
+    dof: int = 6
+    ambiguous: bool = False
+    alternatives: list = field(default_factory=list)
+    unobservable: list = field(default_factory=list)
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        """Return the rotation as a unit quaternion (x, y, z, w), w >= 0."""
+        return geometry.rotation_to_quaternion(self.rotation)
+
+    @property
+    def residual_rms(self) -> float:
+        """Return the RMS of the range residuals in metres over the used pairs."""
+        r = self.residuals[np.isfinite(self.residuals)]
+        return float(np.sqrt(np.mean(r * r))) if r.size else float('nan')
+
+
+@dataclass
+class BatchResult:
+    """K epochs' estimates as arrays (leading axis K); covariance NaN where unobservable."""
+
+    position: np.ndarray
+    rotation: np.ndarray
+    covariance: np.ndarray
+    converged: np.ndarray
+    iterations: np.ndarray
+    cost: np.ndarray
+    ambiguous: np.ndarray
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        """Return rotations as (K, 4) quaternions (x, y, z, w)."""
+        return geometry.rotation_to_quaternion(self.rotation)
+
+    def __len__(self) -> int:
+        """Return the number of epochs."""
+        return len(self.cost)
+
+    def __getitem__(self, k: int) -> dict:
+        """Return epoch k as a dict of its fields."""
+        return {name: getattr(self, name)[k] for name in
+                ('position', 'rotation', 'covariance', 'converged', 'iterations', 'cost',
+                 'ambiguous')}
+
+
+# ----------------------------------------------------------------------------- inputs
+def _check_ranges(layout: Layout, ranges, batched: bool) -> np.ndarray:
+    d = np.array(ranges, dtype=float)
+    want = (layout.m, layout.n)
+    if (batched and (d.ndim != 3 or d.shape[1:] != want)) or (not batched and d.shape != want):
+        shape = '(K, %d, %d)' % want if batched else '%r' % (want,)
+        raise ValueError(f'ranges: must have shape {shape} (tags x anchors, NaN for a missing '
+                         f'pair), got {d.shape}')
+    if np.any(np.isinf(d)) or np.any(d[np.isfinite(d)] < 0.0):
+        raise ValueError('ranges: contains negative or infinite values; ranges are metres >= 0 '
+                         '(use NaN for a missing pair)')
+    return d
+
+
+def _check_initial(initial, k: int):
+    try:
+        pos, rot = initial
+        pos = np.broadcast_to(np.asarray(pos, float), (k, 3)).copy()
+        rot = np.broadcast_to(np.asarray(rot, float), (k, 3, 3)).copy()
+    except (TypeError, ValueError):
+        raise ValueError('initial: must be None or (position (3,), rotation (3, 3)) (batched: '
+                         '(K, 3), (K, 3, 3))') from None
+    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(rot))):
+        raise ValueError('initial: contains NaN or infinite values')
+    # A warm start that drifted from SO(3) (e.g. a quaternion off the wire) is projected back.
+    if np.abs(rot @ np.swapaxes(rot, -1, -2) - np.eye(3)).max() > 1e-9 or np.any(
+            np.linalg.det(rot) < 0.0):
+        rot = geometry.orthonormalize(rot)
+    return pos, rot
+
+
+def _check_tilt(tilt, k: int) -> np.ndarray:
+    if tilt is None:
+        return np.broadcast_to(_EYE3, (k, 3, 3))
+    rot = np.asarray(tilt, float)
+    if rot.shape not in ((3, 3), (k, 3, 3)) or not np.all(np.isfinite(rot)):
+        raise ValueError('tilt: must be a finite rotation (3, 3) (or (K, 3, 3)) giving the known '
+                         'roll and pitch of FB in FG')
+    return np.broadcast_to(geometry.orthonormalize(rot), (k, 3, 3))
+
+
+# ----------------------------------------------------------------------------- robust loss
+def _loss(r2: np.ndarray, loss: str, scale: float):
+    """Return (rho(r^2), rho'(r^2)) for normalised squared residuals (rho(s) = s for 'linear')."""
+    if loss == 'linear':
+        return r2, np.ones_like(r2)
+    c2 = scale * scale
+    if loss == 'huber':
+        big = r2 > c2
+        r = np.sqrt(r2)
+        return np.where(big, 2.0 * scale * r - c2, r2), np.where(big, scale / np.maximum(r, 1e-300),
+                                                                  1.0)
+    if loss == 'cauchy':
+        return c2 * np.log1p(r2 / c2), 1.0 / (1.0 + r2 / c2)
+    raise ValueError(f"loss: must be 'linear', 'huber' or 'cauchy', got {loss!r}")
+
+
+# ----------------------------------------------------------------------------- the LM core
+def _residual_curvature(tags, rot, f, jac, wres):
+    """Return sum_ij w_ij r_ij Hess(f_ij) (K, 6, 6) in the (t, left dtheta) chart.
+
+    With v = t + exp(dtheta) q_i - a_j, A_i = dv/d(t, dtheta) = [I, -[q_i]x] and u = v/|v|:
+    Hess f = A^T (I - u u^T) A / f + [0, 0; 0, (u q^T + q u^T)/2 - (u.q) I]. Adding this
+    curvature to J^T W J gives Newton's Hessian, which converges quadratically where the
+    Gauss-Newton model is poor: the weakly observed rotation at long range (paper Remark 3).
+    """
+    k = len(rot)
+    q = np.swapaxes(rot @ tags.T, -1, -2)                          # (K, m, 3)
+    u = jac[..., :3]
+    c = wres / np.maximum(f, 1e-12)                                 # (K, m, n)
+    csum = c.sum(-1)                                                # (K, m)
+    qx = geometry.skew(q)                                           # (K, m, 3, 3)
+    ata = np.zeros(q.shape[:2] + (6, 6))
+    ata[..., :3, :3] = np.eye(3)
+    ata[..., :3, 3:] = -qx
+    ata[..., 3:, :3] = qx
+    ata[..., 3:, 3:] = -(qx @ qx)
+    out = np.einsum('km,kmab->kab', csum, ata)
+    jr = jac.reshape(k, -1, 6)
+    out -= np.swapaxes(jr * c.reshape(k, -1, 1), 1, 2) @ jr
+    s = np.einsum('kmn,kmna->kma', wres, u)                         # (K, m, 3)
+    sq = np.einsum('kma,kmb->kab', s, q)
+    out[:, 3:, 3:] += 0.5 * (sq + np.swapaxes(sq, 1, 2)) - np.einsum('kma,kma->k', s, q)[
+        :, None, None] * np.eye(3)
+    return out
+
+
+def _levenberg_marquardt(tags, anchors, d, sw, pos, rot, free=FREE_6DOF, loss='linear',
+                         loss_scale=1.345, prior=None, max_iterations=MAX_ITERATIONS):
+    """Solve K problems of eq. 2-9 at once.
+
+    d: (K, m, n) ranges with 0 where missing; sw: (K, m, n) 1/sigma, 0 where missing.
+    pos (K, 3), rot (K, 3, 3): starts. prior: None or (mean_pos (K,3), mean_rot (K,3,3),
+    information (K,6,6)). Returns pos, rot, cost, iterations, status, the range Jacobian
+    (K, m, n, 6) and the normalised residuals (K, m, n) at the solution, each with leading K. Problems leave the working set as soon
+    as they stop, so the arrays shrink as the batch converges.
+    """
+    k_all = len(pos)
+    free = list(free)
+    p = len(free)
+    all_free = p == 6
+    robust = loss != 'linear'
+    pos = pos.copy()
+    rot = rot.copy()
+    out_cost = np.empty(k_all)
+    out_iter = np.zeros(k_all, int)
+    out_status = np.full(k_all, STATUS_MAX_ITER)
+    out_jac = np.empty(d.shape + (6,))
+    out_res = np.empty(d.shape)
+
+    def evaluate(dk, swk, t, c, pk):
+        f, jac = ranges_and_jacobian(tags, anchors, t, c)
+        r = (dk - f) * swk
+        r2 = r * r
+        if robust:
+            rho, wr = _loss(r2, loss, loss_scale)
+        else:
+            rho, wr = r2, None
+        cost = rho.reshape(len(t), -1).sum(-1)
+        e = None
+        if pk is not None:
+            e = np.concatenate([t - pk[0], geometry.so3_log(c @ np.swapaxes(pk[1], -1, -2))], -1)
+            cost = cost + np.einsum('ki,kij,kj->k', e, pk[2], e)
+        return cost, r, wr, jac, e, f
+
+    act = np.arange(k_all)
+    dk, swk, pk = d, sw, prior
+    sw3 = swk[..., None]
+    t, c = pos, rot
+    cost, r, wr, jac, e, f = evaluate(dk, swk, t, c, pk)
+    lam = np.full(k_all, LAMBDA_INIT)
+    newton = np.zeros(k_all, bool)
+    eye = np.eye(p)
+    for it in range(1, max_iterations + 1):
+        nk = len(act)
+        jf = jac if all_free else jac[..., free]
+        jn = (jf * sw3).reshape(nk, -1, p)
+        jw = jn if wr is None else jn * wr.reshape(nk, -1, 1)
+        jwt = np.swapaxes(jw, 1, 2)
+        h = jwt @ jn
+        g = (jwt @ r.reshape(nk, -1, 1))[..., 0]
+        if pk is not None:
+            info = pk[2] if all_free else pk[2][:, free][:, :, free]
+            h = h + info
+            g = g - (pk[2][:, free] @ e[..., None])[..., 0]
+        diag = np.maximum(np.einsum('kii->ki', h), 1e-12)
+        h_use = h
+        nm = np.flatnonzero(newton)
+        if nm.size:
+            # Newton where its Hessian is positive definite, Gauss-Newton elsewhere (far from
+            # a minimum). One batched Cholesky answers the common all-definite case.
+            wres = (r * swk if wr is None else r * swk * wr)[nm]
+            hn = h[nm] - _residual_curvature(tags, c[nm], f[nm], jac[nm], wres)[:, free][:, :, free]
+            try:
+                np.linalg.cholesky(hn)
+                pd = np.ones(nm.size, bool)
+            except np.linalg.LinAlgError:
+                pd = np.linalg.eigvalsh(hn)[:, 0] > 1e-9 * diag[nm].max(-1)
+            h_use = h.copy()
+            h_use[nm[pd]] = hn[pd]
+        step = np.linalg.solve(h_use + (lam[:, None] * diag)[..., None] * eye, g[..., None])[..., 0]
+        if all_free:
+            t_new = t + step[:, :3]
+            c_new = geometry.so3_exp(step[:, 3:]) @ c
+        else:
+            full = np.zeros((nk, 6))
+            full[:, free] = step
+            t_new = t + full[:, :3]
+            c_new = geometry.so3_exp(full[:, 3:]) @ c
+        cost_new, r_new, wr_new, jac_new, e_new, f_new = evaluate(dk, swk, t_new, c_new, pk)
+        accept = cost_new <= cost
+        # A rejected Gauss-Newton step means its quadratic model is poor here (the curved
+        # valley of a weakly observed rotation): that problem continues with Newton steps.
+        newton |= ~accept
+        # Stopping tests on the step just tried.
+        conv = ((np.einsum('ki,kij,kj->k', step, h, step) <= STEP_TOL * STEP_TOL)
+                | (accept & (cost - cost_new <= FTOL * cost))
+                | (np.abs(g).max(-1) <= GTOL))
+        lam = np.where(accept, np.maximum(lam * 0.1, 1e-15), lam * 10.0)
+        if accept.all():
+            t, c, cost, r, wr, jac, e, f = (t_new, c_new, cost_new, r_new, wr_new, jac_new,
+                                            e_new, f_new)
+        else:
+            a1, a2, a3 = accept[:, None], accept[:, None, None], accept[:, None, None, None]
+            t = np.where(a1, t_new, t)
+            c = np.where(a2, c_new, c)
+            cost = np.where(accept, cost_new, cost)
+            r = np.where(a2, r_new, r)
+            f = np.where(a2, f_new, f)
+            jac = np.where(a3, jac_new, jac)
+            if wr is not None:
+                wr = np.where(a2, wr_new, wr)
+            if e is not None:
+                e = np.where(a1, e_new, e)
+        stalled = lam > LAMBDA_MAX
+        done = conv | stalled
+        if it == max_iterations:
+            done[:] = True
+        if done.any():
+            ids = act[done]
+            pos[ids], rot[ids], out_cost[ids], out_iter[ids] = t[done], c[done], cost[done], it
+            out_jac[ids] = jac[done]
+            out_res[ids] = r[done]
+            out_status[ids] = np.where(conv[done], STATUS_CONVERGED,
+                                       np.where(stalled[done], STATUS_STALLED, STATUS_MAX_ITER))
+            keep = ~done
+            if not keep.any():
+                break
+            act = act[keep]
+            t, c, cost, r, jac, lam = t[keep], c[keep], cost[keep], r[keep], jac[keep], lam[keep]
+            f, newton = f[keep], newton[keep]
+            dk, swk, sw3 = dk[keep], swk[keep], sw3[keep]
+            if wr is not None:
+                wr = wr[keep]
+            if pk is not None:
+                pk = tuple(x[keep] for x in pk)
+                e = e[keep]
+    return pos, rot, out_cost, out_iter, out_status, out_jac, out_res
+
+
+# ----------------------------------------------------------------------------- starts
+def multilaterate(anchors: np.ndarray, d: np.ndarray, w: np.ndarray):
+    """Return per-tag positions in FG from ranges to the anchors (section III.C, eq. 2-8 start).
+
+    d, w: (K, m, n) ranges and weights (0 where missing). Linear closed form on
+    |y|^2 - 2 b_j.y + |b_j|^2 = d_j^2 about the weighted anchor centroid. Returns
+    (points (K, m, 3), mirror (K, m, 3), ok (K, m)): `mirror` is the solution reflected about the
+    anchors' weakest direction (the plane of coplanar anchors), the twin that the ranges may not
+    tell apart; ok is False for a tag with fewer than 3 ranges.
+    """
+    wsum = w.sum(-1)
+    ok = (w > 0).sum(-1) >= 3
+    wn = w / np.maximum(wsum, 1e-300)[..., None]
+    centroid = np.einsum('kmn,na->kma', wn, anchors)
+    b = anchors - centroid[..., None, :]                            # (K, m, n, 3)
+    b2 = np.einsum('kmna,kmna->kmn', b, b)
+    rho2 = np.einsum('kmn,kmn->km', wn, d * d - b2)
+    rhs = d * d - b2 - rho2[..., None]                               # = -2 b_j . y
+    bw = b * wn[..., None]
+    normal = np.einsum('kmna,kmnb->kmab', bw, b)                     # B^T W B
+    vals, vecs = np.linalg.eigh(normal)
+    proj = np.einsum('kmna,kmn->kma', bw, -0.5 * rhs)               # B^T W g
+    coef = np.einsum('kmab,kma->kmb', vecs, proj)
+    # Directions the anchors do not span (coplanar anchors) come from the sphere |y| = rho.
+    strong = vals > 1e-6 * vals[..., -1:]
+    coef = np.where(strong, coef / np.where(strong, vals, 1.0), 0.0)
+    y_in = np.einsum('kmab,kmb->kma', vecs, coef)
+    weak_dir = vecs[..., 0]                                          # weakest eigenvector
+    along_ls = np.einsum('kma,kma->km', y_in, weak_dir)
+    y_perp = y_in - along_ls[..., None] * weak_dir
+    out = np.sqrt(np.maximum(rho2 - np.einsum('kma,kma->km', y_perp, y_perp), 0.0))
+    along = np.where(strong[..., 0], along_ls, out)
+    point = centroid + y_perp + along[..., None] * weak_dir
+    mirror = centroid + y_perp - along[..., None] * weak_dir
+    return point, mirror, ok
+
+
+def _kabsch_starts(layout: Layout, d, w, free, tilt):
+    """Return start hypotheses (K, S, 3), (K, S, 3, 3) from multilateration + alignment.
+
+    Order: the multilateration start, its mirror twin about the anchors' flattest direction,
+    then both again with the tag plane turned over (6-DOF) or the yaw turned by pi (4-DOF).
+    """
+    point, mirror, ok = multilaterate(layout.anchors, d, w)
+    wt = ok.astype(float) + 1e-9
+    starts_t, starts_c = [], []
+    for host in (point, mirror):
+        if len(free) == 6:
+            t, c = geometry.kabsch(layout.tags, host, wt)
+        else:
+            t, c = _yaw_align(layout.tags, host, wt, tilt)
+        starts_t.append(t)
+        starts_c.append(c)
+    cen = layout.tags.mean(0)
+    if len(free) == 6:
+        # A half-turn about an in-plane axis through the tag centroid: the tag triangle seen
+        # from its other side, the start that a noisy multilateration can miss.
+        _, normal, _ = geometry.planar_thickness(layout.tags)
+        axis = np.cross(normal, layout.tags[0] - cen)
+        turn = geometry.so3_exp(np.pi * axis / np.linalg.norm(axis))
+        for t, c in list(zip(starts_t, starts_c)):
+            c2 = c @ turn
+            starts_t.append(t + (c - c2) @ cen)
+            starts_c.append(c2)
+    else:
+        half = geometry.so3_exp(np.array([0.0, 0.0, np.pi]))
+        for t, c in list(zip(starts_t, starts_c)):
+            c2 = half @ c
+            starts_t.append(t + (c - c2) @ cen)
+            starts_c.append(c2)
+    return np.stack(starts_t, 1), np.stack(starts_c, 1)
+
+
+def _yaw_align(tags, host, w, tilt):
+    """Return (t, C = Rz(yaw) tilt) aligning tags to host points in the horizontal plane."""
+    body = np.einsum('kab,mb->kma', tilt, tags)
+    wn = w / w.sum(-1, keepdims=True)
+    cb = np.einsum('km,kma->ka', wn, body)
+    ch = np.einsum('km,kma->ka', wn, host)
+    b = body - cb[:, None]
+    h = host - ch[:, None]
+    s = np.einsum('km,km->k', wn, b[..., 0] * h[..., 1] - b[..., 1] * h[..., 0])
+    cc = np.einsum('km,km->k', wn, b[..., 0] * h[..., 0] + b[..., 1] * h[..., 1])
+    yaw = np.arctan2(s, cc)
+    rz = geometry.so3_exp(np.stack([0 * yaw, 0 * yaw, yaw], -1))
+    rot = rz @ tilt
+    return ch - np.einsum('kab,kb->ka', rz, cb), rot
+
+
+# ----------------------------------------------------------------------------- public API
+def estimate_pose_batch(layout: Layout, ranges, sigma=0.05, initial=None, dof: int = 6,
+                        tilt=None, loss: str = 'linear', loss_scale: float = 1.345,
+                        max_iterations: int = MAX_ITERATIONS) -> BatchResult:
+    """Solve K epochs at once (vectorised); same answers as K calls of estimate_pose.
+
+    ranges: (K, m, n) metres, NaN where a pair is missing; sigma: scalar, (m, n) or (K, m, n).
+    """
+    d = _check_ranges(layout, ranges, batched=True)
+    sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, max_iterations)
+    pos, rot, cost, iters, status, amb, cov = sol[:7]
+    return BatchResult(pos, rot, cov, status == STATUS_CONVERGED, iters, cost, amb)
+
+
+def estimate_pose(layout: Layout, ranges, sigma=0.05, initial=None, dof: int = 6, tilt=None,
+                  loss: str = 'linear', loss_scale: float = 1.345,
+                  max_iterations: int = MAX_ITERATIONS) -> PoseResult:
+    """Return the NLLS pose (eq. 2-9) of FB in FG from one epoch of ranges, with its CRLB.
+
+    ranges: (m, n) metres, NaN where missing. sigma: scalar or (m, n) metres. initial: None
+    (uninformed: closed-form multilateration starts and their mirror twins, best minimum kept)
+    or (position, rotation) warm start; a warm start whose fit fails the chi-square test is
+    retried uninformed. dof: 6, or 4 for (x, y, z, yaw) with roll/pitch given by `tilt`
+    (identity by default). loss: 'linear' (Gaussian ML), 'huber' or 'cauchy' (scale in sigmas).
+    """
+    d = _check_ranges(layout, ranges, batched=False)[None]
+    pos, rot, cost, iters, status, amb, cov, alts, unobs, used, res = _solve(
+        layout, d, sigma, initial, dof, tilt, loss, loss_scale, max_iterations, detail=True)
+    return PoseResult(position=pos[0], rotation=rot[0],
+                      covariance=None if unobs[0] else cov[0],
+                      converged=bool(status[0] == STATUS_CONVERGED), iterations=int(iters[0]),
+                      cost=float(cost[0]), residuals=res[0], status=STATUS_TEXT[status[0]],
+                      used_ranges=int(used[0]), dof=dof, ambiguous=bool(amb[0]),
+                      alternatives=alts[0], unobservable=unobs[0])
+
+
+def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, max_iterations,
+           detail=False):
+    if dof not in (4, 6):
+        raise ValueError(f'dof: must be 6 or 4 (x, y, z, yaw), got {dof!r}')
+    if loss not in ('linear', 'huber', 'cauchy'):
+        raise ValueError(f"loss: must be 'linear', 'huber' or 'cauchy', got {loss!r}")
+    if not np.isfinite(loss_scale) or loss_scale <= 0.0:
+        raise ValueError(f'loss_scale: must be a positive number of sigmas, got {loss_scale!r}')
+    layout.checked(dof)
+    k = len(d)
+    valid = np.isfinite(d)
+    used = valid.reshape(k, -1).sum(-1)
+    need = 6 if dof == 6 else 4
+    if np.any(used < need):
+        raise ValueError(f'ranges: {int(used.min())} usable ranges in an epoch, at least {need} '
+                         f'are needed for {dof}-DOF; wait for more pairs')
+    if np.ndim(sigma) == 0:
+        sigma = float(sigma)
+        if not np.isfinite(sigma) or sigma <= 0.0:
+            raise ValueError(f'sigma: must be a positive finite number of metres, got {sigma!r}')
+        sw = valid * (1.0 / sigma)
+    else:
+        sw = np.where(valid, 1.0 / sigma_grid(sigma, d.shape), 0.0)
+    d0 = np.where(valid, d, 0.0)
+    free = FREE_6DOF if dof == 6 else FREE_4DOF
+    tilt_k = _check_tilt(tilt, k)
+    mirror_always = layout.checked_coplanar()
+
+    def run(t0, c0, idx, cap=max_iterations):
+        return _levenberg_marquardt(layout.tags, layout.anchors, d0[idx], sw[idx], t0, c0, free,
+                                    loss, loss_scale, None, cap)
+
+    ar = np.arange(k)
+    if initial is None:
+        # Stage 1: the multilateration start and, with coplanar anchors, its mirror twin.
+        t0, c0 = _kabsch_starts(layout, d0, sw ** 2, free, tilt_k)
+        first = 2 if mirror_always else 1
+        sols = _run_hypotheses(run, ar, t0[:, :first], c0[:, :first])
+        retry, t_more, c_more = ar, t0[:, first:], c0[:, first:]
+    else:
+        # Stage 1: the warm start alone; a lost one (fit outside the chi-square bulk) retries.
+        t0, c0 = _check_initial(initial, k)
+        c0 = _project_yaw(c0, tilt_k) if dof == 4 else c0
+        sols = _run_hypotheses(run, ar, t0[:, None], c0[:, None])
+        retry = np.flatnonzero(~_fit_plausible(_best_cost(sols), used, len(free)))
+        t_more, c_more = _kabsch_starts(layout, d0[retry], sw[retry] ** 2, free, tilt_k[retry])
+    # Stage 2: the other hypotheses, screened (module docstring of SCREEN_ITERATIONS).
+    if retry.size and t_more.shape[1]:
+        more = _screen_hypotheses(run, retry, t_more, c_more, _best_cost(sols)[retry])
+        s = more[0].shape[1]
+        sols = [np.concatenate([a, np.repeat(a[:, :1], s, 1)], 1) for a in sols]
+        for a, b in zip(sols, more):
+            a[retry, -s:] = b
+        # Epochs that did not retry hold copies of hypothesis 0: count its iterations once.
+        rest = np.setdiff1d(ar, retry)
+        sols[3][rest, -s:] = 0
+        sols[4][rest, -s:] = STATUS_MAX_ITER
+    pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s = sols
+    # Prefer converged solutions; among them the lowest cost.
+    rank = np.where(stat_s == STATUS_CONVERGED, cost_s, cost_s + 1e300)
+    best = np.argmin(rank, axis=1)
+    pos, rot, cost = pos_s[ar, best], rot_s[ar, best], cost_s[ar, best]
+    iters, status = it_s.sum(1), stat_s[ar, best]
+    cov, unobs = _covariance(jac_s[ar, best], sw, free, dof)
+    amb, alts = _ambiguity(pos_s, rot_s, cost_s, stat_s, best, cov, detail)
+    res = None
+    if detail:
+        with np.errstate(divide='ignore', invalid='ignore'):
+            res = np.where(valid, res_s[ar, best] / sw, np.nan)
+    return pos, rot, cost, iters, status, amb, cov, alts, unobs, used, res
+
+
+def _run_hypotheses(run, idx, t0, c0, cap=MAX_ITERATIONS):
+    """Run LM from S hypotheses for each epoch in idx; return arrays shaped (len(idx), S, ...)."""
+    s = t0.shape[1]
+    out = run(t0.reshape(-1, 3), c0.reshape(-1, 3, 3), np.repeat(idx, s), cap)
+    return [a.reshape((len(idx), s) + a.shape[1:]) for a in out]
+
+
+def _best_cost(sols) -> np.ndarray:
+    """Return the lowest converged cost per epoch of hypothesis arrays (inf if none converged)."""
+    return np.min(np.where(sols[4] == STATUS_CONVERGED, sols[2], np.inf), axis=1)
+
+
+def _screen_hypotheses(run, idx, t0, c0, reference):
+    """Run hypotheses for SCREEN_ITERATIONS, then finish those that can still compete.
+
+    A hypothesis still running after the screen continues only if its cost is already within
+    AMBIGUITY_CHI2 of the reference (the stage-1 minimum): LM never raises the cost, so the
+    others are unlikely to end lower, and the few iterations spent on them stay bounded.
+    """
+    sols = _run_hypotheses(run, idx, t0, c0, SCREEN_ITERATIONS)
+    go = (sols[4] != STATUS_CONVERGED) & (sols[2] < reference[:, None] + AMBIGUITY_CHI2)
+    kk, ss = np.nonzero(go)
+    if kk.size:
+        more = run(sols[0][kk, ss], sols[1][kk, ss], idx[kk])
+        for a, b in zip(sols, more):
+            if a is sols[3]:
+                a[kk, ss] += b
+            else:
+                a[kk, ss] = b
+    return sols
+
+
+def _project_yaw(rot, tilt):
+    """Return Rz(yaw) tilt with the yaw closest to rot's."""
+    rel = rot @ np.swapaxes(tilt, -1, -2)
+    yaw = np.arctan2(rel[:, 1, 0], rel[:, 0, 0])
+    return geometry.so3_exp(np.stack([0 * yaw, 0 * yaw, yaw], -1)) @ tilt
+
+
+def _fit_plausible(cost, used, p, z=1.2816):
+    """Return True where a chi-square fit cost is below its upper z-quantile (Wilson-Hilferty).
+
+    The default z is the 90% point: a fit costlier than 9 in 10 noise draws is re-examined from
+    every start hypothesis, which is where the data's noise can make a second minimum win.
+    """
+    dof = np.maximum(used - p, 1)
+    a = 2.0 / (9.0 * dof)
+    return cost <= dof * (1.0 - a + z * np.sqrt(a)) ** 3
+
+
+def _covariance(jac, sw, free, dof):
+    """Return (CRLB (K, 6, 6) at the estimates from their Jacobians, unobservable texts per K)."""
+    jn = (jac * sw[..., None]).reshape(len(jac), -1, 6)
+    info = np.swapaxes(jn, 1, 2) @ jn
+    sel = list(free)
+    names = tuple(AXIS_NAMES[i] for i in free)
+    sub = info if dof == 6 else info[:, sel][:, :, sel]
+    vals, vecs = np.linalg.eigh(sub)
+    bad = ~(vals[:, 0] > UNOBSERVABLE_RCOND * vals[:, -1]) | ~np.all(np.isfinite(vals), -1)
+    safe = np.where(bad[:, None], 1.0, vals)
+    inv = (vecs / safe[:, None, :]) @ np.swapaxes(vecs, 1, 2)
+    cov = np.zeros(info.shape)
+    if dof == 6:
+        cov[:] = inv
+    else:
+        # Roll and pitch are not estimated in 4-DOF: zero variance says "taken as given".
+        cov[:, np.array(sel)[:, None], np.array(sel)[None, :]] = inv
+    cov[bad] = np.nan
+    unobs = [[] for _ in range(len(jac))]
+    for k in np.flatnonzero(bad):
+        try:
+            invert_information(sub[k], names)
+        except UnobservableError as exc:
+            unobs[k] = [str(exc)]
+    return cov, unobs
+
+
+def _ambiguity(pos_s, rot_s, cost_s, stat_s, best, cov, detail):
+    """Flag epochs with a distinct second minimum whose cost is within AMBIGUITY_CHI2."""
+    k, s = cost_s.shape
+    amb = np.zeros(k, bool)
+    alts = [[] for _ in range(k)]
+    if s == 1:
+        return amb, alts
+    ar = np.arange(k)
+    dpos = np.linalg.norm(pos_s - pos_s[ar, best][:, None], axis=-1)
+    drot = geometry.rotation_error(rot_s[ar, best][:, None], rot_s)
+    sig_pos = np.sqrt(np.nan_to_num(np.trace(cov[:, :3, :3], axis1=1, axis2=2), nan=0.0))
+    sig_rot = np.sqrt(np.nan_to_num(np.trace(cov[:, 3:, 3:], axis1=1, axis2=2), nan=0.0))
+    # "Distinct" means farther apart than 5 CRLB sigmas (and than numerical noise).
+    distinct = ((dpos > 5.0 * sig_pos[:, None] + 1e-6) | (drot > 5.0 * sig_rot[:, None] + 1e-6))
+    close = (cost_s - cost_s[ar, best][:, None]) <= AMBIGUITY_CHI2
+    cand = distinct & close & (stat_s == STATUS_CONVERGED)
+    amb = cand.any(1)
+    if detail:
+        for kk in np.flatnonzero(amb):
+            for j in np.flatnonzero(cand[kk]):
+                alts[kk].append({'position': pos_s[kk, j], 'rotation': rot_s[kk, j],
+                                 'cost': float(cost_s[kk, j])})
+    return amb, alts
