@@ -1,0 +1,32 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'uwb_relpose'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/launch', glob('launch/*_launch.py')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='uwb_relpose maintainers',
+    maintainer_email='maintainers@uwb-relpose.org',
+    description='Relative 6-DOF pose from UWB ranges with CRLB covariance',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'sim_ranges = uwb_relpose.sim_ranges_node:main',
+            'estimator = uwb_relpose.estimator_node:main',
+            'plan = uwb_relpose.plan:main',
+            'monitor = uwb_relpose.monitor_node:main',
+        ],
+    },
+)

@@ -1,0 +1,112 @@
+"""monitor: print the estimator's error against the simulator's ground truth, once a second.
+
+    ros2 run uwb_relpose monitor --ros-args -p duration:=10.0
+
+Each line: poses received in the last second, the position and rotation error of the latest
+pose against the ground truth at its stamp, beside the CRLB 1-sigma (sqrt of the trace of the
+published covariance blocks), and the running NEES (normalised estimation error squared,
+expected 6 for a consistent estimator).
+"""
+
+from collections import deque
+
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+import numpy as np
+from rclpy.node import Node
+
+from uwb_relpose import geometry
+from uwb_relpose import node_common as nc
+from uwb_relpose.crlb import crlb_errors
+
+
+class MonitorNode(Node):
+    """Compare uwb/pose with uwb/ground_truth."""
+
+    NODE_NAME = 'monitor'
+
+    def __init__(self, **kwargs):
+        super().__init__(self.NODE_NAME, **kwargs)
+        self.duration = nc.declare(self, 'duration', 0.0, 'Stop after this many seconds '
+                                   '(0: run until interrupted).', lo=0.0, hi=1e6)
+        self.truth = deque(maxlen=2000)
+        self.rows = []
+        self.count = 0
+        self.create_subscription(PoseStamped, 'uwb/ground_truth', self._on_truth, 100)
+        self.create_subscription(PoseWithCovarianceStamped, 'uwb/pose', self._on_pose, 100)
+        self.start = self.get_clock().now().nanoseconds * 1e-9
+        self.create_timer(1.0, self._on_second)
+        print(f'{"t[s]":>5} {"poses":>5} {"pos_err[m]":>10} {"crlb_pos[m]":>11} '
+              f'{"rot_err[rad]":>12} {"crlb_rot[rad]":>13} {"NEES":>6}', flush=True)
+
+    def _on_truth(self, msg: PoseStamped) -> None:
+        pos, rot = nc.pose_arrays(msg.pose)
+        self.truth.append((nc.to_seconds(msg.header.stamp), pos, rot))
+
+    def _on_pose(self, msg: PoseWithCovarianceStamped) -> None:
+        if not self.truth:
+            return
+        stamp = nc.to_seconds(msg.header.stamp)
+        truth = _interpolate(self.truth, stamp)
+        if truth is None:
+            return
+        pos, rot = nc.pose_arrays(msg.pose.pose)
+        cov = np.array(msg.pose.covariance).reshape(6, 6)
+        err = np.concatenate([pos - truth[0], geometry.so3_log(rot @ truth[1].T)])
+        nees = float(err @ np.linalg.solve(cov, err))
+        self.rows.append((np.linalg.norm(err[:3]), np.linalg.norm(err[3:]),
+                          *crlb_errors(cov), nees))
+        self.count += 1
+
+    def _on_second(self) -> None:
+        t = self.get_clock().now().nanoseconds * 1e-9 - self.start
+        if self.rows:
+            e_pos, e_rot, c_pos, c_rot, _ = self.rows[-1]
+            nees = np.mean([r[4] for r in self.rows])
+            print(f'{t:5.1f} {self.count:5d} {e_pos:10.3f} {c_pos:11.3f} {e_rot:12.3f} '
+                  f'{c_rot:13.3f} {nees:6.2f}', flush=True)
+        else:
+            print(f'{t:5.1f} {0:5d}  (no pose yet)', flush=True)
+        self.count = 0
+        if self.duration and t >= self.duration:
+            raise SystemExit(self._summary())
+
+    def _summary(self) -> int:
+        """Print the run's RMSE and NEES; return the exit code (1 if no pose arrived)."""
+        if not self.rows:
+            print('summary: no pose received', flush=True)
+            return 1
+        arr = np.array(self.rows)
+        print(f'summary: {len(arr)} poses, RMSE position {np.sqrt(np.mean(arr[:, 0] ** 2)):.3f} m '
+              f'(CRLB {np.sqrt(np.mean(arr[:, 2] ** 2)):.3f}), rotation '
+              f'{np.sqrt(np.mean(arr[:, 1] ** 2)):.3f} rad (CRLB '
+              f'{np.sqrt(np.mean(arr[:, 3] ** 2)):.3f}), mean NEES {arr[:, 4].mean():.2f} '
+              '(6 if consistent)', flush=True)
+        return 0
+
+
+def _interpolate(samples, stamp: float):
+    """Return the truth (position, rotation) at stamp by linear / geodesic interpolation."""
+    times = np.array([s[0] for s in samples])
+    k = int(np.searchsorted(times, stamp))
+    if k == 0 or k >= len(samples):
+        # Up to one truth period outside the buffer is accepted (the truth is published per
+        # epoch, the pose may be stamped with a range measured just after it).
+        if k == len(samples) and stamp - times[-1] <= 0.2:
+            return samples[-1][1], samples[-1][2]
+        return None
+    (t0, p0, r0), (t1, p1, r1) = samples[k - 1], samples[k]
+    a = (stamp - t0) / max(t1 - t0, 1e-9)
+    rot = geometry.so3_exp(a * geometry.so3_log(r1 @ r0.T)) @ r0
+    return p0 + a * (p1 - p0), rot
+
+
+def main(args=None) -> int:
+    """Run the monitor node."""
+    try:
+        return nc.run_node(MonitorNode, args)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,152 @@
+"""rclpy glue shared by the nodes: layout parameters, message conversion, diagnostics, main()."""
+
+import sys
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Pose
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.executors import ExternalShutdownException
+from rclpy.parameter import Parameter
+
+from uwb_relpose import geometry
+from uwb_relpose.layout import Layout, LayoutError
+
+DESCRIPTIONS = {
+    'tag_ids': 'Ids of the tags on the tracked robot (FB), e.g. [t0, t1, t2].',
+    'tag_positions': 'Tag positions in FB, flat [x0, y0, z0, x1, ...] metres.',
+    'anchor_ids': 'Ids of the anchors on the host robot (FG), e.g. [a0, a1, a2, a3].',
+    'anchor_positions': 'Anchor positions in FG, flat [x0, y0, z0, x1, ...] metres.',
+    'host_frame': 'Frame of the host robot that carries the anchors (FG).',
+    'tracked_frame': 'Frame of the tracked robot that carries the tags (FB).',
+}
+
+
+class StartupError(Exception):
+    """A bad parameter at start-up: main() prints the one-line message and exits 2."""
+
+
+def descriptor(name: str, text: str, read_only: bool = True, lo: float = None,
+               hi: float = None, integer: bool = False) -> ParameterDescriptor:
+    """Return a ParameterDescriptor so `ros2 param describe` explains the parameter."""
+    d = ParameterDescriptor(name=name, description=text, read_only=read_only)
+    if lo is not None:
+        if integer:
+            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+        else:
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo),
+                                                         to_value=float(hi), step=0.0)]
+    return d
+
+
+def declare(node, name: str, default, text: str, **kw):
+    """Declare a parameter with a descriptor and return its value."""
+    try:
+        return node.declare_parameter(name, default, descriptor(name, text, **kw)).value
+    except Exception as exc:  # rclpy raises several types for a wrong type or out-of-range value
+        raise StartupError(f'{name}: {exc}; see `ros2 param describe` or config/*.yaml') from None
+
+
+def declare_layout(node) -> Layout:
+    """Declare the four layout parameters of DESIGN.md and build the (checked) Layout."""
+    arrays = {
+        'tag_ids': Parameter.Type.STRING_ARRAY,
+        'tag_positions': Parameter.Type.DOUBLE_ARRAY,
+        'anchor_ids': Parameter.Type.STRING_ARRAY,
+        'anchor_positions': Parameter.Type.DOUBLE_ARRAY,
+    }
+    values = {}
+    for name, ptype in arrays.items():
+        d = descriptor(name, DESCRIPTIONS[name])
+        try:
+            values[name] = node.declare_parameter(name, ptype, d).value
+        except Exception as exc:
+            raise StartupError(f'{name}: {exc}; give a list (see config/layout.yaml)') from None
+        if values[name] is None:
+            raise StartupError(f'{name}: not set; pass the layout file, e.g. --ros-args '
+                               '--params-file config/layout.yaml')
+    try:
+        return Layout.from_flat(values['tag_ids'], list(values['tag_positions']),
+                                values['anchor_ids'], list(values['anchor_positions']))
+    except LayoutError as exc:
+        raise StartupError(str(exc)) from None
+
+
+def reject_changes(params) -> SetParametersResult:
+    """Refuse run-time changes of read-only parameters with a reason."""
+    names = ', '.join(p.name for p in params)
+    return SetParametersResult(successful=False,
+                               reason=f'{names}: read-only; restart the node with new values')
+
+
+def to_seconds(stamp) -> float:
+    """Return a builtin_interfaces/Time as float seconds."""
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def from_seconds(msg_time, t: float) -> None:
+    """Fill a builtin_interfaces/Time in place from float seconds."""
+    sec = int(np.floor(t))
+    msg_time.sec = sec
+    msg_time.nanosec = min(int(round((t - sec) * 1e9)), 999_999_999)
+
+
+def fill_pose(pose: Pose, position, rotation) -> None:
+    """Fill a geometry_msgs/Pose from a position and a rotation matrix."""
+    q = geometry.rotation_to_quaternion(np.asarray(rotation, float))
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in position)
+    (pose.orientation.x, pose.orientation.y, pose.orientation.z,
+     pose.orientation.w) = (float(v) for v in q)
+
+
+def pose_arrays(pose: Pose):
+    """Return (position (3,), rotation (3, 3)) of a geometry_msgs/Pose."""
+    p, o = pose.position, pose.orientation
+    return (np.array([p.x, p.y, p.z]),
+            geometry.quaternion_to_rotation(np.array([o.x, o.y, o.z, o.w])))
+
+
+def diagnostic_array(node, name: str, level: int, message: str, values: dict,
+                     hardware_id: str = '') -> DiagnosticArray:
+    """Return a DiagnosticArray with one status whose values are str()-ed."""
+    status = DiagnosticStatus(level=bytes([level]), name=name, message=message,
+                              hardware_id=hardware_id)
+    status.values = [KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()]
+    arr = DiagnosticArray()
+    arr.header.stamp = node.get_clock().now().to_msg()
+    arr.status = [status]
+    return arr
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f'{v:.6g}'
+    return str(v)
+
+
+OK = DiagnosticStatus.OK[0] if isinstance(DiagnosticStatus.OK, bytes) else DiagnosticStatus.OK
+WARN = DiagnosticStatus.WARN[0] if isinstance(DiagnosticStatus.WARN, bytes) else \
+    DiagnosticStatus.WARN
+ERROR = DiagnosticStatus.ERROR[0] if isinstance(DiagnosticStatus.ERROR, bytes) else \
+    DiagnosticStatus.ERROR
+
+
+def run_node(node_class, args=None) -> int:
+    """Run a node the Jazzy-demo way; a StartupError is one line on stderr and exit code 2."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = node_class()
+        rclpy.spin(node)
+    except StartupError as exc:
+        print(f'[{node_class.NODE_NAME}] error: {exc}', file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

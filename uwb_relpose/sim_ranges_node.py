@@ -1,0 +1,158 @@
+"""sim_ranges: publish simulated UWB ranges (one sensor_msgs/Range per pair) and the true pose."""
+
+from geometry_msgs.msg import PoseStamped
+from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import Range
+from diagnostic_msgs.msg import DiagnosticArray
+
+from uwb_relpose import node_common as nc
+from uwb_relpose.sim import MOTIONS, SCHEDULES, Motion, MotionConfig, RangeSimulator
+
+
+class SimRangesNode(Node):
+    """Simulated two-way ranging between the tracked robot's tags and the host's anchors."""
+
+    NODE_NAME = 'sim_ranges'
+
+    def __init__(self, **kwargs):
+        super().__init__(self.NODE_NAME, **kwargs)
+        self.layout = nc.declare_layout(self)
+        p = {}
+        p['host_frame'] = nc.declare(self, 'host_frame', 'host', nc.DESCRIPTIONS['host_frame'])
+        p['tracked_frame'] = nc.declare(self, 'tracked_frame', 'tracked',
+                                        nc.DESCRIPTIONS['tracked_frame'])
+        p['rate'] = nc.declare(self, 'rate', 10.0, 'Ranging epochs per second (Hz): every '
+                               'tag-anchor pair is measured once per epoch.', lo=0.1, hi=1000.0)
+        p['range_sigma'] = nc.declare(self, 'range_sigma', 0.05, 'Std of the Gaussian range '
+                                      'noise (m); also sent as variance = sigma^2.', lo=0.0,
+                                      hi=10.0)
+        p['min_range'] = nc.declare(self, 'min_range', 0.0, 'Range.min_range sent (m).', lo=0.0,
+                                    hi=1e4)
+        p['max_range'] = nc.declare(self, 'max_range', 100.0, 'Range.max_range sent (m); '
+                                    'longer true ranges are not published (out of radio '
+                                    'reach).', lo=0.0, hi=1e4)
+        p['schedule'] = nc.declare(self, 'schedule', 'spread', "'burst': all pairs at the epoch "
+                                   "time; 'spread': pairs one after another over the epoch, "
+                                   'as a two-way-ranging schedule does.')
+        p['seed'] = nc.declare(self, 'seed', 0, 'Random seed (noise and random walk).', lo=0,
+                               hi=2**31 - 1, integer=True)
+        mc = MotionConfig()
+        p['motion'] = nc.declare(self, 'motion', mc.motion, f'True relative motion: {MOTIONS}.')
+        texts = {
+            'position': 'Static pose position / random-walk start [x, y, z] (m) in FG.',
+            'rpy': 'Static orientation [roll, pitch, yaw] (rad) of FB in FG.',
+            'radius': 'Circle/helix horizontal radius (m).',
+            'angular_speed': 'Circle/helix angular speed about the host (rad/s).',
+            'altitude': 'Circle/helix mean altitude (m) in FG.',
+            'z_amplitude': 'Helix altitude swing (m); random walk altitude band is twice it.',
+            'z_period': 'Helix altitude period (s).',
+            'tilt_amplitude': 'Roll/pitch swing of the tracked robot (rad).',
+            'walk_speed': 'Random walk typical speed (m/s).',
+            'walk_time_constant': 'Random walk velocity correlation time (s).',
+            'min_distance': 'Random walk minimum horizontal distance (m).',
+            'max_distance': 'Random walk maximum horizontal distance (m).',
+        }
+        fields = {}
+        for name, text in texts.items():
+            default = getattr(mc, name)
+            if isinstance(default, tuple):
+                default = [float(v) for v in default]
+            fields[name] = nc.declare(self, name, default, text)
+        for name in ('position', 'rpy'):
+            fields[name] = tuple(fields[name])
+        if p['schedule'] not in SCHEDULES:
+            raise nc.StartupError(f"schedule: must be one of {SCHEDULES}, got {p['schedule']!r}")
+        if p['max_range'] <= p['min_range']:
+            raise nc.StartupError('max_range: must exceed min_range')
+        try:
+            self.motion = Motion(MotionConfig(motion=p['motion'], **fields), seed=p['seed'])
+            self.sim = RangeSimulator(self.layout, p['range_sigma'], seed=p['seed'] + 1)
+        except ValueError as exc:
+            raise nc.StartupError(str(exc)) from None
+        self.p = p
+        for w in self.layout.check(6):
+            self.get_logger().warning(w)
+        self.add_on_set_parameters_callback(nc.reject_changes)
+        self.pub_range = self.create_publisher(Range, 'uwb/ranges', qos_profile_sensor_data)
+        self.pub_truth = self.create_publisher(PoseStamped, 'uwb/ground_truth', 10)
+        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.pairs = self.sim.pair_order()
+        self.frame_ids = [f'{self.layout.tag_ids[i]}:{self.layout.anchor_ids[j]}'
+                          for i, j in self.pairs]
+        self.t0 = self._now()
+        self.sent = 0
+        self.out_of_reach = 0
+        self._slot = 0
+        period = 1.0 / p['rate']
+        if p['schedule'] == 'burst':
+            self.timer = self.create_timer(period, self._on_burst)
+        else:
+            self.timer = self.create_timer(period / len(self.pairs), self._on_slot)
+        self.diag_timer = self.create_timer(1.0, self._on_diagnostics)
+        self.get_logger().info(
+            f"publishing {len(self.pairs)} ranges per epoch at {p['rate']:g} Hz "
+            f"({p['schedule']}), motion {p['motion']}, sigma {p['range_sigma']:g} m")
+
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _on_burst(self) -> None:
+        now = self._now()
+        pos, rot = self.motion.pose(now - self.t0)
+        d = self.sim.ranges(pos, rot)
+        self._publish_truth(now, pos, rot)
+        for k, (i, j) in enumerate(self.pairs):
+            self._publish_range(k, d[i, j], now)
+
+    def _on_slot(self) -> None:
+        # One pair per slot: its range comes from the pose at its own measurement time.
+        now = self._now()
+        k = self._slot
+        self._slot = (k + 1) % len(self.pairs)
+        pos, rot = self.motion.pose(now - self.t0)
+        i, j = self.pairs[k]
+        d = self.sim.ranges(pos, rot)
+        if k == 0:
+            self._publish_truth(now, pos, rot)
+        self._publish_range(k, d[i, j], now)
+
+    def _publish_range(self, k: int, value: float, stamp: float) -> None:
+        if not self.p['min_range'] <= value <= self.p['max_range']:
+            self.out_of_reach += 1
+            return
+        msg = Range()
+        nc.from_seconds(msg.header.stamp, stamp)
+        msg.header.frame_id = self.frame_ids[k]
+        msg.radiation_type = 0
+        msg.field_of_view = 0.0
+        msg.min_range = float(self.p['min_range'])
+        msg.max_range = float(self.p['max_range'])
+        msg.range = float(value)
+        msg.variance = float(self.p['range_sigma']) ** 2
+        self.pub_range.publish(msg)
+        self.sent += 1
+
+    def _publish_truth(self, stamp: float, pos, rot) -> None:
+        msg = PoseStamped()
+        nc.from_seconds(msg.header.stamp, stamp)
+        msg.header.frame_id = self.p['host_frame']
+        nc.fill_pose(msg.pose, pos, rot)
+        self.pub_truth.publish(msg)
+
+    def _on_diagnostics(self) -> None:
+        values = {'ranges_sent': self.sent, 'out_of_reach': self.out_of_reach,
+                  'rate_hz': self.p['rate'], 'motion': self.p['motion'],
+                  'range_sigma_m': self.p['range_sigma']}
+        self.pub_diag.publish(nc.diagnostic_array(
+            self, f'{self.get_fully_qualified_name()}: simulation', nc.OK, 'simulating',
+            values, hardware_id='uwb_relpose_sim'))
+
+
+def main(args=None) -> int:
+    """Run the sim_ranges node."""
+    return nc.run_node(SimRangesNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
