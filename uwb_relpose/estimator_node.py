@@ -7,7 +7,6 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
 import numpy as np
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Range
 
 from uwb_relpose import node_common as nc
@@ -75,7 +74,7 @@ class EstimatorNode(Node):
         self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, 'uwb/pose', 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.sub = self.create_subscription(Range, 'uwb/ranges', self._on_range,
-                                            qos_profile_sensor_data)
+                                            nc.ranges_qos(self.layout))
         if p['epoch_mode'] == 'timer':
             self.solve_timer = self.create_timer(1.0 / p['rate'], self._on_timer)
         self.diag_timer = self.create_timer(p['diagnostics_period'], self._on_diagnostics)

@@ -66,12 +66,12 @@ class Layout:
                    ['a0', 'a1', 'a2', 'a3'], geometry.regular_tetrahedron(anchor_edge))
 
     def to_parameters(self) -> dict:
-        """Return the layout as the flat ROS parameter dictionary of DESIGN.md (micrometres)."""
+        """Return the layout as the flat ROS parameter dictionary of DESIGN.md."""
         return {
             'tag_ids': list(self.tag_ids),
-            'tag_positions': [round(float(v), 6) for v in self.tags.ravel()],
+            'tag_positions': [float(v) for v in self.tags.ravel()],
             'anchor_ids': list(self.anchor_ids),
-            'anchor_positions': [round(float(v), 6) for v in self.anchors.ravel()],
+            'anchor_positions': [float(v) for v in self.anchors.ravel()],
         }
 
     @property

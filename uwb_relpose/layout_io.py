@@ -45,9 +45,15 @@ def load_layout(path) -> Layout:
 
 
 def layout_yaml(layout: Layout, comment: str = '') -> str:
-    """Return a params file text with the layout under `/**` (read by both nodes)."""
+    """Return a params file text with the layout under `/**` (read by both nodes).
+
+    Positions are written to the micrometre: readable files, and far below any UWB accuracy.
+    """
     head = ''.join(f'# {line}\n' for line in comment.splitlines())
-    body = yaml.safe_dump({'/**': {'ros__parameters': layout.to_parameters()}},
+    params = layout.to_parameters()
+    for key in ('tag_positions', 'anchor_positions'):
+        params[key] = [round(v, 6) + 0.0 for v in params[key]]
+    body = yaml.safe_dump({'/**': {'ros__parameters': params}},
                           default_flow_style=None, sort_keys=False, width=99)
     return head + body
 

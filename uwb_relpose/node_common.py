@@ -1,5 +1,6 @@
 """rclpy glue shared by the nodes: layout parameters, message conversion, diagnostics, main()."""
 
+import copy
 import sys
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -10,6 +11,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 SetParametersResult)
 from rclpy.executors import ExternalShutdownException
 from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data, QoSProfile
 
 from uwb_relpose import geometry
 from uwb_relpose.layout import Layout, LayoutError
@@ -72,6 +74,17 @@ def declare_layout(node) -> Layout:
                                 values['anchor_ids'], list(values['anchor_positions']))
     except LayoutError as exc:
         raise StartupError(str(exc)) from None
+
+
+def ranges_qos(layout: Layout) -> QoSProfile:
+    """Return qos_profile_sensor_data with a history deep enough for bursts of ranges.
+
+    The stock depth of 5 drops most of an epoch when a driver (or sim_ranges' burst schedule)
+    sends all m x n pairs at once; 4 epochs of history keep them while staying best-effort.
+    """
+    qos = copy.copy(qos_profile_sensor_data)
+    qos.depth = max(qos_profile_sensor_data.depth, 4 * layout.m * layout.n)
+    return qos
 
 
 def reject_changes(params) -> SetParametersResult:

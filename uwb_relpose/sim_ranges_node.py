@@ -2,7 +2,6 @@
 
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Range
 from diagnostic_msgs.msg import DiagnosticArray
 
@@ -74,7 +73,7 @@ class SimRangesNode(Node):
         for w in self.layout.check(6):
             self.get_logger().warning(w)
         self.add_on_set_parameters_callback(nc.reject_changes)
-        self.pub_range = self.create_publisher(Range, 'uwb/ranges', qos_profile_sensor_data)
+        self.pub_range = self.create_publisher(Range, 'uwb/ranges', nc.ranges_qos(self.layout))
         self.pub_truth = self.create_publisher(PoseStamped, 'uwb/ground_truth', 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.pairs = self.sim.pair_order()

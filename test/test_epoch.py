@@ -1,0 +1,84 @@
+"""Range intake policy of the estimator (pure, no ROS)."""
+
+import numpy as np
+import pytest
+
+from uwb_relpose import Layout
+from uwb_relpose.epoch import RangeBuffer
+
+
+@pytest.fixture
+def buf():
+    return RangeBuffer(Layout.regular(2.5, 2.5), default_sigma=0.05, max_range_age=0.5,
+                       max_future=1.0)
+
+
+def fill(buf, t, value=10.0):
+    for tag in buf.layout.tag_ids:
+        for anc in buf.layout.anchor_ids:
+            assert buf.add(f'{tag}:{anc}', value, 0.0, 0.0, 100.0, t, t) is None
+
+
+def test_epoch_completes_only_when_every_pair_is_new(buf):
+    fill(buf, 1.0)
+    assert buf.complete()
+    epoch = buf.take()
+    assert epoch.used == 12 and not buf.complete()
+    assert buf.add('t0:a0', 10.0, 0.0, 0.0, 100.0, 1.1, 1.1) is None
+    assert not buf.complete()
+
+
+@pytest.mark.parametrize('frame_id, value, var, lo, hi, stamp, reason', [
+    ('t0a0', 10.0, 0.0, 0.0, 100.0, 1.0, 'malformed_frame_id'),
+    ('t0:a0:x', 10.0, 0.0, 0.0, 100.0, 1.0, 'malformed_frame_id'),
+    (':a0', 10.0, 0.0, 0.0, 100.0, 1.0, 'malformed_frame_id'),
+    ('t9:a0', 10.0, 0.0, 0.0, 100.0, 1.0, 'unknown_tag'),
+    ('t0:a9', 10.0, 0.0, 0.0, 100.0, 1.0, 'unknown_anchor'),
+    ('t0:a0', float('nan'), 0.0, 0.0, 100.0, 1.0, 'nan_range'),
+    ('t0:a0', float('inf'), 0.0, 0.0, 100.0, 1.0, 'inf_range'),
+    ('t0:a0', -float('inf'), 0.0, 0.0, 100.0, 1.0, 'inf_range'),
+    ('t0:a0', -0.5, 0.0, 0.0, 100.0, 1.0, 'negative_range'),
+    ('t0:a0', 150.0, 0.0, 0.0, 100.0, 1.0, 'out_of_interval'),
+    ('t0:a0', 0.1, 0.0, 0.2, 100.0, 1.0, 'out_of_interval'),
+    ('t0:a0', 10.0, 0.0, 0.0, 0.0, 1.0, 'bad_interval'),
+    ('t0:a0', 10.0, -1.0, 0.0, 100.0, 1.0, 'bad_variance'),
+    ('t0:a0', 10.0, float('nan'), 0.0, 100.0, 1.0, 'bad_variance'),
+    ('t0:a0', 10.0, 0.0, 0.0, 100.0, 5.0, 'future_stamp'),
+])
+def test_each_bad_range_is_rejected_with_its_reason_and_counted(buf, frame_id, value, var, lo,
+                                                                hi, stamp, reason):
+    assert buf.add(frame_id, value, var, lo, hi, stamp, now=1.0) == reason
+    assert buf.rejected[reason] == 1
+    assert buf.accepted == 0
+
+
+def test_stamp_going_backwards_is_rejected_but_a_clock_reset_restarts(buf):
+    fill(buf, 10.0)
+    assert buf.add('t0:a0', 10.0, 0.0, 0.0, 100.0, 9.9, 10.0) == 'stamp_backwards'
+    # A jump back of more than clock_reset seconds: a restarted publisher, start over.
+    assert buf.add('t0:a0', 10.0, 0.0, 0.0, 100.0, 3.0, 10.0) is None
+    assert buf.clock_resets == 1
+    assert buf.take().used == 1
+
+
+def test_stale_pairs_are_dropped_from_the_epoch(buf):
+    fill(buf, 1.0)
+    for anc in buf.layout.anchor_ids:
+        buf.add(f't0:{anc}', 10.0, 0.0, 0.0, 100.0, 2.0, 2.0)
+    epoch = buf.take()
+    assert epoch.used == 4 and epoch.stale == 8
+    assert np.isnan(epoch.ranges[1:]).all() and np.isfinite(epoch.ranges[0]).all()
+
+
+def test_variance_from_message_sets_sigma_and_zero_means_default(buf):
+    buf.add('t0:a0', 10.0, 0.01, 0.0, 100.0, 1.0, 1.0)
+    buf.add('t0:a1', 10.0, 0.0, 0.0, 100.0, 1.0, 1.0)
+    ep = buf.take()
+    assert ep.sigma[0, 0] == pytest.approx(0.1) and ep.sigma[0, 1] == pytest.approx(0.05)
+
+
+def test_epoch_stamp_is_the_mean_measurement_time(buf):
+    for k, anc in enumerate(buf.layout.anchor_ids):
+        buf.add(f't0:{anc}', 10.0, 0.0, 0.0, 100.0, 1.0 + 0.01 * k, 2.0)
+    ep = buf.take()
+    assert ep.stamp == pytest.approx(1.015) and ep.newest == pytest.approx(1.03)
