@@ -13,10 +13,14 @@ def buf():
                        max_future=1.0)
 
 
+S = 1_000_000_000   # ns per second
+
+
 def fill(buf, t, value=10.0):
     for tag in buf.layout.tag_ids:
         for anc in buf.layout.anchor_ids:
-            assert buf.add(f'{tag}:{anc}', value, 0.0, 0.0, 100.0, t, t) is None
+            ns = int(t * S)
+            assert buf.add(f'{tag}:{anc}', value, 0.0, 0.0, 100.0, ns, ns) is None
 
 
 def test_epoch_completes_only_when_every_pair_is_new(buf):
@@ -24,7 +28,7 @@ def test_epoch_completes_only_when_every_pair_is_new(buf):
     assert buf.complete()
     epoch = buf.take()
     assert epoch.used == 12 and not buf.complete()
-    assert buf.add('t0:a0', 10.0, 0.0, 0.0, 100.0, 1.1, 1.1) is None
+    assert buf.add('t0:a0', 10.0, 0.0, 0.0, 100.0, int(1.1 * S), int(1.1 * S)) is None
     assert not buf.complete()
 
 
@@ -47,16 +51,17 @@ def test_epoch_completes_only_when_every_pair_is_new(buf):
 ])
 def test_each_bad_range_is_rejected_with_its_reason_and_counted(buf, frame_id, value, var, lo,
                                                                 hi, stamp, reason):
-    assert buf.add(frame_id, value, var, lo, hi, stamp, now=1.0) == reason
+    assert buf.add(frame_id, value, var, lo, hi, int(stamp * S), now=S) == reason
     assert buf.rejected[reason] == 1
     assert buf.accepted == 0
 
 
 def test_stamp_going_backwards_is_rejected_but_a_clock_reset_restarts(buf):
     fill(buf, 10.0)
-    assert buf.add('t0:a0', 10.0, 0.0, 0.0, 100.0, 9.9, 10.0) == 'stamp_backwards'
+    reason = buf.add('t0:a0', 10.0, 0.0, 0.0, 100.0, int(9.9 * S), int(10.0 * S))
+    assert reason == 'stamp_backwards'
     # A jump back of more than clock_reset seconds: a restarted publisher, start over.
-    assert buf.add('t0:a0', 10.0, 0.0, 0.0, 100.0, 3.0, 10.0) is None
+    assert buf.add('t0:a0', 10.0, 0.0, 0.0, 100.0, int(3.0 * S), int(10.0 * S)) is None
     assert buf.clock_resets == 1
     assert buf.take().used == 1
 
@@ -64,21 +69,21 @@ def test_stamp_going_backwards_is_rejected_but_a_clock_reset_restarts(buf):
 def test_stale_pairs_are_dropped_from_the_epoch(buf):
     fill(buf, 1.0)
     for anc in buf.layout.anchor_ids:
-        buf.add(f't0:{anc}', 10.0, 0.0, 0.0, 100.0, 2.0, 2.0)
+        buf.add(f't0:{anc}', 10.0, 0.0, 0.0, 100.0, int(2.0 * S), int(2.0 * S))
     epoch = buf.take()
     assert epoch.used == 4 and epoch.stale == 8
     assert np.isnan(epoch.ranges[1:]).all() and np.isfinite(epoch.ranges[0]).all()
 
 
 def test_variance_from_message_sets_sigma_and_zero_means_default(buf):
-    buf.add('t0:a0', 10.0, 0.01, 0.0, 100.0, 1.0, 1.0)
-    buf.add('t0:a1', 10.0, 0.0, 0.0, 100.0, 1.0, 1.0)
+    buf.add('t0:a0', 10.0, 0.01, 0.0, 100.0, int(1.0 * S), int(1.0 * S))
+    buf.add('t0:a1', 10.0, 0.0, 0.0, 100.0, int(1.0 * S), int(1.0 * S))
     ep = buf.take()
     assert ep.sigma[0, 0] == pytest.approx(0.1) and ep.sigma[0, 1] == pytest.approx(0.05)
 
 
 def test_epoch_stamp_is_the_mean_measurement_time(buf):
     for k, anc in enumerate(buf.layout.anchor_ids):
-        buf.add(f't0:{anc}', 10.0, 0.0, 0.0, 100.0, 1.0 + 0.01 * k, 2.0)
+        buf.add(f't0:{anc}', 10.0, 0.0, 0.0, 100.0, int((1.0 + 0.01 * k) * S), int(2.0 * S))
     ep = buf.take()
-    assert ep.stamp == pytest.approx(1.015) and ep.newest == pytest.approx(1.03)
+    assert ep.stamp == 1_015_000_000 and ep.newest == 1_030_000_000

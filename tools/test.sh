@@ -6,4 +6,5 @@ root="$(cd "$(dirname "$0")/.." && pwd)"
 # shellcheck disable=SC1091
 . "$root/tools/env.sh"
 [ "$UWB_RELPOSE_ENV_OK" = 1 ] || exit 1
-cd "$root" && python -m pytest -q -p no:cacheprovider "$@" test
+if [ $# -eq 0 ]; then set -- test; fi
+cd "$root" && python -m pytest -q -p no:cacheprovider "$@"

@@ -389,8 +389,8 @@ def _smallest_size(sizes, rows, index, target, study, run_mc):
     """Return (size, note): the smallest size whose error (index 0: E_t, 1: E_phi) <= target.
 
     The CRLB is computed for every size first (cheap); it is a lower bound of the RMSE, so the
-    Monte Carlo runs start at the first size the CRLB admits and walk up to the first size that
-    passes and down to the last one that fails, then interpolate between those two.
+    Monte Carlo runs start at the first size the CRLB admits, jump up to the first size that
+    passes and walk down to the last one that fails, then interpolate between those two.
     """
     crlb = np.array([errors_of(r, True)[index] for r in rows])
     admitted = np.flatnonzero(crlb <= target)
@@ -407,8 +407,11 @@ def _smallest_size(sizes, rows, index, target, study, run_mc):
 
     i = int(admitted[0])
     while error(i) > target:
-        i += 1
-        if i == len(sizes):
+        # MC RMSE runs above the CRLB by a ratio that changes slowly with size: jump to the
+        # first size whose CRLB times this ratio meets the target (at least one step on).
+        nxt = np.flatnonzero(crlb * (err[i] / crlb[i]) <= target)
+        i = max(i + 1, int(nxt[0]) if nxt.size else len(sizes) - 1)
+        if i >= len(sizes):
             return None, None
     j = i - 1
     while j >= 0 and error(j) <= target:

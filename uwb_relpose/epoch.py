@@ -13,6 +13,8 @@ import numpy as np
 
 from uwb_relpose.layout import Layout
 
+_NEVER = np.iinfo(np.int64).min
+
 REJECT_REASONS = (
     'malformed_frame_id', 'unknown_tag', 'unknown_anchor', 'nan_range', 'inf_range',
     'negative_range', 'out_of_interval', 'bad_interval', 'bad_variance', 'future_stamp',
@@ -26,22 +28,27 @@ class Epoch:
 
     ranges: np.ndarray      # (m, n) metres, NaN where missing or stale
     sigma: np.ndarray       # (m, n) metres (filled with the default where missing)
-    stamp: float            # seconds: mean measurement time of the used ranges
-    newest: float           # seconds: the newest used range's measurement time
+    stamp: int              # nanoseconds: mean measurement time of the used ranges
+    newest: int             # nanoseconds: the newest used range's measurement time
     used: int               # number of usable pairs
     stale: int              # pairs dropped because older than max_range_age
 
 
 class RangeBuffer:
-    """Latest range per tag-anchor pair, with the rejection policy of DESIGN.md."""
+    """Latest range per tag-anchor pair, with the rejection policy of DESIGN.md.
+
+    Times are integer nanoseconds (as in builtin_interfaces/Time), so a stamp passes through
+    unchanged: float seconds since 1970 would round it by ~0.2 microseconds. Durations given
+    to the constructor are seconds.
+    """
 
     def __init__(self, layout: Layout, default_sigma: float, max_range_age: float = 0.5,
                  max_future: float = 1.0, clock_reset: float = 2.0):
         self.layout = layout
         self.default_sigma = float(default_sigma)
-        self.max_range_age = float(max_range_age)
-        self.max_future = float(max_future)
-        self.clock_reset = float(clock_reset)
+        self.max_range_age = int(max_range_age * 1e9)
+        self.max_future = int(max_future * 1e9)
+        self.clock_reset = int(clock_reset * 1e9)
         self.rejected = Counter()
         self.accepted = 0
         self.clock_resets = 0
@@ -52,14 +59,14 @@ class RangeBuffer:
         shape = (self.layout.m, self.layout.n)
         self._range = np.full(shape, np.nan)
         self._sigma = np.full(shape, self.default_sigma)
-        self._stamp = np.full(shape, -np.inf)
+        self._stamp = np.full(shape, _NEVER, dtype=np.int64)
         self._fresh = np.zeros(shape, bool)   # updated since the last take()
 
     def add(self, frame_id: str, value: float, variance: float, min_range: float,
-            max_range: float, stamp: float, now: float):
-        """Store one range; return None if accepted, else the rejection reason (counted)."""
+            max_range: float, stamp: int, now: int):
+        """Store one range (stamp, now in ns); return None if accepted, else the reason."""
         reason, ij = self._validate(frame_id, value, variance, min_range, max_range, stamp, now)
-        if reason is None and stamp <= self._stamp[ij]:
+        if reason is None and self._stamp[ij] != _NEVER and stamp <= self._stamp[ij]:
             if self._stamp[ij] - stamp > self.clock_reset:
                 # A jump back of seconds is a restarted clock (a replayed log, a rebooted
                 # driver): keeping the old ranges would mix two timelines, so start over.
@@ -107,19 +114,28 @@ class RangeBuffer:
         """Return True when every pair has a new range since the last take()."""
         return bool(self._fresh.all())
 
-    def newest_stamp(self) -> float:
-        """Return the newest stored measurement time (-inf if none)."""
-        return float(self._stamp.max())
+    def newest_stamp(self):
+        """Return the newest stored measurement time in ns (None if nothing is stored)."""
+        newest = int(self._stamp.max())
+        return None if newest == _NEVER else newest
 
-    def take(self, now: float = None) -> Epoch:
+    def take(self, now: int = None) -> Epoch:
         """Return the current epoch: ranges younger than max_range_age (vs `now` or newest)."""
-        ref = self.newest_stamp() if now is None else now
-        ok = np.isfinite(self._range) & (ref - self._stamp <= self.max_range_age)
+        newest = self.newest_stamp()
+        ref = newest if now is None else now
+        have = self._stamp != _NEVER
+        ok = have & np.isfinite(self._range)
+        ok[have] &= (ref - self._stamp[have]) <= self.max_range_age
         stale = int(np.sum(np.isfinite(self._range) & ~ok))
         self._fresh[:] = False
         ranges = np.where(ok, self._range, np.nan)
         # A pose fitted to ranges spread over the epoch is the pose at about their mean time
         # (least squares averages them), so that is its stamp, not the newest range's.
-        stamp = float(self._stamp[ok].mean()) if ok.any() else self.newest_stamp()
-        newest = float(self._stamp[ok].max()) if ok.any() else self.newest_stamp()
+        used = self._stamp[ok]
+        if used.size:
+            base = int(used.min())
+            stamp = base + int(round(float(np.mean(used - base))))
+            newest = int(used.max())
+        else:
+            stamp = newest = newest or 0
         return Epoch(ranges, self._sigma.copy(), stamp, newest, int(ok.sum()), stale)

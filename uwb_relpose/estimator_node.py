@@ -86,22 +86,22 @@ class EstimatorNode(Node):
         self.last_skip = ''
         self._diag_t = time.monotonic()
         self._diag_counts = (0, 0)
-        self._warn_t = -1e9
+        self._warn_t = -10**18
         self.get_logger().info(
             f'{self.layout.m} tags x {self.layout.n} anchors, {p["dof"]}-DOF, '
             f'epoch mode {p["epoch_mode"]}, loss {p["loss"]}')
 
     # ------------------------------------------------------------------ inputs
-    def _now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
+    def _now(self) -> int:
+        return self.get_clock().now().nanoseconds
 
     def _on_range(self, msg: Range) -> None:
         now = self._now()
         reason = self.buffer.add(msg.header.frame_id, float(msg.range), float(msg.variance),
                                  float(msg.min_range), float(msg.max_range),
-                                 nc.to_seconds(msg.header.stamp), now)
+                                 nc.to_nanoseconds(msg.header.stamp), now)
         if reason is not None:
-            if now - self._warn_t > 5.0:            # throttled: one warning per 5 s
+            if now - self._warn_t > 5e9:            # throttled: one warning per 5 s
                 self._warn_t = now
                 self.get_logger().warning(
                     f'rejected range frame_id={msg.header.frame_id!r} range={msg.range!r}: '
@@ -111,7 +111,7 @@ class EstimatorNode(Node):
             self._solve(now)
 
     def _on_timer(self) -> None:
-        if self.buffer.newest_stamp() > -np.inf:
+        if self.buffer.newest_stamp() is not None:
             self._solve(self._now())
 
     # ------------------------------------------------------------------ solving
@@ -119,7 +119,7 @@ class EstimatorNode(Node):
         self.skips[why] += 1
         self.last_skip = why
 
-    def _solve(self, now: float) -> None:
+    def _solve(self, now: int) -> None:
         ref = now if self.p['epoch_mode'] == 'timer' else None
         epoch = self.buffer.take(ref)
         need = 6 if self.p['dof'] == 6 else 4
@@ -127,8 +127,8 @@ class EstimatorNode(Node):
             self._skip('too_few_fresh_ranges')
             return
         initial = None
-        if self.last is not None and epoch.stamp - self.last[0] <= self.p['warm_start_timeout'] \
-                and epoch.stamp >= self.last[0]:
+        if self.last is not None and 0 <= epoch.stamp - self.last[0] <= \
+                self.p['warm_start_timeout'] * 1e9:
             initial = (self.last[1], self.last[2])
         else:
             self.stats['uninformed_starts'] += 1
@@ -157,9 +157,9 @@ class EstimatorNode(Node):
             self.stats['ambiguous'] += 1
         self._publish(epoch.stamp, res)
 
-    def _publish(self, stamp: float, res) -> None:
+    def _publish(self, stamp: int, res) -> None:
         msg = PoseWithCovarianceStamped()
-        nc.from_seconds(msg.header.stamp, stamp)
+        nc.from_nanoseconds(msg.header.stamp, stamp)
         msg.header.frame_id = self.p['host_frame']
         nc.fill_pose(msg.pose.pose, res.position, res.rotation)
         cov = 0.5 * (res.covariance + res.covariance.T)

@@ -99,6 +99,16 @@ def to_seconds(stamp) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
 
 
+def to_nanoseconds(stamp) -> int:
+    """Return a builtin_interfaces/Time as integer nanoseconds (exact)."""
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def from_nanoseconds(msg_time, ns: int) -> None:
+    """Fill a builtin_interfaces/Time in place from integer nanoseconds (exact)."""
+    msg_time.sec, msg_time.nanosec = divmod(int(ns), 1_000_000_000)
+
+
 def from_seconds(msg_time, t: float) -> None:
     """Fill a builtin_interfaces/Time in place from float seconds."""
     sec = int(np.floor(t))

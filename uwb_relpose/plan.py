@@ -11,6 +11,7 @@ import json
 import math
 from pathlib import Path
 import sys
+import textwrap
 import time
 
 import numpy as np
@@ -282,8 +283,10 @@ def format_fits(fits) -> str:
     for f in fits:
         name = 'MC  ' if f['series'] == 'mc' else 'CRLB'
         err = 'E_t  ' if f['error'] == 'translation' else 'E_phi'
-        out.append(f'  {name} {err} = {f["slope"]:.5g} * {f["x"]} + {f["intercept"]:.4g} '
-                   f'{f["unit"]}   r = {f["r"]:.4f}  ({f["points"]} points)')
+        sign = '-' if f['intercept'] < 0.0 else '+'
+        out.append(f'  {name} {err} = {f["slope"]:.5g} * {f["x"]} {sign} '
+                   f'{abs(f["intercept"]):.4g} {f["unit"]}   r = {f["r"]:.4f}  '
+                   f'({f["points"]} points)')
     return '\n'.join(out)
 
 
@@ -387,8 +390,11 @@ def run_plan(args, study) -> int:
     for title, part in (('step (i): anchors, L_t fixed', result.anchor_rows),
                         ('step (ii): tags, L_a fixed', result.tag_rows),
                         ('verification (fresh noise)', result.verification)):
+        if not study.crlb_only and title.startswith('step'):
+            # Every size has its CRLB (in --out); the table shows those the MC evaluated.
+            part = [r for r in part if not math.isnan(r['mc_translation_rmse'])]
         if part:
-            print(f'{title} (errors at d = {args.d_max:g} m; - = not evaluated by MC):')
+            print(f'{title}, errors at d = {args.d_max:g} m:')
             print(format_rows(part))
     for note in result.notes:
         print(f'note: {note}')
@@ -428,14 +434,15 @@ def run_plan(args, study) -> int:
 
 
 def _plan_comment(args, study, answer) -> str:
-    return (f'Planned by `{PROG} plan` (paper section IV.C) for horizontal distance <= '
-            f'{args.d_max:g} m,\nE_t <= {args.translation_bound:g} m and E_phi <= '
-            f'{args.rotation_bound:g} rad at sigma {study.sigma:g} m.\n'
-            f'{_regular_text(answer["anchor_edge"], answer["tag_edge"])}.\n'
+    text = (f'Planned by `{PROG} plan --d-max {args.d_max:g} --translation-bound '
+            f'{args.translation_bound:g} --rotation-bound {args.rotation_bound:g}` (paper '
+            f'section IV.C) for horizontal distances up to {args.d_max:g} m at sigma '
+            f'{study.sigma:g} m. {_regular_text(answer["anchor_edge"], answer["tag_edge"])}. '
             f'Verified by {answer["verified_by"]}: E_t {answer["translation"]:.4f} m, E_phi '
-            f'{answer["rotation"]:.4f} rad (max over the pose set: {study.describe()}).\n'
+            f'{answer["rotation"]:.4f} rad (max over the pose set: {study.describe()}). '
             'Anchor positions in the host frame FG (base on its deck, z = 0), tag positions '
             'in the tracked frame FB.')
+    return textwrap.fill(text, 97)
 
 
 def run_bound(args, study) -> int:

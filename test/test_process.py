@@ -1,0 +1,160 @@
+"""Process-level tests: colcon-build into a temporary folder and run the installed executables.
+
+They run exactly what `ros2 run uwb_relpose <exe> --ros-args --params-file ...` runs on a ROS
+machine: install/uwb_relpose/lib/uwb_relpose/<exe> with the installed config files.
+"""
+
+import os
+from pathlib import Path
+import shutil
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from ros_helpers import DOMAIN_ID, RosSession, stop_process
+
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped  # noqa: I100
+from scipy.stats import chi2
+
+from uwb_relpose import geometry
+from uwb_relpose import node_common as nc
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.skipif(shutil.which('colcon') is None, reason='colcon not installed')
+
+
+@pytest.fixture(scope='module')
+def install(tmp_path_factory):
+    """Build the package with colcon into a fresh folder; return its install prefix."""
+    base = tmp_path_factory.mktemp('colcon')
+    cmd = ['colcon', 'build', '--base-paths', str(ROOT), '--build-base', str(base / 'build'),
+           '--install-base', str(base / 'install'), '--event-handlers', 'console_cohesion-']
+    env = dict(os.environ, COLCON_LOG_PATH=str(base / 'log'))
+    out = subprocess.run(cmd, cwd=base, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    prefix = base / 'install'
+    assert (prefix / 'uwb_relpose/share/ament_index/resource_index/packages/uwb_relpose').exists()
+    for exe in ('sim_ranges', 'estimator', 'plan', 'monitor'):
+        assert os.access(prefix / 'uwb_relpose/lib/uwb_relpose' / exe, os.X_OK), exe
+    for f in ('package.xml', 'config/layout.yaml', 'config/sim_ranges.yaml',
+              'config/estimator.yaml', 'launch/demo_launch.py'):
+        assert (prefix / 'uwb_relpose/share/uwb_relpose' / f).exists(), f
+    return prefix
+
+
+def start(install, exe, *params, domain=DOMAIN_ID + 1):
+    """Start an installed executable with params files, the way `ros2 run` does."""
+    share = install / 'uwb_relpose/share/uwb_relpose/config'
+    args = []
+    for p in params:
+        args += ['--params-file', str(p if os.path.isabs(p) else share / p)]
+    script = f'source {install}/setup.bash && exec {install}/uwb_relpose/lib/uwb_relpose/{exe} ' \
+        '"$@"'
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    return subprocess.Popen(['bash', '-c', script, exe, '--ros-args', *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_installed_nodes_expose_the_design_topics_with_their_types(install):
+    procs = [start(install, 'sim_ranges', 'layout.yaml', 'sim_ranges.yaml', domain=DOMAIN_ID + 1),
+             start(install, 'estimator', 'layout.yaml', 'estimator.yaml', domain=DOMAIN_ID + 1)]
+    ros = RosSession(domain_id=DOMAIN_ID + 1)
+    try:
+        probe = ros.add(nc_node(ros, 'graph_probe'))
+        want = {'/uwb/ranges': 'sensor_msgs/msg/Range',
+                '/uwb/pose': 'geometry_msgs/msg/PoseWithCovarianceStamped',
+                '/uwb/ground_truth': 'geometry_msgs/msg/PoseStamped',
+                '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
+
+        def seen():
+            topics = dict(probe.get_topic_names_and_types())
+            return all(want[t] in topics.get(t, []) for t in want)
+        assert ros.spin_until(seen, 20.0), probe.get_topic_names_and_types()
+        assert ros.spin_until(lambda: probe.count_publishers('/uwb/pose') == 1
+                              and probe.count_subscribers('/uwb/ranges') == 1, 10.0)
+        assert ros.spin_until(lambda: {'sim_ranges', 'estimator'} <= {
+            n for n, _ in probe.get_node_names_and_namespaces()}, 10.0)
+    finally:
+        ros.close()
+        for p in procs:
+            stop_process(p)
+    for p in procs:
+        assert p.returncode in (0, -2), p.stderr.read()
+
+
+def nc_node(ros, name):
+    from rclpy.node import Node
+    return Node(name, context=ros.context)
+
+
+def test_errors_agree_with_the_published_covariance_over_100_poses(install, tmp_path):
+    # Burst schedule: every pair of an epoch is measured at one instant, so the truth at the
+    # pose's stamp is exact; at 6 m the likelihood is unimodal, the regime where the CRLB is
+    # the covariance of the estimator (at 10 m a few percent of epochs find a second minimum).
+    override = tmp_path / 'override.yaml'
+    override.write_text('sim_ranges:\n  ros__parameters:\n    schedule: burst\n    rate: 25.0\n'
+                        '    radius: 6.0\n    seed: 7\n')
+    domain = DOMAIN_ID + 2
+    procs = [start(install, 'sim_ranges', 'layout.yaml', 'sim_ranges.yaml', override,
+                   domain=domain),
+             start(install, 'estimator', 'layout.yaml', 'estimator.yaml', domain=domain)]
+    ros = RosSession(domain_id=domain)
+    truth, poses = {}, []
+    try:
+        node = ros.add(nc_node(ros, 'nees_probe'))
+        node.create_subscription(PoseStamped, 'uwb/ground_truth', lambda m: truth.__setitem__(
+            (m.header.stamp.sec, m.header.stamp.nanosec), m), 500)
+        node.create_subscription(PoseWithCovarianceStamped, 'uwb/pose', poses.append, 500)
+        assert ros.spin_until(lambda: len(poses) >= 130, 40.0), f'only {len(poses)} poses'
+    finally:
+        ros.close()
+        for p in procs:
+            stop_process(p)
+    nees = []
+    for msg in poses[10:]:                      # the first epochs may still be converging
+        key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+        if key not in truth:
+            continue
+        t_pos, t_rot = nc.pose_arrays(truth[key].pose)
+        pos, rot = nc.pose_arrays(msg.pose.pose)
+        cov = np.array(msg.pose.covariance).reshape(6, 6)
+        # Wire convention (DESIGN.md): position error and left rotation error in the host frame.
+        err = np.concatenate([pos - t_pos, geometry.so3_log(rot @ t_rot.T)])
+        nees.append(err @ np.linalg.solve(cov, err))
+    n = len(nees)
+    assert n >= 100, f'only {n} poses matched a ground-truth stamp'
+    # A consistent estimator's NEES sum is chi-square with 6n dof; two-sided 99.9% bounds.
+    lo, hi = chi2.ppf([0.0005, 0.9995], 6 * n)
+    assert lo <= np.sum(nees) <= hi, (np.mean(nees), lo / n, hi / n)
+
+
+def test_installed_executable_exits_with_one_line_on_a_bad_layout(install, tmp_path):
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text("/**:\n  ros__parameters:\n    tag_ids: [t0, t1, t2]\n"
+                   "    tag_positions: [0.0, 0.0, 0.0, 1.0, 0.0]\n"
+                   "    anchor_ids: [a0, a1, a2, a3]\n"
+                   "    anchor_positions: [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0,"
+                   " 0.0, 1.0]\n")
+    for exe in ('estimator', 'sim_ranges'):
+        proc = start(install, exe, bad)
+        try:
+            _, err = proc.communicate(timeout=30)
+        finally:
+            stop_process(proc)
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert proc.returncode == 2, err
+        assert len(lines) == 1 and 'tag_positions' in lines[0] and 'multiple of 3' in lines[0]
+
+
+def test_demo_tool_runs_and_prints_errors_beside_the_crlb():
+    env = dict(os.environ, UWB_RELPOSE_SKIP_BUILD='1', ROS_DOMAIN_ID=str(DOMAIN_ID + 3))
+    if not (ROOT / 'install/setup.bash').exists():
+        pytest.skip('tools/demo.sh needs the in-tree build made by tools/env.sh')
+    t0 = time.monotonic()
+    out = subprocess.run(['bash', str(ROOT / 'tools/demo.sh'), '4'], env=env,
+                         capture_output=True, text=True, timeout=90)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert 'crlb_pos[m]' in out.stdout and 'summary:' in out.stdout
+    assert time.monotonic() - t0 < 60
