@@ -1,6 +1,7 @@
 """rclpy glue shared by the nodes: layout parameters, message conversion, diagnostics, main()."""
 
 import copy
+import os
 import sys
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -9,7 +10,7 @@ import numpy as np
 import rclpy
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data, QoSProfile
 
@@ -156,13 +157,35 @@ ERROR = DiagnosticStatus.ERROR[0] if isinstance(DiagnosticStatus.ERROR, bytes) e
     DiagnosticStatus.ERROR
 
 
+def make_executor():
+    """Return the executor for the nodes: rclpy's EventsExecutor where available.
+
+    The default SingleThreadedExecutor rebuilds its wait set in Python for every callback,
+    which at 1,200 ranges/s costs more CPU than the solves; the events executor dispatches
+    from C++. UWB_RELPOSE_EXECUTOR=single selects the classic one.
+    """
+    if os.environ.get('UWB_RELPOSE_EXECUTOR', 'events') != 'single':
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:
+            pass
+        else:
+            return EventsExecutor()
+    return SingleThreadedExecutor()
+
+
 def run_node(node_class, args=None) -> int:
     """Run a node the Jazzy-demo way; a StartupError is one line on stderr and exit code 2."""
     rclpy.init(args=args)
     node = None
     try:
         node = node_class()
-        rclpy.spin(node)
+        executor = make_executor()
+        executor.add_node(node)
+        # spin_once with a timeout, not spin(): the loop sees a SIGINT-triggered shutdown
+        # within 0.1 s whichever executor runs it.
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
     except StartupError as exc:
         print(f'[{node_class.NODE_NAME}] error: {exc}', file=sys.stderr)
         return 2

@@ -29,9 +29,11 @@ FTOL = 1e-12
 GTOL = 1e-10
 MAX_ITERATIONS = 100
 # Alternative start hypotheses get this many iterations before only the competitive ones are
-# finished: in 3,000 trials at the paper's setup, 6 left 2 epochs off the best minimum of all
-# hypotheses (4 at 4 iterations, 1 at 8) for a quarter of the cost of finishing every start.
-SCREEN_ITERATIONS = 6
+# finished. A start that ends on the global minimum is often still far above it after a few
+# iterations, so a short screen drops it: at the paper's setup (8,000 epochs each, 3x4 layout,
+# d = 10 m, sigma = 5 cm) 6 iterations missed the best of 50 random restarts in 0.18% of level
+# and 0.08% of randomly oriented epochs, 25 in 0.01% of each (same as finishing every start).
+SCREEN_ITERATIONS = 25
 LAMBDA_INIT = 1e-3
 LAMBDA_MAX = 1e12
 # Two minima closer than this in chi-square are not told apart by the data: a likelihood ratio
@@ -561,11 +563,12 @@ def _project_yaw(rot, tilt):
     return geometry.so3_exp(np.stack([0 * yaw, 0 * yaw, yaw], -1)) @ tilt
 
 
-def _fit_plausible(cost, used, p, z=1.2816):
+def _fit_plausible(cost, used, p, z=3.72):
     """Return True where a chi-square fit cost is below its upper z-quantile (Wilson-Hilferty).
 
-    The default z is the 90% point: a fit costlier than 9 in 10 noise draws is re-examined from
-    every start hypothesis, which is where the data's noise can make a second minimum win.
+    The default z is the 1e-4 point: a warm start that tracked the pose fits like the noise;
+    one that lost it (a jump, a restart, a wrong minimum) costs far more, and only then is it
+    worth solving again from every start hypothesis.
     """
     dof = np.maximum(used - p, 1)
     a = 2.0 / (9.0 * dof)
