@@ -43,8 +43,14 @@ class RangeBuffer:
     """
 
     def __init__(self, layout: Layout, default_sigma: float, max_range_age: float = 0.5,
-                 max_future: float = 1.0, clock_reset: float = 2.0):
+                 max_future: float = 1.0, clock_reset: float = 2.0, calibration=None):
         self.layout = layout
+        # Per-link calibration (calibration.LinkCalibration): the bias is subtracted from each
+        # accepted range and a calibrated sigma replaces the radio's reported one.
+        shape = (layout.m, layout.n)
+        self.bias = np.zeros(shape) if calibration is None else np.asarray(calibration.bias)
+        self.sigma_override = np.full(shape, np.nan) if calibration is None else \
+            np.asarray(calibration.sigma)
         self.default_sigma = float(default_sigma)
         self.max_range_age = int(max_range_age * 1e9)
         self.max_future = int(max_future * 1e9)
@@ -77,8 +83,11 @@ class RangeBuffer:
         if reason is not None:
             self.rejected[reason] += 1
             return reason
-        self._range[ij] = value
-        self._sigma[ij] = math.sqrt(variance) if variance > 0.0 else self.default_sigma
+        self._range[ij] = value - self.bias[ij]
+        if np.isfinite(self.sigma_override[ij]):
+            self._sigma[ij] = self.sigma_override[ij]
+        else:
+            self._sigma[ij] = math.sqrt(variance) if variance > 0.0 else self.default_sigma
         self._stamp[ij] = stamp
         self._fresh[ij] = True
         self.accepted += 1

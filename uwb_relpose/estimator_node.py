@@ -1,6 +1,6 @@
 """estimator: relative pose of FB in FG from UWB ranges, published with its CRLB covariance."""
 
-from collections import Counter, deque
+from collections import deque
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -11,11 +11,9 @@ from sensor_msgs.msg import Range
 
 from uwb_relpose import node_common as nc
 from uwb_relpose.crlb import AXIS_NAMES
-from uwb_relpose.epoch import RangeBuffer
-from uwb_relpose.solver import estimate_pose
+from uwb_relpose.tracker import LOSSES, Tracker, TrackerConfig
 
 EPOCH_MODES = ('all_pairs', 'timer')
-LOSSES = ('linear', 'huber', 'cauchy')
 
 
 class EstimatorNode(Node):
@@ -57,19 +55,17 @@ class EstimatorNode(Node):
         if p['epoch_mode'] not in EPOCH_MODES:
             raise nc.StartupError(f"epoch_mode: must be one of {EPOCH_MODES}, got "
                                   f"{p['epoch_mode']!r}")
-        if p['loss'] not in LOSSES:
-            raise nc.StartupError(f"loss: must be one of {LOSSES}, got {p['loss']!r}")
-        if p['dof'] not in (4, 6):
-            raise nc.StartupError(f"dof: must be 4 or 6, got {p['dof']!r}")
+        config = TrackerConfig(**{k: p[k] for k in (
+            'range_sigma', 'max_range_age', 'max_future', 'warm_start_timeout', 'dof', 'loss',
+            'loss_scale', 'max_residual_rms')})
         try:
-            warnings = self.layout.check(p['dof'])
+            self.tracker = Tracker(self.layout, config)
         except ValueError as exc:
             raise nc.StartupError(str(exc)) from None
-        for w in warnings:
+        for w in self.tracker.warnings:
             self.get_logger().warning(w)
         self.p = p
-        self.buffer = RangeBuffer(self.layout, p['range_sigma'], p['max_range_age'],
-                                  p['max_future'])
+        self.buffer = self.tracker.buffer
         self.add_on_set_parameters_callback(nc.reject_changes)
         self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, 'uwb/pose', 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
@@ -78,12 +74,7 @@ class EstimatorNode(Node):
         if p['epoch_mode'] == 'timer':
             self.solve_timer = self.create_timer(1.0 / p['rate'], self._on_timer)
         self.diag_timer = self.create_timer(p['diagnostics_period'], self._on_diagnostics)
-        self.last = None            # (stamp, position, rotation) of the last published pose
-        self.stats = Counter()
-        self.skips = Counter()
         self.solve_times = deque(maxlen=1000)
-        self.last_result = None
-        self.last_skip = ''
         self._diag_t = time.monotonic()
         self._diag_counts = (0, 0)
         self._warn_t = -10**18
@@ -91,15 +82,26 @@ class EstimatorNode(Node):
             f'{self.layout.m} tags x {self.layout.n} anchors, {p["dof"]}-DOF, '
             f'epoch mode {p["epoch_mode"]}, loss {p["loss"]}')
 
+    @property
+    def stats(self):
+        """Return the tracker's counters (solves, published, ...)."""
+        return self.tracker.stats
+
+    @property
+    def skips(self):
+        """Return the tracker's counts of epochs not published, by reason."""
+        return self.tracker.skips
+
     # ------------------------------------------------------------------ inputs
     def _now(self) -> int:
         return self.get_clock().now().nanoseconds
 
     def _on_range(self, msg: Range) -> None:
         now = self._now()
-        reason = self.buffer.add(msg.header.frame_id, float(msg.range), float(msg.variance),
-                                 float(msg.min_range), float(msg.max_range),
-                                 nc.to_nanoseconds(msg.header.stamp), now)
+        reason = self.tracker.add_range(msg.header.frame_id, float(msg.range),
+                                        float(msg.variance), float(msg.min_range),
+                                        float(msg.max_range),
+                                        nc.to_nanoseconds(msg.header.stamp), now)
         if reason is not None:
             if now - self._warn_t > 5e9:            # throttled: one warning per 5 s
                 self._warn_t = now
@@ -107,55 +109,20 @@ class EstimatorNode(Node):
                     f'rejected range frame_id={msg.header.frame_id!r} range={msg.range!r}: '
                     f'{reason} (counts in /diagnostics)')
             return
-        if self.p['epoch_mode'] == 'all_pairs' and self.buffer.complete():
-            self._solve(now)
+        if self.p['epoch_mode'] == 'all_pairs' and self.tracker.complete():
+            self._solve(None)
 
     def _on_timer(self) -> None:
         if self.buffer.newest_stamp() is not None:
             self._solve(self._now())
 
     # ------------------------------------------------------------------ solving
-    def _skip(self, why: str) -> None:
-        self.skips[why] += 1
-        self.last_skip = why
-
-    def _solve(self, now: int) -> None:
-        ref = now if self.p['epoch_mode'] == 'timer' else None
-        epoch = self.buffer.take(ref)
-        need = 6 if self.p['dof'] == 6 else 4
-        if epoch.used < need:
-            self._skip('too_few_fresh_ranges')
-            return
-        initial = None
-        if self.last is not None and 0 <= epoch.stamp - self.last[0] <= \
-                self.p['warm_start_timeout'] * 1e9:
-            initial = (self.last[1], self.last[2])
-        else:
-            self.stats['uninformed_starts'] += 1
+    def _solve(self, now) -> None:
         t0 = time.perf_counter()
-        try:
-            res = estimate_pose(self.layout, epoch.ranges, epoch.sigma, initial=initial,
-                                dof=self.p['dof'], loss=self.p['loss'],
-                                loss_scale=self.p['loss_scale'])
-        except ValueError as exc:            # defensive: the buffer only passes valid data
-            self._skip('solver_input_error')
-            self.get_logger().error(f'solver refused the epoch: {exc}')
-            return
+        out = self.tracker.solve(now)
         self.solve_times.append(time.perf_counter() - t0)
-        self.stats['solves'] += 1
-        self.last_result = res
-        if not res.converged:
-            self._skip('not_converged')
-            return
-        if res.covariance is None:
-            self._skip('unobservable')
-            return
-        if res.residual_rms > self.p['max_residual_rms']:
-            self._skip('residual_too_large')
-            return
-        if res.ambiguous:
-            self.stats['ambiguous'] += 1
-        self._publish(epoch.stamp, res)
+        if out.publish:
+            self._publish(out.stamp, out.result)
 
     def _publish(self, stamp: int, res) -> None:
         msg = PoseWithCovarianceStamped()
@@ -165,8 +132,6 @@ class EstimatorNode(Node):
         cov = 0.5 * (res.covariance + res.covariance.T)
         msg.pose.covariance = [float(v) for v in cov.ravel()]
         self.pub_pose.publish(msg)
-        self.stats['published'] += 1
-        self.last = (stamp, res.position, res.rotation)
 
     # ------------------------------------------------------------------ diagnostics
     def _on_diagnostics(self) -> None:
@@ -190,7 +155,8 @@ class EstimatorNode(Node):
             values['solve_time_ms_median'] = float(np.median(st))
             values['solve_time_ms_max'] = float(st.max())
         level, message = nc.OK, 'tracking'
-        res = self.last_result
+        res = self.tracker.last_result
+        last_skip = self.tracker.last_skip
         if res is not None:
             values['iterations'] = res.iterations
             values['residual_rms_m'] = res.residual_rms
@@ -208,9 +174,9 @@ class EstimatorNode(Node):
                 level, message = nc.WARN, 'mirror ambiguity: a second pose fits as well'
         if pose_rate == 0.0:
             level = nc.WARN
-            message = f'no pose published: {self.last_skip or "waiting for ranges"}'
-        if self.last_skip:
-            values['last_skip_reason'] = self.last_skip
+            message = f'no pose published: {last_skip or "waiting for ranges"}'
+        if last_skip:
+            values['last_skip_reason'] = last_skip
         self.pub_diag.publish(nc.diagnostic_array(
             self, f'{self.get_fully_qualified_name()}: estimator', level, message, values,
             hardware_id='uwb_relpose'))
