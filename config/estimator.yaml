@@ -10,7 +10,14 @@ estimator:
     max_future: 1.0          # s, ranges stamped further ahead of the clock are rejected
     warm_start_timeout: 1.0  # s, older last poses are not used as a start
     dof: 6                   # 6, or 4 for x, y, z, yaw with level robots
-    loss: linear             # linear (Gaussian ML) | huber | cauchy
+    loss: huber              # huber (default: NLOS-robust) | cauchy | linear (Gaussian ML)
     loss_scale: 1.345        # robust loss scale in sigmas
+    gate_sigma: 4.0          # drop ranges with |residual| > 4 sigma and re-solve
     max_residual_rms: 1.0    # m, worse fits are not published
+    half_space: auto         # mirror ambiguity of flat anchors: auto | above | below
+    gravity_sigma: 0.03      # rad, tilt noise of host/imu + tracked/imu gravity
+    imu_timeout: 0.5         # s, older gravity is not used
+    imu_lowpass: 0.1         # low-pass gain for gravity from linear_acceleration
+    prior_timeout: 1.0       # s, an older uwb/prior is not used
+    calibration_file: ''     # optional per-link bias/sigma params file (uwb_relpose.calibrate)
     diagnostics_period: 1.0  # s

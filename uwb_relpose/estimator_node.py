@@ -1,14 +1,17 @@
 """estimator: relative pose of FB in FG from UWB ranges, published with its CRLB covariance."""
 
 from collections import deque
+from functools import partial
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
 import numpy as np
 from rclpy.node import Node
-from sensor_msgs.msg import Range
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import Imu, Range
 
+from uwb_relpose import geometry
 from uwb_relpose import node_common as nc
 from uwb_relpose.crlb import AXIS_NAMES
 from uwb_relpose.tracker import LOSSES, Tracker, TrackerConfig
@@ -25,12 +28,13 @@ class EstimatorNode(Node):
         super().__init__(self.NODE_NAME, **kwargs)
         self.layout = nc.declare_layout(self)
         d = nc.declare
+        tc = TrackerConfig()          # the defaults live in one place
         p = {
             'host_frame': d(self, 'host_frame', 'host', nc.DESCRIPTIONS['host_frame']),
             'tracked_frame': d(self, 'tracked_frame', 'tracked',
                                nc.DESCRIPTIONS['tracked_frame']),
-            'range_sigma': d(self, 'range_sigma', 0.05, 'Range std (m) used where a message '
-                             'has variance 0.', lo=1e-4, hi=10.0),
+            'range_sigma': d(self, 'range_sigma', tc.range_sigma, 'Range std (m) used where a '
+                             'message has variance 0 (and no calibration).', lo=1e-4, hi=10.0),
             'epoch_mode': d(self, 'epoch_mode', 'all_pairs', "'all_pairs': solve as soon as "
                             "every pair has a new range; 'timer': solve at `rate` with the "
                             'ranges younger than max_range_age.'),
@@ -39,16 +43,35 @@ class EstimatorNode(Node):
                                'newest) are stale and not used.', lo=0.001, hi=60.0),
             'max_future': d(self, 'max_future', 1.0, 'Reject ranges stamped more than this (s) '
                             'ahead of the node clock.', lo=0.0, hi=3600.0),
-            'warm_start_timeout': d(self, 'warm_start_timeout', 1.0, 'Warm-start from the '
+            'warm_start_timeout': d(self, 'warm_start_timeout', tc.warm_start_timeout,
+                                    'Warm-start from the '
                                     'last pose if it is younger than this (s); else solve '
                                     'uninformed.', lo=0.0, hi=3600.0),
             'dof': d(self, 'dof', 6, '6 (full pose) or 4 (x, y, z, yaw; roll = pitch = 0).',
                      lo=4, hi=6, integer=True),
-            'loss': d(self, 'loss', 'linear', f'Range loss: {LOSSES} (robust ones in sigmas).'),
-            'loss_scale': d(self, 'loss_scale', 1.345, 'Robust loss scale (in sigmas).', lo=0.1,
-                            hi=100.0),
-            'max_residual_rms': d(self, 'max_residual_rms', 1.0, 'Do not publish a fit whose '
-                                  'range residual RMS exceeds this (m).', lo=0.0, hi=100.0),
+            'loss': d(self, 'loss', tc.loss, f'Range loss: {LOSSES} (robust ones in sigmas).'),
+            'loss_scale': d(self, 'loss_scale', tc.loss_scale, 'Robust loss scale (in sigmas).',
+                            lo=0.1, hi=100.0),
+            'gate_sigma': d(self, 'gate_sigma', tc.gate_sigma, 'Drop ranges whose residual '
+                            'exceeds this many sigmas and re-solve.', lo=1.0, hi=1000.0),
+            'half_space': d(self, 'half_space', tc.half_space, "Mirror ambiguity of flat "
+                            "anchor layouts: 'above'/'below' the anchors' plane (+z up), or "
+                            "'auto' (priors and continuity)."),
+            'gravity_sigma': d(self, 'gravity_sigma', tc.gravity_sigma, 'Combined tilt std '
+                               '(rad) of the host/imu and tracked/imu gravity directions.',
+                               lo=1e-4, hi=1.0),
+            'imu_timeout': d(self, 'imu_timeout', tc.imu_timeout, 'Gravity older than this (s) '
+                             'is not used.', lo=0.001, hi=60.0),
+            'prior_timeout': d(self, 'prior_timeout', tc.prior_timeout, 'A uwb/prior older '
+                               'than this (s) is not used.', lo=0.001, hi=3600.0),
+            'imu_lowpass': d(self, 'imu_lowpass', 0.1, 'Low-pass gain for gravity from '
+                             'linear_acceleration when an Imu has no orientation.', lo=0.001,
+                             hi=1.0),
+            'calibration_file': d(self, 'calibration_file', '', 'Optional link calibration '
+                                  'params file (per-link bias and sigma).'),
+            'max_residual_rms': d(self, 'max_residual_rms', tc.max_residual_rms, 'Do not publish '
+                                  'a fit whose range residual RMS exceeds this (m).', lo=0.0,
+                                  hi=100.0),
             'diagnostics_period': d(self, 'diagnostics_period', 1.0, 'Seconds between '
                                     '/diagnostics messages.', lo=0.05, hi=60.0),
         }
@@ -57,9 +80,11 @@ class EstimatorNode(Node):
                                   f"{p['epoch_mode']!r}")
         config = TrackerConfig(**{k: p[k] for k in (
             'range_sigma', 'max_range_age', 'max_future', 'warm_start_timeout', 'dof', 'loss',
-            'loss_scale', 'max_residual_rms')})
+            'loss_scale', 'max_residual_rms', 'gate_sigma', 'half_space', 'gravity_sigma',
+            'imu_timeout', 'prior_timeout')})
+        calibration = nc.load_calibration(self.layout, p['calibration_file'])
         try:
-            self.tracker = Tracker(self.layout, config)
+            self.tracker = Tracker(self.layout, config, calibration)
         except ValueError as exc:
             raise nc.StartupError(str(exc)) from None
         for w in self.tracker.warnings:
@@ -71,6 +96,11 @@ class EstimatorNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.sub = self.create_subscription(Range, 'uwb/ranges', self._on_range,
                                             nc.ranges_qos(self.layout))
+        self._lowpass = {}
+        for robot in ('host', 'tracked'):
+            self.create_subscription(Imu, f'{robot}/imu', partial(self._on_imu, robot),
+                                     qos_profile_sensor_data)
+        self.create_subscription(PoseWithCovarianceStamped, 'uwb/prior', self._on_prior, 10)
         if p['epoch_mode'] == 'timer':
             self.solve_timer = self.create_timer(1.0 / p['rate'], self._on_timer)
         self.diag_timer = self.create_timer(p['diagnostics_period'], self._on_diagnostics)
@@ -112,6 +142,37 @@ class EstimatorNode(Node):
         if self.p['epoch_mode'] == 'all_pairs' and self.tracker.complete():
             self._solve(None)
 
+    def _on_imu(self, robot: str, msg: Imu) -> None:
+        # Gravity "up" in the robot frame (the IMU frame is taken as the robot frame):
+        # from the orientation when it is given, else low-passed specific force (at rest an
+        # accelerometer reads +g along up).
+        if msg.orientation_covariance[0] >= 0.0:
+            o = msg.orientation
+            try:
+                rot = geometry.quaternion_to_rotation(np.array([o.x, o.y, o.z, o.w]))
+            except ValueError:
+                self.tracker.rejected_inputs['imu_bad_orientation'] += 1
+                return
+            up = rot[2, :]                                  # R^T e_z
+        else:
+            a = msg.linear_acceleration
+            up = np.array([a.x, a.y, a.z])
+            if np.all(np.isfinite(up)) and np.linalg.norm(up) > 1e-6:
+                prev = self._lowpass.get(robot)
+                k = self.p['imu_lowpass']
+                up = up if prev is None else (1.0 - k) * prev + k * up
+                self._lowpass[robot] = up
+        self.tracker.add_gravity(robot, up, nc.to_nanoseconds(msg.header.stamp))
+
+    def _on_prior(self, msg: PoseWithCovarianceStamped) -> None:
+        try:
+            pos, rot = nc.pose_arrays(msg.pose.pose)
+        except ValueError:
+            self.tracker.rejected_inputs['prior_bad_orientation'] += 1
+            return
+        self.tracker.add_prior(pos, rot, np.array(msg.pose.covariance),
+                               nc.to_nanoseconds(msg.header.stamp))
+
     def _on_timer(self) -> None:
         if self.buffer.newest_stamp() is not None:
             self._solve(self._now())
@@ -149,6 +210,11 @@ class EstimatorNode(Node):
             values[f'rejected_{reason}'] = n
         for why, n in sorted(self.skips.items()):
             values[f'skipped_{why}'] = n
+        for reason, n in sorted(self.tracker.rejected_inputs.items()):
+            values[f'rejected_{reason}'] = n
+        for link, n in sorted(self.tracker.gated.items()):
+            values[f'gated_{link}'] = n
+        values['priors_used'] = self.tracker.last_priors or 'none'
         values.update({k: v for k, v in sorted(self.stats.items())})
         if self.solve_times:
             st = np.array(self.solve_times) * 1e3
@@ -170,8 +236,12 @@ class EstimatorNode(Node):
                     f'{c:+.2f}{n}' for c, n in zip(weak, AXIS_NAMES) if abs(c) >= 0.1)
             if res.unobservable:
                 values['unobservable'] = res.unobservable[0]
+            values['ambiguity_resolution'] = res.resolution or ('unresolved' if res.ambiguous
+                                                                else 'none needed')
             if res.ambiguous:
-                level, message = nc.WARN, 'mirror ambiguity: a second pose fits as well'
+                level, message = nc.WARN, ('mirror ambiguity unresolved: a twin pose fits as '
+                                           'well (covariance covers both); set half_space or '
+                                           'give a prior')
         if pose_rate == 0.0:
             level = nc.WARN
             message = f'no pose published: {last_skip or "waiting for ranges"}'

@@ -88,6 +88,18 @@ def ranges_qos(layout: Layout) -> QoSProfile:
     return qos
 
 
+def load_calibration(layout: Layout, path: str):
+    """Return the LinkCalibration in a params file (None for ''), or raise StartupError."""
+    if not path:
+        return None
+    from uwb_relpose.calibration import LinkCalibration
+    from uwb_relpose.layout_io import parameters_from_yaml
+    try:
+        return LinkCalibration.from_parameters(layout, parameters_from_yaml(path))
+    except LayoutError as exc:
+        raise StartupError(f'calibration_file: {exc}') from None
+
+
 def reject_changes(params) -> SetParametersResult:
     """Refuse run-time changes of read-only parameters with a reason."""
     names = ', '.join(p.name for p in params)

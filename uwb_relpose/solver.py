@@ -66,6 +66,7 @@ class PoseResult:
     ambiguous: bool = False
     alternatives: list = field(default_factory=list)
     unobservable: list = field(default_factory=list)
+    resolution: str = ''        # how a mirror twin was ruled out: half_space, continuity
 
     @property
     def quaternion(self) -> np.ndarray:
@@ -164,6 +165,97 @@ def _loss(r2: np.ndarray, loss: str, scale: float):
     raise ValueError(f"loss: must be 'linear', 'huber' or 'cauchy', got {loss!r}")
 
 
+# ----------------------------------------------------------------------------- priors (MAP)
+@dataclass
+class Priors:
+    """Prior information added to the range likelihood (MAP), arrays with leading K.
+
+    pose: (mean position (K, 3), mean rotation (K, 3, 3), information (K, 6, 6)) on the error
+    [t - t0, log(C C0^T)] (wire ordering, left rotation error). gravity: (up in FG (K, 3), up
+    in FB (K, 3), 1/sigma (K,)) for the residual (C u_B - u_G) / sigma: both robots' gravity
+    directions fix relative roll and pitch, not yaw.
+    """
+
+    pose: tuple = None
+    gravity: tuple = None
+
+    def select(self, idx) -> 'Priors':
+        """Return the priors of the problems idx."""
+        pick = (lambda tup: None if tup is None else tuple(a[idx] for a in tup))
+        return Priors(pick(self.pose), pick(self.gravity))
+
+    def information(self, rot: np.ndarray) -> np.ndarray:
+        """Return the prior information (K, 6, 6) at rotations rot (for the posterior bound)."""
+        return self.terms(np.zeros((len(rot), 3)), rot, cost_only=False, at_mean=True)[1]
+
+    def terms(self, t, c, cost_only=False, at_mean=False):
+        """Return (cost (K,), information (K, 6, 6), descent vector (K, 6)) at (t, c)."""
+        k = len(t)
+        cost = np.zeros(k)
+        h = np.zeros((k, 6, 6))
+        g = np.zeros((k, 6))
+        if self.pose is not None:
+            t0, c0, info = self.pose
+            if not at_mean:
+                e = np.concatenate([t - t0, geometry.so3_log(c @ np.swapaxes(c0, -1, -2))], -1)
+                cost += np.einsum('ki,kij,kj->k', e, info, e)
+                g -= np.einsum('kij,kj->ki', info, e)
+            h += info
+        if self.gravity is not None:
+            up_g, up_b, w = self.gravity
+            cu = np.einsum('kab,kb->ka', c, up_b)
+            res = (cu - up_g) * w[:, None]
+            jr = -geometry.skew(cu) * w[:, None, None]        # d res / d(left dtheta)
+            if not at_mean:
+                cost += np.sum(res * res, -1)
+                g[:, 3:] -= np.einsum('kai,ka->ki', jr, res)
+            h[:, 3:, 3:] += np.swapaxes(jr, 1, 2) @ jr
+        return cost, h, g
+
+
+def make_priors(k: int, prior=None, gravity=None):
+    """Return Priors for K epochs from the public prior / gravity arguments (or None)."""
+    if prior is None and gravity is None:
+        return None
+    pose = grav = None
+    if prior is not None:
+        try:
+            pos, rot, cov = prior
+            pos = np.broadcast_to(np.asarray(pos, float), (k, 3))
+            rot = geometry.orthonormalize(np.broadcast_to(np.asarray(rot, float), (k, 3, 3)))
+            cov = np.broadcast_to(np.asarray(cov, float), (k, 6, 6))
+        except (TypeError, ValueError):
+            raise ValueError('prior: must be (position (3,), rotation (3, 3), covariance '
+                             '(6, 6)), batched with a leading K') from None
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(cov))):
+            raise ValueError('prior: contains NaN or infinite values; give a large variance '
+                             '(e.g. 1e12) for an unknown degree of freedom')
+        vals, vecs = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
+        if np.any(vals <= 0.0):
+            raise ValueError('prior: covariance must be positive definite (large variance '
+                             'for an unknown degree of freedom)')
+        # Variances of 1e9 or more (m^2 or rad^2) carry no information: dropped exactly.
+        inv = np.where(vals >= 1e9, 0.0, 1.0 / vals)
+        pose = (pos.copy(), rot, np.einsum('kab,kb,kcb->kac', vecs, inv, vecs))
+    if gravity is not None:
+        try:
+            up_g, up_b, sig = gravity
+            up_g = np.broadcast_to(np.asarray(up_g, float), (k, 3))
+            up_b = np.broadcast_to(np.asarray(up_b, float), (k, 3))
+            sig = np.broadcast_to(np.asarray(sig, float), (k,))
+        except (TypeError, ValueError):
+            raise ValueError('gravity: must be (up in host frame (3,), up in tracked frame '
+                             '(3,), sigma in rad)') from None
+        ng, nb = np.linalg.norm(up_g, axis=-1), np.linalg.norm(up_b, axis=-1)
+        if not (np.all(np.isfinite(ng)) and np.all(np.isfinite(nb))) or np.any(ng < 1e-9) \
+                or np.any(nb < 1e-9):
+            raise ValueError('gravity: up vectors must be finite and non-zero')
+        if not np.all(np.isfinite(sig)) or np.any(sig <= 0.0):
+            raise ValueError('gravity: sigma must be a positive angle in radians')
+        grav = (up_g / ng[:, None], up_b / nb[:, None], 1.0 / sig)
+    return Priors(pose, grav)
+
+
 # ----------------------------------------------------------------------------- the LM core
 def _residual_curvature(tags, rot, f, jac, wres):
     """Return sum_ij w_ij r_ij Hess(f_ij) (K, 6, 6) in the (t, left dtheta) chart.
@@ -199,8 +291,7 @@ def _levenberg_marquardt(tags, anchors, d, sw, pos, rot, free=FREE_6DOF, loss='l
     """Solve K problems of eq. 2-9 at once.
 
     d: (K, m, n) ranges with 0 where missing; sw: (K, m, n) 1/sigma, 0 where missing.
-    pos (K, 3), rot (K, 3, 3): starts. prior: None or (mean_pos (K,3), mean_rot (K,3,3),
-    information (K,6,6)). Returns pos, rot, cost, iterations, status, the range Jacobian
+    pos (K, 3), rot (K, 3, 3): starts. prior: None or a Priors with leading K. Returns pos, rot, cost, iterations, status, the range Jacobian
     (K, m, n, 6) and the normalised residuals (K, m, n) at the solution, each with leading K. Problems leave the working set as soon
     as they stop, so the arrays shrink as the batch converges.
     """
@@ -228,8 +319,9 @@ def _levenberg_marquardt(tags, anchors, d, sw, pos, rot, free=FREE_6DOF, loss='l
         cost = rho.reshape(len(t), -1).sum(-1)
         e = None
         if pk is not None:
-            e = np.concatenate([t - pk[0], geometry.so3_log(c @ np.swapaxes(pk[1], -1, -2))], -1)
-            cost = cost + np.einsum('ki,kij,kj->k', e, pk[2], e)
+            pcost, ph, pg = pk.terms(t, c)
+            cost = cost + pcost
+            e = (ph, pg)
         return cost, r, wr, jac, e, f
 
     act = np.arange(k_all)
@@ -249,9 +341,8 @@ def _levenberg_marquardt(tags, anchors, d, sw, pos, rot, free=FREE_6DOF, loss='l
         h = jwt @ jn
         g = (jwt @ r.reshape(nk, -1, 1))[..., 0]
         if pk is not None:
-            info = pk[2] if all_free else pk[2][:, free][:, :, free]
-            h = h + info
-            g = g - (pk[2][:, free] @ e[..., None])[..., 0]
+            h = h + (e[0] if all_free else e[0][:, free][:, :, free])
+            g = g + (e[1] if all_free else e[1][:, free])
         diag = np.maximum(np.einsum('kii->ki', h), 1e-12)
         h_use = h
         nm = np.flatnonzero(newton)
@@ -300,7 +391,7 @@ def _levenberg_marquardt(tags, anchors, d, sw, pos, rot, free=FREE_6DOF, loss='l
             if wr is not None:
                 wr = np.where(a2, wr_new, wr)
             if e is not None:
-                e = np.where(a1, e_new, e)
+                e = (np.where(a2, e_new[0], e[0]), np.where(a1, e_new[1], e[1]))
         stalled = lam > LAMBDA_MAX
         done = conv | stalled
         if it == max_iterations:
@@ -322,8 +413,8 @@ def _levenberg_marquardt(tags, anchors, d, sw, pos, rot, free=FREE_6DOF, loss='l
             if wr is not None:
                 wr = wr[keep]
             if pk is not None:
-                pk = tuple(x[keep] for x in pk)
-                e = e[keep]
+                pk = pk.select(keep)
+                e = (e[0][keep], e[1][keep])
     return pos, rot, out_cost, out_iter, out_status, out_jac, out_res
 
 
@@ -417,22 +508,28 @@ def _yaw_align(tags, host, w, tilt):
 
 
 # ----------------------------------------------------------------------------- public API
+HALF_SPACES = ('auto', 'above', 'below')
+
+
 def estimate_pose_batch(layout: Layout, ranges, sigma=0.05, initial=None, dof: int = 6,
                         tilt=None, loss: str = 'linear', loss_scale: float = 1.345,
+                        prior=None, gravity=None, half_space: str = 'auto',
                         max_iterations: int = MAX_ITERATIONS) -> BatchResult:
     """Solve K epochs at once (vectorised); same answers as K calls of estimate_pose.
 
-    ranges: (K, m, n) metres, NaN where a pair is missing; sigma: scalar, (m, n) or (K, m, n).
+    ranges: (K, m, n) metres, NaN where a pair is missing; sigma: scalar, (m, n) or (K, m, n);
+    initial, prior, gravity, tilt: as in estimate_pose, with an optional leading K.
     """
     d = _check_ranges(layout, ranges, batched=True)
-    sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, max_iterations)
-    pos, rot, cost, iters, status, amb, cov = sol[:7]
-    return BatchResult(pos, rot, cov, status == STATUS_CONVERGED, iters, cost, amb)
+    sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
+                 half_space, max_iterations)
+    return BatchResult(sol['pos'], sol['rot'], sol['cov'], sol['status'] == STATUS_CONVERGED,
+                       sol['iters'], sol['cost'], sol['ambiguous'])
 
 
 def estimate_pose(layout: Layout, ranges, sigma=0.05, initial=None, dof: int = 6, tilt=None,
-                  loss: str = 'linear', loss_scale: float = 1.345,
-                  max_iterations: int = MAX_ITERATIONS) -> PoseResult:
+                  loss: str = 'linear', loss_scale: float = 1.345, prior=None, gravity=None,
+                  half_space: str = 'auto', max_iterations: int = MAX_ITERATIONS) -> PoseResult:
     """Return the NLLS pose (eq. 2-9) of FB in FG from one epoch of ranges, with its CRLB.
 
     ranges: (m, n) metres, NaN where missing. sigma: scalar or (m, n) metres. initial: None
@@ -440,26 +537,36 @@ def estimate_pose(layout: Layout, ranges, sigma=0.05, initial=None, dof: int = 6
     or (position, rotation) warm start; a warm start whose fit fails the chi-square test is
     retried uninformed. dof: 6, or 4 for (x, y, z, yaw) with roll/pitch given by `tilt`
     (identity by default). loss: 'linear' (Gaussian ML), 'huber' or 'cauchy' (scale in sigmas).
+    prior: (position, rotation, covariance 6x6) on the pose (MAP; variance >= 1e9 = unknown).
+    gravity: (up in FG, up in FB, sigma rad) from both robots' IMUs (relative roll/pitch).
+    half_space: 'above'/'below' keeps only solutions on that side of the anchors' plane
+    (normal towards +z of FG), resolving the mirror ambiguity of flat anchor layouts.
+    The covariance is the CRLB with the prior information (the posterior bound); for an
+    unresolved ambiguity it is the moment-matched mixture of the twins, not one twin's bound.
     """
     d = _check_ranges(layout, ranges, batched=False)[None]
-    pos, rot, cost, iters, status, amb, cov, alts, unobs, used, res = _solve(
-        layout, d, sigma, initial, dof, tilt, loss, loss_scale, max_iterations, detail=True)
-    return PoseResult(position=pos[0], rotation=rot[0],
-                      covariance=None if unobs[0] else cov[0],
-                      converged=bool(status[0] == STATUS_CONVERGED), iterations=int(iters[0]),
-                      cost=float(cost[0]), residuals=res[0], status=STATUS_TEXT[status[0]],
-                      used_ranges=int(used[0]), dof=dof, ambiguous=bool(amb[0]),
-                      alternatives=alts[0], unobservable=unobs[0])
+    sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
+                 half_space, max_iterations, detail=True)
+    status = int(sol['status'][0])
+    return PoseResult(position=sol['pos'][0], rotation=sol['rot'][0],
+                      covariance=None if sol['unobs'][0] else sol['cov'][0],
+                      converged=status == STATUS_CONVERGED, iterations=int(sol['iters'][0]),
+                      cost=float(sol['cost'][0]), residuals=sol['res'][0],
+                      status=STATUS_TEXT[status], used_ranges=int(sol['used'][0]), dof=dof,
+                      ambiguous=bool(sol['ambiguous'][0]), alternatives=sol['alts'][0],
+                      unobservable=sol['unobs'][0], resolution=sol['resolution'][0])
 
 
-def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, max_iterations,
-           detail=False):
+def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity, half_space,
+           max_iterations, detail=False):
     if dof not in (4, 6):
         raise ValueError(f'dof: must be 6 or 4 (x, y, z, yaw), got {dof!r}')
     if loss not in ('linear', 'huber', 'cauchy'):
         raise ValueError(f"loss: must be 'linear', 'huber' or 'cauchy', got {loss!r}")
     if not np.isfinite(loss_scale) or loss_scale <= 0.0:
         raise ValueError(f'loss_scale: must be a positive number of sigmas, got {loss_scale!r}')
+    if half_space not in HALF_SPACES:
+        raise ValueError(f'half_space: must be one of {HALF_SPACES}, got {half_space!r}')
     layout.checked(dof)
     k = len(d)
     valid = np.isfinite(d)
@@ -478,27 +585,36 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, max_iteration
     d0 = np.where(valid, d, 0.0)
     free = FREE_6DOF if dof == 6 else FREE_4DOF
     tilt_k = _check_tilt(tilt, k)
+    priors = make_priors(k, prior, gravity)
     mirror_always = layout.checked_coplanar()
 
     def run(t0, c0, idx, cap=max_iterations):
+        pk = None if priors is None else priors.select(idx)
         return _levenberg_marquardt(layout.tags, layout.anchors, d0[idx], sw[idx], t0, c0, free,
-                                    loss, loss_scale, None, cap)
+                                    loss, loss_scale, pk, cap)
 
     ar = np.arange(k)
-    if initial is None:
+    warm = initial is not None
+    if not warm:
         # Stage 1: the multilateration start and, with coplanar anchors, its mirror twin.
         t0, c0 = _kabsch_starts(layout, d0, sw ** 2, free, tilt_k)
         first = 2 if mirror_always else 1
         sols = _run_hypotheses(run, ar, t0[:, :first], c0[:, :first])
         retry, t_more, c_more = ar, t0[:, first:], c0[:, first:]
     else:
-        # Stage 1: the warm start alone; a lost one (fit outside the chi-square bulk) retries.
+        # Stage 1: the warm start (and, with coplanar anchors, its exact mirror twin, so the
+        # ambiguity is examined every epoch); a lost start (fit outside the chi-square bulk)
+        # is retried from every hypothesis.
         t0, c0 = _check_initial(initial, k)
         c0 = _project_yaw(c0, tilt_k) if dof == 4 else c0
-        sols = _run_hypotheses(run, ar, t0[:, None], c0[:, None])
+        t0, c0 = t0[:, None], c0[:, None]
+        if mirror_always:
+            tm, cm = _mirror_pose(layout, t0[:, 0], c0[:, 0], free, tilt_k)
+            t0, c0 = np.concatenate([t0, tm[:, None]], 1), np.concatenate([c0, cm[:, None]], 1)
+        sols = _run_hypotheses(run, ar, t0, c0)
         retry = np.flatnonzero(~_fit_plausible(_best_cost(sols), used, len(free)))
         t_more, c_more = _kabsch_starts(layout, d0[retry], sw[retry] ** 2, free, tilt_k[retry])
-    # Stage 2: the other hypotheses, screened (module docstring of SCREEN_ITERATIONS).
+    # Stage 2: the other hypotheses, screened (see SCREEN_ITERATIONS).
     if retry.size and t_more.shape[1]:
         more = _screen_hypotheses(run, retry, t_more, c_more, _best_cost(sols)[retry])
         s = more[0].shape[1]
@@ -510,18 +626,107 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, max_iteration
         sols[3][rest, -s:] = 0
         sols[4][rest, -s:] = STATUS_MAX_ITER
     pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s = sols
-    # Prefer converged solutions; among them the lowest cost.
+    # Prefer converged solutions on the allowed side of the anchor plane; then the lowest cost.
+    allowed = _half_space_mask(layout, pos_s, half_space)
     rank = np.where(stat_s == STATUS_CONVERGED, cost_s, cost_s + 1e300)
+    rank = np.where(allowed, rank, rank + 1e200)
     best = np.argmin(rank, axis=1)
+    cand = _twins(pos_s, rot_s, cost_s, stat_s, best, jac_s, sw)
+    resolution = [''] * k
+    excluded = (cand & ~allowed).any(1)
+    for kk in np.flatnonzero(excluded):
+        resolution[kk] = 'half_space'
+    cand &= allowed
+    if warm:
+        # Continuity: a twin that fits no better than the tracked solution does not replace it.
+        keep = cand.any(1) & (cand[:, 0] | (best == 0)) & (stat_s[:, 0] == STATUS_CONVERGED) \
+            & allowed[:, 0]
+        best = np.where(keep, 0, best)
+        for kk in np.flatnonzero(keep):
+            resolution[kk] = 'continuity'
+        cand[keep] = False
     pos, rot, cost = pos_s[ar, best], rot_s[ar, best], cost_s[ar, best]
     iters, status = it_s.sum(1), stat_s[ar, best]
-    cov, unobs = _covariance(jac_s[ar, best], sw, free, dof)
-    amb, alts = _ambiguity(pos_s, rot_s, cost_s, stat_s, best, cov, detail)
+    info_prior = None if priors is None else priors.information(rot)
+    cov, unobs = _covariance(jac_s[ar, best], sw, free, dof, info_prior)
+    amb = cand.any(1)
+    alts = [[] for _ in range(k)]
+    for kk in np.flatnonzero(amb):
+        twins = np.flatnonzero(cand[kk])
+        if detail:
+            alts[kk] = [{'position': pos_s[kk, j], 'rotation': rot_s[kk, j],
+                         'cost': float(cost_s[kk, j])} for j in twins]
+        if not unobs[kk]:
+            cov[kk] = _mixture_covariance(pos_s[kk], rot_s[kk], cost_s[kk], best[kk], twins,
+                                          cov[kk])
     res = None
     if detail:
         with np.errstate(divide='ignore', invalid='ignore'):
             res = np.where(valid, res_s[ar, best] / sw, np.nan)
-    return pos, rot, cost, iters, status, amb, cov, alts, unobs, used, res
+    return {'pos': pos, 'rot': rot, 'cost': cost, 'iters': iters, 'status': status,
+            'ambiguous': amb, 'cov': cov, 'alts': alts, 'unobs': unobs, 'used': used,
+            'res': res, 'resolution': resolution}
+
+
+def _half_space_mask(layout, pos_s, half_space):
+    """Return (K, S) True where a solution lies on the wanted side of the anchors' plane."""
+    if half_space == 'auto':
+        return np.ones(pos_s.shape[:2], bool)
+    normal, centroid = layout.anchor_plane()
+    normal = normal if normal[2] >= 0.0 else -normal      # "above" is towards +z of FG
+    side = (pos_s - centroid) @ normal
+    return side >= 0.0 if half_space == 'above' else side <= 0.0
+
+
+def _mirror_pose(layout, t, c, free, tilt):
+    """Return the pose whose tags are the mirror images of (t, c)'s about the anchor plane."""
+    normal, centroid = layout.anchor_plane()
+    host = t[:, None, :] + np.einsum('kab,mb->kma', c, layout.tags)
+    off = (host - centroid) @ normal
+    mirrored = host - 2.0 * off[..., None] * normal
+    w = np.ones(host.shape[:2])
+    if len(free) == 6:
+        return geometry.kabsch(layout.tags, mirrored, w)
+    return _yaw_align(layout.tags, mirrored, w, tilt)
+
+
+def _twins(pos_s, rot_s, cost_s, stat_s, best, jac_s, sw):
+    """Return (K, S) True for converged minima distinct from the best yet within AMBIGUITY_CHI2.
+
+    Distinct means farther than 5 sigma of the best's CRLB in position or rotation.
+    """
+    k, s = cost_s.shape
+    if s == 1:
+        return np.zeros((k, s), bool)
+    ar = np.arange(k)
+    jn = (jac_s[ar, best] * sw[..., None]).reshape(k, -1, 6)
+    info = np.swapaxes(jn, 1, 2) @ jn
+    with np.errstate(all='ignore'):
+        vals = np.linalg.eigvalsh(info)
+    # The loosest direction bounds both blocks: a conservative sigma for "distinct".
+    sig = 1.0 / np.sqrt(np.maximum(vals[:, 0], 1e-300))
+    dpos = np.linalg.norm(pos_s - pos_s[ar, best][:, None], axis=-1)
+    drot = geometry.rotation_error(rot_s[ar, best][:, None], rot_s)
+    distinct = (dpos > np.minimum(5.0 * sig, 1.0)[:, None] + 1e-6) | (drot > np.minimum(
+        5.0 * sig, 0.5)[:, None] + 1e-6)
+    close = (cost_s - cost_s[ar, best][:, None]) <= AMBIGUITY_CHI2
+    return distinct & close & (stat_s == STATUS_CONVERGED)
+
+
+def _mixture_covariance(pos, rot, cost, best, twins, cov):
+    """Return the covariance of the mixture of the best minimum and its twins.
+
+    Weights are the likelihood ratios exp(-cost/2); spread is measured in the best's frame
+    (position offsets, left rotation offsets), so the bound covers every twin it cannot tell
+    apart instead of claiming one of them.
+    """
+    idx = np.concatenate([[best], twins])
+    w = np.exp(-0.5 * (cost[idx] - cost[best]))
+    w = w / w.sum()
+    off = np.concatenate([pos[idx] - pos[best], geometry.so3_log(rot[idx] @ rot[best].T)], -1)
+    mean = w @ off
+    dev = off - mean
+    return cov + np.einsum('k,ki,kj->ij', w, dev, dev)
 
 
 def _run_hypotheses(run, idx, t0, c0, cap=MAX_ITERATIONS):
@@ -575,10 +780,15 @@ def _fit_plausible(cost, used, p, z=3.72):
     return cost <= dof * (1.0 - a + z * np.sqrt(a)) ** 3
 
 
-def _covariance(jac, sw, free, dof):
-    """Return (CRLB (K, 6, 6) at the estimates from their Jacobians, unobservable texts per K)."""
+def _covariance(jac, sw, free, dof, info_prior=None):
+    """Return (CRLB (K, 6, 6) at the estimates from their Jacobians, unobservable texts per K).
+
+    With priors the bound is the posterior one: (range FIM + prior information)^-1.
+    """
     jn = (jac * sw[..., None]).reshape(len(jac), -1, 6)
     info = np.swapaxes(jn, 1, 2) @ jn
+    if info_prior is not None:
+        info = info + info_prior
     sel = list(free)
     names = tuple(AXIS_NAMES[i] for i in free)
     sub = info if dof == 6 else info[:, sel][:, :, sel]
@@ -600,28 +810,3 @@ def _covariance(jac, sw, free, dof):
         except UnobservableError as exc:
             unobs[k] = [str(exc)]
     return cov, unobs
-
-
-def _ambiguity(pos_s, rot_s, cost_s, stat_s, best, cov, detail):
-    """Flag epochs with a distinct second minimum whose cost is within AMBIGUITY_CHI2."""
-    k, s = cost_s.shape
-    amb = np.zeros(k, bool)
-    alts = [[] for _ in range(k)]
-    if s == 1:
-        return amb, alts
-    ar = np.arange(k)
-    dpos = np.linalg.norm(pos_s - pos_s[ar, best][:, None], axis=-1)
-    drot = geometry.rotation_error(rot_s[ar, best][:, None], rot_s)
-    sig_pos = np.sqrt(np.nan_to_num(np.trace(cov[:, :3, :3], axis1=1, axis2=2), nan=0.0))
-    sig_rot = np.sqrt(np.nan_to_num(np.trace(cov[:, 3:, 3:], axis1=1, axis2=2), nan=0.0))
-    # "Distinct" means farther apart than 5 CRLB sigmas (and than numerical noise).
-    distinct = ((dpos > 5.0 * sig_pos[:, None] + 1e-6) | (drot > 5.0 * sig_rot[:, None] + 1e-6))
-    close = (cost_s - cost_s[ar, best][:, None]) <= AMBIGUITY_CHI2
-    cand = distinct & close & (stat_s == STATUS_CONVERGED)
-    amb = cand.any(1)
-    if detail:
-        for kk in np.flatnonzero(amb):
-            for j in np.flatnonzero(cand[kk]):
-                alts[kk].append({'position': pos_s[kk, j], 'rotation': rot_s[kk, j],
-                                 'cost': float(cost_s[kk, j])})
-    return amb, alts

@@ -12,7 +12,7 @@ import numpy as np
 
 from uwb_relpose.epoch import Epoch, RangeBuffer
 from uwb_relpose.layout import Layout
-from uwb_relpose.solver import PoseResult, estimate_pose
+from uwb_relpose.solver import HALF_SPACES, PoseResult, estimate_pose
 
 LOSSES = ('linear', 'huber', 'cauchy')
 
@@ -26,9 +26,16 @@ class TrackerConfig:
     max_future: float = 1.0
     warm_start_timeout: float = 1.0
     dof: int = 6
-    loss: str = 'linear'
+    # Huber by default: real links have one-sided NLOS outliers of metres (paper's Gaussian
+    # model does not), and at 1.345 sigma Huber keeps ~95% Gaussian efficiency.
+    loss: str = 'huber'
     loss_scale: float = 1.345
     max_residual_rms: float = 1.0
+    gate_sigma: float = 4.0           # |residual| / sigma beyond this: drop the range, re-solve
+    half_space: str = 'auto'          # auto | above | below (the anchors' plane, +z up)
+    gravity_sigma: float = 0.03       # rad, combined tilt noise of both robots' gravity
+    imu_timeout: float = 0.5          # s, older gravity is not used
+    prior_timeout: float = 1.0        # s, an older uwb/prior is not used
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad setting."""
@@ -36,7 +43,11 @@ class TrackerConfig:
             raise ValueError(f'dof: must be 4 or 6, got {self.dof!r}')
         if self.loss not in LOSSES:
             raise ValueError(f'loss: must be one of {LOSSES}, got {self.loss!r}')
-        for name in ('range_sigma', 'max_range_age', 'loss_scale'):
+        if self.half_space not in HALF_SPACES:
+            raise ValueError(f'half_space: must be one of {HALF_SPACES}, got '
+                             f'{self.half_space!r}')
+        for name in ('range_sigma', 'max_range_age', 'loss_scale', 'gate_sigma',
+                     'gravity_sigma', 'imu_timeout', 'prior_timeout'):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0.0:
                 raise ValueError(f'{name}: must be a positive number, got {v!r}')
@@ -69,6 +80,66 @@ class Tracker:
         self.skips = Counter()
         self.last_result: Optional[PoseResult] = None
         self.last_skip = ''
+        self.gravity = {}          # robot -> (stamp ns, unit up vector in its frame)
+        self.prior = None          # (stamp ns, position, rotation, covariance)
+        self.gated = Counter()     # link id -> ranges dropped by the residual gate
+        self.rejected_inputs = Counter()   # imu_* / prior_* rejections
+        self.last_priors = ''      # which priors the last solve used
+
+    def add_gravity(self, robot: str, up, stamp: int):
+        """Store a robot's measured up direction (in its own frame); return None or a reason."""
+        up = np.asarray(up, float)
+        norm = float(np.linalg.norm(up)) if up.shape == (3,) else float('nan')
+        if robot not in ('host', 'tracked'):
+            reason = 'imu_unknown_robot'
+        elif not np.isfinite(norm):
+            reason = 'imu_nan'
+        elif norm < 1e-6:
+            reason = 'imu_zero_norm'
+        else:
+            self.gravity[robot] = (int(stamp), up / norm)
+            return None
+        self.rejected_inputs[reason] += 1
+        return reason
+
+    def add_prior(self, position, rotation, covariance, stamp: int):
+        """Store a pose prior (covariance in wire ordering); return None or a reason."""
+        cov = np.asarray(covariance, float).reshape(6, 6)
+        pos = np.asarray(position, float)
+        rot = np.asarray(rotation, float)
+        if not (np.all(np.isfinite(cov)) and np.all(np.isfinite(pos))
+                and np.all(np.isfinite(rot))):
+            reason = 'prior_nan'
+        elif np.linalg.eigvalsh(0.5 * (cov + cov.T)).min() <= 0.0:
+            reason = 'prior_not_positive_definite'
+        else:
+            self.prior = (int(stamp), pos, rot, 0.5 * (cov + cov.T))
+            return None
+        self.rejected_inputs[reason] += 1
+        return reason
+
+    def _priors_for(self, stamp: int):
+        """Return (prior, gravity) arguments fresh enough for an epoch at stamp."""
+        c = self.config
+        used = []
+        gravity = None
+        if 'host' in self.gravity and 'tracked' in self.gravity:
+            (th, uh), (tt, ut) = self.gravity['host'], self.gravity['tracked']
+            if max(abs(stamp - th), abs(stamp - tt)) <= c.imu_timeout * 1e9:
+                gravity = (uh, ut, c.gravity_sigma)
+                used.append('gravity')
+            else:
+                self.stats['gravity_stale'] += 1
+        prior = None
+        if self.prior is not None:
+            tp, pos, rot, cov = self.prior
+            if abs(stamp - tp) <= c.prior_timeout * 1e9:
+                prior = (pos, rot, cov)
+                used.append('prior')
+            else:
+                self.stats['prior_stale'] += 1
+        self.last_priors = '+'.join(used) or 'none'
+        return prior, gravity
 
     def add_range(self, frame_id: str, value: float, variance: float, min_range: float,
                   max_range: float, stamp: int, now: int):
@@ -97,9 +168,12 @@ class Tracker:
             initial = (self.last[1], self.last[2])
         else:
             self.stats['uninformed_starts'] += 1
+        prior, gravity = self._priors_for(epoch.stamp)
+        kw = dict(dof=c.dof, loss=c.loss, loss_scale=c.loss_scale, prior=prior,
+                  gravity=gravity, half_space=c.half_space)
         try:
-            res = estimate_pose(self.layout, epoch.ranges, epoch.sigma, initial=initial,
-                                dof=c.dof, loss=c.loss, loss_scale=c.loss_scale)
+            res = estimate_pose(self.layout, epoch.ranges, epoch.sigma, initial=initial, **kw)
+            res = self._gate(epoch, res, kw, need)
         except ValueError:                    # defensive: the buffer only passes valid data
             return self._skip(epoch.stamp, 'solver_input_error', epoch=epoch)
         self.stats['solves'] += 1
@@ -115,3 +189,21 @@ class Tracker:
         self.stats['published'] += 1
         self.last = (epoch.stamp, res.position, res.rotation)
         return TrackOutput(epoch.stamp, res, True, '', epoch)
+
+    def _gate(self, epoch: Epoch, res: PoseResult, kw: dict, need: int) -> PoseResult:
+        """Drop ranges whose residual exceeds gate_sigma and re-solve from the estimate.
+
+        The robust loss already bounds an outlier's pull; removing it as well makes the fit
+        and its CRLB those of the clean ranges. Dropped ranges are counted per link.
+        """
+        z = np.abs(res.residuals) / epoch.sigma
+        bad = np.isfinite(z) & (z > self.config.gate_sigma)
+        if not bad.any() or int(np.isfinite(epoch.ranges).sum() - bad.sum()) < need:
+            return res
+        for i, j in zip(*np.nonzero(bad)):
+            self.gated[f'{self.layout.tag_ids[i]}:{self.layout.anchor_ids[j]}'] += 1
+        ranges = np.where(bad, np.nan, epoch.ranges)
+        again = estimate_pose(self.layout, ranges, epoch.sigma,
+                              initial=(res.position, res.rotation), **kw)
+        self.stats['gated_resolves'] += 1
+        return again
