@@ -9,6 +9,14 @@ sim_ranges:
     min_range: 0.0
     max_range: 100.0
     seed: 0
+    # Radio effects beyond the paper's Gaussian noise (all off by default):
+    nlos_probability: 0.0  # chance that a range is a one-sided NLOS outlier
+    nlos_mean: 1.0         # m, mean extra length of an outlier (exponential)
+    dropout_probability: 0.0
+    link_bias_sigma: 0.0   # m, std of random constant per-link biases
+    calibration_file: ''   # or a calibration params file whose biases/sigmas are simulated
+    imu_rate: 0.0          # Hz of simulated host/imu and tracked/imu (0: off)
+    imu_noise: 0.01        # rad of tilt noise per gravity direction
     motion: helix          # static | circle | helix | random_walk
     position: [10.0, 0.0, 1.0]   # static pose / random-walk start (m, in the host frame)
     rpy: [0.0, 0.0, 0.0]         # static orientation (rad)

@@ -114,21 +114,59 @@ class Motion:
 
 
 class RangeSimulator:
-    """Noisy ranges for every tag-anchor pair at given poses (eq. 2-3 plus Gaussian noise)."""
+    """Noisy ranges for every tag-anchor pair at given poses (eq. 2-3 plus radio effects).
 
-    def __init__(self, layout: Layout, sigma: float = 0.05, seed: int = 0):
+    Besides the paper's Gaussian noise it can add what real links show: a constant bias per
+    link (m, n), one-sided non-line-of-sight outliers (with probability `nlos_probability` a
+    range is longer by an exponential amount of mean `nlos_mean`), and dropouts (NaN).
+    """
+
+    def __init__(self, layout: Layout, sigma: float = 0.05, seed: int = 0, bias=None,
+                 nlos_probability: float = 0.0, nlos_mean: float = 1.0,
+                 dropout_probability: float = 0.0):
         if not np.isfinite(sigma) or sigma < 0.0:
             raise ValueError(f'range_sigma: must be >= 0 metres, got {sigma!r}')
+        for name, p in (('nlos_probability', nlos_probability),
+                        ('dropout_probability', dropout_probability)):
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f'{name}: must be a probability in [0, 1], got {p!r}')
+        if not np.isfinite(nlos_mean) or nlos_mean <= 0.0:
+            raise ValueError(f'nlos_mean: must be a positive length in metres, got {nlos_mean!r}')
         self.layout = layout
         self.sigma = float(sigma)
+        self.bias = np.zeros((layout.m, layout.n)) if bias is None else np.asarray(bias, float)
+        if self.bias.shape != (layout.m, layout.n) or not np.all(np.isfinite(self.bias)):
+            raise ValueError(f'bias: must be finite and shaped {(layout.m, layout.n)}')
+        self.nlos_probability = float(nlos_probability)
+        self.nlos_mean = float(nlos_mean)
+        self.dropout_probability = float(dropout_probability)
         self._rng = np.random.default_rng(seed)
 
     def ranges(self, position, rotation) -> np.ndarray:
-        """Return one noisy (m, n) range matrix (or (..., m, n) for batched poses)."""
+        """Return one noisy (m, n) range matrix (or (..., m, n) for batched poses); NaN = lost."""
         d = predict_ranges(self.layout.tags, self.layout.anchors, np.asarray(position, float),
                            np.asarray(rotation, float))
-        return np.abs(d + self._rng.normal(size=d.shape) * self.sigma)
+        out = d + self.bias + self._rng.normal(size=d.shape) * self.sigma
+        if self.nlos_probability > 0.0:
+            hit = self._rng.random(d.shape) < self.nlos_probability
+            out = out + hit * self._rng.exponential(self.nlos_mean, d.shape)
+        if self.dropout_probability > 0.0:
+            out = np.where(self._rng.random(d.shape) < self.dropout_probability, np.nan, out)
+        return np.abs(out)        # a radio reports a length, never a negative one
 
     def pair_order(self):
         """Return the (tag, anchor) index pairs in measurement order (tag-major, as eq. 2-4)."""
         return [(i, j) for i in range(self.layout.m) for j in range(self.layout.n)]
+
+
+def gravity_up(rotation, noise: float, rng) -> tuple:
+    """Return noisy unit up vectors (host in FG, tracked in FB) for a level host.
+
+    noise: std (rad) of each robot's tilt error, applied as a small random rotation.
+    """
+    up_g = np.array([0.0, 0.0, 1.0])
+    up_b = np.asarray(rotation, float).T @ up_g
+    if noise > 0.0:
+        up_g = geometry.so3_exp(rng.normal(size=3) * noise) @ up_g
+        up_b = geometry.so3_exp(rng.normal(size=3) * noise) @ up_b
+    return up_g, up_b

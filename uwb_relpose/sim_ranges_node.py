@@ -1,12 +1,15 @@
 """sim_ranges: publish simulated UWB ranges (one sensor_msgs/Range per pair) and the true pose."""
 
-from geometry_msgs.msg import PoseStamped
-from rclpy.node import Node
-from sensor_msgs.msg import Range
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+import numpy as np
+from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import Imu, Range
 
 from uwb_relpose import node_common as nc
-from uwb_relpose.sim import MOTIONS, SCHEDULES, Motion, MotionConfig, RangeSimulator
+from uwb_relpose.sim import (MOTIONS, SCHEDULES, Motion, MotionConfig, RangeSimulator,
+                             gravity_up)
 
 
 class SimRangesNode(Node):
@@ -17,6 +20,7 @@ class SimRangesNode(Node):
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
         self.layout = nc.declare_layout(self)
+        self.extra_sigma = None
         p = {}
         p['host_frame'] = nc.declare(self, 'host_frame', 'host', nc.DESCRIPTIONS['host_frame'])
         p['tracked_frame'] = nc.declare(self, 'tracked_frame', 'tracked',
@@ -36,6 +40,23 @@ class SimRangesNode(Node):
                                    'as a two-way-ranging schedule does.')
         p['seed'] = nc.declare(self, 'seed', 0, 'Random seed (noise and random walk).', lo=0,
                                hi=2**31 - 1, integer=True)
+        p['nlos_probability'] = nc.declare(self, 'nlos_probability', 0.0, 'Probability that a '
+                                           'range is a non-line-of-sight outlier (longer).',
+                                           lo=0.0, hi=1.0)
+        p['nlos_mean'] = nc.declare(self, 'nlos_mean', 1.0, 'Mean extra length (m) of an NLOS '
+                                    'outlier (exponential, one-sided).', lo=0.001, hi=100.0)
+        p['dropout_probability'] = nc.declare(self, 'dropout_probability', 0.0, 'Probability '
+                                              'that a range is not delivered.', lo=0.0, hi=1.0)
+        p['link_bias_sigma'] = nc.declare(self, 'link_bias_sigma', 0.0, 'Std (m) of random '
+                                          'constant per-link biases drawn from the seed.',
+                                          lo=0.0, hi=10.0)
+        p['calibration_file'] = nc.declare(self, 'calibration_file', '', 'Optional link '
+                                           'calibration params file: its biases and sigmas '
+                                           'are simulated (overrides link_bias_sigma).')
+        p['imu_rate'] = nc.declare(self, 'imu_rate', 0.0, 'Rate (Hz) of simulated host/imu and '
+                                   'tracked/imu (0: none).', lo=0.0, hi=1000.0)
+        p['imu_noise'] = nc.declare(self, 'imu_noise', 0.01, 'Tilt noise (rad) of each '
+                                    'simulated gravity direction.', lo=0.0, hi=1.0)
         mc = MotionConfig()
         p['motion'] = nc.declare(self, 'motion', mc.motion, f'True relative motion: {MOTIONS}.')
         texts = {
@@ -66,7 +87,19 @@ class SimRangesNode(Node):
             raise nc.StartupError('max_range: must exceed min_range')
         try:
             self.motion = Motion(MotionConfig(motion=p['motion'], **fields), seed=p['seed'])
-            self.sim = RangeSimulator(self.layout, p['range_sigma'], seed=p['seed'] + 1)
+            rng = np.random.default_rng(p['seed'] + 2)
+            bias = rng.normal(size=(self.layout.m, self.layout.n)) * p['link_bias_sigma']
+            sigma = p['range_sigma']
+            cal = nc.load_calibration(self.layout, p['calibration_file'])
+            if cal is not None:
+                bias = cal.bias
+                # A calibrated link sigma is simulated by adding the missing variance.
+                self.extra_sigma = np.sqrt(np.maximum(np.nan_to_num(cal.sigma, nan=sigma) ** 2
+                                                      - sigma ** 2, 0.0))
+            self.sim = RangeSimulator(self.layout, sigma, seed=p['seed'] + 1, bias=bias,
+                                      nlos_probability=p['nlos_probability'],
+                                      nlos_mean=p['nlos_mean'],
+                                      dropout_probability=p['dropout_probability'])
         except ValueError as exc:
             raise nc.StartupError(str(exc)) from None
         self.p = p
@@ -76,12 +109,18 @@ class SimRangesNode(Node):
         self.pub_range = self.create_publisher(Range, 'uwb/ranges', nc.ranges_qos(self.layout))
         self.pub_truth = self.create_publisher(PoseStamped, 'uwb/ground_truth', 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.imu_rng = np.random.default_rng(p['seed'] + 3)
+        if p['imu_rate'] > 0.0:
+            self.pub_imu = {r: self.create_publisher(Imu, f'{r}/imu', qos_profile_sensor_data)
+                            for r in ('host', 'tracked')}
+            self.imu_timer = self.create_timer(1.0 / p['imu_rate'], self._on_imu)
         self.pairs = self.sim.pair_order()
         self.frame_ids = [f'{self.layout.tag_ids[i]}:{self.layout.anchor_ids[j]}'
                           for i, j in self.pairs]
         self.t0 = self._now()
         self.sent = 0
         self.out_of_reach = 0
+        self.dropped = 0
         self._slot = 0
         period = 1.0 / p['rate']
         if p['schedule'] == 'burst':
@@ -116,7 +155,30 @@ class SimRangesNode(Node):
             self._publish_truth(now, pos, rot)
         self._publish_range(k, d[i, j], now)
 
+    def _on_imu(self) -> None:
+        now = self._now()
+        _, rot = self.motion.pose(now - self.t0)
+        ups = dict(zip(('host', 'tracked'), gravity_up(rot, self.p['imu_noise'], self.imu_rng)))
+        for robot, up in ups.items():
+            msg = Imu()
+            nc.from_seconds(msg.header.stamp, now)
+            msg.header.frame_id = self.p['host_frame'] if robot == 'host' else \
+                self.p['tracked_frame']
+            msg.orientation_covariance[0] = -1.0           # no orientation: gravity only
+            a = 9.80665 * up                               # an accelerometer at rest reads +g up
+            msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = (
+                float(v) for v in a)
+            var = (9.80665 * self.p['imu_noise']) ** 2
+            msg.linear_acceleration_covariance = [var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, var]
+            self.pub_imu[robot].publish(msg)
+
     def _publish_range(self, k: int, value: float, stamp: float) -> None:
+        if not np.isfinite(value):
+            self.dropped += 1
+            return
+        if self.extra_sigma is not None:
+            i, j = self.pairs[k]
+            value = abs(value + self.imu_rng.normal() * self.extra_sigma[i, j])
         if not self.p['min_range'] <= value <= self.p['max_range']:
             self.out_of_reach += 1
             return
@@ -141,6 +203,7 @@ class SimRangesNode(Node):
 
     def _on_diagnostics(self) -> None:
         values = {'ranges_sent': self.sent, 'out_of_reach': self.out_of_reach,
+                  'dropped': self.dropped,
                   'rate_hz': self.p['rate'], 'motion': self.p['motion'],
                   'range_sigma_m': self.p['range_sigma']}
         self.pub_diag.publish(nc.diagnostic_array(
