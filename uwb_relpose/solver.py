@@ -613,7 +613,9 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
             t0, c0 = np.concatenate([t0, tm[:, None]], 1), np.concatenate([c0, cm[:, None]], 1)
         sols = _run_hypotheses(run, ar, t0, c0)
         retry = np.flatnonzero(~_fit_plausible(_best_cost(sols), used, len(free)))
-        t_more, c_more = _kabsch_starts(layout, d0[retry], sw[retry] ** 2, free, tilt_k[retry])
+        if retry.size:
+            t_more, c_more = _kabsch_starts(layout, d0[retry], sw[retry] ** 2, free,
+                                            tilt_k[retry])
     # Stage 2: the other hypotheses, screened (see SCREEN_ITERATIONS).
     if retry.size and t_more.shape[1]:
         more = _screen_hypotheses(run, retry, t_more, c_more, _best_cost(sols)[retry])
