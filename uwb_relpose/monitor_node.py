@@ -52,7 +52,8 @@ class MonitorNode(Node):
         pos, rot = nc.pose_arrays(msg.pose.pose)
         cov = np.array(msg.pose.covariance).reshape(6, 6)
         err = np.concatenate([pos - truth[0], geometry.so3_log(rot @ truth[1].T)])
-        nees = float(err @ np.linalg.solve(cov, err))
+        # 4-DOF poses carry zero roll/pitch variance: the pseudo-inverse scores the rest.
+        nees = float(err @ np.linalg.pinv(cov, hermitian=True) @ err)
         self.rows.append((np.linalg.norm(err[:3]), np.linalg.norm(err[3:]),
                           *crlb_errors(cov), nees))
         self.count += 1
