@@ -15,9 +15,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from uwb_relpose import geometry
-from uwb_relpose.crlb import (UnobservableError, crlb_covariance, crlb_errors,
-                              orientation_error_approx, position_error_approx,
-                              smallest_singular_value)
+from uwb_relpose.crlb import (crlb_covariance, crlb_errors, orientation_error_approx,
+                              position_error_approx, smallest_singular_value,
+                              UnobservableError)
 from uwb_relpose.layout import Layout
 from uwb_relpose.model import predict_ranges
 from uwb_relpose.solver import estimate_pose_batch
@@ -26,7 +26,10 @@ DEFAULT_SIGMA = 0.05                 # paper section IV: 5 cm range noise
 DEFAULT_TRIALS = 50                  # paper section IV: 50 Monte Carlo runs per pose
 DEFAULT_AZIMUTHS = 12                # 30 degrees apart: 4 samples per 120-degree anchor symmetry
 DEFAULT_ALTITUDES = (-1.0, 0.0, 1.0, 2.0, 3.0)
-DEFAULT_RANDOM_ORIENTATIONS = 8
+# Identity + 4 random rotations: on the layouts checked (L_a, L_t from 1.5 to 4 m, d 4-10 m) the
+# worst CRLB over them equals that over identity + 8, at half the Monte Carlo cost, which keeps
+# the default sweep with the uninformed start (about 1,400 solves/s at 10 m) near a minute.
+DEFAULT_RANDOM_ORIENTATIONS = 4
 # The random orientation set is drawn from its own fixed seed so that every run (and every
 # --seed, which only drives the range noise) evaluates the same poses.
 ORIENTATION_SEED = 20240607
@@ -148,7 +151,7 @@ def monte_carlo_errors(layout: Layout, positions, rotations, sigma: float, trial
     """Return the per-pose RMSE over `trials` noisy range sets, solving all of them batched.
 
     start: 'uninformed' (the estimator as deployed) or 'truth' (warm start at the true pose,
-    which measures the estimator's local accuracy only and runs about 2.5x faster).
+    which measures the estimator's local accuracy only and runs several times faster).
     """
     if start not in ('uninformed', 'truth'):
         raise ValueError(f"start: must be 'uninformed' or 'truth', got {start!r}")
@@ -331,6 +334,8 @@ RELATIONS = {
 def sweep_fits(factor: str, rows: Sequence[dict]) -> list:
     """Return the paper's line fits of a sweep for the MC and the CRLB series (dicts)."""
     out = []
+    if len(rows) < 3:
+        return out          # two points always give r = +-1: no evidence of linearity
     for error, label, xfn in RELATIONS[factor]:
         x = [xfn(r) for r in rows]
         unit = 'm' if error == 'translation' else 'rad'
@@ -421,6 +426,15 @@ def _smallest_size(sizes, rows, index, target, study, run_mc):
     return interpolate_size(sizes[j], err[j], sizes[i], err[i], target), None
 
 
+def _best(rows, index) -> str:
+    """Return 'best MC x' over the sizes the Monte Carlo ran, else 'best CRLB x'."""
+    mc = [errors_of(r, False)[index] for r in rows]
+    mc = [e for e in mc if not math.isnan(e)]
+    if mc:
+        return f'best Monte Carlo {min(mc):.3g}'
+    return f'best CRLB {min(errors_of(r, True)[index] for r in rows):.3g}'
+
+
 def plan_layout(d_max: float, translation_bound: float, rotation_bound: float, study: Study,
                 min_size: float = 0.25, max_size: float = 5.0, size_step: float = 0.25,
                 step1_tag_edge: float = 1.5, resolution: float = 0.01,
@@ -458,10 +472,10 @@ def plan_layout(d_max: float, translation_bound: float, rotation_bound: float, s
     la, note = _smallest_size(sizes, res.anchor_rows, 0, translation_bound, study,
                               mc_runner(res.anchor_rows, 1))
     if la is None:
-        best = np.nanmin([errors_of(r, study.crlb_only)[0] for r in res.anchor_rows])
         raise PlanError(f'--translation-bound {translation_bound:g} m: not met at d_max = '
-                        f'{d_max:g} m by any anchor size up to --max-size {max_size:g} m (best '
-                        f'{best:.3g} m); raise --max-size or loosen --translation-bound')
+                        f'{d_max:g} m by any anchor size up to --max-size {max_size:g} m '
+                        f'({_best(res.anchor_rows, 0)} m); raise --max-size or loosen '
+                        '--translation-bound')
     la = round_up(la, resolution)
     if note:
         res.notes.append(f'anchors: {note}')
@@ -470,11 +484,10 @@ def plan_layout(d_max: float, translation_bound: float, rotation_bound: float, s
     lt, note = _smallest_size(sizes, res.tag_rows, 1, rotation_bound, study,
                               mc_runner(res.tag_rows, 2))
     if lt is None:
-        best = np.nanmin([errors_of(r, study.crlb_only)[1] for r in res.tag_rows])
         raise PlanError(f'--rotation-bound {rotation_bound:g} rad: not met at d_max = '
                         f'{d_max:g} m by any tag size up to --max-size {max_size:g} m with '
-                        f'anchors of {la:g} m (best {best:.3g} rad); raise --max-size or '
-                        'loosen --rotation-bound')
+                        f'anchors of {la:g} m ({_best(res.tag_rows, 1)} rad); raise '
+                        '--max-size or loosen --rotation-bound')
     lt = round_up(lt, resolution)
     if note:
         res.notes.append(f'tags: {note}')

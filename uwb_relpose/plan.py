@@ -34,7 +34,7 @@ DEFAULT_VALUES = {'distance': (2.0, 4.0, 6.0, 8.0, 10.0),
                   'altitude': (-1.0, 0.0, 1.0, 2.0, 3.0)}
 FACTOR_LABEL = {'distance': 'd (m)', 'anchor_size': 'L_a (m)', 'tag_size': 'L_t (m)',
                 'altitude': 'z (m)'}
-SIZE_HELP = ('sizes are edge lengths of regular simplices (anchors: tetrahedron, base on the '
+SIZE_HELP = ('Sizes are edge lengths of regular simplices (anchors: tetrahedron, base on the '
              'host deck z = 0, apex up; tags: triangle in the tracked z = 0 plane), the optimal '
              'shape for a given circumradius or volume (paper appendix); circumradius = '
              'edge*sqrt(3/8) (tetrahedron), edge/sqrt(3) (triangle)')
@@ -113,8 +113,8 @@ def _study_options(p: argparse.ArgumentParser, monte_carlo: bool = True) -> None
                        help='Monte Carlo trials per pose (default %(default)s)')
         g.add_argument('--start', choices=('uninformed', 'truth'), default='uninformed',
                        help='solver start: uninformed = the real estimator; truth = warm start '
-                            'at the true pose, ~2.5x faster, local accuracy only (default '
-                            '%(default)s)')
+                            'at the true pose, several times faster, local accuracy only '
+                            '(default %(default)s)')
         g.add_argument('--crlb-only', action='store_true',
                        help='skip the Monte Carlo; report and plan with the CRLB (fast)')
         g.add_argument('--seed', type=int, default=0,
@@ -158,7 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument('--max-size', type=_positive, default=5.0, help='largest edge, m (5)')
     q.add_argument('--size-step', type=_positive, default=0.25, help='sweep grid step, m')
     q.add_argument('--step1-tag-size', type=_positive, default=1.5,
-                   help='L_t during step (i), m (1.5, the paper\'s; E_t barely depends on it)')
+                   help='L_t during step (i), m (1.5 as in the paper; E_t barely depends on it)')
     q.add_argument('--resolution', type=_positive, default=0.01,
                    help='answers are rounded up to this, m (0.01)')
     q.add_argument('--layout-out', default='uwb_layout.yaml', metavar='FILE.yaml',
@@ -214,6 +214,7 @@ class ProgressReport:
     """Count finished solves and show progress on stderr (in place on a terminal)."""
 
     def __init__(self, total: int = 0, quiet: bool = False, stream=None):
+        """Start the clock; total is the expected number of solves (0: unknown)."""
         self.total, self.done, self.quiet = total, 0, quiet
         self.stream = stream or sys.stderr
         self.tty = hasattr(self.stream, 'isatty') and self.stream.isatty()
@@ -223,10 +224,12 @@ class ProgressReport:
         """Record that `solves` more poses were estimated."""
         self.done += solves
         now = time.monotonic()
-        if self.quiet or not self.tty or now - self.last < 0.5:
+        # In place twice a second on a terminal; a line every 10 s into a log file.
+        if self.quiet or now - self.last < (0.5 if self.tty else 10.0):
             return
         self.last = now
-        self.stream.write(f'\r  {self._status(now)}   ')
+        self.stream.write(f'\r  {self._status(now)}   ' if self.tty
+                          else f'  {self._status(now)}\n')
         self.stream.flush()
 
     def _status(self, now) -> str:
@@ -332,8 +335,8 @@ def run_sweep(args, study) -> int:
         raise UsageError(f'--values: sizes and distances must be positive (got '
                          f'{min(values):g}); give lengths in metres > 0')
     alts = [values[0]] if factor == 'altitude' else None
-    per_point = len(study.poses(args.distance, alts)[0]) * (0 if study.crlb_only
-                                                              else study.trials)
+    trials = 0 if study.crlb_only else study.trials
+    per_point = len(study.poses(args.distance, alts)[0]) * trials
     prog = ProgressReport(per_point * len(values), args.quiet)
     print(f'sweep of {FACTOR_LABEL[factor]}; fixed: d {args.distance:g} m, L_a '
           f'{args.anchor_size:g} m, L_t {args.tag_size:g} m')
@@ -347,11 +350,13 @@ def run_sweep(args, study) -> int:
     except KeyboardInterrupt:
         interrupted = True
     fits = deploy.sweep_fits(factor, rows)
-    print(format_rows(rows, (FACTOR_LABEL[factor], 'value')))
+    # The L_a / L_t columns already show an anchor or tag size factor.
+    sized = factor in ('anchor_size', 'tag_size')
+    print(format_rows(rows, None if sized else (FACTOR_LABEL[factor], 'value')))
     print('errors: max over the pose set (eq. 4-3) of the Monte Carlo RMSE (eq. 4-1, 4-2) and '
           'of sqrt(trace CRLB); Rem.1/Rem.3: worst-axis approximations')
     if fits:
-        print('fits (the paper\'s linear relations):')
+        print('fits (the linear relations of Remarks 1 and 3):')
         print(format_fits(fits))
     solves = sum(r['poses'] * r['trials'] for r in rows)
     print(f'{len(rows)} of {len(values)} points, {solves} solves in {prog.elapsed:.1f} s')
@@ -434,10 +439,13 @@ def run_plan(args, study) -> int:
 
 
 def _plan_comment(args, study, answer) -> str:
-    text = (f'Planned by `{PROG} plan --d-max {args.d_max:g} --translation-bound '
-            f'{args.translation_bound:g} --rotation-bound {args.rotation_bound:g}` (paper '
+    shape = _regular_text(answer['anchor_edge'], answer['tag_edge'])
+    text = (f'Planned by `python -m uwb_relpose.plan plan --d-max {args.d_max:g} '
+            f'--translation-bound {args.translation_bound:g} --rotation-bound '
+            f'{args.rotation_bound:g}` (paper '
             f'section IV.C) for horizontal distances up to {args.d_max:g} m at sigma '
-            f'{study.sigma:g} m. {_regular_text(answer["anchor_edge"], answer["tag_edge"])}. '
+            f'{study.sigma:g} m. '
+            f'{shape[:1].upper()}{shape[1:]}. '
             f'Verified by {answer["verified_by"]}: E_t {answer["translation"]:.4f} m, E_phi '
             f'{answer["rotation"]:.4f} rad (max over the pose set: {study.describe()}). '
             'Anchor positions in the host frame FG (base on its deck, z = 0), tag positions '
@@ -454,7 +462,8 @@ def run_bound(args, study) -> int:
         layout = load_layout(args.layout)
         warnings = layout.check(6)
     except LayoutError as exc:
-        raise UsageError(f'--layout {args.layout}: {exc}') from None
+        hint = '' if 'config/layout.yaml' in str(exc) else '; see config/layout.yaml'
+        raise UsageError(f'--layout: {exc}{hint}') from None
     for w in warnings:
         print(f'{PROG}: warning: {w}', file=sys.stderr)
     rows = []
@@ -489,7 +498,8 @@ def run_bound(args, study) -> int:
         if r['unobservable']:
             print(f'  {r["unobservable"]}')
     print('E_t, E_phi: sqrt(trace) of the CRLB position / rotation blocks (m, rad); s_6: '
-          'smallest singular value of J; Rem.1/3 use the distance |t| (worst-axis)')
+          'smallest singular value of J (eq. 2-7); Rem.1/3: worst-axis approximations at |t| '
+          '(--pose) or d (--distance)')
     payload = {'command': 'bound', 'layout': str(args.layout), 'study': asdict(study),
                'rows': rows}
     _finish(args, payload, rows, BOUND_COLUMNS, lambda: _plot_bound(args, study, layout, rows))
@@ -555,11 +565,13 @@ def _plot_sweep(args, study, factor, rows, fits):
         _curve(ax, x, rows, f'crlb_{err}', 's--', 'sqrt(trace CRLB) (max)')
         _curve(ax, x, rows, f'approx_{err}', ':', 'Remark 1' if err == 'translation'
                else 'Remark 3')
+        fine = np.linspace(min(x), max(x), 100)
         for f in fits:
             if f['error'] == err and f['series'] == ('crlb' if study.crlb_only else 'mc'):
-                xfn = dict((e, fn) for e, _, fn in deploy.RELATIONS[factor])[err]
-                ax.plot(x, [f['slope'] * xfn(r) + f['intercept'] for r in rows], '-', lw=0.8,
-                        color='k', label=f'fit vs {f["x"]}, r = {f["r"]:.4f}')
+                xfn = {e: fn for e, _, fn in deploy.RELATIONS[factor]}[err]
+                y = [f['slope'] * xfn(_fine_row(args, factor, v)) + f['intercept'] for v in fine]
+                ax.plot(fine, y, '-', lw=0.8, color='k',
+                        label=f'fit vs {f["x"]}, r = {f["r"]:.4f}')
         ax.set_xlabel(FACTOR_LABEL[factor])
         ax.set_ylabel(f'{"E_t" if err == "translation" else "E_phi"} ({unit})')
         ax.grid(alpha=0.3)
@@ -570,6 +582,14 @@ def _plot_sweep(args, study, factor, rows, fits):
     fig.tight_layout()
     fig.savefig(args.plot, dpi=110)
     plt.close(fig)
+
+
+def _fine_row(args, factor, value) -> dict:
+    la = value if factor == 'anchor_size' else args.anchor_size
+    lt = value if factor == 'tag_size' else args.tag_size
+    row = deploy.layout_geometry(Layout.regular(la, lt))
+    row['distance'] = value if factor == 'distance' else args.distance
+    return row
 
 
 def _plot_plan(args, study, result):
@@ -584,6 +604,9 @@ def _plot_plan(args, study, result):
         _curve(ax, x, rows, f'crlb_{key}', 's--', 'sqrt(trace CRLB) (max)')
         mc = [r for r in rows if not math.isnan(r[f'mc_{key}_rmse'])]
         _curve(ax, [r[xl] for r in mc], mc, f'mc_{key}_rmse', 'o-', 'Monte Carlo RMSE (max)')
+        ver = [r for r in result.verification if not math.isnan(r[f'mc_{key}_rmse'])]
+        _curve(ax, [r[xl] for r in ver], ver, f'mc_{key}_rmse', 'k*',
+               'verification MC (fresh noise)')
         ax.axhline(bound, color='r', lw=0.8, label=f'bound {bound:g}')
         ax.axvline(chosen, color='g', lw=0.8, label=f'chosen {chosen:g} m')
         ax.set_xlabel('L_a (m)' if xl == 'anchor_edge' else 'L_t (m)')
