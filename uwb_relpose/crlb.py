@@ -87,24 +87,29 @@ def crlb_covariance_4dof(layout: Layout, position, rotation, sigma, mask=None) -
     return invert_information(info[np.ix_(sel, sel)], tuple(AXIS_NAMES[i] for i in sel))
 
 
-def smallest_singular_value(layout: Layout, position, rotation, mask=None) -> float:
-    """Return s_6 of the unweighted Jacobian J (eq. 2-7): CRLB's largest eigen is sigma^2/s_6^2."""
-    _, jac = ranges_and_jacobian(layout.tags, layout.anchors, np.asarray(position, float),
+def smallest_singular_value(layout: Layout, position, rotation, mask=None):
+    """Return s_6 of the unweighted Jacobian J (eq. 2-7); CRLB's largest eigen is sigma^2/s_6^2.
+
+    Batched poses ((K, 3), (K, 3, 3)) give (K,) values, one per pose.
+    """
+    position = np.asarray(position, float)
+    _, jac = ranges_and_jacobian(layout.tags, layout.anchors, position,
                                  np.asarray(rotation, float))
-    rows = jac.reshape(-1, 6)
+    rows = jac.reshape(position.shape[:-1] + (-1, 6))
     if mask is not None:
-        rows = rows[np.asarray(mask, bool).ravel()]
-    return float(np.linalg.svd(rows, compute_uv=False)[-1])
+        rows = rows[..., np.asarray(mask, bool).ravel(), :]
+    s6 = np.linalg.svd(rows, compute_uv=False)[..., -1]
+    return float(s6) if s6.ndim == 0 else s6
 
 
 def position_error_approx(sigma: float, distance, anchor_altitude: float):
-    """Return Remark 1's bound on the worst-axis position std: sigma d / s, s = 3 z_a / (2 d)."""
+    """Return Remark 1's worst-axis position std 2 sigma d / (3 z_a) (s_6 ~ 3 z_a / (2 d))."""
     return 2.0 * sigma * np.asarray(distance, float) / (3.0 * anchor_altitude)
 
 
 def orientation_error_approx(sigma: float, distance, anchor_altitude: float,
                              tag_altitude: float):
-    """Return Remark 3's worst-axis rotation std (rad): sigma d / (h_1 sqrt(3) z_a / (2 d))."""
+    """Return Remark 3's worst-axis rotation std 2 sigma d / (sqrt(3) z_a h_1) in radians."""
     return (2.0 * sigma * np.asarray(distance, float)
             / (np.sqrt(3.0) * anchor_altitude * tag_altitude))
 
