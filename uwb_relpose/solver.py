@@ -591,7 +591,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     def run(t0, c0, idx, cap=max_iterations):
         pk = None if priors is None else priors.select(idx)
         return _levenberg_marquardt(layout.tags, layout.anchors, d0[idx], sw[idx], t0, c0, free,
-                                    loss, loss_scale, pk, cap)
+                                    loss, loss_scale, pk, min(cap, max_iterations))
 
     ar = np.arange(k)
     warm = initial is not None

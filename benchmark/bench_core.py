@@ -1,0 +1,294 @@
+#!/usr/bin/env python3
+"""Benchmark the core solver: speed vs a scipy baseline, global-optimum rate, efficiency.
+
+Problems (one set, measured in one run): the paper's layout (3 tags x 4 anchors, regular,
+2.5 m edges), tracked robot at 10 m horizontal distance, random azimuth, altitude in
+[-2, 4] m, range noise sigma = 5 cm, and two orientation sets: (a) level robots with a random
+yaw, (b) uniformly random orientations. Prints figures and the targets beside them; asserts
+nothing except the correctness of the baseline's Jacobian.
+
+    python benchmark/bench_core.py            # default run (about 1-3 minutes)
+    python benchmark/bench_core.py --quick    # small sizes, a smoke test
+"""
+
+import argparse
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+import scipy
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from uwb_relpose import (Layout, crlb_covariance, estimate_pose, estimate_pose_batch, geometry,
+                         predict_ranges, ranges_and_jacobian, solver)
+
+SIGMA = 0.05
+DISTANCE = 10.0
+ALTITUDE = (-2.0, 4.0)
+WARM_OFFSET = (0.3, 0.1)          # metres, radians: the warm start's distance from the truth
+OPTIMUM_TOL = 1e-6                # chi-square slack for "landed on the best restart's cost"
+
+
+# ----------------------------------------------------------------------------- problems
+def make_problems(layout, k, rng, level):
+    """Return truth (pos, rot), noisy ranges and a warm start 0.3 m / 0.1 rad off."""
+    az = rng.uniform(0.0, 2 * np.pi, k)
+    pos = np.stack([DISTANCE * np.cos(az), DISTANCE * np.sin(az), rng.uniform(*ALTITUDE, k)],
+                   -1)
+    if level:
+        yaw = rng.uniform(-np.pi, np.pi, k)
+        rot = geometry.so3_exp(np.stack([0 * yaw, 0 * yaw, yaw], -1))
+    else:
+        rot = Rotation.random(k, random_state=rng.integers(2 ** 31)).as_matrix()
+    f = predict_ranges(layout.tags, layout.anchors, pos, rot)
+    d = f + SIGMA * rng.standard_normal(f.shape)
+    off = _unit(rng.standard_normal((k, 3))) * WARM_OFFSET[0]
+    turn = geometry.so3_exp(_unit(rng.standard_normal((k, 3))) * WARM_OFFSET[1])
+    return {'pos': pos, 'rot': rot, 'd': d, 'warm': (pos + off, turn @ rot)}
+
+
+def _unit(v):
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def first_start(layout, d):
+    """Return the solver's first uninformed start (multilateration + Kabsch): (K,3), (K,3,3)."""
+    w = np.full(d.shape, 1.0 / SIGMA ** 2)
+    t0, c0 = solver._kabsch_starts(layout, d, w, solver.FREE_6DOF,
+                                   np.broadcast_to(np.eye(3), (len(d), 3, 3)))
+    return t0[:, 0], c0[:, 0]
+
+
+# ----------------------------------------------------------------------------- scipy baseline
+def left_jacobian(phi):
+    """Return J_l(phi) of SO(3): d/dphi exp(phi) v = -[exp(phi) v]x J_l(phi)."""
+    theta = np.linalg.norm(phi)
+    k = geometry.skew(phi)
+    if theta < 1e-5:        # series: I + K/2 + K^2/6, error O(theta^3) < 1e-15
+        return np.eye(3) + 0.5 * k + k @ k / 6.0
+    return (np.eye(3) + (1.0 - np.cos(theta)) / theta ** 2 * k
+            + (theta - np.sin(theta)) / theta ** 3 * (k @ k))
+
+
+class ScipyProblem:
+    """Eq. 2-9 for scipy: x = [t, phi], C = exp(phi) C0, residuals (d - f) / sigma."""
+
+    def __init__(self, layout, d, rot0):
+        self.tags, self.anchors = layout.tags, layout.anchors
+        self.d, self.rot0 = d, rot0
+
+    def residuals(self, x):
+        f = predict_ranges(self.tags, self.anchors, x[:3], geometry.so3_exp(x[3:]) @ self.rot0)
+        return ((self.d - f) / SIGMA).ravel()
+
+    def jacobian(self, x):
+        # The model's rotation columns are the left (host-frame) perturbation; chain them
+        # through exp: d(exp(phi) C0 p)/dphi = -[exp(phi) C0 p]x J_l(phi), so J_phi = J_left J_l.
+        _, jac = ranges_and_jacobian(self.tags, self.anchors, x[:3],
+                                     geometry.so3_exp(x[3:]) @ self.rot0)
+        jac = jac.reshape(-1, 6)
+        out = np.empty_like(jac)
+        out[:, :3] = jac[:, :3]
+        out[:, 3:] = jac[:, 3:] @ left_jacobian(x[3:])
+        return -out / SIGMA
+
+    def solve(self, pos0):
+        res = least_squares(self.residuals, np.concatenate([pos0, np.zeros(3)]),
+                            jac=self.jacobian, method='lm')
+        rot = geometry.so3_exp(res.x[3:]) @ self.rot0
+        return res.x[:3], rot, float(res.fun @ res.fun)
+
+
+def check_scipy_jacobian(layout, rng):
+    """Assert the phi-parameterised Jacobian against central differences (large angles)."""
+    h = 1e-6
+    for _ in range(20):
+        rot0 = Rotation.random(random_state=rng.integers(2 ** 31)).as_matrix()
+        d = rng.uniform(5.0, 15.0, (layout.m, layout.n))
+        prob = ScipyProblem(layout, d, rot0)
+        x = np.concatenate([rng.uniform(-10, 10, 3), _unit(rng.standard_normal(3))
+                            * rng.uniform(0.0, 3.0)])
+        x[3:] *= 1.0 if rng.uniform() < 0.8 else 1e-7 / max(np.linalg.norm(x[3:]), 1e-300)
+        num = np.stack([(prob.residuals(x + h * e) - prob.residuals(x - h * e)) / (2 * h)
+                        for e in np.eye(6)], -1)
+        # Central differences: truncation ~h^2, rounding ~eps*|r|/h ~ 1e-16*300/1e-6 = 3e-8
+        # in units of the normalised residual (entries up to ~1/sigma*lever ~ 50).
+        err = np.abs(num - prob.jacobian(x)).max()
+        assert err < 1e-5, f'scipy baseline Jacobian off by {err:.2e}'
+
+
+# ----------------------------------------------------------------------------- measurements
+def time_singles(fn, n):
+    """Return the median wall time (s) of fn(i) for i < n."""
+    times = np.empty(n)
+    for i in range(n):
+        t = time.perf_counter()
+        fn(i)
+        times[i] = time.perf_counter() - t
+    return float(np.median(times))
+
+
+def time_once(fn):
+    t = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t, out
+
+
+def restart_best(layout, d, pos, restarts, rng):
+    """Return the lowest cost of `restarts` LM runs per epoch from random starts (one batch).
+
+    Starts: rotations uniform on SO(3), positions within +/-3 m of the truth `pos` per axis
+    (as in test_solver). The lowest cost, converged or not, is attained by some pose, so it
+    bounds the global minimum from above.
+    """
+    k = len(d)
+    start_pos = pos[:, None] + rng.uniform(-3.0, 3.0, (k, restarts, 3))
+    start_rot = Rotation.random(k * restarts, random_state=rng.integers(2 ** 31)).as_matrix()
+    out = solver._levenberg_marquardt(layout.tags, layout.anchors, np.repeat(d, restarts, 0),
+                                      np.full((k * restarts,) + d.shape[1:], 1.0 / SIGMA),
+                                      start_pos.reshape(-1, 3), start_rot)
+    return out[2].reshape(k, restarts).min(axis=1)
+
+
+def efficiency(layout, prob, pos, rot):
+    """Return RMSE / sqrt(mean trace CRLB at truth) for translation and rotation."""
+    cov = crlb_covariance(layout, prob['pos'], prob['rot'], SIGMA)
+    et = np.sum((pos - prob['pos']) ** 2, -1)
+    er = geometry.rotation_error(prob['rot'], rot) ** 2
+    pt = np.trace(cov[:, :3, :3], axis1=1, axis2=2)
+    pr = np.trace(cov[:, 3:, 3:], axis1=1, axis2=2)
+    return np.sqrt(et.mean() / pt.mean()), np.sqrt(er.mean() / pr.mean())
+
+
+def run_set(layout, name, prob, sizes, rng):
+    """Measure one orientation set; return a dict of figures."""
+    k_batch = len(prob['d'])
+    out = {'name': name}
+    d, warm = prob['d'], prob['warm']
+    # Single solves, the public API one epoch at a time.
+    n1 = sizes['single']
+    out['single_cold'] = time_singles(lambda i: estimate_pose(layout, d[i], SIGMA), n1)
+    out['single_warm'] = time_singles(
+        lambda i: estimate_pose(layout, d[i], SIGMA, initial=(warm[0][i], warm[1][i])), n1)
+    # Batched, all K at once.
+    t_cold, cold = time_once(lambda: estimate_pose_batch(layout, d, SIGMA))
+    t_warm, warm_res = time_once(lambda: estimate_pose_batch(layout, d, SIGMA, initial=warm))
+    out['batch_cold'] = t_cold / k_batch
+    out['batch_warm'] = t_warm / k_batch
+    # scipy baseline from the same starts: the solver's first uninformed hypothesis, or the
+    # same warm start. One start only (no alternative hypotheses).
+    t0, c0 = first_start(layout, d)
+    ns = sizes['scipy']
+    sc_cold = [None] * ns
+
+    def scipy_cold(i):
+        sc_cold[i] = ScipyProblem(layout, d[i], c0[i]).solve(t0[i])
+
+    def scipy_warm(i):
+        ScipyProblem(layout, d[i], warm[1][i]).solve(warm[0][i])
+
+    out['scipy_single_cold'] = time_singles(scipy_cold, min(n1, ns))
+    out['scipy_single_warm'] = time_singles(scipy_warm, min(n1, ns))
+    t, _ = time_once(lambda: [scipy_cold(i) for i in range(ns)])
+    out['scipy_loop_cold'] = t / ns
+    t, _ = time_once(lambda: [scipy_warm(i) for i in range(ns)])
+    out['scipy_loop_warm'] = t / ns
+    # Global optimum vs the best of R random restarts (first n_opt epochs of the same set).
+    n_opt = sizes['optimum']
+    best = restart_best(layout, d[:n_opt], prob['pos'][:n_opt], sizes['restarts'], rng)
+    out['optimum'] = np.mean(cold.cost[:n_opt] <= best + OPTIMUM_TOL)
+    out['optimum_n'] = n_opt
+    sc_cost = np.array([c for _, _, c in sc_cold[:min(ns, n_opt)]])
+    out['scipy_optimum'] = np.mean(sc_cost <= best[:len(sc_cost)] + OPTIMUM_TOL)
+    out['scipy_optimum_n'] = len(sc_cost)
+    # Statistical efficiency (uninformed and warm) on all K epochs.
+    out['eff_cold'] = efficiency(layout, prob, cold.position, cold.rotation)
+    out['eff_warm'] = efficiency(layout, prob, warm_res.position, warm_res.rotation)
+    out['converged'] = cold.converged.mean()
+    out['k'] = k_batch
+    out['scipy_n'] = ns
+    out['single_n'] = n1
+    return out
+
+
+# ----------------------------------------------------------------------------- report
+def report(results, sizes, elapsed):
+    def ms(s):
+        return f'{1e3 * s:8.3f} ms'
+
+    def rate(s):
+        return f'{1.0 / s:10,.0f} solves/s'
+
+    print()
+    for r in results:
+        print(f'=== {r["name"]} ===')
+        print(f'single estimate_pose, median of {r["single_n"]} (scipy baseline: median of '
+              f'{min(r["single_n"], r["scipy_n"])}):')
+        for mode in ('cold', 'warm'):
+            ours, base = r[f'single_{mode}'], r[f'scipy_single_{mode}']
+            label = 'uninformed' if mode == 'cold' else 'warm 0.3 m/0.1 rad'
+            print(f'  {label:20s} {ms(ours)}   scipy lm {ms(base)}   speed-up '
+                  f'{base / ours:6.2f}x   (target >= 5x)')
+        print(f'estimate_pose_batch, K = {r["k"]:,} (scipy: loop over {r["scipy_n"]:,} of the '
+              'same problems):')
+        for mode in ('cold', 'warm'):
+            ours, base = r[f'batch_{mode}'], r[f'scipy_loop_{mode}']
+            label = 'uninformed' if mode == 'cold' else 'warm 0.3 m/0.1 rad'
+            print(f'  {label:20s} {rate(ours)}   scipy lm {rate(base)}   speed-up '
+                  f'{base / ours:6.1f}x   (target >= 20,000 solves/s)')
+        print(f'global optimum (uninformed, cost <= best of {sizes["restarts"]} random restarts '
+              f'+ {OPTIMUM_TOL:g}):')
+        print(f'  estimate_pose        {100 * r["optimum"]:7.2f}% of {r["optimum_n"]:,}'
+              '   (target >= 99.9%)')
+        print(f'  scipy lm, 1st start  {100 * r["scipy_optimum"]:7.2f}% of '
+              f'{r["scipy_optimum_n"]:,}')
+        print(f'statistical efficiency RMSE / sqrt(mean trace CRLB at truth), K = {r["k"]:,}:')
+        (tc, rc), (tw, rw) = r['eff_cold'], r['eff_warm']
+        print(f'  uninformed           translation {tc:6.3f}   rotation {rc:6.3f}'
+              '   (target <= 1.05)')
+        print(f'  warm 0.3 m/0.1 rad   translation {tw:6.3f}   rotation {rw:6.3f}')
+        print(f'  converged (uninformed): {100 * r["converged"]:.2f}%')
+        print()
+    print(f'total benchmark time {elapsed:.1f} s')
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--quick', action='store_true', help='small sizes (smoke test)')
+    parser.add_argument('--seed', type=int, default=1, help='random seed (default 1)')
+    args = parser.parse_args(argv)
+    sizes = ({'batch': 300, 'single': 20, 'scipy': 50, 'optimum': 100, 'restarts': 50}
+             if args.quick else
+             {'batch': 10000, 'single': 200, 'scipy': 1000, 'optimum': 1000, 'restarts': 50})
+    rng = np.random.default_rng(args.seed)
+    layout = Layout.regular(2.5, 2.5)
+    start = time.perf_counter()
+    check_scipy_jacobian(layout, rng)
+    try:
+        load = ' load average %.2f %.2f %.2f' % os.getloadavg()
+    except OSError:
+        load = ''
+    print(f'uwb_relpose core benchmark: python {platform.python_version()}, numpy '
+          f'{np.__version__}, scipy {scipy.__version__}, {os.cpu_count()} CPUs,{load}')
+    print(f'OPENBLAS_CORETYPE={os.environ.get("OPENBLAS_CORETYPE", "(unset)")}, seed '
+          f'{args.seed}{", quick" if args.quick else ""}')
+    print(f'problems: paper layout (3 tags x 4 anchors, 2.5 m edges), d = {DISTANCE:g} m '
+          f'horizontal, altitude {ALTITUDE[0]:g}..{ALTITUDE[1]:g} m, sigma = {SIGMA * 100:g} cm')
+    print("scipy baseline: least_squares(method='lm'), analytic Jacobian, x = [t, phi], "
+          'C = exp(phi) C0 (Jacobian checked against finite differences: ok);')
+    print("  started from the solver's first uninformed hypothesis (multilateration + Kabsch) "
+          'or the same warm start: one start, no alternative hypotheses')
+    results = []
+    for name, level in (('(a) level robots, random yaw', True),
+                        ('(b) uniformly random orientations', False)):
+        prob = make_problems(layout, sizes['batch'], rng, level)
+        results.append(run_set(layout, name, prob, sizes, rng))
+    report(results, sizes, time.perf_counter() - start)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
