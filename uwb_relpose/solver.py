@@ -132,6 +132,9 @@ def _check_initial(initial, k: int):
                          '(K, 3), (K, 3, 3))') from None
     if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(rot))):
         raise ValueError('initial: contains NaN or infinite values')
+    if np.any(np.abs(np.linalg.det(rot)) < 0.5):
+        raise ValueError('initial: the rotation is not a rotation matrix (determinant far from '
+                         '1); pass a proper 3x3 rotation')
     # A warm start that drifted from SO(3) (e.g. a quaternion off the wire) is projected back.
     if np.abs(rot @ np.swapaxes(rot, -1, -2) - np.eye(3)).max() > 1e-9 or np.any(
             np.linalg.det(rot) < 0.0):
@@ -575,6 +578,9 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     if np.any(used < need):
         raise ValueError(f'ranges: {int(used.min())} usable ranges in an epoch, at least {need} '
                          f'are needed for {dof}-DOF; wait for more pairs')
+    if sigma is None or isinstance(sigma, (str, bytes)):
+        raise ValueError(f'sigma: must be a positive number of metres or an (m, n) array, got '
+                         f'{sigma!r}')
     if np.ndim(sigma) == 0:
         sigma = float(sigma)
         if not np.isfinite(sigma) or sigma <= 0.0:
@@ -654,7 +660,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     amb = cand.any(1)
     alts = [[] for _ in range(k)]
     for kk in np.flatnonzero(amb):
-        twins = np.flatnonzero(cand[kk])
+        twins = _distinct(pos_s[kk], rot_s[kk], np.flatnonzero(cand[kk]))
         if detail:
             alts[kk] = [{'position': pos_s[kk, j], 'rotation': rot_s[kk, j],
                          'cost': float(cost_s[kk, j])} for j in twins]
@@ -715,6 +721,16 @@ def _twins(pos_s, rot_s, cost_s, stat_s, best, jac_s, sw):
     return distinct & close & (stat_s == STATUS_CONVERGED)
 
 
+def _distinct(pos, rot, idx):
+    """Return idx without hypotheses that converged to the same minimum as an earlier one."""
+    keep = []
+    for j in idx:
+        if all(np.linalg.norm(pos[j] - pos[i]) > 1e-4 or
+               geometry.rotation_error(rot[i], rot[j]) > 1e-4 for i in keep):
+            keep.append(j)
+    return np.array(keep, int)
+
+
 def _mixture_covariance(pos, rot, cost, best, twins, cov):
     """Return the covariance of the mixture of the best minimum and its twins.
 
@@ -747,8 +763,9 @@ def _screen_hypotheses(run, idx, t0, c0, reference):
     """Run hypotheses for SCREEN_ITERATIONS, then finish those that can still compete.
 
     A hypothesis still running after the screen continues only if its cost is already within
-    AMBIGUITY_CHI2 of the reference (the stage-1 minimum): LM never raises the cost, so the
-    others are unlikely to end lower, and the few iterations spent on them stay bounded.
+    AMBIGUITY_CHI2 of the reference (the stage-1 minimum). This is a heuristic: a start that
+    ends on a lower minimum may still be far above the reference after a short screen, which
+    is why the screen is 25 iterations long (see SCREEN_ITERATIONS for the measured misses).
     """
     sols = _run_hypotheses(run, idx, t0, c0, SCREEN_ITERATIONS)
     go = (sols[4] != STATUS_CONVERGED) & (sols[2] < reference[:, None] + AMBIGUITY_CHI2)

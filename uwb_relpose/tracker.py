@@ -203,6 +203,8 @@ class Tracker:
         for i, j in zip(*np.nonzero(bad)):
             self.gated[f'{self.layout.tag_ids[i]}:{self.layout.anchor_ids[j]}'] += 1
         ranges = np.where(bad, np.nan, epoch.ranges)
+        # Warm from the estimate: if the outliers had pulled it into a wrong basin, the clean
+        # fit fails the chi-square test and estimate_pose retries from every hypothesis.
         again = estimate_pose(self.layout, ranges, epoch.sigma,
                               initial=(res.position, res.rotation), **kw)
         self.stats['gated_resolves'] += 1
