@@ -27,6 +27,9 @@ setup(
             'estimator = uwb_relpose.estimator_node:main',
             'plan = uwb_relpose.plan:main',
             'monitor = uwb_relpose.monitor_node:main',
+            'replay_ranges = uwb_relpose.replay_ranges_node:main',
+            'evaluate = uwb_relpose.evaluate:main',
+            'calibrate = uwb_relpose.calibrate:main',
         ],
     },
 )

@@ -1,0 +1,155 @@
+"""Per-link range calibration from a recorded session at known poses.
+
+    python -m uwb_relpose.calibrate --layout LAYOUT.yaml --ranges R.csv
+        (--truth T.csv | --pose X Y Z QX QY QZ QW) --out CAL.yaml [--strict]
+
+Each range is compared with the true range at its own time (the truth interpolated there, or a
+static surveyed pose); uwb_relpose.calibration.estimate_calibration gives every link's bias
+and sigma. The output is a ROS params file (`/**: ros__parameters:`) for the nodes and for
+`uwb_relpose.evaluate --calibration` (format: doc/recorded_data.md).
+"""
+
+import argparse
+import datetime
+from pathlib import Path
+import sys
+
+import numpy as np
+import yaml
+
+from uwb_relpose.calibration import (estimate_calibration, layout_fingerprint,
+                                     LinkCalibration, MIN_SAMPLES_FOR_SIGMA)
+from uwb_relpose.evaluate import (check_output_path, EXIT_USAGE, OneLineParser,
+                                  read_recording, UsageError)
+from uwb_relpose.layout import Layout, LayoutError
+from uwb_relpose.layout_io import load_layout
+from uwb_relpose.recording import (constant_truth, interpolate_truth, range_matrix,
+                                   RangeRecording, read_ranges_csv, read_truth_csv,
+                                   RecordingError, TruthRecording)
+
+PROG = 'uwb_relpose calibrate'
+
+
+def calibrate(layout: Layout, ranges: RangeRecording, truth: TruthRecording):
+    """Return (LinkCalibration, counts dict) from ranges and the truth at each range's time.
+
+    Rows outside the truth's time span and NaN / inf / negative ranges are not used (counted).
+    """
+    pos, rot, valid = interpolate_truth(ranges.stamp_ns, truth)
+    d, _, _ = range_matrix(layout, ranges)
+    value = ranges.range
+    usable = np.isfinite(value) & (value >= 0.0)
+    ok = valid & usable
+    counts = {'rows': len(ranges), 'used': int(ok.sum()),
+              'outside_truth': int((~valid).sum()), 'unusable_range': int((valid & ~usable).sum())}
+    if not ok.any():
+        return None, counts
+    return estimate_calibration(layout, d[ok], pos[ok], rot[ok]), counts
+
+
+def calibration_yaml(layout: Layout, cal: LinkCalibration, comment: str = '') -> str:
+    """Return the calibration as a params file text under `/**` (read by both nodes)."""
+    params = cal.to_parameters(layout)
+    # Micrometres: readable files, far below any UWB accuracy.
+    for key in ('link_biases', 'link_sigmas'):
+        params[key] = [round(v, 6) + 0.0 for v in params[key]]
+    head = ''.join(f'# {line}\n' for line in comment.splitlines())
+    return head + yaml.safe_dump({'/**': {'ros__parameters': params}}, default_flow_style=None,
+                                 sort_keys=False, width=99)
+
+
+def table(layout: Layout, cal: LinkCalibration) -> str:
+    """Return the per-link table: samples, bias, its standard error, sigma."""
+    lines = [f'{"link":<12}{"samples":>8}{"bias [m]":>11}{"std err [m]":>13}{"sigma [m]":>11}']
+    for i, tag in enumerate(layout.tag_ids):
+        for j, anchor in enumerate(layout.anchor_ids):
+            n = int(cal.samples[i, j])
+            se, sg = cal.bias_stderr[i, j], cal.sigma[i, j]
+            lines.append(f'{tag + ":" + anchor:<12}{n:>8d}{cal.bias[i, j]:>+11.4f}'
+                         + (f'{se:>13.4f}' if np.isfinite(se) else f'{"-":>13}')
+                         + (f'{sg:>11.4f}' if np.isfinite(sg) else f'{"-":>11}'))
+    return '\n'.join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the command-line parser."""
+    p = OneLineParser(prog=PROG, description='Estimate per-link range bias and sigma from '
+                      'ranges recorded at known poses (format: doc/recorded_data.md).')
+    p.add_argument('--layout', required=True, metavar='LAYOUT.yaml', help='layout params file')
+    p.add_argument('--ranges', required=True, metavar='R.csv',
+                   help='ranges: t,tag_id,anchor_id,range[,sigma] (sigma is not used)')
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument('--truth', metavar='T.csv', help='ground truth: t,x,y,z,qx,qy,qz,qw')
+    src.add_argument('--pose', nargs=7, type=float, metavar=('X', 'Y', 'Z', 'QX', 'QY', 'QZ',
+                                                             'QW'),
+                     help='static session: the surveyed pose of FB in FG for every range')
+    p.add_argument('--out', required=True, metavar='CAL.yaml', help='calibration params file')
+    p.add_argument('--strict', action='store_true',
+                   help='refuse the files at their first bad row (default: skip it, warn)')
+    return p
+
+
+def run(args) -> int:
+    """Run the calibration for parsed arguments; return the exit code."""
+    check_output_path('--out', args.out)
+    layout = load_layout(args.layout)
+    ranges = read_recording(read_ranges_csv, args.ranges, args.strict,
+                            tag_ids=layout.tag_ids, anchor_ids=layout.anchor_ids)
+    if args.truth:
+        truth = read_recording(read_truth_csv, args.truth, args.strict)
+        source = args.truth
+    else:
+        truth = constant_truth(args.pose[:3], args.pose[3:])
+        source = 'static pose ' + ' '.join(f'{v:.9g}' for v in args.pose)
+    cal, counts = calibrate(layout, ranges, truth)
+    if cal is None:
+        raise UsageError(f"{args.ranges}: no range inside the truth's time span with a finite "
+                         f'value ({counts["outside_truth"]} outside, {counts["unusable_range"]} '
+                         'NaN/inf/negative); check that both files use the same clock')
+    print(f'{PROG}: {counts["used"]} of {counts["rows"]} ranges used '
+          f'({counts["outside_truth"]} outside the truth\'s time span, '
+          f'{counts["unusable_range"]} NaN/inf/negative, {len(ranges.problems)} bad rows '
+          'skipped)')
+    print(table(layout, cal))
+    missing = [f'{layout.tag_ids[i]}:{layout.anchor_ids[j]}'
+               for i, j in zip(*np.nonzero(cal.samples == 0))]
+    few = [f'{layout.tag_ids[i]}:{layout.anchor_ids[j]}'
+           for i, j in zip(*np.nonzero((cal.samples > 0)
+                                       & (cal.samples < MIN_SAMPLES_FOR_SIGMA)))]
+    if missing:
+        print(f'{PROG}: warning: no sample for {", ".join(missing)}: bias 0, sigma not '
+              'calibrated (the estimator uses the message variance / range_sigma)',
+              file=sys.stderr)
+    if few:
+        print(f'{PROG}: warning: fewer than {MIN_SAMPLES_FOR_SIGMA} samples for '
+              f'{", ".join(few)}: sigma not calibrated', file=sys.stderr)
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')
+    comment = (f'Per-link range calibration made by `python -m uwb_relpose.calibrate` on {stamp}\n'
+               f'from {args.ranges} ({counts["used"]} ranges) and {source};\n'
+               f'layout {args.layout} (fingerprint {layout_fingerprint(layout)}: refused by '
+               'another layout).\n'
+               'link_biases are subtracted from the measured ranges; link_sigmas replace '
+               "the radio's\nvariance (0: not calibrated).")
+    Path(args.out).write_text(calibration_yaml(layout, cal, comment))
+    print(f'wrote {args.out}')
+    return 0
+
+
+def main(argv=None) -> int:
+    """Parse the command line, run, and map bad input to one line on stderr and exit 2."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:           # --help (0) or a usage error (2, already printed)
+        return int(exc.code or 0)
+    try:
+        return run(args)
+    except (UsageError, LayoutError, RecordingError) as exc:
+        print(f'{PROG}: error: {exc}', file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f'{PROG}: interrupted', file=sys.stderr)
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())

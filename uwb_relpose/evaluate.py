@@ -1,0 +1,514 @@
+"""Offline evaluation of a recorded session: the estimator's poses from a ranges CSV, scored.
+
+    python -m uwb_relpose.evaluate --layout LAYOUT.yaml --ranges R.csv [--truth T.csv]
+        [--imu G.csv] [--calibration CAL.yaml] [--params ESTIMATOR.yaml]
+        [--epoch-mode timer --rate 10] [--out per_epoch.csv] [--plot errors.png] [--strict]
+
+The ranges (and gravity rows) go through the estimator node's own logic
+(uwb_relpose.tracker.Tracker) in time order, each with now = its own stamp, so the poses are
+the ones the live node publishes for the same stream (see doc/recorded_data.md). No ROS.
+"""
+
+import argparse
+from dataclasses import dataclass, fields
+import math
+from pathlib import Path
+import sys
+from typing import Optional
+
+import numpy as np
+from scipy.stats import chi2
+
+from uwb_relpose import geometry
+from uwb_relpose.calibration import LinkCalibration
+from uwb_relpose.crlb import AXIS_NAMES, crlb_errors
+from uwb_relpose.layout import Layout, LayoutError
+from uwb_relpose.layout_io import load_layout, parameters_from_yaml
+from uwb_relpose.recording import (event_order, format_time, GravityRecording,
+                                   interpolate_truth, RangeRecording, read_gravity_csv,
+                                   read_ranges_csv, read_truth_csv, RecordingError,
+                                   report_problems, STANDARD_GRAVITY, TruthRecording)
+from uwb_relpose.tracker import Tracker, TrackerConfig
+
+PROG = 'uwb_relpose evaluate'
+EXIT_USAGE = 2          # bad input: one line on stderr
+EXIT_NO_POSE = 1        # the run published no pose
+EPOCH_MODES = ('all_pairs', 'timer')
+DEFAULT_MIN_RANGE = 0.0     # the replay_ranges node's defaults: the same stream offline and live
+DEFAULT_MAX_RANGE = 100.0
+DEFAULT_IMU_LOWPASS = 0.1   # the estimator node's imu_lowpass default
+NEES_LEVEL = 0.95
+EPOCH_COLUMNS = (['t', 'x', 'y', 'z', 'qx', 'qy', 'qz', 'qw']
+                 + [f'var_{a}' for a in AXIS_NAMES] + ['err_pos', 'err_rot', 'nees', 'ambiguous'])
+
+
+class UsageError(Exception):
+    """Bad input found after parsing; the message names the file or option and the fix."""
+
+
+@dataclass
+class Evaluation:
+    """The published poses of a run, in order, and the tracker that made them."""
+
+    stamp_ns: np.ndarray        # (K,) int64
+    position: np.ndarray        # (K, 3)
+    rotation: np.ndarray        # (K, 3, 3)
+    covariance: np.ndarray      # (K, 6, 6) CRLB at the estimate
+    ambiguous: np.ndarray       # (K,) bool
+    tracker: Tracker
+    solves: int                 # epochs handed to the solver or skipped (TrackOutputs)
+
+    def __len__(self) -> int:
+        """Return the number of published poses."""
+        return len(self.stamp_ns)
+
+    @property
+    def t(self) -> np.ndarray:
+        """Return the pose stamps in float seconds."""
+        return self.stamp_ns * 1e-9
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        """Return the rotations as (K, 4) quaternions (x, y, z, w)."""
+        return geometry.rotation_to_quaternion(self.rotation)
+
+
+@dataclass
+class Scores:
+    """Per-pose errors against the truth; NaN where the pose is outside the truth's span."""
+
+    scored: np.ndarray          # (K,) bool
+    err_pos: np.ndarray         # (K,) metres, |t_hat - t|
+    err_rot: np.ndarray         # (K,) radians, |log(C^T C_hat)| (eq. 4-2)
+    nees: np.ndarray            # (K,) normalised estimation error squared
+    dof: np.ndarray             # (K,) degrees of freedom of each NEES (6, or 4 in 4-DOF mode)
+
+
+# ----------------------------------------------------------------------------- core
+def config_from_parameters(params: dict) -> TrackerConfig:
+    """Return the TrackerConfig of an estimator params dict (fields that exist; others kept).
+
+    Types follow the defaults: a YAML `1` for a float setting is 1.0, `6.0` for dof is refused.
+    """
+    base = TrackerConfig()
+    kw = {}
+    for f in fields(TrackerConfig):
+        if f.name not in params:
+            continue
+        default, value = getattr(base, f.name), params[f.name]
+        kw[f.name] = _coerce(f.name, value, default)
+    config = TrackerConfig(**kw)
+    config.validate()
+    return config
+
+
+def _coerce(name: str, value, default):
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ValueError(f'{name}: must be true or false, got {value!r}')
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f'{name}: must be an integer, got {value!r}')
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f'{name}: must be a number, got {value!r}')
+        return float(value)
+    if isinstance(default, str) and not isinstance(value, str):
+        raise ValueError(f'{name}: must be a string, got {value!r}')
+    return value
+
+
+def run_tracker(layout: Layout, ranges: RangeRecording, config: TrackerConfig = None,
+                calibration: Optional[LinkCalibration] = None, epoch_mode: str = 'all_pairs',
+                rate: float = 10.0, min_range: float = DEFAULT_MIN_RANGE,
+                max_range: float = DEFAULT_MAX_RANGE, gravity: Optional[GravityRecording] = None,
+                imu_lowpass: float = DEFAULT_IMU_LOWPASS) -> Evaluation:
+    """Feed the rows to a Tracker as the estimator node does; return the published poses.
+
+    Rows are visited in time order, gravity before the ranges of the same stamp (the order the
+    replay node publishes them in). all_pairs: each range is added with now = its stamp and
+    the epoch is solved as soon as every pair has a new range (the node's `_on_range`).
+    timer: a solve at now = t_first + k / rate for every tick up to each row's stamp, before
+    that row (a range measured at the tick has not arrived yet); ticks go on after the last
+    row until its ranges are stale. A gravity row is what replay_ranges publishes (9.80665 *
+    up, no orientation) put through the node's `_on_imu`: low-passed with gain imu_lowpass.
+    """
+    if epoch_mode not in EPOCH_MODES:
+        raise ValueError(f'epoch_mode: must be one of {EPOCH_MODES}, got {epoch_mode!r}')
+    if not math.isfinite(rate) or rate <= 0.0:
+        raise ValueError(f'rate: must be a positive number of Hz, got {rate!r}')
+    if not 0.0 < imu_lowpass <= 1.0:
+        raise ValueError(f'imu_lowpass: must be in (0, 1], got {imu_lowpass!r}')
+    tracker = Tracker(layout, config or TrackerConfig(), calibration=calibration)
+    timer = epoch_mode == 'timer'
+    period = max(int(round(1e9 / rate)), 1)
+    frame_ids = ranges.frame_ids()
+    variance = ranges.variance()
+    streams = [ranges.stamp_ns] if gravity is None else [gravity.stamp_ns, ranges.stamp_ns]
+    stream, row, stamps = event_order(*streams)
+    is_range = stream == len(streams) - 1
+    lowpass = {}
+    outputs = []
+
+    def tick(now):
+        if tracker.buffer.newest_stamp() is not None:
+            outputs.append(tracker.solve(now))
+
+    next_tick = int(stamps[0]) + period if len(stamps) else 0
+    for k in range(len(stamps)):
+        ns, i = int(stamps[k]), int(row[k])
+        while timer and next_tick <= ns:
+            tick(next_tick)
+            next_tick += period
+        if not is_range[k]:
+            robot = gravity.frame[i]
+            up = STANDARD_GRAVITY * gravity.up[i]
+            prev = lowpass.get(robot)
+            up = up if prev is None else (1.0 - imu_lowpass) * prev + imu_lowpass * up
+            lowpass[robot] = up
+            tracker.add_gravity(robot, up, ns)
+            continue
+        reason = tracker.add_range(frame_ids[i], float(ranges.range[i]), float(variance[i]),
+                                   min_range, max_range, ns, ns)
+        if not timer and reason is None and tracker.complete():
+            outputs.append(tracker.solve(None))
+    if timer and len(ranges):
+        end = int(ranges.stamp_ns[-1]) + int(tracker.config.max_range_age * 1e9)
+        while next_tick <= end:
+            tick(next_tick)
+            next_tick += period
+    pub = [o for o in outputs if o.publish]
+    n = len(pub)
+    return Evaluation(
+        np.array([o.stamp for o in pub], np.int64),
+        np.array([o.result.position for o in pub], float).reshape(n, 3),
+        np.array([o.result.rotation for o in pub], float).reshape(n, 3, 3),
+        np.array([o.result.covariance for o in pub], float).reshape(n, 6, 6),
+        np.array([o.result.ambiguous for o in pub], bool), tracker, len(outputs))
+
+
+def score(evaluation: Evaluation, truth: TruthRecording) -> Scores:
+    """Return the errors and NEES of each pose against the truth interpolated at its stamp.
+
+    NEES uses the error [t_hat - t, log(C_hat C^T)] (the left rotation error of DESIGN.md) and
+    the published covariance over the estimated axes (zero variance: not estimated, 4-DOF).
+    """
+    pos, rot, valid = interpolate_truth(evaluation.stamp_ns, truth)
+    k = len(evaluation)
+    err = np.full((k, 6), np.nan)
+    if k:
+        err[:, :3] = evaluation.position - pos
+        err[valid, 3:] = geometry.so3_log(evaluation.rotation[valid]
+                                          @ np.swapaxes(rot[valid], -1, -2))
+    cov = evaluation.covariance
+    free = np.diagonal(cov, axis1=-2, axis2=-1) > 0.0
+    # Masked quadratic form: identity on the axes that are not estimated, zero error there.
+    pair = free[:, :, None] & free[:, None, :]
+    eye = np.broadcast_to(np.eye(6, dtype=bool), cov.shape)
+    cov_m = np.where(pair, cov, np.where(eye, 1.0, 0.0))
+    err_m = np.where(free, err, 0.0)
+    nees = np.full(k, np.nan)
+    if valid.any():
+        sol = np.linalg.solve(cov_m[valid], err_m[valid][..., None])[..., 0]
+        nees[valid] = np.einsum('ki,ki->k', err_m[valid], sol)
+    err_rot = np.full(k, np.nan)
+    err_rot[valid] = np.linalg.norm(err[valid, 3:], axis=-1)
+    return Scores(valid, np.linalg.norm(err[:, :3], axis=-1), err_rot, nees,
+                  free.sum(-1))
+
+
+def statistics(evaluation: Evaluation, scores: Optional[Scores] = None) -> dict:
+    """Return the summary figures of a run (errors only where scored)."""
+    out = {'poses': len(evaluation)}
+    if len(evaluation):
+        c_pos, c_rot = crlb_errors(evaluation.covariance)
+        out['crlb_pos_rms'] = float(np.sqrt(np.mean(c_pos ** 2)))
+        out['crlb_rot_rms'] = float(np.sqrt(np.mean(c_rot ** 2)))
+    if scores is None:
+        return out
+    s = scores.scored
+    out['scored'] = int(s.sum())
+    if not s.any():
+        return out
+    for name, e in (('pos', scores.err_pos[s]), ('rot', scores.err_rot[s])):
+        out[f'{name}_median'] = float(np.median(e))
+        out[f'{name}_rmse'] = float(np.sqrt(np.mean(e ** 2)))
+        out[f'{name}_p95'] = float(np.percentile(e, 95))
+    c_pos, c_rot = crlb_errors(evaluation.covariance[s])
+    out['crlb_pos_rms_scored'] = float(np.sqrt(np.mean(c_pos ** 2)))
+    out['crlb_rot_rms_scored'] = float(np.sqrt(np.mean(c_rot ** 2)))
+    nees, dof = scores.nees[s], scores.dof[s]
+    out['nees_mean'] = float(np.mean(nees))
+    out['nees_dof'] = int(np.max(dof))
+    out['nees_bound'] = float(chi2.ppf(NEES_LEVEL, out['nees_dof']))
+    out['nees_within'] = float(np.mean(nees <= chi2.ppf(NEES_LEVEL, dof)))
+    return out
+
+
+def write_epochs_csv(path, evaluation: Evaluation, scores: Optional[Scores] = None) -> None:
+    """Write one row per published pose (columns EPOCH_COLUMNS; NaN where not scored)."""
+    k = len(evaluation)
+    nan = np.full(k, np.nan)
+    err_pos = nan if scores is None else np.where(scores.scored, scores.err_pos, np.nan)
+    err_rot = nan if scores is None else scores.err_rot
+    nees = nan if scores is None else scores.nees
+    var = np.diagonal(evaluation.covariance, axis1=-2, axis2=-1)
+    quat = evaluation.quaternion
+    lines = [','.join(EPOCH_COLUMNS) + '\n']
+    for i in range(k):
+        values = list(evaluation.position[i]) + list(quat[i]) + list(var[i]) + \
+            [err_pos[i], err_rot[i], nees[i]]
+        lines.append(','.join([format_time(int(evaluation.stamp_ns[i]))]
+                              + [f'{v:.9g}' for v in values]
+                              + [str(int(evaluation.ambiguous[i]))]) + '\n')
+    Path(path).write_text(''.join(lines))
+
+
+def plot_errors(path, evaluation: Evaluation, scores: Optional[Scores] = None) -> None:
+    """Write a PNG of the errors over time beside the CRLB 1-sigma (needs matplotlib)."""
+    import matplotlib
+    matplotlib.use('Agg')
+    from matplotlib import pyplot
+
+    t = (evaluation.stamp_ns - evaluation.stamp_ns[0]) * 1e-9 if len(evaluation) else []
+    c_pos, c_rot = crlb_errors(evaluation.covariance)
+    fig, axes = pyplot.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for ax, c, name, unit, e in ((axes[0], c_pos, 'translation', 'm', 'err_pos'),
+                                 (axes[1], c_rot, 'rotation', 'rad', 'err_rot')):
+        if scores is not None:
+            ax.plot(t, getattr(scores, e), '.', ms=3, label=f'{name} error')
+            amb = evaluation.ambiguous & scores.scored
+            if amb.any():
+                ax.plot(np.asarray(t)[amb], getattr(scores, e)[amb], 'rx', ms=5,
+                        label='ambiguous epoch')
+        ax.plot(t, c, '-', lw=1, label='CRLB 1-sigma (sqrt trace)')
+        ax.set_ylabel(f'{name} ({unit})')
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc='upper right', fontsize=8)
+    axes[1].set_xlabel('time since the first pose (s)')
+    fig.suptitle('uwb_relpose evaluate: per-epoch error vs CRLB')
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    pyplot.close(fig)
+
+
+# ----------------------------------------------------------------------------- CLI helpers
+def load_calibration(layout: Layout, path) -> LinkCalibration:
+    """Read a calibration params file made by `uwb_relpose.calibrate` for this layout."""
+    params = parameters_from_yaml(path)
+    if 'link_ids' not in params:
+        raise LayoutError(f'{path}: no link_ids parameter, not a calibration file; make one '
+                          'with `python -m uwb_relpose.calibrate`')
+    try:
+        return LinkCalibration.from_parameters(layout, params)
+    except LayoutError as exc:
+        raise LayoutError(f'{path}: {exc}') from None
+
+
+def read_recording(reader, path, strict: bool, stream=None, **kw):
+    """Read a CSV with `reader`, print its skipped rows as warnings; RecordingError if unusable."""
+    rec = reader(path, strict=strict, **kw)
+    report_problems(rec.problems, stream or sys.stderr)
+    return rec
+
+
+def check_output_path(option: str, path) -> None:
+    """Refuse an output path whose directory does not exist (before a long run, not after)."""
+    if path is not None and not Path(path).resolve().parent.is_dir():
+        raise UsageError(f'{option} {path}: directory {Path(path).parent} does not exist')
+
+
+def have_matplotlib() -> bool:
+    """Return True if matplotlib can be imported."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def counts_text(counter) -> str:
+    """Return 'a 3, b 1' for a Counter (largest first), or 'none'."""
+    items = sorted(counter.items(), key=lambda kv: (-kv[1], kv[0]))
+    return ', '.join(f'{k} {v}' for k, v in items if v) or 'none'
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line and exit code 2."""
+
+    def error(self, message):
+        """Print one line (no usage dump) and exit 2."""
+        self.exit(EXIT_USAGE, f'{self.prog}: error: {message} (see --help)\n')
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value) or value <= 0.0:
+        raise argparse.ArgumentTypeError(f'must be a positive number, got {text!r}')
+    return value
+
+
+def _nonnegative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value) or value < 0.0:
+        raise argparse.ArgumentTypeError(f'must be a number >= 0, got {text!r}')
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the command-line parser."""
+    p = OneLineParser(prog=PROG, description='Run the estimator over a recorded ranges CSV '
+                      'and score it against a ground-truth CSV (format: '
+                      'doc/recorded_data.md).')
+    p.add_argument('--layout', required=True, metavar='LAYOUT.yaml',
+                   help='layout params file (as config/layout.yaml)')
+    p.add_argument('--ranges', required=True, metavar='R.csv',
+                   help='ranges: t,tag_id,anchor_id,range[,sigma]')
+    p.add_argument('--truth', metavar='T.csv', help='ground truth: t,x,y,z,qx,qy,qz,qw')
+    p.add_argument('--imu', metavar='G.csv', help='gravity: t,frame,gx,gy,gz (the estimator '
+                   'takes the relative roll/pitch from it, as from host/imu and tracked/imu)')
+    p.add_argument('--calibration', metavar='CAL.yaml',
+                   help='per-link calibration made by `python -m uwb_relpose.calibrate` '
+                   "(default: the params file's calibration_file, if any)")
+    p.add_argument('--params', metavar='ESTIMATOR.yaml',
+                   help='estimator params file (as config/estimator.yaml); default: defaults')
+    p.add_argument('--epoch-mode', choices=EPOCH_MODES, default=None,
+                   help='override the params file (default all_pairs)')
+    p.add_argument('--rate', type=_positive, default=None, metavar='HZ',
+                   help='solve rate in timer mode (default: params file, else 10)')
+    p.add_argument('--min-range', type=_nonnegative, default=DEFAULT_MIN_RANGE, metavar='M',
+                   help=f'Range.min_range of every row (default {DEFAULT_MIN_RANGE:g})')
+    p.add_argument('--max-range', type=_positive, default=DEFAULT_MAX_RANGE, metavar='M',
+                   help=f'Range.max_range of every row (default {DEFAULT_MAX_RANGE:g})')
+    p.add_argument('--out', metavar='per_epoch.csv', help='write one row per published pose')
+    p.add_argument('--plot', metavar='errors.png', help='write errors over time (matplotlib)')
+    p.add_argument('--strict', action='store_true',
+                   help='refuse the files at their first bad row (default: skip it, warn)')
+    return p
+
+
+def _setup(args):
+    """Read the layout, the estimator settings and the calibration; return them."""
+    layout = load_layout(args.layout)
+    params = parameters_from_yaml(args.params) if args.params else {}
+    where = f'--params {args.params}'
+    try:
+        config = config_from_parameters(params)
+    except ValueError as exc:
+        raise UsageError(f'{where}: {exc}') from None
+    mode = args.epoch_mode or params.get('epoch_mode', 'all_pairs')
+    if mode not in EPOCH_MODES:
+        raise UsageError(f'{where}: epoch_mode: must be one of {EPOCH_MODES}, got {mode!r}')
+    rate = args.rate or params.get('rate', 10.0)
+    lowpass = params.get('imu_lowpass', DEFAULT_IMU_LOWPASS)
+    for name, value, hi in (('rate', rate, math.inf), ('imu_lowpass', lowpass, 1.0)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+                not 0.0 < value <= hi:
+            raise UsageError(f'{where}: {name}: must be a number in (0, {hi:g}], got {value!r}')
+    # As the node: the calibration_file parameter, unless the command line names one.
+    cal_path = args.calibration or params.get('calibration_file') or None
+    cal = load_calibration(layout, cal_path) if cal_path else None
+    if args.max_range <= args.min_range:
+        raise UsageError('--max-range: must exceed --min-range')
+    return layout, config, mode, float(rate), float(lowpass), cal
+
+
+def _print_summary(ev: Evaluation, ranges: RangeRecording, truth, gravity, stats: dict,
+                   mode: str, skipped_rows: int) -> None:
+    tr = ev.tracker
+    grav = f' and {len(gravity)} gravity rows' if gravity is not None else ''
+    print(f'{PROG}: {len(ranges)} ranges{grav} from {ranges.path}, epoch mode {mode}: '
+          f'{ev.solves} epochs, {tr.stats["solves"]} solved, {len(ev)} poses published '
+          f'({tr.stats["ambiguous"]} ambiguous, {tr.stats["uninformed_starts"]} uninformed '
+          'starts)')
+    if len(ev):
+        print(f'CRLB 1-sigma (rms of sqrt trace): translation {stats["crlb_pos_rms"]:.4f} m, '
+              f'rotation {stats["crlb_rot_rms"]:.4f} rad')
+    if truth is None:
+        print('errors: not scored (no --truth)')
+    elif not stats.get('scored'):
+        print(f"errors: no pose inside the truth's time span ({truth.path})")
+    else:
+        print(f'{"":16}{"median":>9}{"RMSE":>9}{"p95":>9}{"CRLB":>9}')
+        print(f'{"translation [m]":16}{stats["pos_median"]:9.4f}{stats["pos_rmse"]:9.4f}'
+              f'{stats["pos_p95"]:9.4f}{stats["crlb_pos_rms_scored"]:9.4f}')
+        print(f'{"rotation [rad]":16}{stats["rot_median"]:9.4f}{stats["rot_rmse"]:9.4f}'
+              f'{stats["rot_p95"]:9.4f}{stats["crlb_rot_rms_scored"]:9.4f}')
+        dof = stats['nees_dof']
+        print(f'NEES: mean {stats["nees_mean"]:.2f} ({dof} if consistent), '
+              f'{100.0 * stats["nees_within"]:.1f}% within the chi-square({dof}) '
+              f'{100 * NEES_LEVEL:.0f}% bound {stats["nees_bound"]:.2f}')
+        print(f'scored: {stats["scored"]} of {len(ev)} poses (the others are outside the '
+              "truth's time span)")
+    print(f'rejected ranges: {counts_text(tr.buffer.rejected)}'
+          + (f' (clock resets {tr.buffer.clock_resets})' if tr.buffer.clock_resets else ''))
+    if tr.gated:
+        print(f'gated ranges (residual > {tr.config.gate_sigma:g} sigma): '
+              f'{counts_text(tr.gated)}')
+    if tr.rejected_inputs:
+        print(f'rejected gravity/prior inputs: {counts_text(tr.rejected_inputs)}')
+    if tr.stats['gravity_stale']:
+        print(f'epochs with stale gravity: {tr.stats["gravity_stale"]}')
+    print(f'skipped epochs: {counts_text(tr.skips)}')
+    print(f'bad rows skipped: {skipped_rows or "none"}')
+
+
+def run(args) -> int:
+    """Run the evaluation for parsed arguments; return the exit code."""
+    check_output_path('--out', args.out)
+    check_output_path('--plot', args.plot)
+    if args.plot and not have_matplotlib():
+        raise UsageError('--plot: matplotlib is not installed; pip install matplotlib or drop '
+                         '--plot')
+    layout, config, mode, rate, lowpass, cal = _setup(args)
+    for w in layout.check(config.dof):
+        print(f'{PROG}: warning: {w}', file=sys.stderr)
+    ranges = read_recording(read_ranges_csv, args.ranges, args.strict,
+                            tag_ids=layout.tag_ids, anchor_ids=layout.anchor_ids)
+    truth = read_recording(read_truth_csv, args.truth, args.strict) if args.truth else None
+    gravity = read_recording(read_gravity_csv, args.imu, args.strict) if args.imu else None
+    ev = run_tracker(layout, ranges, config, cal, mode, rate, args.min_range, args.max_range,
+                     gravity, lowpass)
+    scores = score(ev, truth) if truth is not None else None
+    stats = statistics(ev, scores)
+    skipped = sum(len(r.problems) for r in (ranges, truth, gravity) if r is not None)
+    _print_summary(ev, ranges, truth, gravity, stats, mode, skipped)
+    if args.out:
+        write_epochs_csv(args.out, ev, scores)
+        print(f'wrote {args.out} ({len(ev)} rows)')
+    if args.plot and len(ev):
+        plot_errors(args.plot, ev, scores)
+        print(f'wrote {args.plot}')
+    if not len(ev):
+        print(f'{PROG}: no pose published (see skipped epochs / rejected ranges)',
+              file=sys.stderr)
+        return EXIT_NO_POSE
+    return 0
+
+
+def main(argv=None) -> int:
+    """Parse the command line, run, and map bad input to one line on stderr and exit 2."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:           # --help (0) or a usage error (2, already printed)
+        return int(exc.code or 0)
+    try:
+        return run(args)
+    except (UsageError, LayoutError, RecordingError) as exc:
+        print(f'{PROG}: error: {exc}', file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f'{PROG}: interrupted', file=sys.stderr)
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())
