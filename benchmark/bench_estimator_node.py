@@ -59,9 +59,10 @@ def main() -> int:
         return 2
     layout: Layout = load_layout(share / 'layout.yaml')
     wrap = [sys.executable, '-m', 'cProfile', '-o', args.profile] if args.profile else []
-    proc = subprocess.Popen(wrap + [str(exe), '--ros-args', '--params-file', str(share / 'layout.yaml'),
-                             '--params-file', str(share / 'estimator.yaml'),
-                             '--log-level', 'warn'])
+    proc = subprocess.Popen(wrap + [str(exe), '--ros-args',
+                                    '--params-file', str(share / 'layout.yaml'),
+                                    '--params-file', str(share / 'estimator.yaml'),
+                                    '--log-level', 'warn'])
     rclpy.init()
     node = rclpy.create_node('bench_feeder')
     pub = node.create_publisher(Range, 'uwb/ranges', nc.ranges_qos(layout))

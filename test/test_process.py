@@ -94,7 +94,7 @@ def test_errors_agree_with_the_published_covariance_over_100_poses(install, tmp_
     # pose's stamp is exact; at 6 m the likelihood is unimodal, the regime where the CRLB is
     # the covariance of the estimator (at 10 m a few percent of epochs find a second minimum).
     override = tmp_path / 'override.yaml'
-    override.write_text('sim_ranges:\n  ros__parameters:\n    schedule: burst\n    rate: 25.0\n'
+    override.write_text('sim_ranges:\n  ros__parameters:\n    schedule: burst\n    rate: 12.5\n'
                         '    radius: 6.0\n    seed: 7\n')
     domain = DOMAIN_ID + 2
     procs = [start(install, 'sim_ranges', 'layout.yaml', 'sim_ranges.yaml', override,
@@ -107,7 +107,7 @@ def test_errors_agree_with_the_published_covariance_over_100_poses(install, tmp_
         node.create_subscription(PoseStamped, 'uwb/ground_truth', lambda m: truth.__setitem__(
             (m.header.stamp.sec, m.header.stamp.nanosec), m), 500)
         node.create_subscription(PoseWithCovarianceStamped, 'uwb/pose', poses.append, 500)
-        assert ros.spin_until(lambda: len(poses) >= 130, 40.0), f'only {len(poses)} poses'
+        assert ros.spin_until(lambda: len(poses) >= 130, 60.0), f'only {len(poses)} poses'
     finally:
         ros.close()
         for p in procs:

@@ -186,5 +186,5 @@ def test_simulator_biases_one_sided_outliers_and_dropouts_have_their_rates():
     assert (e[~lost] > 0.5).mean() == pytest.approx(0.03 * np.exp(-0.5 / 2.0), abs=0.002)
     assert (e[~lost][big] < 0).mean() < 0.001          # outliers are one-sided (longer)
     med = np.nanmedian(err, axis=0)
-    assert med[0, 1] == pytest.approx(0.18, abs=0.01) and med[2, 3] == pytest.approx(-0.19,
-                                                                                    abs=0.01)
+    assert med[0, 1] == pytest.approx(0.18, abs=0.01)
+    assert med[2, 3] == pytest.approx(-0.19, abs=0.01)

@@ -470,7 +470,7 @@ def test_replay_into_the_estimator_node_gives_the_offline_poses(tmp_path, ros):
     replay = make_replay(ros, ranges_file=ranges, truth_file=truth, imu_file=imu,
                          restamp=False, rate_scale=2.0, wait_for_subscribers=1,
                          start_delay=0.5)
-    assert ros.spin_until(lambda: replay.finished, 15.0), 'replay did not finish'
+    assert ros.spin_until(lambda: replay.played, 15.0), 'replay did not finish'
     assert ros.spin_until(lambda: len(poses) >= len(offline) and len(truths) == len(t), 3.0)
     want = {int(s): k for k, s in enumerate(offline.stamp_ns)}
     got = {nc.to_nanoseconds(m.header.stamp): m for m in poses}
@@ -509,7 +509,7 @@ def test_replay_publishes_ranges_and_gravity_restamped_at_the_file_pace(tmp_path
         rec.create_subscription(Imu, f'{frame}/imu', out.append, qos_profile_sensor_data)
     replay = make_replay(ros, ranges_file=ranges, imu_file=imu, max_range=50.0,
                          wait_for_subscribers=1, start_delay=0.5, tracked_frame='robot2')
-    assert ros.spin_until(lambda: replay.finished, 10.0)
+    assert ros.spin_until(lambda: replay.played, 10.0)
     assert ros.spin_until(lambda: len(got) == 3 and all(imus.values()), 2.0)
     assert [m.header.frame_id for m in got] == ['t0:a0', 't0:a1', 't9:a1']   # no layout given
     assert got[0].variance == pytest.approx(0.01) and got[1].variance == 0.0
@@ -544,7 +544,7 @@ def test_replay_loops_with_increasing_stamps(tmp_path, ros):
     replay = make_replay(ros, ranges_file=ranges, loop=True, rate_scale=5.0,
                          wait_for_subscribers=1, start_delay=0.3)
     assert ros.spin_until(lambda: len(got) >= 6, 5.0)
-    assert replay.loops >= 2 and not replay.finished
+    assert replay.loops >= 2 and not replay.played
     stamps = [nc.to_nanoseconds(m.header.stamp) for m in got]
     assert all(b > a for a, b in zip(stamps, stamps[1:]))
 
@@ -566,7 +566,7 @@ def test_replay_executable_exits_0_at_the_end_of_file_and_2_on_a_bad_file(tmp_pa
     from ros_helpers import DOMAIN_ID
     ranges = tmp_path / 'R.csv'
     ranges.write_text('t,tag_id,anchor_id,range\n0.0,t0,a0,10.0\n0.2,t0,a0,10.1\n')
-    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID + 2),
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID + 5),
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
                PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
     cmd = [sys.executable, '-m', 'uwb_relpose.replay_ranges_node', '--ros-args', '-p']

@@ -19,8 +19,8 @@ import yaml
 
 from uwb_relpose.calibration import (estimate_calibration, layout_fingerprint,
                                      LinkCalibration, MIN_SAMPLES_FOR_SIGMA)
-from uwb_relpose.evaluate import (check_output_path, EXIT_USAGE, OneLineParser,
-                                  read_recording, UsageError)
+from uwb_relpose.cli import OneLineParser, run_main, UsageError
+from uwb_relpose.evaluate import check_output_path, read_recording
 from uwb_relpose.layout import Layout, LayoutError
 from uwb_relpose.layout_io import load_layout
 from uwb_relpose.recording import (constant_truth, interpolate_truth, range_matrix,
@@ -137,18 +137,7 @@ def run(args) -> int:
 
 def main(argv=None) -> int:
     """Parse the command line, run, and map bad input to one line on stderr and exit 2."""
-    try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as exc:           # --help (0) or a usage error (2, already printed)
-        return int(exc.code or 0)
-    try:
-        return run(args)
-    except (UsageError, LayoutError, RecordingError) as exc:
-        print(f'{PROG}: error: {exc}', file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print(f'{PROG}: interrupted', file=sys.stderr)
-        return 130
+    return run_main(PROG, build_parser, run, (UsageError, LayoutError, RecordingError), argv)
 
 
 if __name__ == '__main__':

@@ -103,3 +103,16 @@ def estimate_calibration(layout: Layout, ranges: np.ndarray, positions: np.ndarr
     sigma = np.where(count >= MIN_SAMPLES_FOR_SIGMA, np.sqrt(var), np.nan)
     stderr = np.where(count > 1, np.sqrt(var / np.maximum(count, 1)), np.nan)
     return LinkCalibration(bias, sigma, count, stderr)
+
+
+def load_calibration_file(layout: Layout, path) -> LinkCalibration:
+    """Read a calibration params file made by `uwb_relpose.calibrate` for this layout."""
+    from uwb_relpose.layout_io import parameters_from_yaml
+    params = parameters_from_yaml(path)
+    if 'link_ids' not in params:
+        raise LayoutError(f'{path}: no link_ids parameter, not a calibration file; make one '
+                          'with `python -m uwb_relpose.calibrate`')
+    try:
+        return LinkCalibration.from_parameters(layout, params)
+    except LayoutError as exc:
+        raise LayoutError(f'{path}: {exc}') from None

@@ -123,6 +123,10 @@ class RangeBuffer:
         """Return True when every pair has a new range since the last take()."""
         return bool(self._fresh.all())
 
+    def any_fresh(self) -> bool:
+        """Return True if some pair has a new range since the last take()."""
+        return bool(self._fresh.any())
+
     def newest_stamp(self):
         """Return the newest stored measurement time in ns (None if nothing is stored)."""
         newest = int(self._stamp.max())

@@ -20,7 +20,9 @@ import numpy as np
 from scipy.stats import chi2
 
 from uwb_relpose import geometry
-from uwb_relpose.calibration import LinkCalibration
+from uwb_relpose.calibration import LinkCalibration, load_calibration_file as load_calibration
+from uwb_relpose.cli import (have_matplotlib, nonnegative, OneLineParser, positive,
+                             run_main, UsageError)
 from uwb_relpose.crlb import AXIS_NAMES, crlb_errors
 from uwb_relpose.layout import Layout, LayoutError
 from uwb_relpose.layout_io import load_layout, parameters_from_yaml
@@ -31,7 +33,6 @@ from uwb_relpose.recording import (event_order, format_time, GravityRecording,
 from uwb_relpose.tracker import Tracker, TrackerConfig
 
 PROG = 'uwb_relpose evaluate'
-EXIT_USAGE = 2          # bad input: one line on stderr
 EXIT_NO_POSE = 1        # the run published no pose
 EPOCH_MODES = ('all_pairs', 'timer')
 DEFAULT_MIN_RANGE = 0.0     # the replay_ranges node's defaults: the same stream offline and live
@@ -40,10 +41,6 @@ DEFAULT_IMU_LOWPASS = 0.1   # the estimator node's imu_lowpass default
 NEES_LEVEL = 0.95
 EPOCH_COLUMNS = (['t', 'x', 'y', 'z', 'qx', 'qy', 'qz', 'qw']
                  + [f'var_{a}' for a in AXIS_NAMES] + ['err_pos', 'err_rot', 'nees', 'ambiguous'])
-
-
-class UsageError(Exception):
-    """Bad input found after parsing; the message names the file or option and the fix."""
 
 
 @dataclass
@@ -295,18 +292,6 @@ def plot_errors(path, evaluation: Evaluation, scores: Optional[Scores] = None) -
 
 
 # ----------------------------------------------------------------------------- CLI helpers
-def load_calibration(layout: Layout, path) -> LinkCalibration:
-    """Read a calibration params file made by `uwb_relpose.calibrate` for this layout."""
-    params = parameters_from_yaml(path)
-    if 'link_ids' not in params:
-        raise LayoutError(f'{path}: no link_ids parameter, not a calibration file; make one '
-                          'with `python -m uwb_relpose.calibrate`')
-    try:
-        return LinkCalibration.from_parameters(layout, params)
-    except LayoutError as exc:
-        raise LayoutError(f'{path}: {exc}') from None
-
-
 def read_recording(reader, path, strict: bool, stream=None, **kw):
     """Read a CSV with `reader`, print its skipped rows as warnings; RecordingError if unusable."""
     rec = reader(path, strict=strict, **kw)
@@ -320,47 +305,10 @@ def check_output_path(option: str, path) -> None:
         raise UsageError(f'{option} {path}: directory {Path(path).parent} does not exist')
 
 
-def have_matplotlib() -> bool:
-    """Return True if matplotlib can be imported."""
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 def counts_text(counter) -> str:
     """Return 'a 3, b 1' for a Counter (largest first), or 'none'."""
     items = sorted(counter.items(), key=lambda kv: (-kv[1], kv[0]))
     return ', '.join(f'{k} {v}' for k, v in items if v) or 'none'
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """An ArgumentParser whose usage errors are one line and exit code 2."""
-
-    def error(self, message):
-        """Print one line (no usage dump) and exit 2."""
-        self.exit(EXIT_USAGE, f'{self.prog}: error: {message} (see --help)\n')
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value) or value <= 0.0:
-        raise argparse.ArgumentTypeError(f'must be a positive number, got {text!r}')
-    return value
-
-
-def _nonnegative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value) or value < 0.0:
-        raise argparse.ArgumentTypeError(f'must be a number >= 0, got {text!r}')
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -382,11 +330,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help='estimator params file (as config/estimator.yaml); default: defaults')
     p.add_argument('--epoch-mode', choices=EPOCH_MODES, default=None,
                    help='override the params file (default all_pairs)')
-    p.add_argument('--rate', type=_positive, default=None, metavar='HZ',
+    p.add_argument('--rate', type=positive, default=None, metavar='HZ',
                    help='solve rate in timer mode (default: params file, else 10)')
-    p.add_argument('--min-range', type=_nonnegative, default=DEFAULT_MIN_RANGE, metavar='M',
+    p.add_argument('--min-range', type=nonnegative, default=DEFAULT_MIN_RANGE, metavar='M',
                    help=f'Range.min_range of every row (default {DEFAULT_MIN_RANGE:g})')
-    p.add_argument('--max-range', type=_positive, default=DEFAULT_MAX_RANGE, metavar='M',
+    p.add_argument('--max-range', type=positive, default=DEFAULT_MAX_RANGE, metavar='M',
                    help=f'Range.max_range of every row (default {DEFAULT_MAX_RANGE:g})')
     p.add_argument('--out', metavar='per_epoch.csv', help='write one row per published pose')
     p.add_argument('--plot', metavar='errors.png', help='write errors over time (matplotlib)')
@@ -496,18 +444,7 @@ def run(args) -> int:
 
 def main(argv=None) -> int:
     """Parse the command line, run, and map bad input to one line on stderr and exit 2."""
-    try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as exc:           # --help (0) or a usage error (2, already printed)
-        return int(exc.code or 0)
-    try:
-        return run(args)
-    except (UsageError, LayoutError, RecordingError) as exc:
-        print(f'{PROG}: error: {exc}', file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print(f'{PROG}: interrupted', file=sys.stderr)
-        return 130
+    return run_main(PROG, build_parser, run, (UsageError, LayoutError, RecordingError), argv)
 
 
 if __name__ == '__main__':

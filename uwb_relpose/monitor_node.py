@@ -31,6 +31,7 @@ class MonitorNode(Node):
         self.truth = deque(maxlen=2000)
         self.rows = []
         self.count = 0
+        self.exit_code = None
         self.create_subscription(PoseStamped, 'uwb/ground_truth', self._on_truth, 100)
         self.create_subscription(PoseWithCovarianceStamped, 'uwb/pose', self._on_pose, 100)
         self.start = self.get_clock().now().nanoseconds * 1e-9
@@ -68,8 +69,12 @@ class MonitorNode(Node):
         else:
             print(f'{t:5.1f} {0:5d}  (no pose yet)', flush=True)
         self.count = 0
-        if self.duration and t >= self.duration:
-            raise SystemExit(self._summary())
+        if self.duration and t >= self.duration and self.exit_code is None:
+            self.exit_code = self._summary()
+
+    def finished(self) -> bool:
+        """Return True once the requested duration has passed (run_node then stops)."""
+        return self.exit_code is not None
 
     def _summary(self) -> int:
         """Print the run's RMSE and NEES; return the exit code (1 if no pose arrived)."""
@@ -103,10 +108,7 @@ def _interpolate(samples, stamp: float):
 
 def main(args=None) -> int:
     """Run the monitor node."""
-    try:
-        return nc.run_node(MonitorNode, args)
-    except SystemExit as exc:
-        return int(exc.code or 0)
+    return nc.run_node(MonitorNode, args)
 
 
 if __name__ == '__main__':

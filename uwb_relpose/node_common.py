@@ -92,10 +92,9 @@ def load_calibration(layout: Layout, path: str):
     """Return the LinkCalibration in a params file (None for ''), or raise StartupError."""
     if not path:
         return None
-    from uwb_relpose.calibration import LinkCalibration
-    from uwb_relpose.layout_io import parameters_from_yaml
+    from uwb_relpose.calibration import load_calibration_file
     try:
-        return LinkCalibration.from_parameters(layout, parameters_from_yaml(path))
+        return load_calibration_file(layout, path)
     except LayoutError as exc:
         raise StartupError(f'calibration_file: {exc}') from None
 
@@ -187,7 +186,11 @@ def make_executor():
 
 
 def run_node(node_class, args=None) -> int:
-    """Run a node the Jazzy-demo way; a StartupError is one line on stderr and exit code 2."""
+    """Run a node the Jazzy-demo way; a StartupError is one line on stderr and exit code 2.
+
+    A node with a `finished()` method (a replay at its end, a timed monitor) ends the loop
+    when it returns True; its `exit_code` attribute (default 0) is returned.
+    """
     rclpy.init(args=args)
     node = None
     try:
@@ -196,7 +199,8 @@ def run_node(node_class, args=None) -> int:
         executor.add_node(node)
         # spin_once with a timeout, not spin(): the loop sees a SIGINT-triggered shutdown
         # within 0.1 s whichever executor runs it.
-        while rclpy.ok():
+        finished = getattr(node, 'finished', None)
+        while rclpy.ok() and not (finished and finished()):
             executor.spin_once(timeout_sec=0.1)
     except StartupError as exc:
         print(f'[{node_class.NODE_NAME}] error: {exc}', file=sys.stderr)
@@ -207,4 +211,4 @@ def run_node(node_class, args=None) -> int:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return getattr(node, 'exit_code', 0)

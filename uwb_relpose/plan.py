@@ -18,11 +18,13 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from uwb_relpose import deploy
+from uwb_relpose.cli import (count, EXIT_USAGE, finite, have_matplotlib, OneLineParser, positive,
+                             UsageError)
 from uwb_relpose.layout import Layout, LayoutError
 from uwb_relpose.layout_io import load_layout, save_layout
 
 PROG = 'uwb_relpose plan'
-EXIT_USAGE = 2          # bad input or impossible targets: one line on stderr
+
 EXIT_UNVERIFIED = 1     # plan: the verifying Monte Carlo missed a bound
 EXIT_INTERRUPTED = 130  # Ctrl-C: partial results printed and written
 FACTOR_NAMES = {'d': 'distance', 'distance': 'distance', 'la': 'anchor_size',
@@ -51,65 +53,25 @@ BOUND_COLUMNS = ['label', 'x', 'y', 'z', 'roll_deg', 'pitch_deg', 'yaw_deg', 'di
                  'approx_rotation', 'unobservable']
 
 
-class UsageError(Exception):
-    """Bad input found after parsing; the message names the argument and the fix."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        """Print one line (no usage dump) and exit 2."""
-        self.exit(EXIT_USAGE, f'{self.prog}: error: {message} (see --help)\n')
-
-
 # ----------------------------------------------------------------------------- arguments
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value) or value <= 0.0:
-        raise argparse.ArgumentTypeError(f'must be a positive number, got {text!r}')
-    return value
-
-
-def _finite(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f'must be a finite number, got {text!r}')
-    return value
-
-
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f'must be a whole number >= 1, got {text!r}')
-    return value
-
-
 def _study_options(p: argparse.ArgumentParser, monte_carlo: bool = True) -> None:
     g = p.add_argument_group('pose set (eq. 4-3) and noise')
-    g.add_argument('--sigma', type=_positive, default=deploy.DEFAULT_SIGMA,
+    g.add_argument('--sigma', type=positive, default=deploy.DEFAULT_SIGMA,
                    help='range noise standard deviation in m (default %(default)s)')
-    g.add_argument('--azimuths', type=_count, default=deploy.DEFAULT_AZIMUTHS,
+    g.add_argument('--azimuths', type=count, default=deploy.DEFAULT_AZIMUTHS,
                    help='tracked positions per circle of horizontal distance d (default '
                         '%(default)s, i.e. every 30 deg)')
-    g.add_argument('--altitudes', type=_finite, nargs='+', default=deploy.DEFAULT_ALTITUDES,
+    g.add_argument('--altitudes', type=finite, nargs='+', default=deploy.DEFAULT_ALTITUDES,
                    metavar='Z', help='tracked altitudes z in m (default -1 0 1 2 3)')
     g.add_argument('--orientations', choices=('random', 'level'), default='random',
                    help='tracked rotations: random = identity + N uniformly random ones from a '
                         'fixed seed; level = yaw 0/90/180/270 deg, no roll/pitch (default '
                         '%(default)s)')
-    g.add_argument('--random-orientations', type=_count,
+    g.add_argument('--random-orientations', type=count,
                    default=deploy.DEFAULT_RANDOM_ORIENTATIONS, metavar='N',
                    help='N for --orientations random (default %(default)s)')
     if monte_carlo:
-        g.add_argument('--trials', type=_count, default=deploy.DEFAULT_TRIALS,
+        g.add_argument('--trials', type=count, default=deploy.DEFAULT_TRIALS,
                        help='Monte Carlo trials per pose (default %(default)s)')
         g.add_argument('--start', choices=('uninformed', 'truth'), default='uninformed',
                        help='solver start: uninformed = the real estimator; truth = warm start '
@@ -122,44 +84,45 @@ def _study_options(p: argparse.ArgumentParser, monte_carlo: bool = True) -> None
     o = p.add_argument_group('output')
     o.add_argument('--out', metavar='FILE', help='write results as .csv or .json')
     o.add_argument('--plot', metavar='FILE.png', help='write plots (needs matplotlib)')
-    o.add_argument('--heatmap-altitude', type=_finite, default=0.0, metavar='Z',
+    o.add_argument('--heatmap-altitude', type=finite, default=0.0, metavar='Z',
                    help='altitude of the CRLB heat map in the plot, m (default %(default)s)')
     o.add_argument('--quiet', action='store_true', help='no progress on stderr')
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser of the three subcommands."""
-    p = _Parser(prog=PROG, description='Plan UWB anchor/tag deployments from the CRLB and '
-                'Monte Carlo RMSE of the relative 6-DOF pose (paper section IV). ' + SIZE_HELP)
-    sub = p.add_subparsers(dest='command', required=True, parser_class=_Parser)
+    p = OneLineParser(prog=PROG, description='Plan UWB anchor/tag deployments from the CRLB '
+                      'and Monte Carlo RMSE of the relative 6-DOF pose (paper section IV). '
+                      + SIZE_HELP)
+    sub = p.add_subparsers(dest='command', required=True, parser_class=OneLineParser)
     s = sub.add_parser('sweep', help='error versus one factor, the others fixed (Fig. 7, 8)',
                        description='Max over the pose set of MC RMSE and sqrt(trace CRLB) '
                        'versus one factor, with Remarks 1/3 and line fits. ' + SIZE_HELP)
     s.add_argument('--factor', required=True, choices=sorted(FACTOR_NAMES),
                    help='d/distance, la/anchor-size, lt/tag-size or z/altitude')
-    s.add_argument('--values', type=_finite, nargs='+', metavar='V',
+    s.add_argument('--values', type=finite, nargs='+', metavar='V',
                    help='factor values (default: d 2..10 m, L_a 1..3 m, L_t 1.5..3.5 m, '
                         'z -1..3 m)')
-    s.add_argument('--distance', type=_positive, default=10.0, help='fixed d in m (10)')
-    s.add_argument('--anchor-size', type=_positive, default=1.5, help='fixed L_a in m (1.5)')
-    s.add_argument('--tag-size', type=_positive, default=1.5, help='fixed L_t in m (1.5)')
+    s.add_argument('--distance', type=positive, default=10.0, help='fixed d in m (10)')
+    s.add_argument('--anchor-size', type=positive, default=1.5, help='fixed L_a in m (1.5)')
+    s.add_argument('--tag-size', type=positive, default=1.5, help='fixed L_t in m (1.5)')
     _study_options(s)
     q = sub.add_parser('plan', help='smallest L_a then L_t meeting E_t and E_phi (IV.C)',
                        description='Section IV.C: smallest anchor size meeting E_t at d_max, '
                        'then smallest tag size meeting E_phi, verified by Monte Carlo. '
                        + SIZE_HELP)
-    q.add_argument('--d-max', type=_positive, required=True, help='largest horizontal '
+    q.add_argument('--d-max', type=positive, required=True, help='largest horizontal '
                    'distance between the robots, m')
-    q.add_argument('--translation-bound', type=_positive, required=True,
+    q.add_argument('--translation-bound', type=positive, required=True,
                    help='E_t: max RMSE of the position, m')
-    q.add_argument('--rotation-bound', type=_positive, required=True,
+    q.add_argument('--rotation-bound', type=positive, required=True,
                    help='E_phi: max RMSE of the rotation, rad')
-    q.add_argument('--min-size', type=_positive, default=0.25, help='smallest edge, m (0.25)')
-    q.add_argument('--max-size', type=_positive, default=5.0, help='largest edge, m (5)')
-    q.add_argument('--size-step', type=_positive, default=0.25, help='sweep grid step, m')
-    q.add_argument('--step1-tag-size', type=_positive, default=1.5,
+    q.add_argument('--min-size', type=positive, default=0.25, help='smallest edge, m (0.25)')
+    q.add_argument('--max-size', type=positive, default=5.0, help='largest edge, m (5)')
+    q.add_argument('--size-step', type=positive, default=0.25, help='sweep grid step, m')
+    q.add_argument('--step1-tag-size', type=positive, default=1.5,
                    help='L_t during step (i), m (1.5 as in the paper; E_t barely depends on it)')
-    q.add_argument('--resolution', type=_positive, default=0.01,
+    q.add_argument('--resolution', type=positive, default=0.01,
                    help='answers are rounded up to this, m (0.01)')
     q.add_argument('--layout-out', default='uwb_layout.yaml', metavar='FILE.yaml',
                    help='layout params file for the nodes (default %(default)s)')
@@ -168,10 +131,10 @@ def build_parser() -> argparse.ArgumentParser:
                        description='CRLB figures of a layout YAML at given poses or at the '
                        'worst pose of a distance (eq. 4-3).')
     b.add_argument('--layout', required=True, metavar='FILE.yaml', help='layout params file')
-    b.add_argument('--pose', type=_finite, nargs='+', action='append', default=[],
+    b.add_argument('--pose', type=finite, nargs='+', action='append', default=[],
                    metavar='V', help='X Y Z [ROLL PITCH YAW]: m and degrees (fixed-axis '
                    'x-y-z, as ROS RPY); repeatable')
-    b.add_argument('--distance', type=_positive, action='append', default=[],
+    b.add_argument('--distance', type=positive, action='append', default=[],
                    help='horizontal distance d: worst CRLB over the pose set; repeatable')
     _study_options(b, monte_carlo=False)
     return p
@@ -201,12 +164,9 @@ def _check_output_paths(args) -> None:
         if not p.parent.is_dir():
             raise UsageError(f'{option} {path}: directory {p.parent} does not exist; create it '
                              'or choose another path')
-    if args.plot:
-        try:
-            import matplotlib  # noqa: F401
-        except ImportError:
-            raise UsageError('--plot: matplotlib is not installed; pip install matplotlib or '
-                             'drop --plot') from None
+    if args.plot and not have_matplotlib():
+        raise UsageError('--plot: matplotlib is not installed; pip install matplotlib or '
+                         'drop --plot')
 
 
 # ----------------------------------------------------------------------------- reporting

@@ -11,13 +11,10 @@ the files unless `loop` is set. Formats: doc/recorded_data.md.
 """
 
 import copy
-import sys
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 import numpy as np
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
@@ -107,7 +104,7 @@ class ReplayRangesNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.sent = {TRUTH: 0, IMU: 0, RANGE: 0}
         self.loops = 0
-        self.finished = False
+        self.played = False
         self._finished_at = None
         self._start = None              # node-clock ns of the first event of this loop
         self._wait_since = None
@@ -166,9 +163,9 @@ class ReplayRangesNode(Node):
     def _scaled(self, dt_ns) -> int:
         return int(round(dt_ns / self.p['rate_scale']))
 
-    def done(self, linger: float = LINGER) -> bool:
+    def finished(self, linger: float = LINGER) -> bool:
         """Return True once the files are played and `linger` seconds have passed."""
-        return self.finished and self._now() - self._finished_at >= linger * 1e9
+        return self.played and self._now() - self._finished_at >= linger * 1e9
 
     def _ready(self, now: int) -> bool:
         """Return True when the start conditions (subscribers, start_delay) are met."""
@@ -179,7 +176,7 @@ class ReplayRangesNode(Node):
         return now - self._wait_since >= self.p['start_delay'] * 1e9
 
     def _on_tick(self) -> None:
-        if self.finished:
+        if self.played:
             return
         now = self._now()
         if self._start is None:
@@ -200,7 +197,7 @@ class ReplayRangesNode(Node):
             self._next = 0
             self._start += self._scaled(int(self.stamps[-1]) - t0 + self._loop_gap)
             return
-        self.finished = True
+        self.played = True
         self._finished_at = now
         self.timer.cancel()
         self.get_logger().info(
@@ -253,7 +250,7 @@ class ReplayRangesNode(Node):
         level, message = nc.OK, 'replaying'
         if self._start is None:
             message = 'waiting for subscribers'
-        elif self.finished:
+        elif self.played:
             message = 'end of file'
         if self.skipped_rows:
             level, message = nc.WARN, f'{message}; {self.skipped_rows} bad rows skipped'
@@ -264,24 +261,7 @@ class ReplayRangesNode(Node):
 
 def main(args=None) -> int:
     """Run the replay node until the end of the files (or Ctrl-C); 2 on a start-up error."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = ReplayRangesNode()
-        executor = nc.make_executor()
-        executor.add_node(node)
-        while rclpy.ok() and not node.done():
-            executor.spin_once(timeout_sec=0.1)
-    except nc.StartupError as exc:
-        print(f'[{ReplayRangesNode.NODE_NAME}] error: {exc}', file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return nc.run_node(ReplayRangesNode, args)
 
 
 if __name__ == '__main__':

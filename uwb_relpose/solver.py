@@ -161,8 +161,8 @@ def _loss(r2: np.ndarray, loss: str, scale: float):
     if loss == 'huber':
         big = r2 > c2
         r = np.sqrt(r2)
-        return np.where(big, 2.0 * scale * r - c2, r2), np.where(big, scale / np.maximum(r, 1e-300),
-                                                                  1.0)
+        weight = np.where(big, scale / np.maximum(r, 1e-300), 1.0)
+        return np.where(big, 2.0 * scale * r - c2, r2), weight
     if loss == 'cauchy':
         return c2 * np.log1p(r2 / c2), 1.0 / (1.0 + r2 / c2)
     raise ValueError(f"loss: must be 'linear', 'huber' or 'cauchy', got {loss!r}")
@@ -294,9 +294,10 @@ def _levenberg_marquardt(tags, anchors, d, sw, pos, rot, free=FREE_6DOF, loss='l
     """Solve K problems of eq. 2-9 at once.
 
     d: (K, m, n) ranges with 0 where missing; sw: (K, m, n) 1/sigma, 0 where missing.
-    pos (K, 3), rot (K, 3, 3): starts. prior: None or a Priors with leading K. Returns pos, rot, cost, iterations, status, the range Jacobian
-    (K, m, n, 6) and the normalised residuals (K, m, n) at the solution, each with leading K. Problems leave the working set as soon
-    as they stop, so the arrays shrink as the batch converges.
+    pos (K, 3), rot (K, 3, 3): starts. prior: None or a Priors with leading K. Returns pos,
+    rot, cost, iterations, status, the range Jacobian (K, m, n, 6) and the normalised
+    residuals (K, m, n) at the solution, each with leading K. Problems leave the working set
+    as soon as they stop, so the arrays shrink as the batch converges.
     """
     k_all = len(pos)
     free = list(free)
@@ -353,7 +354,8 @@ def _levenberg_marquardt(tags, anchors, d, sw, pos, rot, free=FREE_6DOF, loss='l
             # Newton where its Hessian is positive definite, Gauss-Newton elsewhere (far from
             # a minimum). One batched Cholesky answers the common all-definite case.
             wres = (r * swk if wr is None else r * swk * wr)[nm]
-            hn = h[nm] - _residual_curvature(tags, c[nm], f[nm], jac[nm], wres)[:, free][:, :, free]
+            curv = _residual_curvature(tags, c[nm], f[nm], jac[nm], wres)
+            hn = h[nm] - curv[:, free][:, :, free]
             try:
                 np.linalg.cholesky(hn)
                 pd = np.ones(nm.size, bool)
@@ -361,7 +363,8 @@ def _levenberg_marquardt(tags, anchors, d, sw, pos, rot, free=FREE_6DOF, loss='l
                 pd = np.linalg.eigvalsh(hn)[:, 0] > 1e-9 * diag[nm].max(-1)
             h_use = h.copy()
             h_use[nm[pd]] = hn[pd]
-        step = np.linalg.solve(h_use + (lam[:, None] * diag)[..., None] * eye, g[..., None])[..., 0]
+        damped = h_use + (lam[:, None] * diag)[..., None] * eye
+        step = np.linalg.solve(damped, g[..., None])[..., 0]
         if all_free:
             t_new = t + step[:, :3]
             c_new = geometry.so3_exp(step[:, 3:]) @ c

@@ -158,6 +158,10 @@ class Tracker:
     def solve(self, now: int = None) -> TrackOutput:
         """Solve the current epoch (ranges younger than max_range_age vs now or the newest)."""
         c = self.config
+        if now is not None and not self.buffer.any_fresh():
+            # A timer tick with nothing new: solving again would republish the same pose with
+            # the same stamp, so there is nothing to do (and nothing to count as skipped).
+            return TrackOutput(self.buffer.newest_stamp() or 0, None, False, 'no_new_ranges')
         epoch = self.buffer.take(now)
         need = 6 if c.dof == 6 else 4
         if epoch.used < need:
