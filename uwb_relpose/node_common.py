@@ -2,6 +2,7 @@
 
 import copy
 import os
+import signal
 import sys
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -12,6 +13,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 SetParametersResult)
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import qos_profile_sensor_data, QoSProfile
 
 from uwb_relpose import geometry
@@ -191,7 +193,14 @@ def run_node(node_class, args=None) -> int:
     A node with a `finished()` method (a replay at its end, a timed monitor) ends the loop
     when it returns True; its `exit_code` attribute (default 0) is returned.
     """
-    rclpy.init(args=args)
+    # rclpy's own SIGINT handler shuts the context down at once, even in the middle of a
+    # callback, which then fails to publish; a KeyboardInterrupt raised inside a callback is
+    # swallowed by the events executor. So SIGINT/SIGTERM only set a flag, and the loop
+    # below, which wakes at least every 0.1 s, ends cleanly.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.append(True))
     node = None
     try:
         node = node_class()
@@ -200,7 +209,7 @@ def run_node(node_class, args=None) -> int:
         # spin_once with a timeout, not spin(): the loop sees a SIGINT-triggered shutdown
         # within 0.1 s whichever executor runs it.
         finished = getattr(node, 'finished', None)
-        while rclpy.ok() and not (finished and finished()):
+        while rclpy.ok() and not stop and not (finished and finished()):
             executor.spin_once(timeout_sec=0.1)
     except StartupError as exc:
         print(f'[{node_class.NODE_NAME}] error: {exc}', file=sys.stderr)
