@@ -19,5 +19,7 @@ estimator:
     imu_timeout: 0.5         # s, older gravity is not used
     imu_lowpass: 0.1         # low-pass gain for gravity from linear_acceleration
     prior_timeout: 1.0       # s, an older uwb/prior is not used
+    adaptive_sigma_window: 50      # epochs whose fits measure the real range noise (0: off)
+    adaptive_sigma_threshold: 1.2  # scale sigma up only beyond this real/stated ratio
     calibration_file: ''     # optional per-link bias/sigma params file (uwb_relpose.calibrate)
     diagnostics_period: 1.0  # s

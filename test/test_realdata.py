@@ -188,3 +188,34 @@ def test_simulator_biases_one_sided_outliers_and_dropouts_have_their_rates():
     med = np.nanmedian(err, axis=0)
     assert med[0, 1] == pytest.approx(0.18, abs=0.01)
     assert med[2, 3] == pytest.approx(-0.19, abs=0.01)
+
+
+@pytest.mark.parametrize('stated, real', [(0.086, 0.24), (0.05, 0.05)])
+def test_understated_radio_noise_is_measured_and_the_covariance_stays_consistent(stated, real):
+    layout = Layout.regular(2.5, 2.5)
+    rng = np.random.default_rng(11)
+    tr = Tracker(layout, TrackerConfig(range_sigma=stated, max_residual_rms=100.0))
+    pos, rot = np.array([5.0, 2.0, 1.0]), geometry.so3_exp(np.array([0.0, 0.0, 0.5]))
+    d0 = predict_ranges(layout.tags, layout.anchors, pos, rot)
+    errs, traces = [], []
+    for k in range(300):
+        d = d0 + rng.normal(size=d0.shape) * real
+        stamp = (k + 1) * 10**8
+        for i, tag in enumerate(layout.tag_ids):
+            for j, anc in enumerate(layout.anchor_ids):
+                tr.add_range(f'{tag}:{anc}', float(d[i, j]), 0.0, 0.0, 100.0, stamp, stamp)
+        out = tr.solve()
+        assert out.publish, out.reason
+        if k >= 100:
+            res = out.result
+            errs.append(np.sum((res.position - pos) ** 2))
+            traces.append(np.trace(res.covariance[:3, :3]))
+    # The scale is a median over 50 epochs of 6-dof fits: ~10% noise, so 20% bounds; below the
+    # 1.2 dead band it stays exactly 1.
+    want = real / stated if real / stated > 1.2 else 1.0
+    assert tr.sigma_scale == pytest.approx(want, rel=0.2)
+    # The published position covariance matches the real error: the MSE over 200 epochs of a
+    # 3-dof Gaussian has a relative standard error sqrt(2/600) ~ 6%; 4 SE = 25%. Unadapted,
+    # the ratio would be (0.24/0.086)^2 ~ 7.8. (Rotation at 0.24 m noise is too non-Gaussian
+    # for a mean-NEES test: its tails, not the scale, would dominate.)
+    assert np.mean(errs) / np.mean(traces) == pytest.approx(1.0, abs=0.25)

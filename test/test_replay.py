@@ -291,14 +291,18 @@ def test_calibration_recovers_injected_biases_and_round_trips(tmp_path, capsys, 
     code, _, err = run_cli(capsys, evaluate, '--layout', other_path, '--ranges', ranges,
                            '--calibration', out)
     assert code == 2 and 'another layout' in err and err.count('\n') == 1
-    # With the calibration the biased session is estimated consistently again.
+    # With the calibration the biased session is estimated accurately and consistently again.
+    # (Without it the adaptive sigma widens the covariance to cover the biases, so the NEES
+    # alone does not show the difference; the error and the bound's size do.)
     ev_raw = evaluate.run_tracker(LAYOUT, read_ranges_csv(ranges))
     ev_cal = evaluate.run_tracker(LAYOUT, read_ranges_csv(ranges), calibration=cal)
     tr = constant_truth(pos[0], geometry.rotation_to_quaternion(rot[0])) \
         if source == 'pose' else read_truth_csv(truth)
     raw = evaluate.statistics(ev_raw, evaluate.score(ev_raw, tr))
     fixed = evaluate.statistics(ev_cal, evaluate.score(ev_cal, tr))
-    assert fixed['nees_mean'] < 8.0 < raw['nees_mean']
+    assert fixed['nees_mean'] < 8.0
+    assert fixed['pos_rmse'] < 0.6 * raw['pos_rmse']
+    assert fixed['crlb_pos_rms'] < 0.6 * raw['crlb_pos_rms']
 
 
 def test_a_layout_file_is_not_taken_for_a_calibration(tmp_path, capsys):
@@ -452,7 +456,8 @@ def test_replay_into_the_estimator_node_gives_the_offline_poses(tmp_path, ros):
     t, pos, rot, d = simulate(HELIX, 40, t0=100.0)
     _, ranges, truth = write_session(tmp_path, t, pos, rot, d)
     # Gravity 50 ms before each burst: DDS does not order messages across topics, so a
-    # gravity row stamped with the burst could reach the estimator after its solve.
+    # gravity row stamped with the burst could reach the estimator after its solve. Real-time
+    # replay keeps those 50 ms as wall time (at 2x a loaded machine reordered them).
     rng = np.random.default_rng(5)
     ups = [gravity_up(r, 0.01, rng) for r in rot]
     imu = tmp_path / 'gravity.csv'
@@ -468,7 +473,7 @@ def test_replay_into_the_estimator_node_gives_the_offline_poses(tmp_path, ros):
     rec.create_subscription(PoseWithCovarianceStamped, 'uwb/pose', poses.append, 100)
     rec.create_subscription(PoseStamped, 'uwb/ground_truth', truths.append, 100)
     replay = make_replay(ros, ranges_file=ranges, truth_file=truth, imu_file=imu,
-                         restamp=False, rate_scale=2.0, wait_for_subscribers=1,
+                         restamp=False, rate_scale=1.0, wait_for_subscribers=1,
                          start_delay=0.5)
     assert ros.spin_until(lambda: replay.played, 15.0), 'replay did not finish'
     assert ros.spin_until(lambda: len(poses) >= len(offline) and len(truths) == len(t), 3.0)

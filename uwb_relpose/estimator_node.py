@@ -64,6 +64,14 @@ class EstimatorNode(Node):
                              'is not used.', lo=0.001, hi=60.0),
             'prior_timeout': d(self, 'prior_timeout', tc.prior_timeout, 'A uwb/prior older '
                                'than this (s) is not used.', lo=0.001, hi=3600.0),
+            'adaptive_sigma_window': d(self, 'adaptive_sigma_window', tc.adaptive_sigma_window,
+                                       'Epochs whose fit costs estimate the real range noise '
+                                       '(0: trust the stated sigma).', lo=0, hi=100000,
+                                       integer=True),
+            'adaptive_sigma_threshold': d(self, 'adaptive_sigma_threshold',
+                                          tc.adaptive_sigma_threshold, 'Scale sigma up only '
+                                          'when real/stated noise exceeds this ratio.', lo=1.0,
+                                          hi=100.0),
             'imu_lowpass': d(self, 'imu_lowpass', 0.1, 'Low-pass gain for gravity from '
                              'linear_acceleration when an Imu has no orientation.', lo=0.001,
                              hi=1.0),
@@ -81,7 +89,8 @@ class EstimatorNode(Node):
         config = TrackerConfig(**{k: p[k] for k in (
             'range_sigma', 'max_range_age', 'max_future', 'warm_start_timeout', 'dof', 'loss',
             'loss_scale', 'max_residual_rms', 'gate_sigma', 'half_space', 'gravity_sigma',
-            'imu_timeout', 'prior_timeout')})
+            'imu_timeout', 'prior_timeout', 'adaptive_sigma_window',
+            'adaptive_sigma_threshold')})
         calibration = nc.load_calibration(self.layout, p['calibration_file'])
         try:
             self.tracker = Tracker(self.layout, config, calibration)
@@ -215,6 +224,7 @@ class EstimatorNode(Node):
         for link, n in sorted(self.tracker.gated.items()):
             values[f'gated_{link}'] = n
         values['priors_used'] = self.tracker.last_priors or 'none'
+        values['sigma_scale'] = self.tracker.sigma_scale
         values.update({k: v for k, v in sorted(self.stats.items())})
         if self.solve_times:
             st = np.array(self.solve_times) * 1e3

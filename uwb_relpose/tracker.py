@@ -4,11 +4,12 @@ The estimator node feeds a Tracker from its subscriptions; the offline evaluator
 Tracker from CSV files, so a recorded session gives the same poses offline as live.
 """
 
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
+from scipy.stats import chi2
 
 from uwb_relpose.epoch import Epoch, RangeBuffer
 from uwb_relpose.layout import Layout
@@ -36,6 +37,12 @@ class TrackerConfig:
     gravity_sigma: float = 0.03       # rad, combined tilt noise of both robots' gravity
     imu_timeout: float = 0.5          # s, older gravity is not used
     prior_timeout: float = 1.0        # s, an older uwb/prior is not used
+    # Radios understate their noise (a public data set: reported 0.086 m, real 0.24 m). The
+    # fit costs of recent epochs measure the real scale; when it exceeds the stated sigma by
+    # more than the dead band, sigma is scaled up, so the chi-square tests, the gate and the
+    # published covariance stay honest. 0 disables it.
+    adaptive_sigma_window: int = 50
+    adaptive_sigma_threshold: float = 1.2
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad setting."""
@@ -51,6 +58,13 @@ class TrackerConfig:
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0.0:
                 raise ValueError(f'{name}: must be a positive number, got {v!r}')
+        if int(self.adaptive_sigma_window) != self.adaptive_sigma_window or \
+                self.adaptive_sigma_window < 0:
+            raise ValueError('adaptive_sigma_window: must be a whole number of epochs >= 0, '
+                             f'got {self.adaptive_sigma_window!r}')
+        if not self.adaptive_sigma_threshold >= 1.0:
+            raise ValueError('adaptive_sigma_threshold: must be >= 1 (a ratio of real to stated '
+                             f'noise), got {self.adaptive_sigma_threshold!r}')
 
 
 @dataclass
@@ -85,6 +99,8 @@ class Tracker:
         self.gated = Counter()     # link id -> ranges dropped by the residual gate
         self.rejected_inputs = Counter()   # imu_* / prior_* rejections
         self.last_priors = ''      # which priors the last solve used
+        self._scale_samples = deque(maxlen=max(self.config.adaptive_sigma_window, 1))
+        self.sigma_scale = 1.0     # factor applied to every range sigma (adaptive_sigma_*)
 
     def add_gravity(self, robot: str, up, stamp: int):
         """Store a robot's measured up direction (in its own frame); return None or a reason."""
@@ -172,6 +188,8 @@ class Tracker:
             initial = (self.last[1], self.last[2])
         else:
             self.stats['uninformed_starts'] += 1
+        if self.sigma_scale != 1.0:
+            epoch.sigma = epoch.sigma * self.sigma_scale
         prior, gravity = self._priors_for(epoch.stamp)
         kw = dict(dof=c.dof, loss=c.loss, loss_scale=c.loss_scale, prior=prior,
                   gravity=gravity, half_space=c.half_space)
@@ -192,7 +210,24 @@ class Tracker:
             self.stats['ambiguous'] += 1
         self.stats['published'] += 1
         self.last = (epoch.stamp, res.position, res.rotation)
+        self._update_sigma_scale(res, epoch, c.dof)
         return TrackOutput(epoch.stamp, res, True, '', epoch)
+
+    def _update_sigma_scale(self, res: PoseResult, epoch: Epoch, dof: int) -> None:
+        """Track the ratio of real to stated range noise from recent fits."""
+        window = self.config.adaptive_sigma_window
+        free = res.used_ranges - (6 if dof == 6 else 4)
+        if window <= 0 or free < 1:
+            return
+        # Each epoch's sum of squared residuals in stated-sigma units (the current scale
+        # undone) over its chi-square median estimates the variance ratio; the median over
+        # the window ignores the epochs that outliers spoil.
+        z = res.residuals / (epoch.sigma / self.sigma_scale)
+        self._scale_samples.append(float(np.nansum(z * z)) / chi2.median(free))
+        if len(self._scale_samples) < min(10, window):
+            return
+        ratio = float(np.sqrt(np.median(self._scale_samples)))
+        self.sigma_scale = ratio if ratio > self.config.adaptive_sigma_threshold else 1.0
 
     def _gate(self, epoch: Epoch, res: PoseResult, kw: dict, need: int) -> PoseResult:
         """Drop ranges whose residual exceeds gate_sigma and re-solve from the estimate.
