@@ -219,3 +219,37 @@ def test_understated_radio_noise_is_measured_and_the_covariance_stays_consistent
     # the ratio would be (0.24/0.086)^2 ~ 7.8. (Rotation at 0.24 m noise is too non-Gaussian
     # for a mean-NEES test: its tails, not the scale, would dominate.)
     assert np.mean(errs) / np.mean(traces) == pytest.approx(1.0, abs=0.25)
+
+
+def test_robust_default_keeps_gaussian_efficiency_within_1_05():
+    # Clean Gaussian ranges, paper layout at 5 m (a unimodal likelihood), the tracker's
+    # defaults (Huber 1.345 sigma + 4-sigma gate + adaptive sigma): 12 poses, 125 epochs each
+    # of fresh noise, tracked with warm starts as the node does.
+    layout = Layout.regular(2.5, 2.5)
+    rng = np.random.default_rng(21)
+    poses = 12
+    ang = rng.uniform(0, 2 * np.pi, poses)
+    pos = np.stack([5 * np.cos(ang), 5 * np.sin(ang), rng.uniform(0.5, 2.0, poses)], -1)
+    rot = geometry.so3_exp(np.stack([0 * ang, 0 * ang, rng.uniform(-np.pi, np.pi, poses)], -1))
+    sim = RangeSimulator(layout, 0.05, seed=22)
+    tr = Tracker(layout)
+    sq, tr_cov = [], []
+    stamp = 0
+    for p in range(poses):
+        bound = np.trace(crlb_covariance(layout, pos[p], rot[p], 0.05)[:3, :3])
+        for _ in range(125):
+            d = sim.ranges(pos[p], rot[p])
+            stamp += 10**8
+            for i, tag in enumerate(layout.tag_ids):
+                for j, anc in enumerate(layout.anchor_ids):
+                    tr.add_range(f'{tag}:{anc}', float(d[i, j]), 0.0, 0.0, 100.0, stamp,
+                                 stamp)
+            res = tr.solve().result
+            sq.append(np.sum((res.position - pos[p]) ** 2))
+            tr_cov.append(bound)
+    efficiency = np.sqrt(np.mean(sq) / np.mean(tr_cov))
+    # Huber at 1.345 sigma has ~95% Gaussian efficiency (RMSE ratio ~1.025); the MC estimate
+    # of the ratio over 1,500 epochs has a relative standard error of ~sqrt(1/(6 * 1500)) ~
+    # 1.1%, so the 1.05 bound sits about 2 standard errors above the expected value.
+    assert efficiency <= 1.05, efficiency
+    assert tr.sigma_scale == 1.0
