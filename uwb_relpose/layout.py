@@ -1,7 +1,6 @@
 """Tags on the tracked robot (frame FB) and anchors on the host robot (frame FG)."""
 
 from dataclasses import dataclass, field
-import math
 from typing import Sequence
 
 import numpy as np
@@ -224,8 +223,3 @@ def _ids(name: str, ids, count: int, pos_name: str) -> tuple:
     if dups:
         raise LayoutError(f'{name}: duplicate ids {dups}; every radio needs its own id')
     return ids
-
-
-def is_finite_number(x) -> bool:
-    """Return True for a real finite number (bools excluded)."""
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
