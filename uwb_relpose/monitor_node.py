@@ -19,6 +19,9 @@ from uwb_relpose import node_common as nc
 from uwb_relpose.crlb import crlb_errors
 
 
+STARTUP_GRACE = 30.0       # s to wait for the first pose before counting without one
+
+
 class MonitorNode(Node):
     """Compare uwb/pose with uwb/ground_truth."""
 
@@ -26,12 +29,13 @@ class MonitorNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
-        self.duration = nc.declare(self, 'duration', 0.0, 'Stop after this many seconds '
-                                   '(0: run until interrupted).', lo=0.0, hi=1e6)
+        self.duration = nc.declare(self, 'duration', 0.0, 'Stop this many seconds after the '
+                                   'first pose (0: run until interrupted).', lo=0.0, hi=1e6)
         self.truth = deque(maxlen=2000)
         self.rows = []
         self.count = 0
         self.exit_code = None
+        self.first = None          # when the first pose arrived (the duration starts then)
         self.create_subscription(PoseStamped, 'uwb/ground_truth', self._on_truth, 100)
         self.create_subscription(PoseWithCovarianceStamped, 'uwb/pose', self._on_pose, 100)
         self.start = self.get_clock().now().nanoseconds * 1e-9
@@ -60,7 +64,14 @@ class MonitorNode(Node):
         self.count += 1
 
     def _on_second(self) -> None:
-        t = self.get_clock().now().nanoseconds * 1e-9 - self.start
+        now = self.get_clock().now().nanoseconds * 1e-9
+        if not self.rows and now - self.start < STARTUP_GRACE:
+            # The nodes take a few seconds to start (imports, discovery): the duration counts
+            # from the first pose, so a short demo still shows its full length of tracking.
+            return
+        if self.first is None:
+            self.first = now - 1.0
+        t = now - self.first
         if self.rows:
             e_pos, e_rot, c_pos, c_rot, _ = self.rows[-1]
             nees = np.mean([r[4] for r in self.rows])
