@@ -253,3 +253,29 @@ def test_robust_default_keeps_gaussian_efficiency_within_1_05():
     # 1.1%, so the 1.05 bound sits about 2 standard errors above the expected value.
     assert efficiency <= 1.05, efficiency
     assert tr.sigma_scale == 1.0
+
+
+def test_four_dof_tracker_takes_roll_and_pitch_from_gravity():
+    # Two tags suffice in 4-DOF; a tilted tracked robot is solved with its measured tilt.
+    layout = Layout(['t0', 't1'], [[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]], ['a0', 'a1', 'a2', 'a3'],
+                    geometry.regular_tetrahedron(2.5))
+    tilt = geometry.so3_exp(np.array([0.15, -0.1, 0.0]))
+    rot = geometry.so3_exp(np.array([0.0, 0.0, 0.8])) @ tilt
+    pos = np.array([6.0, 2.0, 1.0])
+    tr = Tracker(layout, TrackerConfig(dof=4))
+    tr.add_gravity('host', UP, 10**9)
+    tr.add_gravity('tracked', rot.T @ UP, 10**9)
+    d = predict_ranges(layout.tags, layout.anchors, pos, rot)
+    for i, tag in enumerate(layout.tag_ids):
+        for j, anc in enumerate(layout.anchor_ids):
+            tr.add_range(f'{tag}:{anc}', float(d[i, j]), 0.0, 0.0, 100.0, 10**9, 10**9)
+    res = tr.solve().result
+    # Noise-free: exact up to the solver's stopping rule (1e-4 sigma of ~0.1 m).
+    assert np.allclose(res.position, pos, atol=1e-4)
+    assert geometry.rotation_error(rot, res.rotation) < 1e-4
+    # Without gravity the level assumption is wrong by the tilt (0.18 rad): so is the fit.
+    level = Tracker(layout, TrackerConfig(dof=4, max_residual_rms=100.0))
+    for i, tag in enumerate(layout.tag_ids):
+        for j, anc in enumerate(layout.anchor_ids):
+            level.add_range(f'{tag}:{anc}', float(d[i, j]), 0.0, 0.0, 100.0, 10**9, 10**9)
+    assert geometry.rotation_error(rot, level.solve().result.rotation) > 0.1

@@ -52,6 +52,21 @@ def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
     return Rotation.from_quat(q.reshape(-1, 4)).as_matrix().reshape(q.shape[:-1] + (3, 3))
 
 
+def align_vectors(a, b) -> np.ndarray:
+    """Return the smallest rotation R (3, 3) with R a parallel to b (unit or not)."""
+    a = np.asarray(a, float) / np.linalg.norm(a)
+    b = np.asarray(b, float) / np.linalg.norm(b)
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(np.dot(a, b))
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        # Opposite vectors: a half-turn about any axis perpendicular to a.
+        perp = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        return so3_exp(np.pi * perp / np.linalg.norm(perp))
+    return so3_exp(axis / s * np.arctan2(s, c))
+
+
 def orthonormalize(rot: np.ndarray) -> np.ndarray:
     """Return the nearest proper rotation (polar decomposition) of 3x3 matrices (..., 3, 3)."""
     u, _, vt = np.linalg.svd(rot)

@@ -11,6 +11,7 @@ from typing import Optional
 import numpy as np
 from scipy.stats import chi2
 
+from uwb_relpose import geometry
 from uwb_relpose.epoch import Epoch, RangeBuffer
 from uwb_relpose.layout import Layout
 from uwb_relpose.solver import HALF_SPACES, PoseResult, estimate_pose
@@ -193,6 +194,11 @@ class Tracker:
         prior, gravity = self._priors_for(epoch.stamp)
         kw = dict(dof=c.dof, loss=c.loss, loss_scale=c.loss_scale, prior=prior,
                   gravity=gravity, half_space=c.half_space)
+        if c.dof == 4 and gravity is not None:
+            # 4-DOF takes roll and pitch as known: from the gravity directions when fresh
+            # (the rotation taking the tracked robot's up onto the host's), else level.
+            kw['tilt'] = geometry.align_vectors(gravity[1], gravity[0])
+            kw['gravity'] = None
         try:
             res = estimate_pose(self.layout, epoch.ranges, epoch.sigma, initial=initial, **kw)
             res = self._gate(epoch, res, kw, need)
