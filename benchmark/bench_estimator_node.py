@@ -25,6 +25,7 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 50))
 
 import rclpy  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: E402
 from sensor_msgs.msg import Range  # noqa: E402
 
@@ -78,6 +79,14 @@ def main() -> int:
         received[0] += 1
 
     node.create_subscription(PoseWithCovarianceStamped, 'uwb/pose', on_pose, 1000)
+    diag = {}
+
+    def on_diag(msg):
+        for s in msg.status:
+            if s.name.endswith(': estimator'):
+                diag.update({kv.key: kv.value for kv in s.values})
+
+    node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
     ex = nc.make_executor()
     ex.add_node(node)
     rng = np.random.default_rng(0)
@@ -118,11 +127,11 @@ def main() -> int:
                 if left <= 0:
                     break
                 ex.spin_once(timeout_sec=min(left, 0.002))
-        t_end = time.perf_counter() + 0.5
+        wall = time.perf_counter() - wall0          # the feeding time, not the drain below
+        cpu = cpu_seconds(proc.pid) - cpu0
+        t_end = time.perf_counter() + 1.5          # late poses and one more /diagnostics
         while time.perf_counter() < t_end:
             ex.spin_once(timeout_sec=0.01)
-        wall = time.perf_counter() - wall0
-        cpu = cpu_seconds(proc.pid) - cpu0
         got = received[0] - recv0
     finally:
         node.destroy_node()
@@ -143,6 +152,10 @@ def main() -> int:
         print(f'latency p99    : {np.percentile(lat, 99):7.2f} ms  (goal <= 5 ms)')
         print(f'latency max    : {lat.max():7.2f} ms')
     print(f'estimator CPU  : {100.0 * cpu / wall:7.1f} % of one core')
+    if 'latency_ms_p99' in diag:
+        print(f'in-node latency: p50 {float(diag["latency_ms_p50"]):.2f} ms, p99 '
+              f'{float(diag["latency_ms_p99"]):.2f} ms (last range taken -> pose published, '
+              'from /diagnostics: the part the estimator controls)')
     return 0
 
 

@@ -114,6 +114,7 @@ class EstimatorNode(Node):
             self.solve_timer = self.create_timer(1.0 / p['rate'], self._on_timer)
         self.diag_timer = self.create_timer(p['diagnostics_period'], self._on_diagnostics)
         self.solve_times = deque(maxlen=1000)
+        self.latencies = deque(maxlen=1000)
         self._diag_t = time.monotonic()
         self._diag_counts = (0, 0)
         self._warn_t = -10**18
@@ -193,6 +194,8 @@ class EstimatorNode(Node):
         self.solve_times.append(time.perf_counter() - t0)
         if out.publish:
             self._publish(out.stamp, out.result)
+            # In-node latency: from taking the epoch's last range (or the tick) to publishing.
+            self.latencies.append(time.perf_counter() - t0)
 
     def _publish(self, stamp: int, res) -> None:
         msg = PoseWithCovarianceStamped()
@@ -230,6 +233,10 @@ class EstimatorNode(Node):
             st = np.array(self.solve_times) * 1e3
             values['solve_time_ms_median'] = float(np.median(st))
             values['solve_time_ms_max'] = float(st.max())
+        if self.latencies:
+            lat = np.array(self.latencies) * 1e3
+            values['latency_ms_p50'] = float(np.percentile(lat, 50))
+            values['latency_ms_p99'] = float(np.percentile(lat, 99))
         level, message = nc.OK, 'tracking'
         res = self.tracker.last_result
         last_skip = self.tracker.last_skip
