@@ -467,30 +467,25 @@ def plan_layout(d_max: float, translation_bound: float, rotation_bound: float, s
             rows[i].update(evaluate_regular(la, lt, d_max, study, rng, None, progress))
         return run
 
-    # Step (i): anchors.
+    def step(stage, rows, col, bound, option, unit, what):
+        """Return the smallest size of one step (rounded up), or raise PlanError."""
+        size, note = _smallest_size(sizes, rows, col, bound, study, mc_runner(rows, col + 1))
+        if size is None:
+            raise PlanError(f'{option} {bound:g} {unit}: not met at d_max = {d_max:g} m by any '
+                            f'{what} up to --max-size {max_size:g} m ({_best(rows, col)} '
+                            f'{unit}); raise --max-size or loosen {option}')
+        if note:
+            res.notes.append(f'{stage}s: {note}')
+        return round_up(size, resolution)
+
+    # Step (i): anchors, tags fixed at step1_tag_edge.
     res.anchor_rows = rows_for('anchor', [(s, lt1) for s in sizes])
-    la, note = _smallest_size(sizes, res.anchor_rows, 0, translation_bound, study,
-                              mc_runner(res.anchor_rows, 1))
-    if la is None:
-        raise PlanError(f'--translation-bound {translation_bound:g} m: not met at d_max = '
-                        f'{d_max:g} m by any anchor size up to --max-size {max_size:g} m '
-                        f'({_best(res.anchor_rows, 0)} m); raise --max-size or loosen '
-                        '--translation-bound')
-    la = round_up(la, resolution)
-    if note:
-        res.notes.append(f'anchors: {note}')
+    la = step('anchor', res.anchor_rows, 0, translation_bound, '--translation-bound', 'm',
+              'anchor size')
     # Step (ii): tags, with the anchors fixed.
     res.tag_rows = rows_for('tag', [(la, s) for s in sizes])
-    lt, note = _smallest_size(sizes, res.tag_rows, 1, rotation_bound, study,
-                              mc_runner(res.tag_rows, 2))
-    if lt is None:
-        raise PlanError(f'--rotation-bound {rotation_bound:g} rad: not met at d_max = '
-                        f'{d_max:g} m by any tag size up to --max-size {max_size:g} m with '
-                        f'anchors of {la:g} m ({_best(res.tag_rows, 1)} rad); raise '
-                        '--max-size or loosen --rotation-bound')
-    lt = round_up(lt, resolution)
-    if note:
-        res.notes.append(f'tags: {note}')
+    lt = step('tag', res.tag_rows, 1, rotation_bound, '--rotation-bound', 'rad',
+              f'tag size with anchors of {la:g} m')
     # Verification with fresh noise (stream 3), enlarging what missed.
     for attempt in range(MAX_REFINEMENTS + 1):
         rng = np.random.default_rng([study.seed, 3, attempt])
