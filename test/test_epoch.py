@@ -87,3 +87,25 @@ def test_epoch_stamp_is_the_mean_measurement_time(buf):
         buf.add(f't0:{anc}', 10.0, 0.0, 0.0, 100.0, int((1.0 + 0.01 * k) * S), int(2.0 * S))
     ep = buf.take()
     assert ep.stamp == 1_015_000_000 and ep.newest == 1_030_000_000
+
+
+def test_a_lost_message_does_not_leave_later_epochs_straddling_two_cycles():
+    from uwb_relpose.model import predict_ranges
+    from uwb_relpose.tracker import Tracker
+    layout = Layout.regular(2.5, 2.5)
+    tr = Tracker(layout)
+    d = predict_ranges(layout.tags, layout.anchors, np.array([8.0, 1.0, 1.0]), np.eye(3))
+    stamps = []
+    for burst in range(4):
+        ns = (burst + 1) * S
+        for i, tag in enumerate(layout.tag_ids):
+            for j, anc in enumerate(layout.anchor_ids):
+                if burst == 1 and (i, j) == (1, 2):
+                    continue                                  # one message lost
+                _, outs = tr.add_range_all_pairs(f'{tag}:{anc}', float(d[i, j]), 0.0, 0.0,
+                                                 100.0, ns, ns)
+                stamps += [o.stamp for o in outs if o.publish]
+    # Each burst gives one epoch stamped with its own time (the lossy one with 11 ranges,
+    # solved when the next cycle starts): none mixes two bursts.
+    assert stamps == [1 * S, 2 * S, 3 * S, 4 * S]
+    assert tr.stats['incomplete_epochs'] == 1

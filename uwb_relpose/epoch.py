@@ -123,6 +123,18 @@ class RangeBuffer:
         """Return True when every pair has a new range since the last take()."""
         return bool(self._fresh.all())
 
+    def starts_new_cycle(self, frame_id: str, stamp: int) -> bool:
+        """Return True if this range re-measures a pair already new in the current epoch.
+
+        Then the radio has started its next cycle before every pair of this one arrived (a
+        lost message): the epoch so far should be solved before this range joins the next.
+        """
+        parts = frame_id.split(':') if isinstance(frame_id, str) else []
+        if len(parts) != 2:
+            return False
+        i, j = self.layout.tag_index(parts[0]), self.layout.anchor_index(parts[1])
+        return i >= 0 and j >= 0 and bool(self._fresh[i, j]) and stamp > self._stamp[i, j]
+
     def any_fresh(self) -> bool:
         """Return True if some pair has a new range since the last take()."""
         return bool(self._fresh.any())

@@ -138,10 +138,16 @@ class EstimatorNode(Node):
 
     def _on_range(self, msg: Range) -> None:
         now = self._now()
-        reason = self.tracker.add_range(msg.header.frame_id, float(msg.range),
-                                        float(msg.variance), float(msg.min_range),
-                                        float(msg.max_range),
-                                        nc.to_nanoseconds(msg.header.stamp), now)
+        args = (msg.header.frame_id, float(msg.range), float(msg.variance),
+                float(msg.min_range), float(msg.max_range), nc.to_nanoseconds(msg.header.stamp),
+                now)
+        if self.p['epoch_mode'] == 'all_pairs':
+            t0 = time.perf_counter()
+            reason, outputs = self.tracker.add_range_all_pairs(*args)
+            for out in outputs:
+                self._emit(out, t0)
+        else:
+            reason = self.tracker.add_range(*args)
         if reason is not None:
             if now - self._warn_t > 5e9:            # throttled: one warning per 5 s
                 self._warn_t = now
@@ -149,8 +155,6 @@ class EstimatorNode(Node):
                     f'rejected range frame_id={msg.header.frame_id!r} range={msg.range!r}: '
                     f'{reason} (counts in /diagnostics)')
             return
-        if self.p['epoch_mode'] == 'all_pairs' and self.tracker.complete():
-            self._solve(None)
 
     def _on_imu(self, robot: str, msg: Imu) -> None:
         # Gravity "up" in the robot frame (the IMU frame is taken as the robot frame):
@@ -190,7 +194,12 @@ class EstimatorNode(Node):
     # ------------------------------------------------------------------ solving
     def _solve(self, now) -> None:
         t0 = time.perf_counter()
-        out = self.tracker.solve(now)
+        self._emit(self.tracker.solve(now), t0)
+
+    def _emit(self, out, t0: float) -> None:
+        """Publish a solved epoch (if fit to publish) and record the timing."""
+        if out.result is None and not out.publish and out.reason == 'no_new_ranges':
+            return
         self.solve_times.append(time.perf_counter() - t0)
         if out.publish:
             self._publish(out.stamp, out.result)

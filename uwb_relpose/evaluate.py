@@ -125,8 +125,8 @@ def run_tracker(layout: Layout, ranges: RangeRecording, config: TrackerConfig = 
     """Feed the rows to a Tracker as the estimator node does; return the published poses.
 
     Rows are visited in time order, gravity before the ranges of the same stamp (the order the
-    replay node publishes them in). all_pairs: each range is added with now = its stamp and
-    the epoch is solved as soon as every pair has a new range (the node's `_on_range`).
+    replay node publishes them in). all_pairs: each range goes through
+    Tracker.add_range_all_pairs with now = its stamp, exactly the node's `_on_range`.
     timer: a solve at now = t_first + k / rate for every tick up to each row's stamp, before
     that row (a range measured at the tick has not arrived yet); ticks go on after the last
     row until its ranges are stale. A gravity row is what replay_ranges publishes (9.80665 *
@@ -167,10 +167,12 @@ def run_tracker(layout: Layout, ranges: RangeRecording, config: TrackerConfig = 
             lowpass[robot] = up
             tracker.add_gravity(robot, up, ns)
             continue
-        reason = tracker.add_range(frame_ids[i], float(ranges.range[i]), float(variance[i]),
-                                   min_range, max_range, ns, ns)
-        if not timer and reason is None and tracker.complete():
-            outputs.append(tracker.solve(None))
+        args = (frame_ids[i], float(ranges.range[i]), float(variance[i]), min_range, max_range,
+                ns, ns)
+        if timer:
+            tracker.add_range(*args)
+        else:
+            outputs.extend(tracker.add_range_all_pairs(*args)[1])
     if timer and len(ranges):
         end = int(ranges.stamp_ns[-1]) + int(tracker.config.max_range_age * 1e9)
         while next_tick <= end:

@@ -163,6 +163,23 @@ class Tracker:
         """Store one range (stamps in ns); return None if accepted, else the reason."""
         return self.buffer.add(frame_id, value, variance, min_range, max_range, stamp, now)
 
+    def add_range_all_pairs(self, frame_id: str, value: float, variance: float,
+                            min_range: float, max_range: float, stamp: int, now: int):
+        """Add a range under the all_pairs epoch policy; return (reason, solved outputs).
+
+        An epoch is solved as soon as every pair has a new range, or, when a pair is measured
+        again before that (a message was lost), just before the new cycle's first range, so
+        one lost message does not leave every later epoch straddling two cycles.
+        """
+        outputs = []
+        if self.buffer.starts_new_cycle(frame_id, stamp) and self.buffer.any_fresh():
+            outputs.append(self.solve(None))
+            self.stats['incomplete_epochs'] += 1
+        reason = self.add_range(frame_id, value, variance, min_range, max_range, stamp, now)
+        if reason is None and self.complete():
+            outputs.append(self.solve(None))
+        return reason, outputs
+
     def complete(self) -> bool:
         """Return True when every pair has a new range (the all_pairs epoch trigger)."""
         return self.buffer.complete()
