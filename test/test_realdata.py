@@ -131,6 +131,7 @@ def test_each_mechanism_resolves_the_mirror_twin(mechanism):
     elif mechanism == 'prior':
         cov = np.diag([1e12, 1e12, 0.3 ** 2, 1e12, 1e12, 1e12])    # an altimeter's altitude
         res = estimate_pose(layout, d, 0.05, prior=(np.array([0, 0, 1.5]), np.eye(3), cov))
+        assert res.resolution == 'prior'
     elif mechanism == 'continuity':
         res = estimate_pose(layout, d, 0.05, initial=(pos + 0.2, rot))
         assert res.resolution == 'continuity'
@@ -139,6 +140,7 @@ def test_each_mechanism_resolves_the_mirror_twin(mechanism):
         rot = geometry.so3_exp(np.array([0.4, 0.0, 0.7]))
         d = predict_ranges(layout.tags, layout.anchors, pos, rot)
         res = estimate_pose(layout, d, 0.05, gravity=(UP, rot.T @ UP, 0.02))
+        assert res.resolution == 'prior'
     assert not res.ambiguous
     assert np.allclose(res.position, pos, atol=1e-3)
 

@@ -66,7 +66,8 @@ class PoseResult:
     ambiguous: bool = False
     alternatives: list = field(default_factory=list)
     unobservable: list = field(default_factory=list)
-    resolution: str = ''        # how a mirror twin was ruled out: half_space, continuity
+    resolution: str = ''        # how a mirror twin was ruled out: half_space, continuity,
+    #                             prior or data ('' when no twin was in question)
 
     @property
     def quaternion(self) -> np.ndarray:
@@ -644,6 +645,12 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     best = np.argmin(rank, axis=1)
     cand = _twins(pos_s, rot_s, cost_s, stat_s, best, jac_s, sw)
     resolution = [''] * k
+    if mirror_always:
+        # The mirror twin of flat anchors was solved and fits clearly worse or fell back onto
+        # the best: ruled out by the priors when there are any, else by the data (4 or more
+        # non-coplanar tags). Half-space and continuity, below, take precedence.
+        for kk in np.flatnonzero(~cand.any(1)):
+            resolution[kk] = 'prior' if priors is not None else 'data'
     excluded = (cand & ~allowed).any(1)
     for kk in np.flatnonzero(excluded):
         resolution[kk] = 'half_space'
