@@ -47,6 +47,7 @@ def test_epoch_completes_only_when_every_pair_is_new(buf):
     ('t0:a0', 10.0, 0.0, 0.0, 0.0, 1.0, 'bad_interval'),
     ('t0:a0', 10.0, -1.0, 0.0, 100.0, 1.0, 'bad_variance'),
     ('t0:a0', 10.0, float('nan'), 0.0, 100.0, 1.0, 'bad_variance'),
+    ('t0:a0', 10.0, 1e-30, 0.0, 100.0, 1.0, 'bad_variance'),
     ('t0:a0', 10.0, 0.0, 0.0, 100.0, 5.0, 'future_stamp'),
 ])
 def test_each_bad_range_is_rejected_with_its_reason_and_counted(buf, frame_id, value, var, lo,

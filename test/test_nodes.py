@@ -171,6 +171,7 @@ def test_unobservable_epoch_publishes_nothing_and_says_why(ros):
     ('epoch_mode', 'sometimes', 'epoch_mode'),
     ('loss', 'l1', 'loss'),
     ('range_sigma', -1.0, 'range_sigma'),
+    ('max_residual_rms', 0.0, 'max_residual_rms'),
 ])
 def test_bad_parameters_fail_at_startup_with_one_line_naming_them(ros, name, value, needle):
     over = [p for p in layout_params() if p.name != name] + [Parameter(name, value=value)]
@@ -210,3 +211,18 @@ def test_sim_ranges_publishes_one_range_per_pair_per_epoch_with_the_conventions(
         # 6 sigma: a false failure over 12 ranges has probability ~2e-8.
         assert abs(r.range - d[i, j]) < 6 * 0.05
     assert sim.sent >= 36
+
+
+def test_prior_in_another_frame_is_rejected_and_counted(ros):
+    est = make_estimator(ros)
+    node = ros.add(rclpy_node(ros, 'prior_pub'))
+    pub = node.create_publisher(PoseWithCovarianceStamped, 'uwb/prior', 10)
+    assert ros.spin_until(lambda: pub.get_subscription_count() > 0, 10.0)
+    for frame in ('map', 'host'):
+        msg = PoseWithCovarianceStamped()
+        msg.header.frame_id = frame
+        msg.pose.pose.orientation.w = 1.0
+        msg.pose.covariance = list(np.eye(6).ravel())
+        pub.publish(msg)
+    assert ros.spin_until(lambda: est.tracker.prior is not None, 5.0)
+    assert est.tracker.rejected_inputs['prior_wrong_frame'] == 1

@@ -587,3 +587,13 @@ def test_replay_executable_exits_0_at_the_end_of_file_and_2_on_a_bad_file(tmp_pa
                          text=True, timeout=30)
     assert out.returncode == 2
     assert out.stderr.strip().count('\n') == 0 and 'bad.csv:1: empty file' in out.stderr
+
+
+def test_a_calibration_file_with_a_non_number_is_refused_in_one_line(tmp_path):
+    from uwb_relpose.calibration import load_calibration_file
+    bad = tmp_path / 'cal.yaml'
+    bad.write_text("/**:\n  ros__parameters:\n    link_ids: ['t0:a0']\n"
+                   "    link_biases: [abc]\n    link_sigmas: [0.1]\n")
+    with pytest.raises(LayoutError, match='not numbers') as err:
+        load_calibration_file(LAYOUT, bad)
+    assert '\n' not in str(err.value)

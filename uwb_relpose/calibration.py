@@ -73,6 +73,11 @@ class LinkCalibration:
             if i < 0 or j < 0:
                 raise LayoutError(f'link_ids: {link!r} is not a <tag_id>:<anchor_id> pair of '
                                   'this layout; the calibration belongs to another layout')
+            try:
+                b, s = float(b), float(s)
+            except (TypeError, ValueError):
+                raise LayoutError(f'link_biases/link_sigmas: {link}: {b!r}, {s!r} are not '
+                                  'numbers (metres)') from None
             if not np.isfinite(b) or not np.isfinite(s) or s < 0.0:
                 raise LayoutError(f'link_biases/link_sigmas: bad value for {link} ({b}, {s})')
             cal.bias[i, j] = b

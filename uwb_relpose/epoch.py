@@ -14,6 +14,7 @@ import numpy as np
 from uwb_relpose.layout import Layout
 
 _NEVER = np.iinfo(np.int64).min
+MIN_VARIANCE = 1e-8          # m^2: (0.1 mm)^2, the smallest range_sigma accepted too
 
 REJECT_REASONS = (
     'malformed_frame_id', 'unknown_tag', 'unknown_anchor', 'nan_range', 'inf_range',
@@ -113,7 +114,9 @@ class RangeBuffer:
             return 'bad_interval', None
         if not min_range <= value <= max_range:
             return 'out_of_interval', None
-        if not math.isfinite(variance) or variance < 0.0:
+        # A positive variance below (0.1 mm)^2 claims a precision no UWB radio has; taken at
+        # face value it would make that one range dominate (or overflow) the whole fit.
+        if not math.isfinite(variance) or variance < 0.0 or 0.0 < variance < MIN_VARIANCE:
             return 'bad_variance', None
         if stamp > now + self.max_future:
             return 'future_stamp', None

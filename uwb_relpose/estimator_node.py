@@ -78,7 +78,7 @@ class EstimatorNode(Node):
             'calibration_file': d(self, 'calibration_file', '', 'Optional link calibration '
                                   'params file (per-link bias and sigma).'),
             'max_residual_rms': d(self, 'max_residual_rms', tc.max_residual_rms, 'Do not publish '
-                                  'a fit whose range residual RMS exceeds this (m).', lo=0.0,
+                                  'a fit whose range residual RMS exceeds this (m).', lo=1e-4,
                                   hi=100.0),
             'diagnostics_period': d(self, 'diagnostics_period', 1.0, 'Seconds between '
                                     '/diagnostics messages.', lo=0.05, hi=60.0),
@@ -179,6 +179,10 @@ class EstimatorNode(Node):
         self.tracker.add_gravity(robot, up, nc.to_nanoseconds(msg.header.stamp))
 
     def _on_prior(self, msg: PoseWithCovarianceStamped) -> None:
+        # A prior is a relative pose of FB in FG: one in another frame (a map) is refused.
+        if msg.header.frame_id not in ('', self.p['host_frame']):
+            self.tracker.rejected_inputs['prior_wrong_frame'] += 1
+            return
         try:
             pos, rot = nc.pose_arrays(msg.pose.pose)
         except ValueError:

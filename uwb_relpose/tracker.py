@@ -55,7 +55,7 @@ class TrackerConfig:
             raise ValueError(f'half_space: must be one of {HALF_SPACES}, got '
                              f'{self.half_space!r}')
         for name in ('range_sigma', 'max_range_age', 'loss_scale', 'gate_sigma',
-                     'gravity_sigma', 'imu_timeout', 'prior_timeout'):
+                     'gravity_sigma', 'imu_timeout', 'prior_timeout', 'max_residual_rms'):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0.0:
                 raise ValueError(f'{name}: must be a positive number, got {v!r}')
