@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from uwb_relpose import Layout
-from uwb_relpose.epoch import RangeBuffer
+from uwb_relpose.epoch import RangeBuffer, REJECT_REASONS
 
 
 @pytest.fixture
@@ -53,6 +53,7 @@ def test_epoch_completes_only_when_every_pair_is_new(buf):
 def test_each_bad_range_is_rejected_with_its_reason_and_counted(buf, frame_id, value, var, lo,
                                                                 hi, stamp, reason):
     assert buf.add(frame_id, value, var, lo, hi, int(stamp * S), now=S) == reason
+    assert reason in REJECT_REASONS          # the documented list names every reason
     assert buf.rejected[reason] == 1
     assert buf.accepted == 0
 
