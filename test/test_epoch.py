@@ -111,3 +111,23 @@ def test_a_lost_message_does_not_leave_later_epochs_straddling_two_cycles():
     # solved when the next cycle starts): none mixes two bursts.
     assert stamps == [1 * S, 2 * S, 3 * S, 4 * S]
     assert tr.stats['incomplete_epochs'] == 1
+
+
+def test_an_epoch_cut_short_uses_only_its_own_cycle():
+    from uwb_relpose.model import predict_ranges
+    from uwb_relpose.tracker import Tracker
+    layout = Layout.regular(2.5, 2.5)
+    tr = Tracker(layout)
+    d = predict_ranges(layout.tags, layout.anchors, np.array([8.0, 1.0, 1.0]), np.eye(3))
+    used = []
+    for burst in range(3):
+        ns = (burst + 1) * S // 10
+        for i, tag in enumerate(layout.tag_ids):
+            for j, anc in enumerate(layout.anchor_ids):
+                if burst == 1 and (i, j) == (2, 3):
+                    continue
+                _, outs = tr.add_range_all_pairs(f'{tag}:{anc}', float(d[i, j]), 0.0, 0.0,
+                                                 100.0, ns, ns)
+                used += [o.epoch.used for o in outs]
+    # The lossy cycle is solved from its own 11 ranges, not padded with the previous cycle's.
+    assert used == [12, 11, 12]

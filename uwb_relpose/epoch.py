@@ -147,13 +147,18 @@ class RangeBuffer:
         newest = int(self._stamp.max())
         return None if newest == _NEVER else newest
 
-    def take(self, now: int = None) -> Epoch:
-        """Return the current epoch: ranges younger than max_range_age (vs `now` or newest)."""
+    def take(self, now: int = None, fresh_only: bool = False) -> Epoch:
+        """Return the current epoch: ranges younger than max_range_age (vs `now` or newest).
+
+        fresh_only keeps only the ranges new since the last take (one measurement cycle).
+        """
         newest = self.newest_stamp()
         ref = newest if now is None else now
         have = self._stamp != _NEVER
         ok = have & np.isfinite(self._range)
         ok[have] &= (ref - self._stamp[have]) <= self.max_range_age
+        if fresh_only:
+            ok &= self._fresh
         stale = int(np.sum(np.isfinite(self._range) & ~ok))
         self._fresh[:] = False
         ranges = np.where(ok, self._range, np.nan)

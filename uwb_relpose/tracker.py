@@ -173,7 +173,7 @@ class Tracker:
         """
         outputs = []
         if self.buffer.starts_new_cycle(frame_id, stamp) and self.buffer.any_fresh():
-            outputs.append(self.solve(None))
+            outputs.append(self.solve(None, fresh_only=True))
             self.stats['incomplete_epochs'] += 1
         reason = self.add_range(frame_id, value, variance, min_range, max_range, stamp, now)
         if reason is None and self.complete():
@@ -189,14 +189,18 @@ class Tracker:
         self.last_skip = why
         return TrackOutput(stamp, res, False, why, epoch)
 
-    def solve(self, now: int = None) -> TrackOutput:
-        """Solve the current epoch (ranges younger than max_range_age vs now or the newest)."""
+    def solve(self, now: int = None, fresh_only: bool = False) -> TrackOutput:
+        """Solve the current epoch (ranges younger than max_range_age vs now or the newest).
+
+        fresh_only: only this cycle's ranges (an epoch cut short by a lost message), so the
+        pose is not a blend of two cycles.
+        """
         c = self.config
         if now is not None and not self.buffer.any_fresh():
             # A timer tick with nothing new: solving again would republish the same pose with
             # the same stamp, so there is nothing to do (and nothing to count as skipped).
             return TrackOutput(self.buffer.newest_stamp() or 0, None, False, 'no_new_ranges')
-        epoch = self.buffer.take(now)
+        epoch = self.buffer.take(now, fresh_only)
         need = 6 if c.dof == 6 else 4
         if epoch.used < need:
             return self._skip(epoch.stamp, 'too_few_fresh_ranges', epoch=epoch)
