@@ -133,8 +133,11 @@ def test_each_mechanism_resolves_the_mirror_twin(mechanism):
         res = estimate_pose(layout, d, 0.05, prior=(np.array([0, 0, 1.5]), np.eye(3), cov))
         assert res.resolution == 'prior'
     elif mechanism == 'continuity':
-        res = estimate_pose(layout, d, 0.05, initial=(pos + 0.2, rot))
+        # Continuity carries a resolution that an earlier epoch made; it makes none itself.
+        res = estimate_pose(layout, d, 0.05, initial=(pos + 0.2, rot), carry_resolution=True)
         assert res.resolution == 'continuity'
+        fresh = estimate_pose(layout, d, 0.05, initial=(pos + 0.2, rot))
+        assert fresh.ambiguous and fresh.resolution == ''
     else:
         # A tilted tracked robot: its twin is tilted the other way, which gravity rules out.
         rot = geometry.so3_exp(np.array([0.4, 0.0, 0.7]))
@@ -196,7 +199,9 @@ def test_simulator_biases_one_sided_outliers_and_dropouts_have_their_rates():
 def test_understated_radio_noise_is_measured_and_the_covariance_stays_consistent(stated, real):
     layout = Layout.regular(2.5, 2.5)
     rng = np.random.default_rng(11)
-    tr = Tracker(layout, TrackerConfig(range_sigma=stated, max_residual_rms=100.0))
+    # Unbiased links: the test is about the noise scale alone (no bias consider term).
+    tr = Tracker(layout, TrackerConfig(range_sigma=stated, max_residual_rms=100.0,
+                                       link_bias_sigma=0.0))
     pos, rot = np.array([5.0, 2.0, 1.0]), geometry.so3_exp(np.array([0.0, 0.0, 0.5]))
     d0 = predict_ranges(layout.tags, layout.anchors, pos, rot)
     errs, traces = [], []

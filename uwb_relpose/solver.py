@@ -12,9 +12,9 @@ import numpy as np
 
 from uwb_relpose import geometry
 from uwb_relpose.crlb import (AXIS_NAMES, UNOBSERVABLE_RCOND, UnobservableError,
-                              invert_information, sigma_grid)
+                              describe_direction, sigma_grid)
 from uwb_relpose.layout import Layout
-from uwb_relpose.model import ranges_and_jacobian
+from uwb_relpose.model import predict_ranges, ranges_and_jacobian
 
 FREE_6DOF = (0, 1, 2, 3, 4, 5)
 FREE_4DOF = (0, 1, 2, 5)        # x, y, z, yaw: roll and pitch held at the given tilt
@@ -67,7 +67,9 @@ class PoseResult:
     alternatives: list = field(default_factory=list)
     unobservable: list = field(default_factory=list)
     resolution: str = ''        # how a mirror twin was ruled out: half_space, continuity,
-    #                             prior or data ('' when no twin was in question)
+    #                             prior or data ('' when none was: no twin, or unresolved)
+    crlb: Optional[np.ndarray] = None   # the pure bound (range + prior information)^-1
+    twin_exact: bool = False    # the layout gives every pose a twin with identical ranges
 
     @property
     def quaternion(self) -> np.ndarray:
@@ -92,6 +94,7 @@ class BatchResult:
     iterations: np.ndarray
     cost: np.ndarray
     ambiguous: np.ndarray
+    crlb: Optional[np.ndarray] = None
 
     @property
     def quaternion(self) -> np.ndarray:
@@ -155,17 +158,27 @@ def _check_tilt(tilt, k: int) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- robust loss
 def _loss(r2: np.ndarray, loss: str, scale: float):
-    """Return (rho(r^2), rho'(r^2)) for normalised squared residuals (rho(s) = s for 'linear')."""
+    """Return (rho(s), weights (..., 2)) for normalised squared residuals s = r^2.
+
+    rho(s) = s for 'linear'. The weights are rho'(s), which scales the gradient, and
+    max(rho'(s) + 2 s rho''(s), 0), the curvature of rho along r that scales J^T J: an outlier
+    on Huber's linear part pulls with a bounded force but adds no curvature. Gauss-Newton
+    steps weight the normal matrix by rho' (iteratively reweighted least squares: robust far
+    from a minimum, but a majoriser that can crawl along a weakly observed valley for hundreds
+    of iterations); Newton steps, taken once a step was rejected, use the true curvature.
+    """
     if loss == 'linear':
-        return r2, np.ones_like(r2)
+        return r2, np.ones(r2.shape + (2,))
     c2 = scale * scale
     if loss == 'huber':
         big = r2 > c2
         r = np.sqrt(r2)
-        weight = np.where(big, scale / np.maximum(r, 1e-300), 1.0)
-        return np.where(big, 2.0 * scale * r - c2, r2), weight
+        grad = np.where(big, scale / np.maximum(r, 1e-300), 1.0)
+        return np.where(big, 2.0 * scale * r - c2, r2), np.stack([grad, 1.0 * ~big], -1)
     if loss == 'cauchy':
-        return c2 * np.log1p(r2 / c2), 1.0 / (1.0 + r2 / c2)
+        q = 1.0 / (1.0 + r2 / c2)
+        return c2 * np.log1p(r2 / c2), np.stack([q, np.maximum(q * q * (1.0 - r2 / c2), 0.0)],
+                                                -1)
     raise ValueError(f"loss: must be 'linear', 'huber' or 'cauchy', got {loss!r}")
 
 
@@ -261,6 +274,11 @@ def make_priors(k: int, prior=None, gravity=None):
 
 
 # ----------------------------------------------------------------------------- the LM core
+def _reduce(h: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """Return B^T H B (K, p, p): a (K, 6, 6) matrix restricted to the free directions."""
+    return np.swapaxes(basis, 1, 2) @ h @ basis
+
+
 def _residual_curvature(tags, rot, f, jac, wres):
     """Return sum_ij w_ij r_ij Hess(f_ij) (K, 6, 6) in the (t, left dtheta) chart.
 
@@ -290,20 +308,25 @@ def _residual_curvature(tags, rot, f, jac, wres):
     return out
 
 
-def _levenberg_marquardt(tags, anchors, d, sw, pos, rot, free=FREE_6DOF, loss='linear',
-                         loss_scale=1.345, prior=None, max_iterations=MAX_ITERATIONS):
+def _levenberg_marquardt(tags: np.ndarray, anchors: np.ndarray, d: np.ndarray, sw: np.ndarray,
+                         pos: np.ndarray, rot: np.ndarray, basis: Optional[np.ndarray] = None,
+                         loss: str = 'linear', loss_scale: float = 1.345,
+                         prior: Optional['Priors'] = None,
+                         max_iterations: int = MAX_ITERATIONS):
     """Solve K problems of eq. 2-9 at once.
 
     d: (K, m, n) ranges with 0 where missing; sw: (K, m, n) 1/sigma, 0 where missing.
-    pos (K, 3), rot (K, 3, 3): starts. prior: None or a Priors with leading K. Returns pos,
-    rot, cost, iterations, status, the range Jacobian (K, m, n, 6) and the normalised
-    residuals (K, m, n) at the solution, each with leading K. Problems leave the working set
-    as soon as they stop, so the arrays shrink as the batch converges.
+    pos (K, 3), rot (K, 3, 3): starts. basis: None (6-DOF) or (K, 6, p) columns spanning the
+    free directions of each problem in the (t, left dtheta) chart (4-DOF: x, y, z and the yaw
+    about the host's up axis). prior: None or a Priors with leading K. Returns pos, rot, cost,
+    iterations, status, the range Jacobian (K, m, n, 6) and the normalised residuals (K, m, n)
+    at the solution, each with leading K. Problems leave the working set as soon as they stop,
+    so the arrays shrink as the batch converges.
     """
     k_all = len(pos)
-    free = list(free)
-    p = len(free)
-    all_free = p == 6
+    all_free = basis is None
+    p = 6 if all_free else basis.shape[-1]
+    bk = basis
     robust = loss != 'linear'
     pos = pos.copy()
     rot = rot.copy()
@@ -339,24 +362,31 @@ def _levenberg_marquardt(tags, anchors, d, sw, pos, rot, free=FREE_6DOF, loss='l
     eye = np.eye(p)
     for it in range(1, max_iterations + 1):
         nk = len(act)
-        jf = jac if all_free else jac[..., free]
+        jf = jac if all_free else np.einsum('kmna,kap->kmnp', jac, bk)
         jn = (jf * sw3).reshape(nk, -1, p)
-        jw = jn if wr is None else jn * wr.reshape(nk, -1, 1)
-        jwt = np.swapaxes(jw, 1, 2)
-        h = jwt @ jn
-        g = (jwt @ r.reshape(nk, -1, 1))[..., 0]
+        # Gauss-Newton weights the normal matrix by rho' (IRLS), robust far from a minimum.
+        jg = np.swapaxes(jn if wr is None else jn * wr[..., 0].reshape(nk, -1, 1), 1, 2)
+        h = jg @ jn
+        g = (jg @ r.reshape(nk, -1, 1))[..., 0]
         if pk is not None:
-            h = h + (e[0] if all_free else e[0][:, free][:, :, free])
-            g = g + (e[1] if all_free else e[1][:, free])
+            h = h + (e[0] if all_free else _reduce(e[0], bk))
+            g = g + (e[1] if all_free else np.einsum('kap,ka->kp', bk, e[1]))
         diag = np.maximum(np.einsum('kii->ki', h), 1e-12)
         h_use = h
         nm = np.flatnonzero(newton)
         if nm.size:
             # Newton where its Hessian is positive definite, Gauss-Newton elsewhere (far from
             # a minimum). One batched Cholesky answers the common all-definite case.
-            wres = (r * swk if wr is None else r * swk * wr)[nm]
+            wres = (r * swk if wr is None else r * swk * wr[..., 0])[nm]
             curv = _residual_curvature(tags, c[nm], f[nm], jac[nm], wres)
-            hn = h[nm] - curv[:, free][:, :, free]
+            hn = h[nm]
+            if wr is not None:
+                # Newton's Hessian takes each residual's true curvature along r (see _loss).
+                jnn = jn[nm]
+                hn = np.swapaxes(jnn * wr[nm][..., 1].reshape(nm.size, -1, 1), 1, 2) @ jnn
+                if pk is not None:
+                    hn = hn + (e[0][nm] if all_free else _reduce(e[0][nm], bk[nm]))
+            hn = hn - (curv if all_free else _reduce(curv, bk[nm]))
             try:
                 np.linalg.cholesky(hn)
                 pd = np.ones(nm.size, bool)
@@ -366,14 +396,9 @@ def _levenberg_marquardt(tags, anchors, d, sw, pos, rot, free=FREE_6DOF, loss='l
             h_use[nm[pd]] = hn[pd]
         damped = h_use + (lam[:, None] * diag)[..., None] * eye
         step = np.linalg.solve(damped, g[..., None])[..., 0]
-        if all_free:
-            t_new = t + step[:, :3]
-            c_new = geometry.so3_exp(step[:, 3:]) @ c
-        else:
-            full = np.zeros((nk, 6))
-            full[:, free] = step
-            t_new = t + full[:, :3]
-            c_new = geometry.so3_exp(full[:, 3:]) @ c
+        full = step if all_free else np.einsum('kap,kp->ka', bk, step)
+        t_new = t + full[:, :3]
+        c_new = geometry.so3_exp(full[:, 3:]) @ c
         cost_new, r_new, wr_new, jac_new, e_new, f_new = evaluate(dk, swk, t_new, c_new, pk)
         accept = cost_new <= cost
         # A rejected Gauss-Newton step means its quadratic model is poor here (the curved
@@ -396,7 +421,7 @@ def _levenberg_marquardt(tags, anchors, d, sw, pos, rot, free=FREE_6DOF, loss='l
             f = np.where(a2, f_new, f)
             jac = np.where(a3, jac_new, jac)
             if wr is not None:
-                wr = np.where(a2, wr_new, wr)
+                wr = np.where(a3, wr_new, wr)
             if e is not None:
                 e = (np.where(a2, e_new[0], e[0]), np.where(a1, e_new[1], e[1]))
         stalled = lam > LAMBDA_MAX
@@ -408,8 +433,9 @@ def _levenberg_marquardt(tags, anchors, d, sw, pos, rot, free=FREE_6DOF, loss='l
             pos[ids], rot[ids], out_cost[ids], out_iter[ids] = t[done], c[done], cost[done], it
             out_jac[ids] = jac[done]
             out_res[ids] = r[done]
-            out_status[ids] = np.where(conv[done], STATUS_CONVERGED,
-                                       np.where(stalled[done], STATUS_STALLED, STATUS_MAX_ITER))
+            out_status[ids] = np.where(conv[done] & np.isfinite(cost[done]), STATUS_CONVERGED,
+                                       np.where(stalled[done] | ~np.isfinite(cost[done]),
+                                                STATUS_STALLED, STATUS_MAX_ITER))
             keep = ~done
             if not keep.any():
                 break
@@ -417,6 +443,8 @@ def _levenberg_marquardt(tags, anchors, d, sw, pos, rot, free=FREE_6DOF, loss='l
             t, c, cost, r, jac, lam = t[keep], c[keep], cost[keep], r[keep], jac[keep], lam[keep]
             f, newton = f[keep], newton[keep]
             dk, swk, sw3 = dk[keep], swk[keep], sw3[keep]
+            if bk is not None:
+                bk = bk[keep]
             if wr is not None:
                 wr = wr[keep]
             if pk is not None:
@@ -462,11 +490,28 @@ def multilaterate(anchors: np.ndarray, d: np.ndarray, w: np.ndarray):
     return point, mirror, ok
 
 
-def _kabsch_starts(layout: Layout, d, w, free, tilt):
+def _tag_plane_turn(layout: Layout) -> np.ndarray:
+    """Return the half-turn about an in-plane axis through the tag centroid (tags turned over).
+
+    The axis is taken from the tag farthest from the centroid's normal line, so a tag that sits
+    on the centroid (a cross with its centre tag listed first) cannot make it vanish.
+    """
+    _, normal, cen = geometry.planar_thickness(layout.tags)
+    axes = np.cross(normal, layout.tags - cen)
+    norms = np.linalg.norm(axes, axis=-1)
+    j = int(np.argmax(norms))
+    if norms[j] < 1e-12:
+        return np.eye(3)
+    return geometry.so3_exp(np.pi * axes[j] / norms[j])
+
+
+def _kabsch_starts(layout: Layout, d: np.ndarray, w: np.ndarray, free, tilt: np.ndarray,
+                   level: Optional[np.ndarray] = None):
     """Return start hypotheses (K, S, 3), (K, S, 3, 3) from multilateration + alignment.
 
     Order: the multilateration start, its mirror twin about the anchors' flattest direction,
     then both again with the tag plane turned over (6-DOF) or the yaw turned by pi (4-DOF).
+    level: (K, 3, 3) rotations taking the host's up axis to +z (4-DOF yaw axis; None = +z).
     """
     point, mirror, ok = multilaterate(layout.anchors, d, w)
     wt = ok.astype(float) + 1e-9
@@ -475,22 +520,19 @@ def _kabsch_starts(layout: Layout, d, w, free, tilt):
         if len(free) == 6:
             t, c = geometry.kabsch(layout.tags, host, wt)
         else:
-            t, c = _yaw_align(layout.tags, host, wt, tilt)
+            t, c = _yaw_align(layout.tags, host, wt, tilt, level)
         starts_t.append(t)
         starts_c.append(c)
     cen = layout.tags.mean(0)
     if len(free) == 6:
-        # A half-turn about an in-plane axis through the tag centroid: the tag triangle seen
-        # from its other side, the start that a noisy multilateration can miss.
-        _, normal, _ = geometry.planar_thickness(layout.tags)
-        axis = np.cross(normal, layout.tags[0] - cen)
-        turn = geometry.so3_exp(np.pi * axis / np.linalg.norm(axis))
+        # The tag triangle seen from its other side: the start a noisy multilateration misses.
+        turn = _tag_plane_turn(layout)
         for t, c in list(zip(starts_t, starts_c)):
             c2 = c @ turn
             starts_t.append(t + (c - c2) @ cen)
             starts_c.append(c2)
     else:
-        half = geometry.so3_exp(np.array([0.0, 0.0, np.pi]))
+        half = _yaw_rotation(np.full(len(d), np.pi), level)
         for t, c in list(zip(starts_t, starts_c)):
             c2 = half @ c
             starts_t.append(t + (c - c2) @ cen)
@@ -498,8 +540,20 @@ def _kabsch_starts(layout: Layout, d, w, free, tilt):
     return np.stack(starts_t, 1), np.stack(starts_c, 1)
 
 
-def _yaw_align(tags, host, w, tilt):
-    """Return (t, C = Rz(yaw) tilt) aligning tags to host points in the horizontal plane."""
+def _yaw_rotation(yaw: np.ndarray, level: Optional[np.ndarray]) -> np.ndarray:
+    """Return rotations by yaw (K,) about the host's up axis (L^T Rz(yaw) L; +z if no level)."""
+    rz = geometry.so3_exp(np.stack([0 * yaw, 0 * yaw, yaw], -1))
+    if level is None:
+        return rz
+    return np.swapaxes(level, -1, -2) @ rz @ level
+
+
+def _yaw_align(tags, host, w, tilt, level=None):
+    """Return (t, C = R_up(yaw) tilt) aligning tags to host points about the host's up axis."""
+    if level is not None:
+        # Work in a host frame turned so that its up axis is +z; turn the answer back.
+        host = np.einsum('kab,kmb->kma', level, host)
+        tilt = level @ tilt
     body = np.einsum('kab,mb->kma', tilt, tags)
     wn = w / w.sum(-1, keepdims=True)
     cb = np.einsum('km,kma->ka', wn, body)
@@ -508,64 +562,141 @@ def _yaw_align(tags, host, w, tilt):
     h = host - ch[:, None]
     s = np.einsum('km,km->k', wn, b[..., 0] * h[..., 1] - b[..., 1] * h[..., 0])
     cc = np.einsum('km,km->k', wn, b[..., 0] * h[..., 0] + b[..., 1] * h[..., 1])
-    yaw = np.arctan2(s, cc)
-    rz = geometry.so3_exp(np.stack([0 * yaw, 0 * yaw, yaw], -1))
-    rot = rz @ tilt
-    return ch - np.einsum('kab,kb->ka', rz, cb), rot
+    rz = _yaw_rotation(np.arctan2(s, cc), None)
+    t, rot = ch - np.einsum('kab,kb->ka', rz, cb), rz @ tilt
+    if level is None:
+        return t, rot
+    back = np.swapaxes(level, -1, -2)
+    return np.einsum('kab,kb->ka', back, t), back @ rot
+
+
+def _level_rotations(up: np.ndarray) -> np.ndarray:
+    """Return (K, 3, 3) rotations L with L up = +z (the smallest such rotation)."""
+    z = np.array([0.0, 0.0, 1.0])
+    return np.stack([geometry.align_vectors(u, z) for u in up])
 
 
 # ----------------------------------------------------------------------------- public API
 HALF_SPACES = ('auto', 'above', 'below')
+STATUS_HALF_SPACE = 3
+STATUS_TEXT[STATUS_HALF_SPACE] = 'no converged solution on the half_space side'
 
 
 def estimate_pose_batch(layout: Layout, ranges, sigma=0.05, initial=None, dof: int = 6,
                         tilt=None, loss: str = 'linear', loss_scale: float = 1.345,
                         prior=None, gravity=None, half_space: str = 'auto',
-                        max_iterations: int = MAX_ITERATIONS) -> BatchResult:
+                        max_iterations: int = MAX_ITERATIONS, *, link_bias_sigma=0.0,
+                        carry_resolution=False, unobservable_variance: Optional[float] = None,
+                        up=None, tilt_sigma=0.0) -> BatchResult:
     """Solve K epochs at once (vectorised); same answers as K calls of estimate_pose.
 
     ranges: (K, m, n) metres, NaN where a pair is missing; sigma: scalar, (m, n) or (K, m, n);
-    initial, prior, gravity, tilt: as in estimate_pose, with an optional leading K.
+    initial, prior, gravity, tilt, up, link_bias_sigma, carry_resolution: as in estimate_pose,
+    with an optional leading K.
     """
     d = _check_ranges(layout, ranges, batched=True)
     sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
-                 half_space, max_iterations)
+                 half_space, max_iterations, False, link_bias_sigma, carry_resolution,
+                 unobservable_variance, up, tilt_sigma)
     return BatchResult(sol['pos'], sol['rot'], sol['cov'], sol['status'] == STATUS_CONVERGED,
-                       sol['iters'], sol['cost'], sol['ambiguous'])
+                       sol['iters'], sol['cost'], sol['ambiguous'], sol['crlb'])
 
 
 def estimate_pose(layout: Layout, ranges, sigma=0.05, initial=None, dof: int = 6, tilt=None,
                   loss: str = 'linear', loss_scale: float = 1.345, prior=None, gravity=None,
-                  half_space: str = 'auto', max_iterations: int = MAX_ITERATIONS) -> PoseResult:
-    """Return the NLLS pose (eq. 2-9) of FB in FG from one epoch of ranges, with its CRLB.
+                  half_space: str = 'auto', max_iterations: int = MAX_ITERATIONS, *,
+                  link_bias_sigma=0.0, carry_resolution: bool = False,
+                  unobservable_variance: Optional[float] = None, up=None,
+                  tilt_sigma: float = 0.0) -> PoseResult:
+    """Return the NLLS pose (eq. 2-9) of FB in FG from one epoch of ranges, with its covariance.
 
     ranges: (m, n) metres, NaN where missing. sigma: scalar or (m, n) metres. initial: None
     (uninformed: closed-form multilateration starts and their mirror twins, best minimum kept)
     or (position, rotation) warm start; a warm start whose fit fails the chi-square test is
     retried uninformed. dof: 6, or 4 for (x, y, z, yaw) with roll/pitch given by `tilt`
-    (identity by default). loss: 'linear' (Gaussian ML), 'huber' or 'cauchy' (scale in sigmas).
+    (identity by default) and the yaw turning about `up` (the host's up axis in FG, +z by
+    default; give the host's gravity direction when the host is tilted). tilt_sigma: the std
+    (rad) of that tilt in 4-DOF, carried into the covariance (0: taken as exact).
+    loss: 'linear' (Gaussian ML), 'huber' or 'cauchy' (scale in sigmas).
     prior: (position, rotation, covariance 6x6) on the pose (MAP; variance >= 1e9 = unknown).
     gravity: (up in FG, up in FB, sigma rad) from both robots' IMUs (relative roll/pitch).
     half_space: 'above'/'below' keeps only solutions on that side of the anchors' plane
-    (normal towards +z of FG), resolving the mirror ambiguity of flat anchor layouts.
-    The covariance is the CRLB with the prior information (the posterior bound); for an
-    unresolved ambiguity it is the moment-matched mixture of the twins, not one twin's bound.
+    (normal towards +z of FG); only for (near-)coplanar anchors, whose mirror twin it rules out.
+    carry_resolution: the warm start's mirror twin was ruled out before (by a prior, the
+    half-space or the data), so a twin that fits as well does not replace it (continuity);
+    without it an exact twin of flat arrays stays `ambiguous`.
+    link_bias_sigma: std (m) of the unmodelled constant bias of each link, scalar or (m, n):
+    added to the covariance as a consider term (the pose absorbs such biases, so the residuals
+    cannot show them). unobservable_variance: None (covariance None when some direction is
+    unobservable) or the variance declared for unobservable directions, and for rotations
+    weaker than a radian, so such epochs still get an honest covariance.
+    result.crlb is the pure bound (range + prior information)^-1; result.covariance adds the
+    bias and tilt consider terms and, for an unresolved twin, covers every twin about the
+    returned pose.
     """
     d = _check_ranges(layout, ranges, batched=False)[None]
     sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
-                 half_space, max_iterations, detail=True)
+                 half_space, max_iterations, True, link_bias_sigma, carry_resolution,
+                 unobservable_variance, up, tilt_sigma)
     status = int(sol['status'][0])
+    unobs = sol['unobs'][0]
+    missing = bool(unobs) and unobservable_variance is None
     return PoseResult(position=sol['pos'][0], rotation=sol['rot'][0],
-                      covariance=None if sol['unobs'][0] else sol['cov'][0],
+                      covariance=None if missing else sol['cov'][0],
                       converged=status == STATUS_CONVERGED, iterations=int(sol['iters'][0]),
                       cost=float(sol['cost'][0]), residuals=sol['res'][0],
                       status=STATUS_TEXT[status], used_ranges=int(sol['used'][0]), dof=dof,
                       ambiguous=bool(sol['ambiguous'][0]), alternatives=sol['alts'][0],
-                      unobservable=sol['unobs'][0], resolution=sol['resolution'][0])
+                      unobservable=unobs, resolution=sol['resolution'][0],
+                      crlb=None if missing else sol['crlb'][0],
+                      twin_exact=layout_twin_exact(layout))
+
+
+# Anchors thinner than this fraction of their spread count as near-coplanar for half_space:
+# their mirror twin is then a separate minimum close in cost, which the choice of side rules
+# out; for anchors that span 3-D there is no twin and the "plane" is arbitrary.
+NEAR_COPLANAR_RATIO = 0.1
+
+
+def anchors_nearly_coplanar(layout: Layout) -> bool:
+    """Return True if the anchors' thickness is at most NEAR_COPLANAR_RATIO of their spread."""
+    cache = layout._index
+    if 'near_coplanar' not in cache:
+        thick, _, cen = geometry.planar_thickness(layout.anchors)
+        spread = float(np.max(np.linalg.norm(layout.anchors - cen, axis=-1)))
+        cache['near_coplanar'] = layout.checked_coplanar() or thick <= NEAR_COPLANAR_RATIO * \
+            2.0 * spread
+    return cache['near_coplanar']
+
+
+def layout_twin_exact(layout: Layout) -> bool:
+    """Return True if every pose has a mirror twin with identical ranges (flat tags and anchors).
+
+    Coplanar anchors reflect the tags about their plane; the reflection of a flat tag set is
+    the same set turned (a rigid motion), so the twin is exact and no data can tell it apart.
+    """
+    return bool(layout.checked_coplanar() and layout.tags_coplanar())
+
+
+def _check_bias(link_bias_sigma, shape) -> Optional[np.ndarray]:
+    """Return the per-link bias std broadcast to shape (None when all zero)."""
+    if isinstance(link_bias_sigma, (str, bytes)) or link_bias_sigma is None:
+        raise ValueError(f'link_bias_sigma: must be a number of metres >= 0 or an (m, n) '
+                         f'array, got {link_bias_sigma!r}')
+    b = np.asarray(link_bias_sigma, float)
+    try:
+        b = np.broadcast_to(b, shape)
+    except ValueError:
+        raise ValueError(f'link_bias_sigma: must be a scalar or shaped {shape[-2:]} (tags x '
+                         f'anchors), got shape {np.shape(link_bias_sigma)}') from None
+    if not np.all(np.isfinite(b)) or np.any(b < 0.0):
+        raise ValueError('link_bias_sigma: must be finite and >= 0 (metres)')
+    return None if not np.any(b > 0.0) else b
 
 
 def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity, half_space,
-           max_iterations, detail=False):
+           max_iterations, detail=False, link_bias_sigma=0.0, carry_resolution=False,
+           unobservable_variance=None, up=None, tilt_sigma=0.0):
     if dof not in (4, 6):
         raise ValueError(f'dof: must be 6 or 4 (x, y, z, yaw), got {dof!r}')
     if loss not in ('linear', 'huber', 'cauchy'):
@@ -574,6 +705,16 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         raise ValueError(f'loss_scale: must be a positive number of sigmas, got {loss_scale!r}')
     if half_space not in HALF_SPACES:
         raise ValueError(f'half_space: must be one of {HALF_SPACES}, got {half_space!r}')
+    if half_space != 'auto' and not anchors_nearly_coplanar(layout):
+        raise ValueError(f'half_space: {half_space!r} needs (near-)coplanar anchors, whose '
+                         'mirror twin it rules out; these anchors span 3-D, so there is no '
+                         "twin and no plane to choose a side of: use 'auto'")
+    if unobservable_variance is not None and not (np.isfinite(unobservable_variance)
+                                                  and unobservable_variance > 0.0):
+        raise ValueError('unobservable_variance: must be a positive variance (m^2 / rad^2) or '
+                         f'None, got {unobservable_variance!r}')
+    if not (np.isfinite(tilt_sigma) and tilt_sigma >= 0.0):
+        raise ValueError(f'tilt_sigma: must be a std in radians >= 0, got {tilt_sigma!r}')
     layout.checked(dof)
     k = len(d)
     valid = np.isfinite(d)
@@ -592,22 +733,34 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         sw = valid * (1.0 / sigma)
     else:
         sw = np.where(valid, 1.0 / sigma_grid(sigma, d.shape), 0.0)
+    bias_sd = _check_bias(link_bias_sigma, d.shape)
+    carry = np.broadcast_to(np.asarray(carry_resolution, bool), (k,))
     d0 = np.where(valid, d, 0.0)
     free = FREE_6DOF if dof == 6 else FREE_4DOF
     tilt_k = _check_tilt(tilt, k)
+    basis = level = None
+    if dof == 4:
+        u = _check_up(up, k)
+        level = _level_rotations(u)
+        basis = np.zeros((k, 6, 4))
+        basis[:, [0, 1, 2], [0, 1, 2]] = 1.0
+        basis[:, 3:, 3] = u
+    elif up is not None:
+        raise ValueError('up: the yaw axis is only used in 4-DOF mode (dof=4)')
     priors = make_priors(k, prior, gravity)
     mirror_always = layout.checked_coplanar()
 
     def run(t0, c0, idx, cap=max_iterations):
         pk = None if priors is None else priors.select(idx)
-        return _levenberg_marquardt(layout.tags, layout.anchors, d0[idx], sw[idx], t0, c0, free,
+        bk = None if basis is None else basis[idx]
+        return _levenberg_marquardt(layout.tags, layout.anchors, d0[idx], sw[idx], t0, c0, bk,
                                     loss, loss_scale, pk, min(cap, max_iterations))
 
     ar = np.arange(k)
     warm = initial is not None
     if not warm:
         # Stage 1: the multilateration start and, with coplanar anchors, its mirror twin.
-        t0, c0 = _kabsch_starts(layout, d0, sw ** 2, free, tilt_k)
+        t0, c0 = _kabsch_starts(layout, d0, sw ** 2, free, tilt_k, level)
         first = 2 if mirror_always else 1
         sols = _run_hypotheses(run, ar, t0[:, :first], c0[:, :first])
         retry, t_more, c_more = ar, t0[:, first:], c0[:, first:]
@@ -616,16 +769,17 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         # ambiguity is examined every epoch); a lost start (fit outside the chi-square bulk)
         # is retried from every hypothesis.
         t0, c0 = _check_initial(initial, k)
-        c0 = _project_yaw(c0, tilt_k) if dof == 4 else c0
+        c0 = _project_yaw(c0, tilt_k, level) if dof == 4 else c0
         t0, c0 = t0[:, None], c0[:, None]
         if mirror_always:
-            tm, cm = _mirror_pose(layout, t0[:, 0], c0[:, 0], free, tilt_k)
+            tm, cm = _mirror_pose(layout, t0[:, 0], c0[:, 0], free, tilt_k, level)
             t0, c0 = np.concatenate([t0, tm[:, None]], 1), np.concatenate([c0, cm[:, None]], 1)
         sols = _run_hypotheses(run, ar, t0, c0)
         retry = np.flatnonzero(~_fit_plausible(_best_cost(sols), used, len(free)))
         if retry.size:
             t_more, c_more = _kabsch_starts(layout, d0[retry], sw[retry] ** 2, free,
-                                            tilt_k[retry])
+                                            tilt_k[retry], None if level is None else
+                                            level[retry])
     # Stage 2: the other hypotheses, screened (see SCREEN_ITERATIONS).
     if retry.size and t_more.shape[1]:
         more = _screen_hypotheses(run, retry, t_more, c_more, _best_cost(sols)[retry])
@@ -638,52 +792,113 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         sols[3][rest, -s:] = 0
         sols[4][rest, -s:] = STATUS_MAX_ITER
     pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s = sols
-    # Prefer converged solutions on the allowed side of the anchor plane; then the lowest cost.
+    cost_s = np.where(np.isfinite(cost_s), cost_s, np.inf)     # a NaN fit never ranks first
+    conv_s = stat_s == STATUS_CONVERGED
+    # The allowed side of the anchor plane first, then converged solutions, then the cost.
     allowed = _half_space_mask(layout, pos_s, half_space)
-    rank = np.where(stat_s == STATUS_CONVERGED, cost_s, cost_s + 1e300)
-    rank = np.where(allowed, rank, rank + 1e200)
-    best = np.argmin(rank, axis=1)
-    cand = _twins(pos_s, rot_s, cost_s, stat_s, best, jac_s, sw)
+    best = np.lexsort((cost_s, ~conv_s, ~allowed), axis=-1)[:, 0]
+    twin, close = _twins(pos_s, rot_s, cost_s, best, jac_s, sw,
+                         strict=layout.anchor_plane() if mirror_always else None)
+    twin &= conv_s
+    cand = twin & close
     resolution = [''] * k
     if mirror_always:
-        # The mirror twin of flat anchors was solved and fits clearly worse or fell back onto
-        # the best: ruled out by the priors when there are any, else by the data (4 or more
-        # non-coplanar tags). Half-space and continuity, below, take precedence.
-        for kk in np.flatnonzero(~cand.any(1)):
+        # The mirror twin of flat anchors was solved. Flat tags too: the twin is exact, so only
+        # a twin minimum that the priors made clearly worse is evidence (one that merged with
+        # the best, near the anchors' plane, tells nothing). 3-D tags: a twin that fits clearly
+        # worse, or fell back onto the best, is ruled out by the priors or by the data.
+        if layout_twin_exact(layout):
+            ruled = np.zeros(k, bool)
+            if priors is not None:
+                # The ranges fit the mirror image of the best exactly as well: what the priors
+                # add there is the whole evidence against it.
+                tm, cm = _mirror_pose(layout, pos_s[ar, best], rot_s[ar, best], free, tilt_k,
+                                      level)
+                gap = _cost(layout, d0, sw, tm, cm, loss, loss_scale, priors) - \
+                    cost_s[ar, best]
+                ruled = gap > AMBIGUITY_CHI2
+        else:
+            ruled = np.ones(k, bool)
+        for kk in np.flatnonzero(ruled & ~cand.any(1)):
             resolution[kk] = 'prior' if priors is not None else 'data'
     excluded = (cand & ~allowed).any(1)
     for kk in np.flatnonzero(excluded):
         resolution[kk] = 'half_space'
     cand &= allowed
     if warm:
-        # Continuity: a twin that fits no better than the tracked solution does not replace it.
-        keep = cand.any(1) & (cand[:, 0] | (best == 0)) & (stat_s[:, 0] == STATUS_CONVERGED) \
-            & allowed[:, 0]
+        # Continuity: once a twin was ruled out, one that fits no better than the tracked
+        # solution does not replace it. Only the caller knows whether the track was resolved.
+        keep = carry & cand.any(1) & (cand[:, 0] | (best == 0)) & conv_s[:, 0] & allowed[:, 0]
         best = np.where(keep, 0, best)
         for kk in np.flatnonzero(keep):
             resolution[kk] = 'continuity'
         cand[keep] = False
     pos, rot, cost = pos_s[ar, best], rot_s[ar, best], cost_s[ar, best]
-    iters, status = it_s.sum(1), stat_s[ar, best]
+    iters, status = it_s.sum(1), stat_s[ar, best].copy()
+    status[~allowed[ar, best]] = STATUS_HALF_SPACE
+    cov_args = dict(bias_sd=bias_sd, tilt_sd=None if dof == 6 else tilt_sigma,
+                    unobs_var=unobservable_variance)
     info_prior = None if priors is None else priors.information(rot)
-    cov, unobs = _covariance(jac_s[ar, best], sw, free, dof, info_prior)
+    crlb, cov, unobs = _pose_covariance(jac_s[ar, best], sw, basis, info_prior, **cov_args)
     amb = cand.any(1)
     alts = [[] for _ in range(k)]
-    for kk in np.flatnonzero(amb):
-        twins = _distinct(pos_s[kk], rot_s[kk], np.flatnonzero(cand[kk]))
-        if detail:
-            alts[kk] = [{'position': pos_s[kk, j], 'rotation': rot_s[kk, j],
-                         'cost': float(cost_s[kk, j])} for j in twins]
-        if not unobs[kk]:
-            cov[kk] = _mixture_covariance(pos_s[kk], rot_s[kk], cost_s[kk], best[kk], twins,
-                                          cov[kk])
+    pairs = [(kk, _distinct(pos_s[kk], rot_s[kk], np.flatnonzero(cand[kk])))
+             for kk in np.flatnonzero(amb)]
+    if pairs:
+        # Each twin's own covariance, at its own pose, for the mixture below.
+        kk_all = np.concatenate([np.full(len(tw), kk) for kk, tw in pairs])
+        jj_all = np.concatenate([tw for _, tw in pairs])
+        tw_prior = None if priors is None else priors.select(kk_all).information(
+            rot_s[kk_all, jj_all])
+        _, tw_cov, _ = _pose_covariance(
+            jac_s[kk_all, jj_all], sw[kk_all], None if basis is None else basis[kk_all],
+            tw_prior, bias_sd=None if bias_sd is None else bias_sd[kk_all],
+            tilt_sd=cov_args['tilt_sd'], unobs_var=unobservable_variance)
+        at = 0
+        for kk, tw in pairs:
+            if detail:
+                alts[kk] = [{'position': pos_s[kk, j], 'rotation': rot_s[kk, j],
+                             'cost': float(cost_s[kk, j])} for j in tw]
+            covs = tw_cov[at:at + len(tw)]
+            # A twin without a finite covariance of its own (unobservable there) borrows the
+            # best's: its offset still enters, which is what keeps the bound honest.
+            covs = np.where(np.isfinite(covs).all((-1, -2))[:, None, None], covs, cov[kk])
+            if np.all(np.isfinite(cov[kk])):
+                cov[kk] = _mixture_covariance(pos_s[kk], rot_s[kk], cost_s[kk], best[kk], tw,
+                                              cov[kk], covs)
+            at += len(tw)
     res = None
     if detail:
         with np.errstate(divide='ignore', invalid='ignore'):
             res = np.where(valid, res_s[ar, best] / sw, np.nan)
     return {'pos': pos, 'rot': rot, 'cost': cost, 'iters': iters, 'status': status,
-            'ambiguous': amb, 'cov': cov, 'alts': alts, 'unobs': unobs, 'used': used,
-            'res': res, 'resolution': resolution}
+            'ambiguous': amb, 'cov': cov, 'crlb': crlb, 'alts': alts, 'unobs': unobs,
+            'used': used, 'res': res, 'resolution': resolution}
+
+
+def _check_up(up, k: int) -> np.ndarray:
+    """Return the host's unit up axis (K, 3) (default +z)."""
+    if up is None:
+        return np.broadcast_to(np.array([0.0, 0.0, 1.0]), (k, 3))
+    u = np.asarray(up, float)
+    if u.shape not in ((3,), (k, 3)) or not np.all(np.isfinite(u)):
+        raise ValueError("up: must be the host's up axis in FG, finite, shaped (3,) (or (K, 3))")
+    u = np.broadcast_to(u, (k, 3))
+    n = np.linalg.norm(u, axis=-1)
+    if np.any(n < 1e-9):
+        raise ValueError('up: must be a non-zero vector (the host gravity direction, up)')
+    return u / n[:, None]
+
+
+def _cost(layout, d, sw, t, c, loss, loss_scale, priors) -> np.ndarray:
+    """Return the (MAP) cost of eq. 2-9 at poses (t, c) without iterating."""
+    f = predict_ranges(layout.tags, layout.anchors, t, c)
+    r = (d - f) * sw
+    rho = _loss(r * r, loss, loss_scale)[0]
+    cost = rho.reshape(len(t), -1).sum(-1)
+    if priors is not None:
+        cost = cost + priors.terms(t, c)[0]
+    return cost
 
 
 def _half_space_mask(layout, pos_s, half_space):
@@ -696,7 +911,7 @@ def _half_space_mask(layout, pos_s, half_space):
     return side >= 0.0 if half_space == 'above' else side <= 0.0
 
 
-def _mirror_pose(layout, t, c, free, tilt):
+def _mirror_pose(layout, t, c, free, tilt, level=None):
     """Return the pose whose tags are the mirror images of (t, c)'s about the anchor plane."""
     normal, centroid = layout.anchor_plane()
     host = t[:, None, :] + np.einsum('kab,mb->kma', c, layout.tags)
@@ -705,30 +920,41 @@ def _mirror_pose(layout, t, c, free, tilt):
     w = np.ones(host.shape[:2])
     if len(free) == 6:
         return geometry.kabsch(layout.tags, mirrored, w)
-    return _yaw_align(layout.tags, mirrored, w, tilt)
+    return _yaw_align(layout.tags, mirrored, w, tilt, level)
 
 
-def _twins(pos_s, rot_s, cost_s, stat_s, best, jac_s, sw):
-    """Return (K, S) True for converged minima distinct from the best yet within AMBIGUITY_CHI2.
+def _twins(pos_s, rot_s, cost_s, best, jac_s, sw, strict=None):
+    """Return ((K, S) minima distinct from the best, (K, S) within AMBIGUITY_CHI2 of it).
 
-    Distinct means farther than 5 sigma of the best's CRLB in position or rotation.
+    Distinct means farther than 5 sigma of the best's CRLB in position or rotation (the
+    loosest direction's sigma, capped at 1 m and 0.5 rad). strict: None, or the anchors'
+    plane (normal, point) of coplanar anchors: a minimum on its other side is a mirror twin,
+    distinct if it is a different minimum at all.
     """
     k, s = cost_s.shape
     if s == 1:
-        return np.zeros((k, s), bool)
+        return np.zeros((k, s), bool), np.zeros((k, s), bool)
     ar = np.arange(k)
+    dpos = np.linalg.norm(pos_s - pos_s[ar, best][:, None], axis=-1)
+    drot = geometry.rotation_error(rot_s[ar, best][:, None], rot_s)
     jn = (jac_s[ar, best] * sw[..., None]).reshape(k, -1, 6)
     info = np.swapaxes(jn, 1, 2) @ jn
     with np.errstate(all='ignore'):
         vals = np.linalg.eigvalsh(info)
     # The loosest direction bounds both blocks: a conservative sigma for "distinct".
     sig = 1.0 / np.sqrt(np.maximum(vals[:, 0], 1e-300))
-    dpos = np.linalg.norm(pos_s - pos_s[ar, best][:, None], axis=-1)
-    drot = geometry.rotation_error(rot_s[ar, best][:, None], rot_s)
-    distinct = (dpos > np.minimum(5.0 * sig, 1.0)[:, None] + 1e-6) | (drot > np.minimum(
-        5.0 * sig, 0.5)[:, None] + 1e-6)
+    lim_p = np.broadcast_to(np.minimum(5.0 * sig, 1.0)[:, None], (k, s)).copy()
+    lim_r = np.broadcast_to(np.minimum(5.0 * sig, 0.5)[:, None], (k, s)).copy()
+    if strict is not None:
+        # A minimum on the other side of the anchors' plane is the mirror twin: a separate
+        # pose however near, which the published covariance must cover or a prior rule out.
+        normal, centroid = strict
+        side = np.sign((pos_s - centroid) @ normal)
+        other = side != side[ar, best][:, None]
+        lim_p[other] = lim_r[other] = 1e-4
+    distinct = (dpos > lim_p + 1e-6) | (drot > lim_r + 1e-6)
     close = (cost_s - cost_s[ar, best][:, None]) <= AMBIGUITY_CHI2
-    return distinct & close & (stat_s == STATUS_CONVERGED)
+    return distinct, close
 
 
 def _distinct(pos, rot, idx):
@@ -741,20 +967,20 @@ def _distinct(pos, rot, idx):
     return np.array(keep, int)
 
 
-def _mixture_covariance(pos, rot, cost, best, twins, cov):
-    """Return the covariance of the mixture of the best minimum and its twins.
+def _mixture_covariance(pos, rot, cost, best, twins, cov, twin_covs):
+    """Return the covariance about the best minimum of the mixture of it and its twins.
 
-    Weights are the likelihood ratios exp(-cost/2); spread is measured in the best's frame
-    (position offsets, left rotation offsets), so the bound covers every twin it cannot tell
-    apart instead of claiming one of them.
+    Weights are the likelihood ratios exp(-cost/2). The error of the returned pose is the
+    chosen twin's own error plus its offset from the best (position offset, left rotation
+    offset), so sum_i w_i (P_i + off_i off_i^T): it covers every twin the data cannot tell
+    apart about the pose that is published, not about the mixture's mean.
     """
     idx = np.concatenate([[best], twins])
     w = np.exp(-0.5 * (cost[idx] - cost[best]))
     w = w / w.sum()
     off = np.concatenate([pos[idx] - pos[best], geometry.so3_log(rot[idx] @ rot[best].T)], -1)
-    mean = w @ off
-    dev = off - mean
-    return cov + np.einsum('k,ki,kj->ij', w, dev, dev)
+    covs = np.concatenate([cov[None], twin_covs], 0)
+    return np.einsum('k,kij->ij', w, covs) + np.einsum('k,ki,kj->ij', w, off, off)
 
 
 def _run_hypotheses(run, idx, t0, c0, cap=MAX_ITERATIONS):
@@ -790,11 +1016,13 @@ def _screen_hypotheses(run, idx, t0, c0, reference):
     return sols
 
 
-def _project_yaw(rot, tilt):
-    """Return Rz(yaw) tilt with the yaw closest to rot's."""
+def _project_yaw(rot, tilt, level=None):
+    """Return R_up(yaw) tilt with the yaw (about the host's up axis) closest to rot's."""
     rel = rot @ np.swapaxes(tilt, -1, -2)
+    if level is not None:
+        rel = level @ rel @ np.swapaxes(level, -1, -2)
     yaw = np.arctan2(rel[:, 1, 0], rel[:, 0, 0])
-    return geometry.so3_exp(np.stack([0 * yaw, 0 * yaw, yaw], -1)) @ tilt
+    return _yaw_rotation(yaw, level) @ tilt
 
 
 def _fit_plausible(cost, used, p, z=3.72):
@@ -809,33 +1037,79 @@ def _fit_plausible(cost, used, p, z=3.72):
     return cost <= dof * (1.0 - a + z * np.sqrt(a)) ** 3
 
 
-def _covariance(jac, sw, free, dof, info_prior=None):
-    """Return (CRLB (K, 6, 6) at the estimates from their Jacobians, unobservable texts per K).
+# A rotation direction whose variance exceeds this (rad^2, a std of one radian) is not
+# determined by the data in any useful sense: on SO(3) the local Gaussian model of the CRLB
+# means nothing there, and its tails would make the published covariance overconfident.
+WEAK_ROTATION_VARIANCE = 1.0
 
-    With priors the bound is the posterior one: (range FIM + prior information)^-1.
+
+def _pose_covariance(jac, sw, basis, info_prior=None, bias_sd=None, tilt_sd=None,
+                     unobs_var=None):
+    """Return (pure CRLB (K, 6, 6), published covariance (K, 6, 6), direction texts per K).
+
+    The CRLB is (B^T (J^T W J + prior) B)^-1 mapped back by B (the 4-DOF basis, or I): a
+    pseudo-inverse over the observable directions, NaN-free. The published covariance adds:
+    - the consider term of constant link biases b ~ N(0, diag(bias_sd^2)): the estimate moves
+      by A b with A = B H^-1 B^T J^T W, so + A Sigma_b A^T;
+    - in 4-DOF, the error of the roll/pitch taken as known (std tilt_sd about two axes
+      perpendicular to the yaw axis): its own variance and what it drags into the estimated
+      directions, G Sigma_t G^T with G = B_t - B H^-1 B^T I B_t;
+    - with unobs_var, that variance along each unobservable direction and along rotation
+      directions weaker than WEAK_ROTATION_VARIANCE (the observable part keeps its value).
+    Without unobs_var the covariance of an epoch with an unobservable direction is NaN.
     """
-    jn = (jac * sw[..., None]).reshape(len(jac), -1, 6)
+    k = len(jac)
+    jn = (jac * sw[..., None]).reshape(k, -1, 6)
     info = np.swapaxes(jn, 1, 2) @ jn
     if info_prior is not None:
         info = info + info_prior
-    sel = list(free)
-    names = tuple(AXIS_NAMES[i] for i in free)
-    sub = info if dof == 6 else info[:, sel][:, :, sel]
-    vals, vecs = np.linalg.eigh(sub)
-    bad = ~(vals[:, 0] > UNOBSERVABLE_RCOND * vals[:, -1]) | ~np.all(np.isfinite(vals), -1)
-    safe = np.where(bad[:, None], 1.0, vals)
-    inv = (vecs / safe[:, None, :]) @ np.swapaxes(vecs, 1, 2)
-    cov = np.zeros(info.shape)
-    if dof == 6:
-        cov[:] = inv
+    b = np.broadcast_to(np.eye(6), (k, 6, 6)) if basis is None else basis
+    p = b.shape[-1]
+    red = _reduce(info, b)
+    vals, vecs = np.linalg.eigh(red)
+    finite = np.all(np.isfinite(vals), -1)
+    vals = np.where(finite[:, None], vals, 0.0)
+    vecs = np.where(finite[:, None, None], vecs, np.eye(p))
+    bad = ~(vals > UNOBSERVABLE_RCOND * np.maximum(vals[:, -1:], 0.0)) | ~finite[:, None]
+    inv = np.where(bad, 0.0, 1.0 / np.where(bad, 1.0, vals))
+    red_inv = (vecs * inv[:, None, :]) @ np.swapaxes(vecs, 1, 2)
+    gain = b @ red_inv @ np.swapaxes(b, 1, 2)                      # B H^-1 B^T, (K, 6, 6)
+    crlb = gain.copy()
+    cov = gain.copy()
+    if bias_sd is not None:
+        jb = (jac * (sw * sw * bias_sd)[..., None]).reshape(k, -1, 6)   # J^T W diag(sb), T
+        sens = gain @ np.swapaxes(jb, 1, 2)                             # (K, 6, N)
+        cov += sens @ np.swapaxes(sens, 1, 2)
+    if tilt_sd is not None and basis is not None:
+        up = basis[:, 3:, 3]
+        e1 = np.cross(up, np.where(np.abs(up[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
+        e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
+        e2 = np.cross(up, e1)
+        bt = np.zeros((k, 6, 2))
+        bt[:, 3:, 0], bt[:, 3:, 1] = e1, e2
+        g = bt - gain @ info @ bt
+        cov += tilt_sd ** 2 * (g @ np.swapaxes(g, 1, 2))
+    texts = [[] for _ in range(k)]
+    names = AXIS_NAMES
+    for kk in np.flatnonzero(bad.any(-1)):
+        dirs = (b[kk] @ vecs[kk][:, bad[kk]]).T
+        texts[kk] = [str(UnobservableError(dirs, names))]
+        if unobs_var is not None:
+            cov[kk] += unobs_var * (dirs.T @ dirs)
+    if unobs_var is not None:
+        rvals, rvecs = np.linalg.eigh(cov[:, 3:, 3:])
+        weak = rvals > WEAK_ROTATION_VARIANCE
+        for kk in np.flatnonzero(weak.any(-1)):
+            for j in np.flatnonzero(weak[kk]):
+                if rvals[kk, j] >= 0.5 * unobs_var:
+                    continue                        # already declared unobservable
+                v = np.zeros(6)
+                v[3:] = rvecs[kk, :, j]
+                cov[kk] += (unobs_var - rvals[kk, j]) * np.outer(v, v)
+                texts[kk].append(f'pose: weak rotation {describe_direction(v, names)} (CRLB '
+                                 f'std {np.sqrt(rvals[kk, j]):.2f} rad): declared unobservable')
     else:
-        # Roll and pitch are not estimated in 4-DOF: zero variance says "taken as given".
-        cov[:, np.array(sel)[:, None], np.array(sel)[None, :]] = inv
-    cov[bad] = np.nan
-    unobs = [[] for _ in range(len(jac))]
-    for k in np.flatnonzero(bad):
-        try:
-            invert_information(sub[k], names)
-        except UnobservableError as exc:
-            unobs[k] = [str(exc)]
-    return cov, unobs
+        nan = bad.any(-1)
+        cov[nan] = np.nan
+        crlb[nan] = np.nan
+    return crlb, 0.5 * (cov + np.swapaxes(cov, 1, 2)), texts

@@ -44,6 +44,17 @@ class TrackerConfig:
     # published covariance stay honest. 0 disables it.
     adaptive_sigma_window: int = 50
     adaptive_sigma_threshold: float = 1.2
+    # Constant per-link offsets (antenna delays, cables) that the pose absorbs, so no residual
+    # shows them: a consider term in the published covariance. 0.12 m is the RMS offset of an
+    # uncalibrated radio in recorded data (mean +0.04 m, spread 0.11 m across links); a loaded
+    # calibration replaces it per link by that link's bias standard error.
+    link_bias_sigma: float = 0.12
+    # Epochs with an unobservable direction (e.g. two flat arrays at equal heights) are
+    # published with this variance (m^2, rad^2) along it, instead of being withheld.
+    publish_unobservable: bool = True
+    unobservable_variance: float = 1e6
+    # 4-DOF without fresh gravity assumes level robots: the std (rad) of that assumption.
+    level_sigma: float = 0.05
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad setting."""
@@ -55,7 +66,8 @@ class TrackerConfig:
             raise ValueError(f'half_space: must be one of {HALF_SPACES}, got '
                              f'{self.half_space!r}')
         for name in ('range_sigma', 'max_range_age', 'loss_scale', 'gate_sigma',
-                     'gravity_sigma', 'imu_timeout', 'prior_timeout', 'max_residual_rms'):
+                     'gravity_sigma', 'imu_timeout', 'prior_timeout', 'max_residual_rms',
+                     'unobservable_variance', 'level_sigma'):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0.0:
                 raise ValueError(f'{name}: must be a positive number, got {v!r}')
@@ -63,6 +75,9 @@ class TrackerConfig:
                 self.adaptive_sigma_window < 0:
             raise ValueError('adaptive_sigma_window: must be a whole number of epochs >= 0, '
                              f'got {self.adaptive_sigma_window!r}')
+        if not (np.isfinite(self.link_bias_sigma) and self.link_bias_sigma >= 0.0):
+            raise ValueError('link_bias_sigma: must be a std in metres >= 0, got '
+                             f'{self.link_bias_sigma!r}')
         if not self.adaptive_sigma_threshold >= 1.0:
             raise ValueError('adaptive_sigma_threshold: must be >= 1 (a ratio of real to stated '
                              f'noise), got {self.adaptive_sigma_threshold!r}')
@@ -102,6 +117,15 @@ class Tracker:
         self.last_priors = ''      # which priors the last solve used
         self._scale_samples = deque(maxlen=max(self.config.adaptive_sigma_window, 1))
         self.sigma_scale = 1.0     # factor applied to every range sigma (adaptive_sigma_*)
+        # Per-link std of the bias left in the ranges: the calibration's standard error where
+        # a link was calibrated, else the configured link_bias_sigma.
+        self.bias_sigma = np.full((layout.m, layout.n), self.config.link_bias_sigma)
+        if calibration is not None and calibration.bias_stderr is not None:
+            se = np.asarray(calibration.bias_stderr, float)
+            self.bias_sigma = np.where(np.isfinite(se), se, self.bias_sigma)
+        self.has_twin = layout.checked_coplanar()
+        self.twin_resolved = False         # the tracked pose's mirror twin was ruled out
+        self.twin_unresolved_since = None  # ns stamp since when it is not (None: resolved)
 
     def add_gravity(self, robot: str, up, stamp: int):
         """Store a robot's measured up direction (in its own frame); return None or a reason."""
@@ -214,14 +238,23 @@ class Tracker:
             epoch.sigma = epoch.sigma * self.sigma_scale
         prior, gravity = self._priors_for(epoch.stamp)
         kw = dict(dof=c.dof, loss=c.loss, loss_scale=c.loss_scale, prior=prior,
-                  gravity=gravity, half_space=c.half_space)
-        if c.dof == 4 and gravity is not None:
+                  gravity=gravity, half_space=c.half_space, link_bias_sigma=self.bias_sigma,
+                  unobservable_variance=c.unobservable_variance if c.publish_unobservable
+                  else None)
+        if c.dof == 4:
             # 4-DOF takes roll and pitch as known: from the gravity directions when fresh
-            # (the rotation taking the tracked robot's up onto the host's), else level.
-            kw['tilt'] = geometry.align_vectors(gravity[1], gravity[0])
+            # (the rotation taking the tracked robot's up onto the host's, the yaw turning
+            # about the host's up), else level; their error is carried into the covariance.
             kw['gravity'] = None
+            if gravity is not None:
+                kw.update(tilt=geometry.align_vectors(gravity[1], gravity[0]), up=gravity[0],
+                          tilt_sigma=c.gravity_sigma)
+            else:
+                kw['tilt_sigma'] = c.level_sigma
         try:
-            res = estimate_pose(self.layout, epoch.ranges, epoch.sigma, initial=initial, **kw)
+            res = estimate_pose(self.layout, epoch.ranges, epoch.sigma, initial=initial,
+                                carry_resolution=initial is not None and self.twin_resolved,
+                                **kw)
             res = self._gate(epoch, res, kw, need)
         except ValueError:                    # defensive: the buffer only passes valid data
             return self._skip(epoch.stamp, 'solver_input_error', epoch=epoch)
@@ -235,10 +268,30 @@ class Tracker:
             return self._skip(epoch.stamp, 'residual_too_large', res, epoch)
         if res.ambiguous:
             self.stats['ambiguous'] += 1
+        if res.unobservable:
+            self.stats['unobservable_published'] += 1
         self.stats['published'] += 1
         self.last = (epoch.stamp, res.position, res.rotation)
+        self._update_twin(res, epoch.stamp)
         self._update_sigma_scale(res, epoch, c.dof)
         return TrackOutput(epoch.stamp, res, True, '', epoch)
+
+    def _update_twin(self, res: PoseResult, stamp: int) -> None:
+        """Track whether the published pose's mirror twin is ruled out, and since when not."""
+        if not self.has_twin:
+            return
+        self.twin_resolved = res.resolution in ('half_space', 'prior', 'data', 'continuity')
+        if self.twin_resolved:
+            self.twin_unresolved_since = None
+        elif self.twin_unresolved_since is None:
+            self.twin_unresolved_since = stamp
+
+    def twin_unresolved_seconds(self, stamp: Optional[int] = None) -> float:
+        """Return how long (s, up to stamp or the last pose) the mirror twin is unresolved."""
+        if self.twin_unresolved_since is None:
+            return 0.0
+        ref = stamp if stamp is not None else (self.last[0] if self.last else 0)
+        return max(ref - self.twin_unresolved_since, 0) * 1e-9
 
     def _update_sigma_scale(self, res: PoseResult, epoch: Epoch, dof: int) -> None:
         """Track the ratio of real to stated range noise from recent fits."""
@@ -249,8 +302,16 @@ class Tracker:
         # Each epoch's sum of squared residuals in stated-sigma units (the current scale
         # undone) over its chi-square median estimates the variance ratio; the median over
         # the window ignores the epochs that outliers spoil.
-        z = res.residuals / (epoch.sigma / self.sigma_scale)
-        self._scale_samples.append(float(np.nansum(z * z)) / chi2.median(free))
+        stated = epoch.sigma / self.sigma_scale
+        z = res.residuals / stated
+        # The residuals hold the noise and the part of the link biases the pose did not
+        # absorb (about free/used of their energy): that part is in the covariance already
+        # (the consider term), so it is taken out here instead of inflating sigma for it.
+        used = np.isfinite(z)
+        bias = float(np.sum((self.bias_sigma / stated)[used] ** 2)) * free / max(int(
+            used.sum()), 1)
+        self._scale_samples.append(max(float(np.nansum(z * z)) - bias, 0.0)
+                                   / chi2.median(free))
         if len(self._scale_samples) < min(10, window):
             return
         ratio = float(np.sqrt(np.median(self._scale_samples)))
@@ -272,6 +333,7 @@ class Tracker:
         # Warm from the estimate: if the outliers had pulled it into a wrong basin, the clean
         # fit fails the chi-square test and estimate_pose retries from every hypothesis.
         again = estimate_pose(self.layout, ranges, epoch.sigma,
-                              initial=(res.position, res.rotation), **kw)
+                              initial=(res.position, res.rotation),
+                              carry_resolution=res.resolution != '', **kw)
         self.stats['gated_resolves'] += 1
         return again
