@@ -145,7 +145,10 @@ def score(layout, pos, rot, outs):
         er.append(np.linalg.norm(e[3:]))
         amb.append(bool(r.ambiguous))
         sep = np.linalg.norm(twin_t[k] - pos[k])
-        wrong.append(sep > 0.3 and np.linalg.norm(r.position - twin_t[k]) < ep[-1])
+        # On the wrong twin: clearly nearer the truth's mirror image than the truth (within
+        # half the distance), where the two are apart at all (an estimate on the anchors'
+        # plane, halfway, is on neither).
+        wrong.append(sep > 0.3 and np.linalg.norm(r.position - twin_t[k]) < 0.5 * ep[-1])
     ep, er, nees, amb, wrong, dof = map(np.array, (ep, er, nees, amb, wrong, dof))
     n = len(ep)
     if not n:

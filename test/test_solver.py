@@ -101,8 +101,13 @@ def test_result_fields_are_consistent_with_the_model_and_the_crlb(paper_layout):
     assert np.allclose(res.residuals, d - predicted, atol=1e-12)
     assert res.cost == pytest.approx(np.sum((res.residuals / sigma) ** 2), rel=1e-12)
     assert res.residual_rms == pytest.approx(np.sqrt(np.mean(res.residuals ** 2)))
-    assert np.allclose(res.covariance, crlb_covariance(paper_layout, res.position,
-                                                       res.rotation, sigma), rtol=1e-9)
+    assert np.allclose(res.crlb, crlb_covariance(paper_layout, res.position,
+                                                 res.rotation, sigma), rtol=1e-9)
+    # The published covariance adds the bend of the likelihood's valley (orbit chart): never
+    # below the bound, and at the paper's 10 m within a few percent of it.
+    extra = np.linalg.eigvalsh(res.covariance - res.crlb)
+    assert extra.min() > -1e-9 * np.abs(res.crlb).max()
+    assert np.trace(res.covariance) == pytest.approx(np.trace(res.crlb), rel=0.1)
     assert np.allclose(geometry.quaternion_to_rotation(res.quaternion), res.rotation,
                        atol=1e-12)
     assert res.quaternion[3] >= 0.0
@@ -221,12 +226,16 @@ def test_half_space_resolves_the_mirror_twin_and_unresolved_covariance_spans_bot
     assert not above.ambiguous and above.resolution == 'half_space'
     assert np.allclose(above.position, pos, atol=EXACT)
     assert np.allclose(below.position, pos * [1.0, 1.0, -1.0], atol=EXACT)
-    assert np.allclose(above.covariance, crlb_covariance(lay, above.position, above.rotation,
-                                                         SIGMA), rtol=1e-9)
-    # Unresolved: the moment-matched mixture of twins 5 m apart in z has a z variance of the
-    # order of 2.5^2 (6.25 for equal weights), never one twin's CRLB (0.085^2 m^2 here).
+    assert np.allclose(above.crlb, crlb_covariance(lay, above.position, above.rotation,
+                                                   SIGMA), rtol=1e-9)
+    # Unresolved: exact twins (3 tags are flat) fit equally, w = 1/2 each. About the published
+    # twin the other sits 5 m away in z, so the z variance is 1/2 * 5^2 plus the twins' own
+    # (0.085^2 m^2 here): 12.5, not the 6.25 of the spread about the twins' mean.
     auto = estimate_pose(lay, d, SIGMA)
-    assert auto.ambiguous and auto.covariance[2, 2] > 0.5 * 2.5 ** 2
+    assert auto.ambiguous
+    own = 0.5 * (auto.crlb[2, 2] + crlb_covariance(lay, *(
+        (a['position'], a['rotation']) for a in auto.alternatives[:1]).__next__(), SIGMA)[2, 2])
+    assert auto.covariance[2, 2] == pytest.approx(0.5 * 5.0 ** 2 + own, rel=0.02)
 
 
 def test_coplanar_ambiguity_is_flagged_in_batches_too():

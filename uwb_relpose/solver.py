@@ -797,6 +797,54 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     # The allowed side of the anchor plane first, then converged solutions, then the cost.
     allowed = _half_space_mask(layout, pos_s, half_space)
     best = np.lexsort((cost_s, ~conv_s, ~allowed), axis=-1)[:, 0]
+    if mirror_always:
+        # On the anchors' plane the ranges' gradient across it vanishes by symmetry, so a start
+        # there (a multilateration whose sphere missed, a track through equal heights) can stop
+        # on that saddle. A start lifted off the plane descends to the minima on either side.
+        normal, centroid = layout.anchor_plane()
+        height = (pos_s[ar, best] - centroid) @ normal
+        flat = np.flatnonzero(np.abs(height) < 1e-3)
+        if flat.size:
+            lift = np.maximum(0.05 * np.linalg.norm(pos_s[flat, best[flat]] - centroid, axis=-1),
+                              0.05)
+            t_l = pos_s[flat, best[flat]] + lift[:, None] * normal
+            more = _run_hypotheses(run, flat, t_l[:, None], rot_s[flat, best[flat]][:, None])
+            sols = [pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s]
+            sols = [np.concatenate([a, a[:, :1]], 1) for a in sols]
+            for a, b in zip(sols, more):
+                a[flat, -1:] = b
+            sols[3][:, -1] = np.where(np.isin(ar, flat), sols[3][:, -1], 0)
+            sols[4][:, -1] = np.where(np.isin(ar, flat), sols[4][:, -1], STATUS_MAX_ITER)
+            pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s = sols
+            cost_s = np.where(np.isfinite(cost_s), cost_s, np.inf)
+            conv_s = stat_s == STATUS_CONVERGED
+            allowed = _half_space_mask(layout, pos_s, half_space)
+            best = np.lexsort((cost_s, ~conv_s, ~allowed), axis=-1)[:, 0]
+    exact = layout_twin_exact(layout)
+    if exact:
+        # Flat tags over flat anchors: the best's mirror image fits the ranges exactly as well.
+        # Solved from there, it is the twin minimum that the priors (if any) leave; one that
+        # falls back onto the best had no minimum left on the other side.
+        tm, cm = _mirror_pose(layout, pos_s[ar, best], rot_s[ar, best], free, tilt_k, level)
+        # Apart in the data's own metric: the quadratic cost of the step to the mirror image
+        # (off^T I off) beyond the ambiguity band. A mirror image within the best's own
+        # uncertainty (the twins merged near the anchors' plane) raises no twin question.
+        jn = (jac_s[ar, best] * sw[..., None]).reshape(k, -1, 6)
+        info_b = np.swapaxes(jn, 1, 2) @ jn
+        if priors is not None:
+            info_b = info_b + priors.information(rot_s[ar, best])
+        off = np.concatenate([tm - pos_s[ar, best],
+                              geometry.so3_log(cm @ np.swapaxes(rot_s[ar, best], 1, 2))], -1)
+        apart = np.einsum('ki,kij,kj->k', off, info_b, off) > AMBIGUITY_CHI2
+        # What the priors alone hold against the mirror image as it is (not re-solved).
+        prior_gap = _cost(layout, d0, sw, tm, cm, loss, loss_scale, priors) - cost_s[ar, best]
+        more = _run_hypotheses(run, ar, tm[:, None], cm[:, None])
+        sols = [np.concatenate([a, b], 1) for a, b in
+                zip([pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s], more)]
+        pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s = sols
+        cost_s = np.where(np.isfinite(cost_s), cost_s, np.inf)
+        conv_s = stat_s == STATUS_CONVERGED
+        allowed = _half_space_mask(layout, pos_s, half_space)
     twin, close = _twins(pos_s, rot_s, cost_s, best, jac_s, sw,
                          strict=layout.anchor_plane() if mirror_always else None)
     twin &= conv_s
@@ -807,16 +855,12 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         # a twin minimum that the priors made clearly worse is evidence (one that merged with
         # the best, near the anchors' plane, tells nothing). 3-D tags: a twin that fits clearly
         # worse, or fell back onto the best, is ruled out by the priors or by the data.
-        if layout_twin_exact(layout):
-            ruled = np.zeros(k, bool)
-            if priors is not None:
-                # The ranges fit the mirror image of the best exactly as well: what the priors
-                # add there is the whole evidence against it.
-                tm, cm = _mirror_pose(layout, pos_s[ar, best], rot_s[ar, best], free, tilt_k,
-                                      level)
-                gap = _cost(layout, d0, sw, tm, cm, loss, loss_scale, priors) - \
-                    cost_s[ar, best]
-                ruled = gap > AMBIGUITY_CHI2
+        if exact:
+            fell_back = ~twin[:, -1] & conv_s[:, -1]
+            # Falling back is evidence only where the priors also weigh against the image
+            # itself: a weakly held direction (a flat valley) lets a re-solve drift back.
+            ruled = apart & (priors is not None) & ((fell_back & (prior_gap > AMBIGUITY_CHI2))
+                                                    | (twin & ~close).any(1))
         else:
             ruled = np.ones(k, bool)
         for kk in np.flatnonzero(ruled & ~cand.any(1)):
@@ -839,7 +883,12 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     cov_args = dict(bias_sd=bias_sd, tilt_sd=None if dof == 6 else tilt_sigma,
                     unobs_var=unobservable_variance)
     info_prior = None if priors is None else priors.information(rot)
-    crlb, cov, unobs = _pose_covariance(jac_s[ar, best], sw, basis, info_prior, **cov_args)
+    center = layout.anchors.mean(0)
+    # The orbit chart turns the tracked robot about axes across the line of sight: a 6-DOF
+    # chart (in 4-DOF the pose stays on the given tilt).
+    orbit = (lambda p_, r_: (p_, r_, center)) if dof == 6 else (lambda p_, r_: None)
+    crlb, cov, unobs = _pose_covariance(jac_s[ar, best], sw, basis, info_prior,
+                                        pose=orbit(pos, rot), **cov_args)
     amb = cand.any(1)
     alts = [[] for _ in range(k)]
     pairs = [(kk, _distinct(pos_s[kk], rot_s[kk], np.flatnonzero(cand[kk])))
@@ -852,7 +901,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
             rot_s[kk_all, jj_all])
         _, tw_cov, _ = _pose_covariance(
             jac_s[kk_all, jj_all], sw[kk_all], None if basis is None else basis[kk_all],
-            tw_prior, bias_sd=None if bias_sd is None else bias_sd[kk_all],
+            tw_prior, pose=orbit(pos_s[kk_all, jj_all], rot_s[kk_all, jj_all]), bias_sd=None if bias_sd is None else bias_sd[kk_all],
             tilt_sd=cov_args['tilt_sd'], unobs_var=unobservable_variance)
         at = 0
         for kk, tw in pairs:
@@ -1044,7 +1093,7 @@ WEAK_ROTATION_VARIANCE = 1.0
 
 
 def _pose_covariance(jac, sw, basis, info_prior=None, bias_sd=None, tilt_sd=None,
-                     unobs_var=None):
+                     unobs_var=None, pose=None):
     """Return (pure CRLB (K, 6, 6), published covariance (K, 6, 6), direction texts per K).
 
     The CRLB is (B^T (J^T W J + prior) B)^-1 mapped back by B (the 4-DOF basis, or I): a
@@ -1054,6 +1103,8 @@ def _pose_covariance(jac, sw, basis, info_prior=None, bias_sd=None, tilt_sd=None
     - in 4-DOF, the error of the roll/pitch taken as known (std tilt_sd about two axes
       perpendicular to the yaw axis): its own variance and what it drags into the estimated
       directions, G Sigma_t G^T with G = B_t - B H^-1 B^T I B_t;
+    - pose = (positions, rotations, host array centre): the bend of the likelihood's valley
+      (see _orbit_covariance), for the observable epochs;
     - with unobs_var, that variance along each unobservable direction and along rotation
       directions weaker than WEAK_ROTATION_VARIANCE (the observable part keeps its value).
     Without unobs_var the covariance of an epoch with an unobservable direction is NaN.
@@ -1089,6 +1140,10 @@ def _pose_covariance(jac, sw, basis, info_prior=None, bias_sd=None, tilt_sd=None
         bt[:, 3:, 0], bt[:, 3:, 1] = e1, e2
         g = bt - gain @ info @ bt
         cov += tilt_sd ** 2 * (g @ np.swapaxes(g, 1, 2))
+    if pose is not None:
+        ok = ~bad.any(-1)
+        if ok.any():
+            cov[ok] = _orbit_covariance(cov[ok], pose[0][ok], pose[1][ok], pose[2])
     texts = [[] for _ in range(k)]
     names = AXIS_NAMES
     for kk in np.flatnonzero(bad.any(-1)):
@@ -1113,3 +1168,65 @@ def _pose_covariance(jac, sw, basis, info_prior=None, bias_sd=None, tilt_sd=None
         cov[nan] = np.nan
         crlb[nan] = np.nan
     return crlb, 0.5 * (cov + np.swapaxes(cov, 1, 2)), texts
+
+
+# Beyond this std (rad) of the bearing seen from the host the orbit chart's sigma points
+# would wrap around the host: the covariance is left to its linear value there.
+ORBIT_MAX_BEARING_STD = 0.5
+
+
+def _orbit_covariance(cov: np.ndarray, pos: np.ndarray, rot: np.ndarray,
+                      center: np.ndarray) -> np.ndarray:
+    """Return the second moment about the estimate of an error Gaussian in the orbit chart.
+
+    Ranges between two small arrays fix the distance and the robots' relative bearings well,
+    not where on the circle about the host the tracked robot sits: the likelihood's valley is
+    an arc (a banana), the tracked robot turning with its bearing. A Cartesian covariance of
+    that arc's width says nothing of its bend, so an error along it looks like tens of sigma
+    radially. In the chart xi = (s, a1, a2, psi) with t = c + exp(a) (t_hat - c) (1 + s/rho)
+    and C = exp(a) exp(psi) C_hat (a about the two axes across the line of sight) the valley
+    is straight: the linear covariance is mapped into that chart, its unscented sigma points
+    are mapped back exactly, and what their second moment about the estimate adds to cov is
+    added (nothing where the bend is negligible).
+    """
+    k = len(cov)
+    v = pos - center
+    rho = np.maximum(np.linalg.norm(v, axis=-1), 1e-9)
+    u = v / rho[:, None]
+    e1 = np.cross(u, np.where(np.abs(u[:, 2:]) < 0.9, [[0.0, 0, 1]], [[1.0, 0, 0]]))
+    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
+    e2 = np.cross(u, e1)
+    perp = np.stack([e1, e2], -1)                                       # (K, 3, 2)
+    # d(pose) = M d(xi) at xi = 0 (left rotation error, wire order).
+    m = np.zeros((k, 6, 6))
+    m[:, :3, 0] = u
+    m[:, :3, 1:3] = -geometry.skew(v) @ perp
+    m[:, 3:, 1:3] = perp
+    m[:, 3:, 3:] = np.eye(3)
+    minv = np.linalg.inv(m)
+    p_xi = minv @ cov @ np.swapaxes(minv, 1, 2)
+    p_xi = 0.5 * (p_xi + np.swapaxes(p_xi, 1, 2))
+    vals, vecs = np.linalg.eigh(p_xi)
+    bearing_sd = np.sqrt(np.maximum(np.diagonal(p_xi, axis1=1, axis2=2)[:, 1:3], 0.0)).max(-1)
+    use = np.all(vals > -1e-12 * np.abs(vals).max(-1, keepdims=True), -1) & \
+        (bearing_sd <= ORBIT_MAX_BEARING_STD)
+    if not use.any():
+        return cov
+    n = 6
+    root = vecs[use] * np.sqrt(np.maximum(vals[use], 0.0) * n)[:, None, :]
+    pts = np.concatenate([np.swapaxes(root, 1, 2), -np.swapaxes(root, 1, 2)], 1)  # (K, 12, 6)
+    s_, a, psi = pts[..., 0], pts[..., 1:3], pts[..., 3:]
+    turn_vec = np.einsum('kab,ksb->ksa', perp[use], a)
+    turn = geometry.so3_exp(turn_vec)                                   # (K, 12, 3, 3)
+    vu, rhou = v[use], rho[use]
+    scaled = vu[:, None, :] * (1.0 + s_ / rhou[:, None])[..., None]
+    t_pts = np.einsum('ksab,ksb->ksa', turn, scaled) - vu[:, None, :]     # t - t_hat
+    r_pts = turn @ geometry.so3_exp(psi)                                # C C_hat^T
+    err = np.concatenate([t_pts, geometry.so3_log(r_pts)], -1)          # (K, 12, 6)
+    moment = np.einsum('ksi,ksj->kij', err, err) / (2 * n)
+    # Only what the bend adds is taken (the positive part of moment - cov): the sigma points'
+    # small losses elsewhere would otherwise claim better than the bound.
+    dv, dvec = np.linalg.eigh(moment - cov[use])
+    out = cov.copy()
+    out[use] += (dvec * np.maximum(dv, 0.0)[:, None, :]) @ np.swapaxes(dvec, 1, 2)
+    return out
