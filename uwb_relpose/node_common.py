@@ -17,6 +17,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import qos_profile_sensor_data, QoSProfile
 
 from uwb_relpose import geometry
+from uwb_relpose.fleet import Fleet, fleet_from_parameters, Robot
 from uwb_relpose.layout import Layout, LayoutError
 
 DESCRIPTIONS = {
@@ -26,6 +27,9 @@ DESCRIPTIONS = {
     'anchor_positions': 'Anchor positions in FG, flat [x0, y0, z0, x1, ...] metres.',
     'host_frame': 'Frame of the host robot that carries the anchors (FG).',
     'tracked_frame': 'Frame of the tracked robot that carries the tags (FB).',
+    'robots': 'Names of the tracked robots, each with its own <name>.tag_ids, '
+              '<name>.tag_positions and <name>.tracked_frame; empty: the single robot of '
+              'tag_ids/tag_positions (topics without a robot prefix).',
 }
 
 
@@ -79,14 +83,67 @@ def declare_layout(node) -> Layout:
         raise StartupError(str(exc)) from None
 
 
-def ranges_qos(layout: Layout) -> QoSProfile:
+def declare_fleet(node, tracked_frame: str = 'tracked') -> Fleet:
+    """Declare `robots` and the layout parameters of every robot; return the checked Fleet.
+
+    With `robots` empty this is the single-robot layout of declare_layout(), unchanged, whose
+    robot takes the node's own tracked_frame parameter.
+    """
+    d = descriptor('robots', DESCRIPTIONS['robots'])
+    try:
+        names = node.declare_parameter('robots', Parameter.Type.STRING_ARRAY, d).value
+    except Exception as exc:
+        raise StartupError(f'robots: {exc}; give a list of names, e.g. [robot1, robot2]') \
+            from None
+    if not names:
+        return Fleet([Robot('', declare_layout(node), tracked_frame)])
+    arrays = {'anchor_ids': Parameter.Type.STRING_ARRAY,
+              'anchor_positions': Parameter.Type.DOUBLE_ARRAY,
+              'tag_ids': Parameter.Type.STRING_ARRAY,
+              'tag_positions': Parameter.Type.DOUBLE_ARRAY}
+    params = {'robots': list(names)}
+    for name, ptype in arrays.items():
+        params[name] = _declare_array(node, name, ptype, DESCRIPTIONS[name])
+    for robot in names:
+        if not isinstance(robot, str) or not robot.replace('_', '').isalnum():
+            continue               # fleet_from_parameters names the bad robot name
+        for key, ptype, text in (
+                ('tag_ids', Parameter.Type.STRING_ARRAY, f'Ids of the tags on {robot}.'),
+                ('tag_positions', Parameter.Type.DOUBLE_ARRAY,
+                 f'Tag positions in {robot}\'s frame, flat [x0, y0, z0, ...] metres.')):
+            params[f'{robot}.{key}'] = _declare_array(node, f'{robot}.{key}', ptype, text)
+        params[f'{robot}.tracked_frame'] = declare(
+            node, f'{robot}.tracked_frame', robot, f'Frame of {robot} (its pose\'s child '
+            'frame); defaults to the robot name.')
+    try:
+        return fleet_from_parameters(params)
+    except LayoutError as exc:
+        raise StartupError(str(exc)) from None
+
+
+def _declare_array(node, name: str, ptype, text: str):
+    try:
+        value = node.declare_parameter(name, ptype, descriptor(name, text)).value
+    except Exception as exc:
+        raise StartupError(f'{name}: {exc}; give a list (see config/multi_robot.yaml)') from None
+    return None if value is None else list(value)
+
+
+def ranges_qos(layout) -> QoSProfile:
     """Return qos_profile_sensor_data with a history deep enough for bursts of ranges.
 
     The stock depth of 5 drops most of an epoch when a driver (or sim_ranges' burst schedule)
     sends all m x n pairs at once; 4 epochs of history keep them while staying best-effort.
+    `layout` is a Layout, a Fleet (every robot's pairs share the one topic) or a pair count.
     """
+    if isinstance(layout, Fleet):
+        pairs = sum(r.layout.m * r.layout.n for r in layout.robots)
+    elif isinstance(layout, Layout):
+        pairs = layout.m * layout.n
+    else:
+        pairs = int(layout)
     qos = copy.copy(qos_profile_sensor_data)
-    qos.depth = max(qos_profile_sensor_data.depth, 4 * layout.m * layout.n)
+    qos.depth = max(qos_profile_sensor_data.depth, 4 * pairs)
     return qos
 
 
@@ -145,15 +202,21 @@ def pose_arrays(pose: Pose):
             geometry.quaternion_to_rotation(np.array([o.x, o.y, o.z, o.w])))
 
 
-def diagnostic_array(node, name: str, level: int, message: str, values: dict,
-                     hardware_id: str = '') -> DiagnosticArray:
-    """Return a DiagnosticArray with one status whose values are str()-ed."""
+def diagnostic_status(name: str, level: int, message: str, values: dict,
+                      hardware_id: str = '') -> DiagnosticStatus:
+    """Return a DiagnosticStatus whose values are str()-ed."""
     status = DiagnosticStatus(level=bytes([level]), name=name, message=message,
                               hardware_id=hardware_id)
     status.values = [KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()]
+    return status
+
+
+def diagnostic_array(node, name: str, level: int, message: str, values: dict,
+                     hardware_id: str = '', more=()) -> DiagnosticArray:
+    """Return a DiagnosticArray with one status (and any `more` statuses after it)."""
     arr = DiagnosticArray()
     arr.header.stamp = node.get_clock().now().to_msg()
-    arr.status = [status]
+    arr.status = [diagnostic_status(name, level, message, values, hardware_id), *more]
     return arr
 
 
