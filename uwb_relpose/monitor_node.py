@@ -5,25 +5,42 @@
 Each line: poses received in the last second, the position and rotation error of the latest
 pose against the ground truth at its stamp, beside the CRLB 1-sigma (sqrt of the trace of the
 published covariance blocks), and the running NEES (normalised estimation error squared,
-expected 6 for a consistent estimator).
+expected 6 for a consistent estimator). With `robots` set (the multi-robot layout file) it
+prints one line per robot and second, from `<robot>/uwb/pose` and `<robot>/uwb/ground_truth`.
 """
 
 from collections import deque
+from functools import partial
 
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 import numpy as np
 from rclpy.node import Node
+from rclpy.parameter import Parameter
+from scipy.stats import chi2
 
 from uwb_relpose import geometry
 from uwb_relpose import node_common as nc
 from uwb_relpose.crlb import crlb_errors
+from uwb_relpose.fleet import check_robot_names
 
 
 STARTUP_GRACE = 30.0       # s to wait for the first pose before counting without one
 
 
+class RobotErrors:
+    """One robot's ground truth buffer and error rows."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.truth = deque(maxlen=2000)
+        self.rows = []
+        self.count = 0             # poses since the last printed line
+        self.epochs = 0            # ground-truth epochs since the monitor started counting
+        self.poses = 0             # poses since then (poses / epochs: epochs lost)
+
+
 class MonitorNode(Node):
-    """Compare uwb/pose with uwb/ground_truth."""
+    """Compare uwb/pose with uwb/ground_truth, per robot when `robots` is set."""
 
     NODE_NAME = 'monitor'
 
@@ -31,27 +48,38 @@ class MonitorNode(Node):
         super().__init__(self.NODE_NAME, **kwargs)
         self.duration = nc.declare(self, 'duration', 0.0, 'Stop this many seconds after the '
                                    'first pose (0: run until interrupted).', lo=0.0, hi=1e6)
-        self.truth = deque(maxlen=2000)
-        self.rows = []
-        self.count = 0
+        names = self.declare_parameter('robots', Parameter.Type.STRING_ARRAY, nc.descriptor(
+            'robots', nc.DESCRIPTIONS['robots'])).value or []
+        bad = check_robot_names(names)
+        if bad is not None:
+            raise nc.StartupError(f'robots: {bad!r} is not a valid robot name')
+        self.robots = [RobotErrors(n) for n in names] or [RobotErrors('')]
         self.exit_code = None
         self.first = None          # when the first pose arrived (the duration starts then)
-        self.create_subscription(PoseStamped, 'uwb/ground_truth', self._on_truth, 100)
-        self.create_subscription(PoseWithCovarianceStamped, 'uwb/pose', self._on_pose, 100)
+        for robot in self.robots:
+            prefix = f'{robot.name}/' if robot.name else ''
+            self.create_subscription(PoseStamped, f'{prefix}uwb/ground_truth',
+                                     partial(self._on_truth, robot), 100)
+            self.create_subscription(PoseWithCovarianceStamped, f'{prefix}uwb/pose',
+                                     partial(self._on_pose, robot), 100)
         self.start = self.get_clock().now().nanoseconds * 1e-9
         self.create_timer(1.0, self._on_second)
-        print(f'{"t[s]":>5} {"poses":>5} {"pos_err[m]":>10} {"crlb_pos[m]":>11} '
+        self.named = bool(names)
+        head = f'{"robot":>8} ' if self.named else ''
+        print(f'{"t[s]":>5} {head}{"poses":>5} {"pos_err[m]":>10} {"crlb_pos[m]":>11} '
               f'{"rot_err[rad]":>12} {"crlb_rot[rad]":>13} {"NEES":>6}', flush=True)
 
-    def _on_truth(self, msg: PoseStamped) -> None:
+    def _on_truth(self, robot: RobotErrors, msg: PoseStamped) -> None:
         pos, rot = nc.pose_arrays(msg.pose)
-        self.truth.append((nc.to_seconds(msg.header.stamp), pos, rot))
+        robot.truth.append((nc.to_seconds(msg.header.stamp), pos, rot))
+        if self.first is not None:
+            robot.epochs += 1
 
-    def _on_pose(self, msg: PoseWithCovarianceStamped) -> None:
-        if not self.truth:
+    def _on_pose(self, robot: RobotErrors, msg: PoseWithCovarianceStamped) -> None:
+        if not robot.truth:
             return
         stamp = nc.to_seconds(msg.header.stamp)
-        truth = _interpolate(self.truth, stamp)
+        truth = _interpolate(robot.truth, stamp)
         if truth is None:
             return
         pos, rot = nc.pose_arrays(msg.pose.pose)
@@ -59,45 +87,56 @@ class MonitorNode(Node):
         err = np.concatenate([pos - truth[0], geometry.so3_log(rot @ truth[1].T)])
         # 4-DOF poses carry zero roll/pitch variance: the pseudo-inverse scores the rest.
         nees = float(err @ np.linalg.pinv(cov, hermitian=True) @ err)
-        self.rows.append((np.linalg.norm(err[:3]), np.linalg.norm(err[3:]),
-                          *crlb_errors(cov), nees))
-        self.count += 1
+        robot.rows.append((np.linalg.norm(err[:3]), np.linalg.norm(err[3:]),
+                           *crlb_errors(cov), nees))
+        robot.count += 1
+        if self.first is not None:
+            robot.poses += 1
 
     def _on_second(self) -> None:
         now = self.get_clock().now().nanoseconds * 1e-9
-        if not self.rows and now - self.start < STARTUP_GRACE:
+        if not any(r.rows for r in self.robots) and now - self.start < STARTUP_GRACE:
             # The nodes take a few seconds to start (imports, discovery): the duration counts
             # from the first pose, so a short demo still shows its full length of tracking.
             return
         if self.first is None:
             self.first = now - 1.0
         t = now - self.first
-        if self.rows:
-            e_pos, e_rot, c_pos, c_rot, _ = self.rows[-1]
-            nees = np.mean([r[4] for r in self.rows])
-            print(f'{t:5.1f} {self.count:5d} {e_pos:10.3f} {c_pos:11.3f} {e_rot:12.3f} '
-                  f'{c_rot:13.3f} {nees:6.2f}', flush=True)
-        else:
-            print(f'{t:5.1f} {0:5d}  (no pose yet)', flush=True)
-        self.count = 0
+        for robot in self.robots:
+            head = f'{robot.name:>8} ' if self.named else ''
+            if robot.rows:
+                e_pos, e_rot, c_pos, c_rot, _ = robot.rows[-1]
+                nees = np.mean([r[4] for r in robot.rows])
+                print(f'{t:5.1f} {head}{robot.count:5d} {e_pos:10.3f} {c_pos:11.3f} '
+                      f'{e_rot:12.3f} {c_rot:13.3f} {nees:6.2f}', flush=True)
+            else:
+                print(f'{t:5.1f} {head}{0:5d}  (no pose yet)', flush=True)
+            robot.count = 0
         if self.duration and t >= self.duration and self.exit_code is None:
-            self.exit_code = self._summary()
+            codes = [self._summary(robot) for robot in self.robots]
+            self.exit_code = max(codes)
 
     def finished(self) -> bool:
         """Return True once the requested duration has passed (run_node then stops)."""
         return self.exit_code is not None
 
-    def _summary(self) -> int:
-        """Print the run's RMSE and NEES; return the exit code (1 if no pose arrived)."""
-        if not self.rows:
-            print('summary: no pose received', flush=True)
+    def _summary(self, robot: RobotErrors) -> int:
+        """Print a robot's RMSE and NEES; return the exit code (1 if no pose arrived)."""
+        head = f'summary {robot.name}' if robot.name else 'summary'
+        if not robot.rows:
+            print(f'{head}: no pose received', flush=True)
             return 1
-        arr = np.array(self.rows)
-        print(f'summary: {len(arr)} poses, RMSE position {np.sqrt(np.mean(arr[:, 0] ** 2)):.3f} m '
+        arr = np.array(robot.rows)
+        n = len(arr)
+        # A consistent 6-DOF estimator's NEES sum over n independent epochs is chi-square
+        # with 6n dof: its two-sided 99% band for the mean.
+        lo, hi = chi2.ppf([0.005, 0.995], 6 * n) / n
+        print(f'{head}: {n} poses, RMSE position {np.sqrt(np.mean(arr[:, 0] ** 2)):.3f} m '
               f'(CRLB {np.sqrt(np.mean(arr[:, 2] ** 2)):.3f}), rotation '
               f'{np.sqrt(np.mean(arr[:, 1] ** 2)):.3f} rad (CRLB '
               f'{np.sqrt(np.mean(arr[:, 3] ** 2)):.3f}), mean NEES {arr[:, 4].mean():.2f} '
-              '(6 if consistent)', flush=True)
+              f'(6 if consistent; 99% band {lo:.2f}-{hi:.2f}); {robot.poses} poses for '
+              f'{robot.epochs} simulated epochs', flush=True)
         return 0
 
 

@@ -7,6 +7,7 @@ from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Imu, Range
 
+from uwb_relpose import geometry
 from uwb_relpose import node_common as nc
 from uwb_relpose.sim import (MOTIONS, SCHEDULES, Motion, MotionConfig, RangeSimulator,
                              gravity_up)
@@ -19,12 +20,11 @@ class SimRangesNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
-        self.layout = nc.declare_layout(self)
-        self.extra_sigma = None
         p = {}
         p['host_frame'] = nc.declare(self, 'host_frame', 'host', nc.DESCRIPTIONS['host_frame'])
         p['tracked_frame'] = nc.declare(self, 'tracked_frame', 'tracked',
                                         nc.DESCRIPTIONS['tracked_frame'])
+        self.fleet = nc.declare_fleet(self, p['tracked_frame'])
         p['rate'] = nc.declare(self, 'rate', 10.0, 'Ranging epochs per second (Hz): every '
                                'tag-anchor pair is measured once per epoch.', lo=0.1, hi=1000.0)
         p['range_sigma'] = nc.declare(self, 'range_sigma', 0.05, 'Std of the Gaussian range '
@@ -73,6 +73,8 @@ class SimRangesNode(Node):
             'min_distance': 'Random walk minimum horizontal distance (m).',
             'max_distance': 'Random walk maximum horizontal distance (m).',
         }
+        # With N robots, robot k follows the same motion turned by 2 pi k / N about the
+        # host's z axis, so the robots are spread around the host instead of colliding.
         fields = {}
         for name, text in texts.items():
             default = getattr(mc, name)
@@ -85,38 +87,30 @@ class SimRangesNode(Node):
             raise nc.StartupError(f"schedule: must be one of {SCHEDULES}, got {p['schedule']!r}")
         if p['max_range'] <= p['min_range']:
             raise nc.StartupError('max_range: must exceed min_range')
+        if p['calibration_file'] and not self.fleet.single:
+            raise nc.StartupError('calibration_file: a link calibration is per robot and not '
+                                  'supported with `robots` yet; leave it empty')
+        self.robots = []
+        n_robots = len(self.fleet)
         try:
-            self.motion = Motion(MotionConfig(motion=p['motion'], **fields), seed=p['seed'])
-            rng = np.random.default_rng(p['seed'] + 2)
-            bias = rng.normal(size=(self.layout.m, self.layout.n)) * p['link_bias_sigma']
-            sigma = p['range_sigma']
-            cal = nc.load_calibration(self.layout, p['calibration_file'])
-            if cal is not None:
-                bias = cal.bias
-                # A calibrated link sigma is simulated by adding the missing variance.
-                self.extra_sigma = np.sqrt(np.maximum(np.nan_to_num(cal.sigma, nan=sigma) ** 2
-                                                      - sigma ** 2, 0.0))
-            self.sim = RangeSimulator(self.layout, sigma, seed=p['seed'] + 1, bias=bias,
-                                      nlos_probability=p['nlos_probability'],
-                                      nlos_mean=p['nlos_mean'],
-                                      dropout_probability=p['dropout_probability'])
+            for k, robot in enumerate(self.fleet.robots):
+                self.robots.append(SimRobot(self, robot, k, n_robots, p, fields))
         except ValueError as exc:
             raise nc.StartupError(str(exc)) from None
         self.p = p
-        for w in self.layout.check(6):
-            self.get_logger().warning(w)
+        for robot in self.fleet.robots:
+            for w in robot.layout.check(6):
+                self.get_logger().warning(f'{robot.name}: {w}' if robot.name else w)
         self.add_on_set_parameters_callback(nc.reject_changes)
-        self.pub_range = self.create_publisher(Range, 'uwb/ranges', nc.ranges_qos(self.layout))
-        self.pub_truth = self.create_publisher(PoseStamped, 'uwb/ground_truth', 10)
+        self.pub_range = self.create_publisher(Range, 'uwb/ranges', nc.ranges_qos(self.fleet))
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.imu_rng = np.random.default_rng(p['seed'] + 3)
         if p['imu_rate'] > 0.0:
-            self.pub_imu = {r: self.create_publisher(Imu, f'{r}/imu', qos_profile_sensor_data)
-                            for r in ('host', 'tracked')}
+            self.pub_host_imu = self.create_publisher(Imu, 'host/imu', qos_profile_sensor_data)
             self.imu_timer = self.create_timer(1.0 / p['imu_rate'], self._on_imu)
-        self.pairs = self.sim.pair_order()
-        self.frame_ids = [f'{self.layout.tag_ids[i]}:{self.layout.anchor_ids[j]}'
-                          for i, j in self.pairs]
+        # Spread schedule: the pairs of every robot one after another over the epoch, as one
+        # two-way-ranging schedule shared by the robots would measure them.
+        self.slots = [(r, k) for r in self.robots for k in range(len(r.pairs))]
         self.t0 = self._now()
         self.sent = 0
         self.out_of_reach = 0
@@ -126,10 +120,11 @@ class SimRangesNode(Node):
         if p['schedule'] == 'burst':
             self.timer = self.create_timer(period, self._on_burst)
         else:
-            self.timer = self.create_timer(period / len(self.pairs), self._on_slot)
+            self.timer = self.create_timer(period / len(self.slots), self._on_slot)
         self.diag_timer = self.create_timer(1.0, self._on_diagnostics)
+        who = '' if self.fleet.single else f' for {n_robots} robots'
         self.get_logger().info(
-            f"publishing {len(self.pairs)} ranges per epoch at {p['rate']:g} Hz "
+            f"publishing {len(self.slots)} ranges per epoch{who} at {p['rate']:g} Hz "
             f"({p['schedule']}), motion {p['motion']}, sigma {p['range_sigma']:g} m")
 
     def _now(self) -> float:
@@ -137,54 +132,59 @@ class SimRangesNode(Node):
 
     def _on_burst(self) -> None:
         now = self._now()
-        pos, rot = self.motion.pose(now - self.t0)
-        d = self.sim.ranges(pos, rot)
-        self._publish_truth(now, pos, rot)
-        for k, (i, j) in enumerate(self.pairs):
-            self._publish_range(k, d[i, j], now)
+        for robot in self.robots:
+            pos, rot = robot.pose(now - self.t0)
+            d = robot.sim.ranges(pos, rot)
+            self._publish_truth(robot, now, pos, rot)
+            for k, (i, j) in enumerate(robot.pairs):
+                self._publish_range(robot, k, d[i, j], now)
 
     def _on_slot(self) -> None:
         # One pair per slot: its range comes from the pose at its own measurement time.
         now = self._now()
-        k = self._slot
-        self._slot = (k + 1) % len(self.pairs)
-        pos, rot = self.motion.pose(now - self.t0)
-        i, j = self.pairs[k]
-        d = self.sim.ranges(pos, rot)
+        robot, k = self.slots[self._slot]
+        self._slot = (self._slot + 1) % len(self.slots)
+        pos, rot = robot.pose(now - self.t0)
+        i, j = robot.pairs[k]
+        d = robot.sim.ranges(pos, rot)
         if k == 0:
-            self._publish_truth(now, pos, rot)
-        self._publish_range(k, d[i, j], now)
+            self._publish_truth(robot, now, pos, rot)
+        self._publish_range(robot, k, d[i, j], now)
 
     def _on_imu(self) -> None:
         now = self._now()
-        _, rot = self.motion.pose(now - self.t0)
-        ups = dict(zip(('host', 'tracked'), gravity_up(rot, self.p['imu_noise'], self.imu_rng)))
-        for robot, up in ups.items():
-            msg = Imu()
-            nc.from_seconds(msg.header.stamp, now)
-            msg.header.frame_id = self.p['host_frame'] if robot == 'host' else \
-                self.p['tracked_frame']
-            msg.orientation_covariance[0] = -1.0           # no orientation: gravity only
-            a = 9.80665 * up                               # an accelerometer at rest reads +g up
-            msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = (
-                float(v) for v in a)
-            var = (9.80665 * self.p['imu_noise']) ** 2
-            msg.linear_acceleration_covariance = [var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, var]
-            self.pub_imu[robot].publish(msg)
+        for n, robot in enumerate(self.robots):
+            _, rot = robot.pose(now - self.t0)
+            host_up, tracked_up = gravity_up(rot, self.p['imu_noise'], self.imu_rng)
+            if n == 0:                      # the host is level: one host/imu for all robots
+                self._publish_imu(self.pub_host_imu, self.p['host_frame'], host_up, now)
+            self._publish_imu(robot.pub_imu, robot.robot.tracked_frame, tracked_up, now)
 
-    def _publish_range(self, k: int, value: float, stamp: float) -> None:
+    def _publish_imu(self, pub, frame: str, up, now: float) -> None:
+        msg = Imu()
+        nc.from_seconds(msg.header.stamp, now)
+        msg.header.frame_id = frame
+        msg.orientation_covariance[0] = -1.0           # no orientation: gravity only
+        a = 9.80665 * up                               # an accelerometer at rest reads +g up
+        msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = (
+            float(v) for v in a)
+        var = (9.80665 * self.p['imu_noise']) ** 2
+        msg.linear_acceleration_covariance = [var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, var]
+        pub.publish(msg)
+
+    def _publish_range(self, robot: 'SimRobot', k: int, value: float, stamp: float) -> None:
         if not np.isfinite(value):
             self.dropped += 1
             return
-        if self.extra_sigma is not None:
-            i, j = self.pairs[k]
-            value = abs(value + self.imu_rng.normal() * self.extra_sigma[i, j])
+        if robot.extra_sigma is not None:
+            i, j = robot.pairs[k]
+            value = abs(value + self.imu_rng.normal() * robot.extra_sigma[i, j])
         if not self.p['min_range'] <= value <= self.p['max_range']:
             self.out_of_reach += 1
             return
         msg = Range()
         nc.from_seconds(msg.header.stamp, stamp)
-        msg.header.frame_id = self.frame_ids[k]
+        msg.header.frame_id = robot.frame_ids[k]
         msg.radiation_type = 0
         msg.field_of_view = 0.0
         msg.min_range = float(self.p['min_range'])
@@ -194,12 +194,12 @@ class SimRangesNode(Node):
         self.pub_range.publish(msg)
         self.sent += 1
 
-    def _publish_truth(self, stamp: float, pos, rot) -> None:
+    def _publish_truth(self, robot: 'SimRobot', stamp: float, pos, rot) -> None:
         msg = PoseStamped()
         nc.from_seconds(msg.header.stamp, stamp)
         msg.header.frame_id = self.p['host_frame']
         nc.fill_pose(msg.pose, pos, rot)
-        self.pub_truth.publish(msg)
+        robot.pub_truth.publish(msg)
 
     def _on_diagnostics(self) -> None:
         values = {'ranges_sent': self.sent, 'out_of_reach': self.out_of_reach,
@@ -209,6 +209,43 @@ class SimRangesNode(Node):
         self.pub_diag.publish(nc.diagnostic_array(
             self, f'{self.get_fully_qualified_name()}: simulation', nc.OK, 'simulating',
             values, hardware_id='uwb_relpose_sim'))
+
+
+class SimRobot:
+    """One simulated tracked robot: its motion, range simulator and per-robot publishers."""
+
+    def __init__(self, node: Node, robot, index: int, count: int, p: dict, fields: dict):
+        self.robot = robot
+        layout = robot.layout
+        seed = p['seed'] + 10 * index           # robot 0 keeps the single-robot seeds
+        self.motion = Motion(MotionConfig(motion=p['motion'], **fields), seed=seed)
+        self.turn = geometry.so3_exp(np.array([0.0, 0.0, 2.0 * np.pi * index / count]))
+        rng = np.random.default_rng(seed + 2)
+        bias = rng.normal(size=(layout.m, layout.n)) * p['link_bias_sigma']
+        sigma = p['range_sigma']
+        self.extra_sigma = None
+        cal = nc.load_calibration(layout, p['calibration_file'])
+        if cal is not None:
+            bias = cal.bias
+            # A calibrated link sigma is simulated by adding the missing variance.
+            self.extra_sigma = np.sqrt(np.maximum(np.nan_to_num(cal.sigma, nan=sigma) ** 2
+                                                  - sigma ** 2, 0.0))
+        self.sim = RangeSimulator(layout, sigma, seed=seed + 1, bias=bias,
+                                  nlos_probability=p['nlos_probability'],
+                                  nlos_mean=p['nlos_mean'],
+                                  dropout_probability=p['dropout_probability'])
+        self.pairs = self.sim.pair_order()
+        self.frame_ids = [f'{layout.tag_ids[i]}:{layout.anchor_ids[j]}' for i, j in self.pairs]
+        self.pub_truth = node.create_publisher(PoseStamped, robot.topic('uwb/ground_truth'), 10)
+        self.pub_imu = None
+        if p['imu_rate'] > 0.0:
+            self.pub_imu = node.create_publisher(Imu, robot.topic('tracked/imu'),
+                                                 qos_profile_sensor_data)
+
+    def pose(self, t: float):
+        """Return the true (position, rotation) of this robot in FG at time t."""
+        pos, rot = self.motion.pose(t)
+        return self.turn @ pos, self.turn @ rot
 
 
 def main(args=None) -> int:
