@@ -2,6 +2,8 @@
 
     ros2 launch uwb_relpose demo_launch.py
     ros2 launch uwb_relpose demo_launch.py layout:=/path/to/layout.yaml namespace:=robot2
+
+Three robots and one estimator: multi_robot_launch.py (or layout:=.../multi_robot.yaml here).
 """
 
 import os

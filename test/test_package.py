@@ -75,3 +75,32 @@ def test_launch_file_starts_both_nodes_with_overridable_files():
     import runpy
     desc = runpy.run_path(str(ROOT / 'launch/demo_launch.py'))['generate_launch_description']()
     assert isinstance(desc, launch.LaunchDescription)
+
+
+def test_rviz_config_shows_markers_poses_and_tf_in_the_host_frame():
+    doc = yaml.safe_load((ROOT / 'config/uwb_relpose.rviz').read_text())
+    manager = doc['Visualization Manager']
+    assert manager['Global Options']['Fixed Frame'] == 'host'
+    displays = {d['Class']: d for d in manager['Displays']}
+    assert displays['rviz_default_plugins/MarkerArray']['Topic']['Value'] == '/uwb/markers'
+    assert 'rviz_default_plugins/TF' in displays
+    topics = {d['Topic']['Value'] for d in manager['Displays']
+              if d['Class'] == 'rviz_default_plugins/PoseWithCovariance'}
+    assert {'/uwb/pose', '/robot1/uwb/pose', '/robot2/uwb/pose', '/robot3/uwb/pose'} <= topics
+    tree = ast.parse((ROOT / 'setup.py').read_text())
+    assert any(isinstance(n, ast.Constant) and n.value == 'config/*.rviz' for n in ast.walk(tree))
+
+
+def test_multi_robot_launch_file_starts_one_estimator_for_the_robots_of_the_layout():
+    source = (ROOT / 'launch/multi_robot_launch.py').read_text()
+    ast.parse(source)
+    for word in ("executable='sim_ranges'", "executable='estimator'", "'multi_robot.yaml'",
+                 "'uwb_relpose.rviz'", "'rviz'"):
+        assert word in source, word
+    assert source.count("executable='estimator'") == 1
+    launch = pytest.importorskip('launch')          # not on PyPI: runs on a ROS machine
+    pytest.importorskip('launch_ros')
+    import runpy
+    desc = runpy.run_path(str(ROOT / 'launch/multi_robot_launch.py'))[
+        'generate_launch_description']()
+    assert isinstance(desc, launch.LaunchDescription)
