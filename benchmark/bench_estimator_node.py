@@ -1,14 +1,21 @@
-"""Benchmark the installed estimator node: throughput, latency and CPU at 100 epochs/s.
+"""Benchmark the installed estimator node: throughput, latency and CPU, one or N robots.
 
 Run inside the built environment (tools/env.sh sourced):
 
-    python benchmark/bench_estimator_node.py [--seconds 20] [--rate 100]
+    python benchmark/bench_estimator_node.py                       # paper layout, 100 epochs/s
+    python benchmark/bench_estimator_node.py --layout hexagon --rate 25 --robots 3 --compare
 
-It starts install/uwb_relpose/lib/uwb_relpose/estimator with the installed layout and
-estimator params (as `ros2 run` would), feeds it `rate` epochs/s of 12 ranges (burst, noisy,
-from a slowly moving pose) and measures the achieved pose rate, the latency from publishing the
-last range of an epoch to receiving its pose (both in this process, over DDS on loopback), and
-the estimator's CPU share from /proc. Goal: 100 epochs/s sustained, p99 latency <= 5 ms.
+It starts install/uwb_relpose/lib/uwb_relpose/estimator with a generated layout file and the
+installed estimator params (as `ros2 run` would), feeds it `rate` epochs/s per robot (burst,
+noisy, from poses on a slow circle, robot k a third of a turn from robot k-1) and measures:
+the pose rate and poses received vs epochs sent, the latency from publishing an epoch's last
+range to receiving its pose (in this process, over DDS on loopback), the in-node latency (last
+range taken -> pose published, from /diagnostics) and the estimators' CPU share from /proc.
+
+Layouts: `paper` (4 anchors x 3 tags: 12 ranges per epoch) and `hexagon` (the flat 6 x 6
+hexagon of radius 0.32 m of a public data set: 36 ranges). With --robots N the N robots are
+tracked by one estimator node (the multi-robot layout); --compare also runs N single-robot
+nodes (one per robot, each in its own namespace) on the same feed and prints both CPU figures.
 """
 
 import argparse
@@ -17,9 +24,11 @@ from pathlib import Path
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
+import yaml
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 50))
@@ -31,10 +40,25 @@ from sensor_msgs.msg import Range  # noqa: E402
 
 from uwb_relpose import Layout, geometry  # noqa: E402
 from uwb_relpose import node_common as nc  # noqa: E402
-from uwb_relpose.layout_io import load_layout  # noqa: E402
 from uwb_relpose.model import predict_ranges  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def paper_layout(prefix: str = '') -> Layout:
+    """Return the reference paper's layout (tetrahedron of anchors, triangle of tags)."""
+    base = Layout.regular(2.5, 2.5)
+    return Layout([prefix + t for t in base.tag_ids], base.tags, base.anchor_ids, base.anchors)
+
+
+def hexagon_layout(prefix: str = '') -> Layout:
+    """Return the flat hexagon of the public data set: 6 radios per robot, 0.32 m radius."""
+    ang = np.arange(6) * np.pi / 3
+    hexa = np.stack([0.32 * np.cos(ang), 0.32 * np.sin(ang), 0 * ang], -1)
+    return Layout([f'{prefix}t{i}' for i in range(6)], hexa, [f'a{i}' for i in range(6)], hexa)
+
+
+LAYOUTS = {'paper': (paper_layout, 10.0), 'hexagon': (hexagon_layout, 4.0)}   # radius (m)
 
 
 def cpu_seconds(pid: int) -> float:
@@ -43,64 +67,92 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
-def main() -> int:
-    """Run the benchmark and print its figures."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument('--seconds', type=float, default=20.0)
-    ap.add_argument('--rate', type=float, default=100.0)
-    ap.add_argument('--install', default=str(ROOT / 'install'))
-    ap.add_argument('--profile', metavar='FILE', help='run the estimator under cProfile, '
-                    'writing its stats to FILE (for finding where the time goes)')
-    args = ap.parse_args()
-    install = Path(args.install)
+def write_params(path: Path, layouts: dict, fleet: bool) -> None:
+    """Write a layout params file: the multi-robot layout, or one robot's single layout."""
+    first = next(iter(layouts.values()))
+    params = {'anchor_ids': list(first.anchor_ids),
+              'anchor_positions': [float(v) for v in first.anchors.ravel()]}
+    if fleet:
+        params['robots'] = list(layouts)
+        for name, lay in layouts.items():
+            params[name] = {'tag_ids': list(lay.tag_ids),
+                            'tag_positions': [float(v) for v in lay.tags.ravel()]}
+    else:
+        params.update(first.to_parameters())
+    path.write_text(yaml.safe_dump({'/**': {'ros__parameters': params}}))
+
+
+def start_estimators(install: Path, layouts: dict, fleet: bool, tmp: Path, profile=None):
+    """Start one N-robot estimator, or one single-robot estimator per robot (namespaced)."""
     exe = install / 'uwb_relpose/lib/uwb_relpose/estimator'
     share = install / 'uwb_relpose/share/uwb_relpose/config'
-    if not exe.exists():
-        print(f'error: {exe} not found; build first (source tools/env.sh)', file=sys.stderr)
-        return 2
-    layout: Layout = load_layout(share / 'layout.yaml')
-    wrap = [sys.executable, '-m', 'cProfile', '-o', args.profile] if args.profile else []
-    proc = subprocess.Popen(wrap + [str(exe), '--ros-args',
-                                    '--params-file', str(share / 'layout.yaml'),
-                                    '--params-file', str(share / 'estimator.yaml'),
-                                    '--log-level', 'warn'])
+    wrap = [sys.executable, '-m', 'cProfile', '-o', profile] if profile else []
+    procs = []
+    groups = [layouts] if fleet else [{k: v} for k, v in layouts.items()]
+    for n, group in enumerate(groups):
+        f = tmp / f'layout_{"fleet" if fleet else n}.yaml'
+        write_params(f, group, fleet and len(layouts) > 1)
+        ns = [] if fleet and len(layouts) > 1 else ['-r', f'__ns:=/{next(iter(group))}']
+        procs.append(subprocess.Popen(wrap + [str(exe), '--ros-args', '--params-file', str(f),
+                                              '--params-file', str(share / 'estimator.yaml'),
+                                              '--log-level', 'warn', *ns]))
+    return procs
+
+
+def run(args, install: Path, fleet: bool) -> dict:
+    """Feed the estimator(s) for args.seconds and return the measured figures."""
+    make, radius = LAYOUTS[args.layout]
+    names = [f'robot{k + 1}' for k in range(args.robots)]
+    layouts = {name: make(f'r{k + 1}') for k, name in enumerate(names)}
+    tmp = Path(tempfile.mkdtemp(prefix='bench_est_'))
+    procs = start_estimators(install, layouts, fleet, tmp, args.profile)
+    one_topic = fleet and args.robots > 1
+    # One robot in "fleet" mode is the classic single-robot node, namespaced like the rest.
     rclpy.init()
     node = rclpy.create_node('bench_feeder')
-    pub = node.create_publisher(Range, 'uwb/ranges', nc.ranges_qos(layout))
-    sent_at = {}
-    latencies = []
-    received = [0]
+    qos = nc.ranges_qos(sum(lay.m * lay.n for lay in layouts.values()))
+    if one_topic:
+        shared = node.create_publisher(Range, 'uwb/ranges', qos)
+        pubs = {name: shared for name in names}
+    else:
+        pubs = {name: node.create_publisher(Range, f'{name}/uwb/ranges', qos)
+                for name in names}
+    sent_at, latencies, received = {}, [], {name: 0 for name in names}
 
-    def on_pose(msg):
+    def on_pose(name, msg):
         t = time.perf_counter()
-        key = nc.to_nanoseconds(msg.header.stamp)
+        key = (name, nc.to_nanoseconds(msg.header.stamp))
         if key in sent_at:
             latencies.append(t - sent_at.pop(key))
-        received[0] += 1
+        received[name] += 1
 
-    node.create_subscription(PoseWithCovarianceStamped, 'uwb/pose', on_pose, 1000)
+    for name in names:
+        node.create_subscription(PoseWithCovarianceStamped, f'{name}/uwb/pose',
+                                 lambda m, name=name: on_pose(name, m), 1000)
     diag = {}
 
     def on_diag(msg):
         for s in msg.status:
-            if s.name.endswith(': estimator'):
-                diag.update({kv.key: kv.value for kv in s.values})
+            diag[s.name] = {kv.key: kv.value for kv in s.values}
 
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
     ex = nc.make_executor()
     ex.add_node(node)
     rng = np.random.default_rng(0)
-    frame_ids = [f'{t}:{a}' for t in layout.tag_ids for a in layout.anchor_ids]
-    msgs = [Range(min_range=0.0, max_range=100.0, variance=0.0025) for _ in frame_ids]
-    for m, f in zip(msgs, frame_ids):
-        m.header.frame_id = f
+    msgs = {}
+    for name, lay in layouts.items():
+        frame_ids = [f'{t}:{a}' for t in lay.tag_ids for a in lay.anchor_ids]
+        msgs[name] = [Range(min_range=0.0, max_range=100.0, variance=0.0025) for _ in frame_ids]
+        for m, f in zip(msgs[name], frame_ids):
+            m.header.frame_id = f
+    figures = {}
     try:
-        deadline = time.monotonic() + 15.0
-        while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline and not all(
+                p.get_subscription_count() > 0 for p in pubs.values()):
             ex.spin_once(timeout_sec=0.05)
-        if pub.get_subscription_count() == 0:
-            print('error: the estimator did not subscribe within 15 s', file=sys.stderr)
-            return 1
+        if not all(p.get_subscription_count() > 0 for p in pubs.values()):
+            raise RuntimeError('the estimator(s) did not subscribe within 20 s')
         period = 1.0 / args.rate
         n_epochs = int(args.seconds * args.rate)
         warm = int(args.rate)                          # 1 s of warm-up is not measured
@@ -108,19 +160,22 @@ def main() -> int:
         t_next = time.perf_counter()
         for k in range(n_epochs + warm):
             if k == warm:
-                cpu0, wall0, recv0 = cpu_seconds(proc.pid), time.perf_counter(), received[0]
+                cpu0 = sum(cpu_seconds(p.pid) for p in procs)
+                wall0 = time.perf_counter()
+                recv0 = dict(received)
                 latencies.clear()
-            ang = 0.1 * k * period
-            pos = np.array([10 * np.cos(ang), 10 * np.sin(ang), 1.0])
-            rot = geometry.so3_exp(np.array([0.0, 0.0, ang + 1.5]))
-            d = predict_ranges(layout.tags, layout.anchors, pos, rot).ravel()
-            d = d + rng.normal(size=d.shape) * 0.05
             stamp = node.get_clock().now().nanoseconds
-            for m, v in zip(msgs, d):
-                nc.from_nanoseconds(m.header.stamp, stamp)
-                m.range = float(v)
-                pub.publish(m)
-            sent_at[stamp] = time.perf_counter()
+            for n, (name, lay) in enumerate(layouts.items()):
+                ang = 0.1 * k * period + 2.0 * np.pi * n / args.robots
+                pos = np.array([radius * np.cos(ang), radius * np.sin(ang), 1.0])
+                rot = geometry.so3_exp(np.array([0.0, 0.0, ang + 1.5]))
+                d = predict_ranges(lay.tags, lay.anchors, pos, rot).ravel()
+                d = np.abs(d + rng.normal(size=d.shape) * 0.05)
+                for m, v in zip(msgs[name], d):
+                    nc.from_nanoseconds(m.header.stamp, stamp)
+                    m.range = float(v)
+                    pubs[name].publish(m)
+                sent_at[(name, stamp)] = time.perf_counter()
             t_next += period
             while True:
                 left = t_next - time.perf_counter()
@@ -128,34 +183,83 @@ def main() -> int:
                     break
                 ex.spin_once(timeout_sec=min(left, 0.002))
         wall = time.perf_counter() - wall0          # the feeding time, not the drain below
-        cpu = cpu_seconds(proc.pid) - cpu0
-        t_end = time.perf_counter() + 1.5          # late poses and one more /diagnostics
+        cpu = sum(cpu_seconds(p.pid) for p in procs) - cpu0
+        t_end = time.perf_counter() + 2.5          # late poses and one more /diagnostics
         while time.perf_counter() < t_end:
             ex.spin_once(timeout_sec=0.01)
-        got = received[0] - recv0
+        got = sum(received[n] - recv0[n] for n in names)
+        in_node = [float(v['latency_ms_p99']) for s, v in diag.items()
+                   if s.endswith(': estimator') and 'latency_ms_p99' in v]
+        figures = {'sent': n_epochs * args.robots, 'got': got, 'wall': wall, 'cpu': cpu,
+                   'latency_ms': np.array(latencies) * 1e3, 'in_node_p99': in_node,
+                   'processes': len(procs)}
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-    lat = np.array(latencies) * 1e3
-    print(f'fed {n_epochs} epochs x {len(frame_ids)} ranges at {args.rate:g} epochs/s '
-          f'for {args.seconds:g} s')
-    print(f'pose rate      : {got / wall:7.1f} poses/s  (goal {args.rate:g}; '
-          f'{got}/{n_epochs} epochs -> pose)')
+        for p in procs:
+            p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    return figures
+
+
+def report(label: str, f: dict, args) -> None:
+    """Print one configuration's figures."""
+    lat = f['latency_ms']
+    print(f'{label}: {f["processes"]} estimator process(es)')
+    print(f'  poses          : {f["got"]}/{f["sent"]} epochs -> pose '
+          f'({f["got"] / f["wall"]:.1f} poses/s, goal {args.rate * args.robots:g})')
     if lat.size:
-        print(f'latency p50    : {np.percentile(lat, 50):7.2f} ms  (last range sent -> pose '
-              'received)')
-        print(f'latency p99    : {np.percentile(lat, 99):7.2f} ms  (goal <= 5 ms)')
-        print(f'latency max    : {lat.max():7.2f} ms')
-    print(f'estimator CPU  : {100.0 * cpu / wall:7.1f} % of one core')
-    if 'latency_ms_p99' in diag:
-        print(f'in-node latency: p50 {float(diag["latency_ms_p50"]):.2f} ms, p99 '
-              f'{float(diag["latency_ms_p99"]):.2f} ms (last range taken -> pose published, '
-              'from /diagnostics: the part the estimator controls)')
+        print(f'  range-to-pose  : p50 {np.percentile(lat, 50):.2f} ms, p99 '
+              f'{np.percentile(lat, 99):.2f} ms, max {lat.max():.2f} ms (last range sent -> '
+              'pose received)')
+    if f['in_node_p99']:
+        print(f'  in-node p99    : {max(f["in_node_p99"]):.2f} ms (last range taken -> pose '
+              'published, /diagnostics; worst node)')
+    print(f'  estimator CPU  : {100.0 * f["cpu"] / f["wall"]:.1f} % of one core (all '
+          'estimator processes)')
+
+
+def main() -> int:
+    """Run the benchmark and print its figures."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--seconds', type=float, default=20.0)
+    ap.add_argument('--rate', type=float, default=100.0, help='epochs/s per robot')
+    ap.add_argument('--layout', choices=sorted(LAYOUTS), default='paper')
+    ap.add_argument('--robots', type=int, default=1)
+    ap.add_argument('--compare', action='store_true', help='also run one single-robot node '
+                    'per robot and compare the CPU')
+    ap.add_argument('--install', default=str(ROOT / 'install'))
+    ap.add_argument('--profile', metavar='FILE', help='run the estimator under cProfile, '
+                    'writing its stats to FILE (for finding where the time goes)')
+    args = ap.parse_args()
+    if args.robots < 1:
+        print('error: --robots must be >= 1', file=sys.stderr)
+        return 2
+    install = Path(args.install)
+    if not (install / 'uwb_relpose/lib/uwb_relpose/estimator').exists():
+        print(f'error: no estimator under {install}; build first (source tools/env.sh)',
+              file=sys.stderr)
+        return 2
+    lay = LAYOUTS[args.layout][0]()
+    print(f'{args.layout} layout: {lay.m * lay.n} ranges per epoch, {args.rate:g} epochs/s '
+          f'per robot, {args.robots} robot(s), {args.seconds:g} s')
+    try:
+        one = run(args, install, fleet=True)
+        report('one node for all robots' if args.robots > 1 else 'single-robot node', one,
+               args)
+        if args.compare and args.robots > 1:
+            many = run(args, install, fleet=False)
+            report(f'{args.robots} single-robot nodes', many, args)
+            print(f'CPU, one {args.robots}-robot node vs {args.robots} single-robot nodes: '
+                  f'{100.0 * one["cpu"] / one["wall"]:.1f} % vs '
+                  f'{100.0 * many["cpu"] / many["wall"]:.1f} % of one core')
+    except RuntimeError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 1
     return 0
 
 
