@@ -190,7 +190,19 @@ def run(args, install: Path, fleet: bool) -> dict:
         got = sum(received[n] - recv0[n] for n in names)
         in_node = [float(v['latency_ms_p99']) for s, v in diag.items()
                    if s.endswith(': estimator') and 'latency_ms_p99' in v]
+        # Where lost epochs went: ranges that never reached a tracker (transport) vs epochs
+        # solved but not published (skipped, by reason), summed over the robots' statuses.
+        robot_status = [v for v in diag.values() if 'ranges_accepted' in v]
+        accepted = sum(int(v['ranges_accepted']) for v in robot_status)
+        skipped = {}
+        for v in robot_status:
+            for key, val in v.items():
+                if key.startswith('skipped_') or key == 'incomplete_epochs':
+                    skipped[key] = skipped.get(key, 0) + int(val)
         figures = {'sent': n_epochs * args.robots, 'got': got, 'wall': wall, 'cpu': cpu,
+                   'ranges_sent': (n_epochs + warm) * sum(lay.m * lay.n
+                                                          for lay in layouts.values()),
+                   'ranges_accepted': accepted, 'skipped': skipped,
                    'latency_ms': np.array(latencies) * 1e3, 'in_node_p99': in_node,
                    'processes': len(procs)}
     finally:
@@ -212,6 +224,8 @@ def report(label: str, f: dict, args) -> None:
     print(f'{label}: {f["processes"]} estimator process(es)')
     print(f'  poses          : {f["got"]}/{f["sent"]} epochs -> pose '
           f'({f["got"] / f["wall"]:.1f} poses/s, goal {args.rate * args.robots:g})')
+    print(f'  ranges         : {f["ranges_accepted"]}/{f["ranges_sent"]} accepted (incl. the '
+          f'warm-up); not published: {f["skipped"] or "none"}')
     if lat.size:
         print(f'  range-to-pose  : p50 {np.percentile(lat, 50):.2f} ms, p99 '
               f'{np.percentile(lat, 99):.2f} ms, max {lat.max():.2f} ms (last range sent -> '

@@ -39,7 +39,9 @@ def install(tmp_path_factory):
     for exe in ('sim_ranges', 'estimator', 'plan', 'monitor'):
         assert os.access(prefix / 'uwb_relpose/lib/uwb_relpose' / exe, os.X_OK), exe
     for f in ('package.xml', 'config/layout.yaml', 'config/sim_ranges.yaml',
-              'config/estimator.yaml', 'launch/demo_launch.py'):
+              'config/estimator.yaml', 'launch/demo_launch.py', 'config/multi_robot.yaml',
+              'config/sim_ranges_consistency.yaml', 'config/uwb_relpose.rviz',
+              'launch/multi_robot_launch.py'):
         assert (prefix / 'uwb_relpose/share/uwb_relpose' / f).exists(), f
     return prefix
 
@@ -158,3 +160,70 @@ def test_demo_tool_runs_and_prints_errors_beside_the_crlb():
     assert out.returncode == 0, out.stdout + out.stderr
     assert 'crlb_pos[m]' in out.stdout and 'summary:' in out.stdout
     assert time.monotonic() - t0 < 60
+
+
+def test_three_robots_in_one_estimator_each_agree_with_their_published_covariance(install):
+    # The consistency override (burst ranging at 6 m) as in the single-robot test above; the
+    # three robots share the one uwb/ranges topic and one estimator process.
+    domain = DOMAIN_ID + 4
+    procs = [start(install, 'sim_ranges', 'multi_robot.yaml', 'sim_ranges.yaml',
+                   'sim_ranges_consistency.yaml', domain=domain),
+             start(install, 'estimator', 'multi_robot.yaml', 'estimator.yaml', domain=domain)]
+    robots = ('robot1', 'robot2', 'robot3')
+    ros = RosSession(domain_id=domain)
+    truth = {r: {} for r in robots}
+    poses = {r: [] for r in robots}
+    try:
+        node = ros.add(nc_node(ros, 'fleet_probe'))
+        for r in robots:
+            node.create_subscription(
+                PoseStamped, f'{r}/uwb/ground_truth',
+                lambda m, r=r: truth[r].__setitem__((m.header.stamp.sec,
+                                                     m.header.stamp.nanosec), m), 500)
+            node.create_subscription(PoseWithCovarianceStamped, f'{r}/uwb/pose',
+                                     poses[r].append, 500)
+        assert ros.spin_until(lambda: all(len(poses[r]) >= 130 for r in robots), 90.0), \
+            {r: len(v) for r, v in poses.items()}
+        assert node.count_publishers('/robot2/uwb/pose') == 1
+        assert node.count_publishers('/uwb/pose') == 0        # no unprefixed pose with robots
+    finally:
+        ros.close()
+        for p in procs:
+            stop_process(p)
+    for r in robots:
+        nees = []
+        for msg in poses[r][10:]:              # the first epochs may still be converging
+            key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+            if key not in truth[r]:
+                continue
+            t_pos, t_rot = nc.pose_arrays(truth[r][key].pose)
+            pos, rot = nc.pose_arrays(msg.pose.pose)
+            cov = np.array(msg.pose.covariance).reshape(6, 6)
+            assert msg.header.frame_id == 'host'
+            err = np.concatenate([pos - t_pos, geometry.so3_log(rot @ t_rot.T)])
+            nees.append(err @ np.linalg.solve(cov, err))
+        n = len(nees)
+        assert n >= 100, f'{r}: only {n} poses matched a ground-truth stamp'
+        # Chi-square with 6n dof for a consistent estimator; two-sided 99.9% bounds.
+        lo, hi = chi2.ppf([0.0005, 0.9995], 6 * n)
+        assert lo <= np.sum(nees) <= hi, (r, np.mean(nees), lo / n, hi / n)
+
+
+def test_demo_tool_with_three_robots_prints_one_error_line_per_robot():
+    env = dict(os.environ, UWB_RELPOSE_SKIP_BUILD='1', ROS_DOMAIN_ID=str(DOMAIN_ID + 5))
+    if not (ROOT / 'install/setup.bash').exists():
+        pytest.skip('tools/demo.sh needs the in-tree build made by tools/env.sh')
+    out = subprocess.run(['bash', str(ROOT / 'tools/demo.sh'), '--robots', '3', '3'], env=env,
+                         capture_output=True, text=True, timeout=90)
+    assert out.returncode == 0, out.stdout + out.stderr
+    lines = out.stdout.splitlines()
+    for r in ('robot1', 'robot2', 'robot3'):
+        assert any(ln.split()[1:2] == [r] for ln in lines if ln[:5].strip()[:1].isdigit()), r
+        assert any(ln.startswith(f'summary {r}: ') for ln in lines), r
+
+
+def test_demo_tool_refuses_an_unsupported_robot_count():
+    env = dict(os.environ, UWB_RELPOSE_SKIP_BUILD='1')
+    out = subprocess.run(['bash', str(ROOT / 'tools/demo.sh'), '--robots', '5', '3'], env=env,
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2 and '--robots must be 1 or 3' in out.stderr

@@ -1,0 +1,64 @@
+"""How much would solving N robots' epochs in one batch save over N estimate_pose calls?
+
+    python benchmark/bench_batch_robots.py [--robots 3] [--repeat 200]
+
+The estimator node solves each robot with its own Tracker (estimate_pose per epoch). Robots
+whose tags have the same geometry could share one estimate_pose_batch call when their epochs
+complete together; this times both ways on the same warm-started epochs (paper and hexagon
+layouts, d as in the node benchmark), with the robust loss the node uses.
+"""
+
+import argparse
+import time
+
+import numpy as np
+
+from uwb_relpose import Layout, geometry
+from uwb_relpose.model import predict_ranges
+from uwb_relpose.solver import estimate_pose, estimate_pose_batch
+
+
+def layouts() -> dict:
+    """Return the two benchmark layouts: the paper's and the flat 6 x 6 hexagon."""
+    ang = np.arange(6) * np.pi / 3
+    hexa = np.stack([0.32 * np.cos(ang), 0.32 * np.sin(ang), 0 * ang], -1)
+    return {'paper': (Layout.regular(2.5, 2.5), 10.0),
+            'hexagon': (Layout([f't{i}' for i in range(6)], hexa,
+                               [f'a{i}' for i in range(6)], hexa), 4.0)}
+
+
+def main() -> int:
+    """Time N single solves against one batch of N, per layout."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--robots', type=int, default=3)
+    ap.add_argument('--repeat', type=int, default=200)
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    kw = dict(loss='huber', loss_scale=1.345)
+    for name, (lay, radius) in layouts().items():
+        k = args.robots
+        ang = 2 * np.pi * np.arange(k) / k
+        pos = np.stack([radius * np.cos(ang), radius * np.sin(ang), np.ones(k)], -1)
+        rot = geometry.so3_exp(np.stack([np.zeros(k), np.zeros(k), ang + 1.5], -1))
+        d = np.stack([predict_ranges(lay.tags, lay.anchors, p, r) for p, r in zip(pos, rot)])
+        d = d + rng.normal(size=d.shape) * 0.05
+        # Warm starts a little off the truth, as the previous epoch's estimate would be.
+        init_p = pos + rng.normal(size=pos.shape) * 0.05
+        init_r = geometry.so3_exp(rng.normal(size=(k, 3)) * 0.02) @ rot
+        t0 = time.perf_counter()
+        for _ in range(args.repeat):
+            single = [estimate_pose(lay, d[i], 0.05, initial=(init_p[i], init_r[i]), **kw)
+                      for i in range(k)]
+        t1 = time.perf_counter()
+        for _ in range(args.repeat):
+            batch = estimate_pose_batch(lay, d, 0.05, initial=(init_p, init_r), **kw)
+        t2 = time.perf_counter()
+        gap = max(np.abs(s.position - b).max() for s, b in zip(single, batch.position))
+        a, b = (t1 - t0) / args.repeat * 1e3, (t2 - t1) / args.repeat * 1e3
+        print(f'{name:8s}: {k} x estimate_pose {a:6.2f} ms, one estimate_pose_batch {b:6.2f} ms '
+              f'({a / b:.1f}x); largest position difference {gap:.1e} m')
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
