@@ -1,4 +1,4 @@
-"""How much would solving N robots' epochs in one batch save over N estimate_pose calls?
+"""Time N robots' epochs solved in one batch against N estimate_pose calls.
 
     python benchmark/bench_batch_robots.py [--robots 3] [--repeat 200]
 

@@ -192,3 +192,17 @@ def test_publish_tf_broadcasts_host_to_each_tracked_frame_where_tf2_ros_exists(r
     assert tf.header.stamp == feeder.poses['r2'][0].header.stamp
     tr = tf.transform.translation
     assert np.allclose([tr.x, tr.y, tr.z], POSES['r2'][0], atol=1e-4)
+
+
+@pytest.mark.parametrize('name, value, needle', [
+    ('robots', ['r1', 'r-2'], "robots: 'r-2' is not a valid name"),
+    ('r2.tag_positions', [0.0, 1.0], 'r2.tag_positions'),
+    ('tag_ids', ['x', 'y', 'z'], 'tag_ids: set at the top level'),
+    ('calibration_file', '/tmp/cal.yaml', 'calibration_file: a link calibration is per robot'),
+])
+def test_bad_fleet_parameters_fail_at_startup_with_one_line_naming_them(ros, name, value,
+                                                                        needle):
+    over = [p for p in fleet_params() if p.name != name] + [Parameter(name, value=value)]
+    with pytest.raises(nc.StartupError) as err:
+        EstimatorNode(context=ros.context, parameter_overrides=over)
+    assert needle in str(err.value) and '\n' not in str(err.value)

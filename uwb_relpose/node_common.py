@@ -17,7 +17,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import qos_profile_sensor_data, QoSProfile
 
 from uwb_relpose import geometry
-from uwb_relpose.fleet import Fleet, fleet_from_parameters, Robot
+from uwb_relpose.fleet import check_robot_names, Fleet, fleet_from_parameters, Robot
 from uwb_relpose.layout import Layout, LayoutError
 
 DESCRIPTIONS = {
@@ -104,16 +104,18 @@ def declare_fleet(node, tracked_frame: str = 'tracked') -> Fleet:
     params = {'robots': list(names)}
     for name, ptype in arrays.items():
         params[name] = _declare_array(node, name, ptype, DESCRIPTIONS[name])
+    bad = check_robot_names(names)
+    if bad is not None:            # before declaring <name>.* parameters from it
+        raise StartupError(f'robots: {bad!r} is not a valid name (letters, digits, _; starts '
+                           'with a letter): it becomes the topic namespace')
     for robot in names:
-        if not isinstance(robot, str) or not robot.replace('_', '').isalnum():
-            continue               # fleet_from_parameters names the bad robot name
         for key, ptype, text in (
                 ('tag_ids', Parameter.Type.STRING_ARRAY, f'Ids of the tags on {robot}.'),
                 ('tag_positions', Parameter.Type.DOUBLE_ARRAY,
-                 f'Tag positions in {robot}\'s frame, flat [x0, y0, z0, ...] metres.')):
+                 f"Tag positions in {robot}'s frame, flat [x0, y0, z0, ...] metres.")):
             params[f'{robot}.{key}'] = _declare_array(node, f'{robot}.{key}', ptype, text)
         params[f'{robot}.tracked_frame'] = declare(
-            node, f'{robot}.tracked_frame', robot, f'Frame of {robot} (its pose\'s child '
+            node, f'{robot}.tracked_frame', robot, f"Frame of {robot} (its pose's child "
             'frame); defaults to the robot name.')
     try:
         return fleet_from_parameters(params)
