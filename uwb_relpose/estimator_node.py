@@ -11,7 +11,6 @@ from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Imu, Range
 
-from uwb_relpose import geometry
 from uwb_relpose import node_common as nc
 from uwb_relpose.crlb import AXIS_NAMES
 from uwb_relpose.tracker import LOSSES, Tracker, TrackerConfig
@@ -72,9 +71,9 @@ class EstimatorNode(Node):
                                           tc.adaptive_sigma_threshold, 'Scale sigma up only '
                                           'when real/stated noise exceeds this ratio.', lo=1.0,
                                           hi=100.0),
-            'imu_lowpass': d(self, 'imu_lowpass', 0.1, 'Low-pass gain for gravity from '
-                             'linear_acceleration when an Imu has no orientation.', lo=0.001,
-                             hi=1.0),
+            'imu_lowpass': d(self, 'imu_lowpass', tc.imu_lowpass, 'Low-pass gain for gravity '
+                             'from linear_acceleration when an Imu has no orientation.',
+                             lo=0.001, hi=1.0),
             'calibration_file': d(self, 'calibration_file', '', 'Optional link calibration '
                                   'params file (per-link bias and sigma).'),
             'max_residual_rms': d(self, 'max_residual_rms', tc.max_residual_rms, 'Do not publish '
@@ -90,7 +89,7 @@ class EstimatorNode(Node):
             'range_sigma', 'max_range_age', 'max_future', 'warm_start_timeout', 'dof', 'loss',
             'loss_scale', 'max_residual_rms', 'gate_sigma', 'half_space', 'gravity_sigma',
             'imu_timeout', 'prior_timeout', 'adaptive_sigma_window',
-            'adaptive_sigma_threshold')})
+            'adaptive_sigma_threshold', 'imu_lowpass')})
         calibration = nc.load_calibration(self.layout, p['calibration_file'])
         try:
             self.tracker = Tracker(self.layout, config, calibration)
@@ -105,7 +104,6 @@ class EstimatorNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.sub = self.create_subscription(Range, 'uwb/ranges', self._on_range,
                                             nc.ranges_qos(self.layout))
-        self._lowpass = {}
         for robot in ('host', 'tracked'):
             self.create_subscription(Imu, f'{robot}/imu', partial(self._on_imu, robot),
                                      qos_profile_sensor_data)
@@ -157,26 +155,11 @@ class EstimatorNode(Node):
             return
 
     def _on_imu(self, robot: str, msg: Imu) -> None:
-        # Gravity "up" in the robot frame (the IMU frame is taken as the robot frame):
-        # from the orientation when it is given, else low-passed specific force (at rest an
-        # accelerometer reads +g along up).
-        if msg.orientation_covariance[0] >= 0.0:
-            o = msg.orientation
-            try:
-                rot = geometry.quaternion_to_rotation(np.array([o.x, o.y, o.z, o.w]))
-            except ValueError:
-                self.tracker.rejected_inputs['imu_bad_orientation'] += 1
-                return
-            up = rot[2, :]                                  # R^T e_z
-        else:
-            a = msg.linear_acceleration
-            up = np.array([a.x, a.y, a.z])
-            if np.all(np.isfinite(up)) and np.linalg.norm(up) > 1e-6:
-                prev = self._lowpass.get(robot)
-                k = self.p['imu_lowpass']
-                up = up if prev is None else (1.0 - k) * prev + k * up
-                self._lowpass[robot] = up
-        self.tracker.add_gravity(robot, up, nc.to_nanoseconds(msg.header.stamp))
+        # Orientation when the Imu has one, else its specific force (Tracker.add_imu).
+        a, o = msg.linear_acceleration, msg.orientation
+        quat = [o.x, o.y, o.z, o.w] if msg.orientation_covariance[0] >= 0.0 else None
+        self.tracker.add_imu(robot, nc.to_nanoseconds(msg.header.stamp), quat,
+                             [a.x, a.y, a.z])
 
     def _on_prior(self, msg: PoseWithCovarianceStamped) -> None:
         # A prior is a relative pose of FB in FG: one in another frame (a map) is refused.

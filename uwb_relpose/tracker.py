@@ -38,6 +38,7 @@ class TrackerConfig:
     gravity_sigma: float = 0.03       # rad, combined tilt noise of both robots' gravity
     imu_timeout: float = 0.5          # s, older gravity is not used
     prior_timeout: float = 1.0        # s, an older uwb/prior is not used
+    imu_lowpass: float = 0.1          # gain of the low-pass on an Imu's linear_acceleration
     # Radios understate their noise (a public data set: reported 0.086 m, real 0.24 m). The
     # fit costs of recent epochs measure the real scale; when it exceeds the stated sigma by
     # more than the dead band, sigma is scaled up, so the chi-square tests, the gate and the
@@ -59,6 +60,8 @@ class TrackerConfig:
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0.0:
                 raise ValueError(f'{name}: must be a positive number, got {v!r}')
+        if not 0.0 < self.imu_lowpass <= 1.0:
+            raise ValueError(f'imu_lowpass: must be in (0, 1], got {self.imu_lowpass!r}')
         if int(self.adaptive_sigma_window) != self.adaptive_sigma_window or \
                 self.adaptive_sigma_window < 0:
             raise ValueError('adaptive_sigma_window: must be a whole number of epochs >= 0, '
@@ -102,6 +105,30 @@ class Tracker:
         self.last_priors = ''      # which priors the last solve used
         self._scale_samples = deque(maxlen=max(self.config.adaptive_sigma_window, 1))
         self.sigma_scale = 1.0     # factor applied to every range sigma (adaptive_sigma_*)
+        self._lowpass = {}         # robot -> low-passed linear_acceleration (add_imu)
+
+    def add_imu(self, robot: str, stamp: int, orientation_xyzw=None, acceleration=None):
+        """Store a robot's up direction from an Imu; return None or a reason.
+
+        orientation_xyzw: the Imu's orientation when it has one (orientation_covariance[0] >= 0
+        on the wire); else acceleration, the specific force, low-passed with gain imu_lowpass
+        (at rest an accelerometer reads +g along up). The IMU frame is the robot frame.
+        """
+        if orientation_xyzw is not None:
+            try:
+                rot = geometry.quaternion_to_rotation(np.asarray(orientation_xyzw, float))
+            except ValueError:
+                self.rejected_inputs['imu_bad_orientation'] += 1
+                return 'imu_bad_orientation'
+            up = rot[2, :]                                  # R^T e_z
+        else:
+            up = np.asarray(acceleration, float)
+            if up.shape == (3,) and np.all(np.isfinite(up)) and np.linalg.norm(up) > 1e-6:
+                prev = self._lowpass.get(robot)
+                k = self.config.imu_lowpass
+                up = up if prev is None else (1.0 - k) * prev + k * up
+                self._lowpass[robot] = up
+        return self.add_gravity(robot, up, stamp)
 
     def add_gravity(self, robot: str, up, stamp: int):
         """Store a robot's measured up direction (in its own frame); return None or a reason."""
