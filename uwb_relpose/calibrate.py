@@ -1,7 +1,9 @@
 """Per-link range calibration from a recorded session at known poses.
 
-    python -m uwb_relpose.calibrate --layout LAYOUT.yaml --ranges R.csv
+    python -m uwb_relpose.calibrate --layout LAYOUT.yaml (--ranges R.csv | --bag BAG)
         (--truth T.csv | --pose X Y Z QX QY QZ QW) --out CAL.yaml [--strict]
+
+With --bag the truth may be the bag's uwb/ground_truth topic (--topic truth=NAME).
 
 Each range is compared with the true range at its own time (the truth interpolated there, or a
 static surveyed pose); uwb_relpose.calibration.estimate_calibration gives every link's bias
@@ -20,12 +22,12 @@ import yaml
 from uwb_relpose.calibration import (estimate_calibration, layout_fingerprint,
                                      LinkCalibration, MIN_SAMPLES_FOR_SIGMA)
 from uwb_relpose.cli import OneLineParser, run_main, UsageError
-from uwb_relpose.evaluate import check_output_path, read_recording
+from uwb_relpose.evaluate import (add_input_arguments, check_output_path, EXIT_INTERRUPTED,
+                                  read_inputs)
 from uwb_relpose.layout import Layout, LayoutError
 from uwb_relpose.layout_io import load_layout
 from uwb_relpose.recording import (constant_truth, interpolate_truth, range_matrix,
-                                   RangeRecording, read_ranges_csv, read_truth_csv,
-                                   RecordingError, TruthRecording)
+                                   RangeRecording, RecordingError, TruthRecording)
 
 PROG = 'uwb_relpose calibrate'
 
@@ -33,12 +35,16 @@ PROG = 'uwb_relpose calibrate'
 def calibrate(layout: Layout, ranges: RangeRecording, truth: TruthRecording):
     """Return (LinkCalibration, counts dict) from ranges and the truth at each range's time.
 
-    Rows outside the truth's time span and NaN / inf / negative ranges are not used (counted).
+    Rows outside the truth's time span and NaN / inf / negative ranges are not used (counted);
+    so are, from a bag, ranges outside their message's [min_range, max_range] and frame ids
+    of no layout link (the estimator rejects both).
     """
     pos, rot, valid = interpolate_truth(ranges.stamp_ns, truth)
-    d, _, _ = range_matrix(layout, ranges)
+    d, i, j = range_matrix(layout, ranges)
     value = ranges.range
-    usable = np.isfinite(value) & (value >= 0.0)
+    usable = np.isfinite(value) & (value >= 0.0) & (i >= 0) & (j >= 0)
+    if ranges.min_range is not None:
+        usable &= (value >= ranges.min_range) & (value <= ranges.max_range)
     ok = valid & usable
     counts = {'rows': len(ranges), 'used': int(ok.sum()),
               'outside_truth': int((~valid).sum()), 'unusable_range': int((valid & ~usable).sum())}
@@ -76,16 +82,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog=PROG, description='Estimate per-link range bias and sigma from '
                       'ranges recorded at known poses (format: doc/recorded_data.md).')
     p.add_argument('--layout', required=True, metavar='LAYOUT.yaml', help='layout params file')
-    p.add_argument('--ranges', required=True, metavar='R.csv',
-                   help='ranges: t,tag_id,anchor_id,range[,sigma] (sigma is not used)')
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument('--truth', metavar='T.csv', help='ground truth: t,x,y,z,qx,qy,qz,qw')
+    add_input_arguments(p)
+    src = p.add_mutually_exclusive_group()
+    src.add_argument('--truth', metavar='T.csv', help="ground truth: t,x,y,z,qx,qy,qz,qw "
+                     "(with --bag, default: the bag's uwb/ground_truth)")
     src.add_argument('--pose', nargs=7, type=float, metavar=('X', 'Y', 'Z', 'QX', 'QY', 'QZ',
                                                              'QW'),
                      help='static session: the surveyed pose of FB in FG for every range')
     p.add_argument('--out', required=True, metavar='CAL.yaml', help='calibration params file')
-    p.add_argument('--strict', action='store_true',
-                   help='refuse the files at their first bad row (default: skip it, warn)')
     return p
 
 
@@ -93,23 +97,31 @@ def run(args) -> int:
     """Run the calibration for parsed arguments; return the exit code."""
     check_output_path('--out', args.out)
     layout = load_layout(args.layout)
-    ranges = read_recording(read_ranges_csv, args.ranges, args.strict,
-                            tag_ids=layout.tag_ids, anchor_ids=layout.anchor_ids)
-    if args.truth:
-        truth = read_recording(read_truth_csv, args.truth, args.strict)
-        source = args.truth
-    else:
+    if not args.bag and not args.truth and args.pose is None:
+        raise UsageError('give --truth T.csv or --pose X Y Z QX QY QZ QW (the true poses)')
+    inp = read_inputs(PROG, args, layout, truth=args.pose is None, imu=False, prior=False)
+    ranges = inp.ranges
+    if args.pose is not None:
         truth = constant_truth(args.pose[:3], args.pose[3:])
         source = 'static pose ' + ' '.join(f'{v:.9g}' for v in args.pose)
+    elif inp.truth is None:
+        raise UsageError(f'{args.bag}: no uwb/ground_truth messages; give --truth T.csv, '
+                         '--pose or --topic truth=NAME')
+    else:
+        truth, source = inp.truth, inp.truth.path
     cal, counts = calibrate(layout, ranges, truth)
+    where = inp.source()
     if cal is None:
-        raise UsageError(f"{args.ranges}: no range inside the truth's time span with a finite "
+        raise UsageError(f"{where}: no range inside the truth's time span with a finite "
                          f'value ({counts["outside_truth"]} outside, {counts["unusable_range"]} '
-                         'NaN/inf/negative); check that both files use the same clock')
+                         'NaN/inf/negative/unknown link); check that both use the same clock')
+    if inp.interrupted:
+        print(f'{PROG}: interrupted (Ctrl-C): the figures below cover the messages read so '
+              f'far; {args.out} not written')
     print(f'{PROG}: {counts["used"]} of {counts["rows"]} ranges used '
           f'({counts["outside_truth"]} outside the truth\'s time span, '
-          f'{counts["unusable_range"]} NaN/inf/negative, {len(ranges.problems)} bad rows '
-          'skipped)')
+          f'{counts["unusable_range"]} NaN/inf/negative/out of interval/unknown link, '
+          f'{inp.skipped()} bad rows skipped)')
     print(table(layout, cal))
     missing = [f'{layout.tag_ids[i]}:{layout.anchor_ids[j]}'
                for i, j in zip(*np.nonzero(cal.samples == 0))]
@@ -123,9 +135,12 @@ def run(args) -> int:
     if few:
         print(f'{PROG}: warning: fewer than {MIN_SAMPLES_FOR_SIGMA} samples for '
               f'{", ".join(few)}: sigma not calibrated', file=sys.stderr)
+    if inp.interrupted:
+        # A calibration of part of a session must not pass for the whole one.
+        return EXIT_INTERRUPTED
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')
     comment = (f'Per-link range calibration made by `python -m uwb_relpose.calibrate` on {stamp}\n'
-               f'from {args.ranges} ({counts["used"]} ranges) and {source};\n'
+               f'from {where} ({counts["used"]} ranges) and {source};\n'
                f'layout {args.layout} (fingerprint {layout_fingerprint(layout)}: refused by '
                'another layout).\n'
                'link_biases are subtracted from the measured ranges; link_sigmas replace '

@@ -1,16 +1,18 @@
 """Offline evaluation of a recorded session: the estimator's poses from a ranges CSV, scored.
 
-    python -m uwb_relpose.evaluate --layout LAYOUT.yaml --ranges R.csv [--truth T.csv]
-        [--imu G.csv] [--calibration CAL.yaml] [--params ESTIMATOR.yaml]
+    python -m uwb_relpose.evaluate --layout LAYOUT.yaml (--ranges R.csv | --bag BAG)
+        [--truth T.csv] [--imu G.csv] [--prior P.csv] [--topic ROLE=NAME]
+        [--calibration CAL.yaml] [--params ESTIMATOR.yaml]
         [--epoch-mode timer --rate 10] [--out per_epoch.csv] [--plot errors.png] [--strict]
 
-The ranges (and gravity rows) go through the estimator node's own logic
+The ranges (and gravity and prior rows) go through the estimator node's own logic
 (uwb_relpose.tracker.Tracker) in time order, each with now = its own stamp, so the poses are
 the ones the live node publishes for the same stream (see doc/recorded_data.md). No ROS.
 """
 
 import argparse
-from dataclasses import dataclass, fields
+from collections import Counter
+from dataclasses import dataclass, field, fields, replace
 import math
 from pathlib import Path
 import sys
@@ -26,18 +28,21 @@ from uwb_relpose.cli import (have_matplotlib, nonnegative, OneLineParser, positi
 from uwb_relpose.crlb import AXIS_NAMES, crlb_errors
 from uwb_relpose.layout import Layout, LayoutError
 from uwb_relpose.layout_io import load_layout, parameters_from_yaml
-from uwb_relpose.recording import (event_order, format_time, GravityRecording,
-                                   interpolate_truth, RangeRecording, read_gravity_csv,
+from uwb_relpose.progress import Progress
+from uwb_relpose.recording import (event_order, format_time, gravity_as_imu,
+                                   GravityRecording, interpolate_truth, PriorRecording,
+                                   RangeRecording, read_gravity_csv, read_prior_csv,
                                    read_ranges_csv, read_truth_csv, RecordingError,
-                                   report_problems, STANDARD_GRAVITY, TruthRecording)
+                                   report_problems, TruthRecording)
 from uwb_relpose.tracker import Tracker, TrackerConfig
 
 PROG = 'uwb_relpose evaluate'
 EXIT_NO_POSE = 1        # the run published no pose
+EXIT_INTERRUPTED = 130  # Ctrl-C: the summary so far was printed (the shell's 128 + SIGINT)
 EPOCH_MODES = ('all_pairs', 'timer')
 DEFAULT_MIN_RANGE = 0.0     # the replay_ranges node's defaults: the same stream offline and live
 DEFAULT_MAX_RANGE = 100.0
-DEFAULT_IMU_LOWPASS = 0.1   # the estimator node's imu_lowpass default
+IMU, PRIOR, RANGE = 0, 1, 2     # event kinds; at equal stamps in this order (as replayed)
 NEES_LEVEL = 0.95
 EPOCH_COLUMNS = (['t', 'x', 'y', 'z', 'qx', 'qy', 'qz', 'qw']
                  + [f'var_{a}' for a in AXIS_NAMES] + ['err_pos', 'err_rot', 'nees', 'ambiguous'])
@@ -54,6 +59,8 @@ class Evaluation:
     ambiguous: np.ndarray       # (K,) bool
     tracker: Tracker
     solves: int                 # epochs handed to the solver or skipped (TrackOutputs)
+    inputs: Counter = field(default_factory=Counter)   # imu/prior rows accepted, rejected
+    interrupted: bool = False   # stopped by Ctrl-C: the poses up to there
 
     def __len__(self) -> int:
         """Return the number of published poses."""
@@ -117,36 +124,70 @@ def _coerce(name: str, value, default):
     return value
 
 
+def feed_prior(tracker: Tracker, frame_id: str, position, quaternion, covariance,
+               stamp: int, host_frame: str = 'host'):
+    """Give one uwb/prior message to the tracker as the node's `_on_prior` does.
+
+    Return None if accepted, else the reason (counted in tracker.rejected_inputs).
+    """
+    # A prior is a relative pose of FB in FG: one in another frame (a map) is refused.
+    if frame_id not in ('', host_frame):
+        reason = 'prior_wrong_frame'
+    else:
+        try:
+            rot = geometry.quaternion_to_rotation(np.asarray(quaternion, float))
+        except ValueError:
+            reason = 'prior_bad_orientation'
+        else:
+            return tracker.add_prior(position, rot, covariance, stamp)
+    tracker.rejected_inputs[reason] += 1
+    return reason
+
+
 def run_tracker(layout: Layout, ranges: RangeRecording, config: TrackerConfig = None,
                 calibration: Optional[LinkCalibration] = None, epoch_mode: str = 'all_pairs',
                 rate: float = 10.0, min_range: float = DEFAULT_MIN_RANGE,
-                max_range: float = DEFAULT_MAX_RANGE, gravity: Optional[GravityRecording] = None,
-                imu_lowpass: float = DEFAULT_IMU_LOWPASS) -> Evaluation:
+                max_range: float = DEFAULT_MAX_RANGE, gravity=None,
+                imu_lowpass: Optional[float] = None, prior: Optional[PriorRecording] = None,
+                host_frame: str = 'host', progress=None) -> Evaluation:
     """Feed the rows to a Tracker as the estimator node does; return the published poses.
 
-    Rows are visited in time order, gravity before the ranges of the same stamp (the order the
-    replay node publishes them in). all_pairs: each range goes through
+    Rows are visited in time order, gravity and priors before the ranges of the same stamp
+    (the order the replay node publishes them in). all_pairs: each range goes through
     Tracker.add_range_all_pairs with now = its stamp, exactly the node's `_on_range`.
     timer: a solve at now = t_first + k / rate for every tick up to each row's stamp, before
     that row (a range measured at the tick has not arrived yet); ticks go on after the last
-    row until its ranges are stale. A gravity row is what replay_ranges publishes (9.80665 *
-    up, no orientation) put through the node's `_on_imu`: low-passed with gain imu_lowpass.
+    row until its ranges are stale. gravity: a GravityRecording (each row what replay_ranges
+    publishes, 9.80665 * up without orientation) or an ImuRecording (a bag's Imu messages);
+    both go through Tracker.add_imu as the node's `_on_imu` does. imu_lowpass, when given,
+    overrides config.imu_lowpass. prior: uwb/prior messages, through feed_prior. A Range row
+    from a bag carries its own min_range / max_range; CSV rows use the arguments.
+    progress: called as progress(done, total) per event. Ctrl-C stops the run: the poses so
+    far are returned with interrupted set.
     """
     if epoch_mode not in EPOCH_MODES:
         raise ValueError(f'epoch_mode: must be one of {EPOCH_MODES}, got {epoch_mode!r}')
     if not math.isfinite(rate) or rate <= 0.0:
         raise ValueError(f'rate: must be a positive number of Hz, got {rate!r}')
-    if not 0.0 < imu_lowpass <= 1.0:
-        raise ValueError(f'imu_lowpass: must be in (0, 1], got {imu_lowpass!r}')
-    tracker = Tracker(layout, config or TrackerConfig(), calibration=calibration)
+    config = config or TrackerConfig()
+    if imu_lowpass is not None:
+        config = replace(config, imu_lowpass=float(imu_lowpass))
+    tracker = Tracker(layout, config, calibration=calibration)
+    if isinstance(gravity, GravityRecording):
+        gravity = gravity_as_imu(gravity)
     timer = epoch_mode == 'timer'
     period = max(int(round(1e9 / rate)), 1)
     frame_ids = ranges.frame_ids()
     variance = ranges.variance()
-    streams = [ranges.stamp_ns] if gravity is None else [gravity.stamp_ns, ranges.stamp_ns]
-    stream, row, stamps = event_order(*streams)
-    is_range = stream == len(streams) - 1
-    lowpass = {}
+    lo = np.broadcast_to(min_range if ranges.min_range is None else ranges.min_range,
+                         (len(ranges),))
+    hi = np.broadcast_to(max_range if ranges.max_range is None else ranges.max_range,
+                         (len(ranges),))
+    kinds = [k for k, rec in ((IMU, gravity), (PRIOR, prior)) if rec is not None] + [RANGE]
+    recs = {IMU: gravity, PRIOR: prior, RANGE: ranges}
+    stream, row, stamps = event_order(*(recs[k].stamp_ns for k in kinds))
+    kind = np.array(kinds)[stream] if len(stamps) else np.zeros(0, int)
+    inputs = Counter()
     outputs = []
 
     def tick(now):
@@ -154,30 +195,41 @@ def run_tracker(layout: Layout, ranges: RangeRecording, config: TrackerConfig = 
             outputs.append(tracker.solve(now))
 
     next_tick = int(stamps[0]) + period if len(stamps) else 0
-    for k in range(len(stamps)):
-        ns, i = int(stamps[k]), int(row[k])
-        while timer and next_tick <= ns:
-            tick(next_tick)
-            next_tick += period
-        if not is_range[k]:
-            robot = gravity.frame[i]
-            up = STANDARD_GRAVITY * gravity.up[i]
-            prev = lowpass.get(robot)
-            up = up if prev is None else (1.0 - imu_lowpass) * prev + imu_lowpass * up
-            lowpass[robot] = up
-            tracker.add_gravity(robot, up, ns)
-            continue
-        args = (frame_ids[i], float(ranges.range[i]), float(variance[i]), min_range, max_range,
-                ns, ns)
-        if timer:
-            tracker.add_range(*args)
-        else:
-            outputs.extend(tracker.add_range_all_pairs(*args)[1])
-    if timer and len(ranges):
-        end = int(ranges.stamp_ns[-1]) + int(tracker.config.max_range_age * 1e9)
-        while next_tick <= end:
-            tick(next_tick)
-            next_tick += period
+    interrupted = False
+    try:
+        for k in range(len(stamps)):
+            if progress is not None:
+                progress(k, len(stamps))
+            ns, i = int(stamps[k]), int(row[k])
+            while timer and next_tick <= ns:
+                tick(next_tick)
+                next_tick += period
+            if kind[k] == IMU:
+                quat = gravity.orientation[i]
+                reason = tracker.add_imu(gravity.frame[i], ns,
+                                         None if np.isnan(quat).all() else quat,
+                                         gravity.acceleration[i])
+                inputs['imu_rejected' if reason else 'imu_accepted'] += 1
+                continue
+            if kind[k] == PRIOR:
+                reason = feed_prior(tracker, prior.frame_id[i], prior.position[i],
+                                    prior.quaternion[i], prior.covariance[i], ns, host_frame)
+                inputs['prior_rejected' if reason else 'prior_accepted'] += 1
+                continue
+            args = (frame_ids[i], float(ranges.range[i]), float(variance[i]), float(lo[i]),
+                    float(hi[i]), ns, ns)
+            if timer:
+                tracker.add_range(*args)
+            else:
+                outputs.extend(tracker.add_range_all_pairs(*args)[1])
+        if timer and len(ranges):
+            end = int(ranges.stamp_ns[-1]) + int(tracker.config.max_range_age * 1e9)
+            while next_tick <= end:
+                tick(next_tick)
+                next_tick += period
+    except KeyboardInterrupt:
+        # A long run stopped by the user still reports what it has (the summary so far).
+        interrupted = True
     pub = [o for o in outputs if o.publish]
     n = len(pub)
     return Evaluation(
@@ -185,7 +237,8 @@ def run_tracker(layout: Layout, ranges: RangeRecording, config: TrackerConfig = 
         np.array([o.result.position for o in pub], float).reshape(n, 3),
         np.array([o.result.rotation for o in pub], float).reshape(n, 3, 3),
         np.array([o.result.covariance for o in pub], float).reshape(n, 6, 6),
-        np.array([o.result.ambiguous for o in pub], bool), tracker, len(outputs))
+        np.array([o.result.ambiguous for o in pub], bool), tracker, len(outputs),
+        inputs, interrupted)
 
 
 def score(evaluation: Evaluation, truth: TruthRecording) -> Scores:
@@ -313,18 +366,92 @@ def counts_text(counter) -> str:
     return ', '.join(f'{k} {v}' for k, v in items if v) or 'none'
 
 
+def add_input_arguments(p: argparse.ArgumentParser) -> None:
+    """Add the recorded-session inputs: --ranges CSV or --bag, and their options."""
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument('--ranges', metavar='R.csv', help='ranges: t,tag_id,anchor_id,range[,sigma]')
+    src.add_argument('--bag', metavar='BAG', help='rosbag2 folder, .db3 or .mcap file with '
+                     'uwb/ranges (and uwb/ground_truth, host/imu, tracked/imu, uwb/prior); '
+                     'needs pip install rosbags')
+    p.add_argument('--topic', action='append', default=[], metavar='ROLE=NAME',
+                   help='bag topic of a role (ranges, truth, host_imu, tracked_imu, prior); '
+                   'default: the estimator topic names, also under a namespace')
+    p.add_argument('--strict', action='store_true',
+                   help='refuse the files at their first bad row (default: skip it, warn)')
+
+
+@dataclass
+class Inputs:
+    """A session read from CSV files or a bag (a CSV option replaces the bag's topic)."""
+
+    ranges: RangeRecording
+    truth: Optional[TruthRecording] = None
+    gravity: Optional[object] = None        # GravityRecording (CSV) or ImuRecording (bag)
+    prior: Optional[PriorRecording] = None
+    bag: Optional[object] = None            # the BagSession, when read from a bag
+    interrupted: bool = False
+
+    def skipped(self) -> int:
+        """Return the number of bad rows / messages skipped while reading."""
+        recs = (self.ranges, self.truth, self.gravity, self.prior)
+        n = sum(len(r.problems) for r in recs if r is not None)
+        return n + (len(self.bag.problems) if self.bag is not None else 0)
+
+    def source(self) -> str:
+        """Return the ranges' origin for the summary."""
+        return self.bag.path if self.bag is not None else self.ranges.path
+
+
+def read_inputs(prog: str, args, layout: Layout, truth: bool = True, imu: bool = True,
+                prior: bool = True) -> Inputs:
+    """Read --ranges/--bag and the optional --truth/--imu/--prior of a parsed command line."""
+    if args.topic and not args.bag:
+        raise UsageError('--topic: only with --bag')
+    want_truth = truth and getattr(args, 'truth', None)
+    if args.bag:
+        from uwb_relpose import bag as bagio       # needs rosbags: imported only for a bag
+        topics = bagio.parse_topics(args.topic)
+        progress = Progress(prog, 'bag messages read')
+        try:
+            session = bagio.read_bag(args.bag, topics, args.strict, progress)
+        finally:
+            progress.close()
+        report_problems(session.problems, sys.stderr)
+        if session.reordered:
+            print(f'{prog}: note: {session.reordered} bag messages had a stamp before the '
+                  "previous one on their topic; they are used in stamp order", file=sys.stderr)
+        if session.interrupted:
+            print(f'{prog}: interrupted while reading {args.bag}: using the messages read so '
+                  'far', file=sys.stderr)
+        inp = Inputs(session.ranges, session.truth if truth else None,
+                     session.imu if imu else None, session.prior if prior else None, session,
+                     session.interrupted)
+    else:
+        inp = Inputs(read_recording(read_ranges_csv, args.ranges, args.strict,
+                                    tag_ids=layout.tag_ids, anchor_ids=layout.anchor_ids))
+    if want_truth:
+        inp.truth = read_recording(read_truth_csv, args.truth, args.strict)
+    if imu and getattr(args, 'imu', None):
+        inp.gravity = read_recording(read_gravity_csv, args.imu, args.strict)
+    if prior and getattr(args, 'prior', None):
+        inp.prior = read_recording(read_prior_csv, args.prior, args.strict)
+    return inp
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Return the command-line parser."""
-    p = OneLineParser(prog=PROG, description='Run the estimator over a recorded ranges CSV '
-                      'and score it against a ground-truth CSV (format: '
+    p = OneLineParser(prog=PROG, description='Run the estimator over a recorded session '
+                      '(ranges CSV or rosbag2) and score it against the ground truth (format: '
                       'doc/recorded_data.md).')
     p.add_argument('--layout', required=True, metavar='LAYOUT.yaml',
                    help='layout params file (as config/layout.yaml)')
-    p.add_argument('--ranges', required=True, metavar='R.csv',
-                   help='ranges: t,tag_id,anchor_id,range[,sigma]')
+    add_input_arguments(p)
     p.add_argument('--truth', metavar='T.csv', help='ground truth: t,x,y,z,qx,qy,qz,qw')
     p.add_argument('--imu', metavar='G.csv', help='gravity: t,frame,gx,gy,gz (the estimator '
                    'takes the relative roll/pitch from it, as from host/imu and tracked/imu)')
+    p.add_argument('--prior', metavar='P.csv', help='priors on the pose, as on uwb/prior: '
+                   't,x,y,z,qx,qy,qz,qw,var_x,var_y,var_z,var_rx,var_ry,var_rz (>= 1e9: '
+                   'unknown)')
     p.add_argument('--calibration', metavar='CAL.yaml',
                    help='per-link calibration made by `python -m uwb_relpose.calibrate` '
                    "(default: the params file's calibration_file, if any)")
@@ -335,13 +462,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--rate', type=positive, default=None, metavar='HZ',
                    help='solve rate in timer mode (default: params file, else 10)')
     p.add_argument('--min-range', type=nonnegative, default=DEFAULT_MIN_RANGE, metavar='M',
-                   help=f'Range.min_range of every row (default {DEFAULT_MIN_RANGE:g})')
+                   help=f'Range.min_range of every CSV row (default {DEFAULT_MIN_RANGE:g}; a '
+                   "bag's messages carry their own)")
     p.add_argument('--max-range', type=positive, default=DEFAULT_MAX_RANGE, metavar='M',
-                   help=f'Range.max_range of every row (default {DEFAULT_MAX_RANGE:g})')
+                   help=f'Range.max_range of every CSV row (default {DEFAULT_MAX_RANGE:g})')
     p.add_argument('--out', metavar='per_epoch.csv', help='write one row per published pose')
     p.add_argument('--plot', metavar='errors.png', help='write errors over time (matplotlib)')
-    p.add_argument('--strict', action='store_true',
-                   help='refuse the files at their first bad row (default: skip it, warn)')
     return p
 
 
@@ -358,27 +484,29 @@ def _setup(args):
     if mode not in EPOCH_MODES:
         raise UsageError(f'{where}: epoch_mode: must be one of {EPOCH_MODES}, got {mode!r}')
     rate = args.rate or params.get('rate', 10.0)
-    lowpass = params.get('imu_lowpass', DEFAULT_IMU_LOWPASS)
-    for name, value, hi in (('rate', rate, math.inf), ('imu_lowpass', lowpass, 1.0)):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or \
-                not 0.0 < value <= hi:
-            raise UsageError(f'{where}: {name}: must be a number in (0, {hi:g}], got {value!r}')
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0.0 < rate < math.inf:
+        raise UsageError(f'{where}: rate: must be a positive number, got {rate!r}')
+    host_frame = params.get('host_frame', 'host')
+    if not isinstance(host_frame, str):
+        raise UsageError(f'{where}: host_frame: must be a string, got {host_frame!r}')
     # As the node: the calibration_file parameter, unless the command line names one.
     cal_path = args.calibration or params.get('calibration_file') or None
     cal = load_calibration(layout, cal_path) if cal_path else None
     if args.max_range <= args.min_range:
         raise UsageError('--max-range: must exceed --min-range')
-    return layout, config, mode, float(rate), float(lowpass), cal
+    return layout, config, mode, float(rate), host_frame, cal
 
 
-def _print_summary(ev: Evaluation, ranges: RangeRecording, truth, gravity, stats: dict,
-                   mode: str, skipped_rows: int) -> None:
+def _print_summary(ev: Evaluation, inp: Inputs, stats: dict, mode: str) -> None:
     tr = ev.tracker
+    ranges, truth, gravity = inp.ranges, inp.truth, inp.gravity
     grav = f' and {len(gravity)} gravity rows' if gravity is not None else ''
-    print(f'{PROG}: {len(ranges)} ranges{grav} from {ranges.path}, epoch mode {mode}: '
+    print(f'{PROG}: {len(ranges)} ranges{grav} from {inp.source()}, epoch mode {mode}: '
           f'{ev.solves} epochs, {tr.stats["solves"]} solved, {len(ev)} poses published '
           f'({tr.stats["ambiguous"]} ambiguous, {tr.stats["uninformed_starts"]} uninformed '
           'starts)')
+    if ev.interrupted or inp.interrupted:
+        print('interrupted (Ctrl-C): the figures below cover the data processed so far')
     if len(ev):
         print(f'CRLB 1-sigma (rms of sqrt trace): translation {stats["crlb_pos_rms"]:.4f} m, '
               f'rotation {stats["crlb_rot_rms"]:.4f} rad')
@@ -398,6 +526,12 @@ def _print_summary(ev: Evaluation, ranges: RangeRecording, truth, gravity, stats
               f'{100 * NEES_LEVEL:.0f}% bound {stats["nees_bound"]:.2f}')
         print(f'scored: {stats["scored"]} of {len(ev)} poses (the others are outside the '
               "truth's time span)")
+    if inp.prior is not None:
+        rejected = {k: v for k, v in tr.rejected_inputs.items() if k.startswith('prior_')}
+        print(f'prior rows: {ev.inputs["prior_accepted"]} used, '
+              f'{ev.inputs["prior_rejected"]} rejected'
+              + (f' ({counts_text(rejected)})' if rejected else '')
+              + f'; epochs with a stale prior: {tr.stats["prior_stale"]}')
     print(f'rejected ranges: {counts_text(tr.buffer.rejected)}'
           + (f' (clock resets {tr.buffer.clock_resets})' if tr.buffer.clock_resets else ''))
     if tr.gated:
@@ -408,7 +542,7 @@ def _print_summary(ev: Evaluation, ranges: RangeRecording, truth, gravity, stats
     if tr.stats['gravity_stale']:
         print(f'epochs with stale gravity: {tr.stats["gravity_stale"]}')
     print(f'skipped epochs: {counts_text(tr.skips)}')
-    print(f'bad rows skipped: {skipped_rows or "none"}')
+    print(f'bad rows skipped: {inp.skipped() or "none"}')
 
 
 def run(args) -> int:
@@ -418,25 +552,28 @@ def run(args) -> int:
     if args.plot and not have_matplotlib():
         raise UsageError('--plot: matplotlib is not installed; pip install matplotlib or drop '
                          '--plot')
-    layout, config, mode, rate, lowpass, cal = _setup(args)
+    layout, config, mode, rate, host_frame, cal = _setup(args)
     for w in layout.check(config.dof):
         print(f'{PROG}: warning: {w}', file=sys.stderr)
-    ranges = read_recording(read_ranges_csv, args.ranges, args.strict,
-                            tag_ids=layout.tag_ids, anchor_ids=layout.anchor_ids)
-    truth = read_recording(read_truth_csv, args.truth, args.strict) if args.truth else None
-    gravity = read_recording(read_gravity_csv, args.imu, args.strict) if args.imu else None
-    ev = run_tracker(layout, ranges, config, cal, mode, rate, args.min_range, args.max_range,
-                     gravity, lowpass)
-    scores = score(ev, truth) if truth is not None else None
+    inp = read_inputs(PROG, args, layout)
+    progress = Progress(PROG, 'events processed')
+    try:
+        ev = run_tracker(layout, inp.ranges, config, cal, mode, rate, args.min_range,
+                         args.max_range, inp.gravity, prior=inp.prior, host_frame=host_frame,
+                         progress=progress)
+    finally:
+        progress.close()
+    scores = score(ev, inp.truth) if inp.truth is not None else None
     stats = statistics(ev, scores)
-    skipped = sum(len(r.problems) for r in (ranges, truth, gravity) if r is not None)
-    _print_summary(ev, ranges, truth, gravity, stats, mode, skipped)
+    _print_summary(ev, inp, stats, mode)
     if args.out:
         write_epochs_csv(args.out, ev, scores)
         print(f'wrote {args.out} ({len(ev)} rows)')
     if args.plot and len(ev):
         plot_errors(args.plot, ev, scores)
         print(f'wrote {args.plot}')
+    if ev.interrupted or inp.interrupted:
+        return EXIT_INTERRUPTED
     if not len(ev):
         print(f'{PROG}: no pose published (see skipped epochs / rejected ranges)',
               file=sys.stderr)

@@ -1,17 +1,26 @@
-"""Recorded sessions as CSV files: ranges, ground truth and gravity (pure; see recorded_data.md).
+"""Recorded sessions as CSV files: ranges, truth, gravity, priors (pure; see recorded_data.md).
 
-Three plain CSV formats, each with a required header line, `#` comment lines and blank lines
+Four plain CSV formats, each with a required header line, `#` comment lines and blank lines
 allowed, no quoting (ids contain no commas or colons), times `t` in seconds of any epoch:
 
     t,tag_id,anchor_id,range[,sigma]    one tag-anchor range (m); blank or 0 sigma: range_sigma
     t,x,y,z,qx,qy,qz,qw                 pose of the tracked frame FB in the host frame FG
     t,frame,gx,gy,gz                    up direction (what an accelerometer at rest reads) in
                                         the `host` or `tracked` robot's own frame
+    t,x,y,z,qx,qy,qz,qw,var_x,var_y,var_z,var_rx,var_ry,var_rz
+                                        a prior on the pose of FB in FG (uwb/prior): diagonal
+                                        variances in m^2 / rad^2, >= 1e9 = that DOF unknown
 
 A bad row (wrong column count, a value that is not a number, an unknown id, a time before the
 previous row's) is skipped and reported as a RowProblem ('R.csv:17: ...'); with strict=True it
 raises RecordingError instead. A file without its header, without any valid row, or that cannot
 be read raises RecordingError: one line that names the file and the line.
+
+As a program it converts a session between these CSV files and a rosbag2 (uwb_relpose.bag):
+
+    python -m uwb_relpose.recording to-bag --ranges R.csv [--truth T.csv] [--imu G.csv]
+        [--prior P.csv] --out BAG [--storage sqlite3|mcap]
+    python -m uwb_relpose.recording to-csv --bag BAG --out-dir DIR [--topic ROLE=NAME]
 """
 
 from dataclasses import dataclass, field
@@ -29,6 +38,8 @@ RANGES_HEADER_SIGMA = RANGES_HEADER + ('sigma',)
 TRUTH_HEADER = ('t', 'x', 'y', 'z', 'qx', 'qy', 'qz', 'qw')
 GRAVITY_HEADER = ('t', 'frame', 'gx', 'gy', 'gz')
 GRAVITY_FRAMES = ('host', 'tracked')
+PRIOR_HEADER = TRUTH_HEADER + ('var_x', 'var_y', 'var_z', 'var_rx', 'var_ry', 'var_rz')
+UNKNOWN_VARIANCE = 1e9          # a prior variance at least this large: that DOF is unknown
 STANDARD_GRAVITY = 9.80665      # m/s^2: an accelerometer at rest reads this, pointing up
 
 _NS = 10 ** 9
@@ -64,6 +75,11 @@ class RangeRecording:
     sigma: np.ndarray           # (K,) metres, NaN where blank or 0 (use range_sigma)
     line: np.ndarray            # (K,) line number of each row in the file
     problems: List[RowProblem] = field(default_factory=list)
+    # From a bag, each message's own fields (None from a CSV: the readers' defaults apply).
+    frame_id: Optional[List[str]] = None       # raw header.frame_id, malformed ones kept
+    min_range: Optional[np.ndarray] = None     # (K,) Range.min_range
+    max_range: Optional[np.ndarray] = None     # (K,) Range.max_range
+    msg_variance: Optional[np.ndarray] = None  # (K,) Range.variance as sent
 
     def __len__(self) -> int:
         """Return the number of valid rows."""
@@ -71,10 +87,14 @@ class RangeRecording:
 
     def frame_ids(self) -> List[str]:
         """Return the sensor_msgs/Range frame_id of each row ('<tag_id>:<anchor_id>')."""
+        if self.frame_id is not None:
+            return list(self.frame_id)
         return [f'{a}:{b}' for a, b in zip(self.tag_id, self.anchor_id)]
 
     def variance(self) -> np.ndarray:
         """Return sigma^2 per row, 0 where sigma is blank (the Range message convention)."""
+        if self.msg_variance is not None:
+            return self.msg_variance
         return np.where(np.isfinite(self.sigma), self.sigma ** 2, 0.0)
 
 
@@ -116,6 +136,56 @@ class GravityRecording:
     def __len__(self) -> int:
         """Return the number of valid rows."""
         return len(self.t)
+
+
+@dataclass
+class ImuRecording:
+    """sensor_msgs/Imu inputs of the host and tracked robots as the estimator takes them.
+
+    orientation is NaN on the rows without one (orientation_covariance[0] < 0 on the wire);
+    nothing is validated here: the Tracker rejects and counts bad values as it does live.
+    """
+
+    path: str
+    stamp_ns: np.ndarray        # (K,) int64 nanoseconds
+    frame: List[str]            # 'host' or 'tracked' per row
+    orientation: np.ndarray     # (K, 4) (x, y, z, w), NaN rows: no orientation
+    acceleration: np.ndarray    # (K, 3) linear_acceleration (m/s^2)
+    line: np.ndarray            # (K,) row or message number
+    problems: List[RowProblem] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        """Return the number of rows."""
+        return len(self.stamp_ns)
+
+    @property
+    def t(self) -> np.ndarray:
+        """Return the stamps in float seconds."""
+        return self.stamp_ns * 1e-9
+
+
+@dataclass
+class PriorRecording:
+    """Priors on the pose of FB in FG (uwb/prior), in time order."""
+
+    path: str
+    t: np.ndarray               # (K,) float seconds
+    stamp_ns: np.ndarray        # (K,) int64 nanoseconds
+    position: np.ndarray        # (K, 3) metres
+    quaternion: np.ndarray      # (K, 4) (x, y, z, w); from a bag as sent (not normalised)
+    covariance: np.ndarray      # (K, 6, 6) wire ordering x, y, z, rot_x, rot_y, rot_z
+    frame_id: List[str]         # header.frame_id ('' from a CSV: the host frame)
+    line: np.ndarray
+    problems: List[RowProblem] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        """Return the number of valid rows."""
+        return len(self.t)
+
+    @property
+    def variance(self) -> np.ndarray:
+        """Return the diagonal variances (K, 6)."""
+        return np.diagonal(self.covariance, axis1=-2, axis2=-1)
 
 
 class _BadRow(Exception):
@@ -292,6 +362,44 @@ def read_gravity_csv(path, strict: bool = False) -> GravityRecording:
                             np.array(cols[0], int), problems)
 
 
+def read_prior_csv(path, strict: bool = False) -> PriorRecording:
+    """Read a prior CSV: a pose of FB in FG and its diagonal covariance per row.
+
+    Variances are m^2 / rad^2 in wire order; one >= UNKNOWN_VARIANCE leaves that DOF free. A
+    zero quaternion or a variance that is not a positive number is a bad row.
+    """
+    def parse(cells, rows):
+        t, ns = _parse_time(cells[0])
+        values = [_parse_float(n, c) for n, c in zip(PRIOR_HEADER[1:], cells[1:])]
+        q = np.array(values[3:7])
+        norm = float(np.linalg.norm(q))
+        if norm < 1e-6:
+            raise _BadRow('qx,qy,qz,qw: zero quaternion; give a unit (x, y, z, w)')
+        for name, v in zip(PRIOR_HEADER[8:], values[7:]):
+            if v <= 0.0:
+                raise _BadRow(f'{name}: {v!r} is not a positive variance (give '
+                              f'{UNKNOWN_VARIANCE:g} or more for an unknown DOF)')
+        _not_backwards(ns, rows, strict_increase=False)
+        return t, ns, values[:3], q / norm, values[7:]
+
+    _, rows, problems = _read(path, (PRIOR_HEADER,), parse, strict)
+    cols = list(zip(*rows))
+    var = np.array(cols[5], float).reshape(-1, 6)
+    return PriorRecording(str(path), np.array(cols[1], float), np.array(cols[2], np.int64),
+                          np.array(cols[3], float).reshape(-1, 3),
+                          np.array(cols[4], float).reshape(-1, 4),
+                          var[:, :, None] * np.eye(6), [''] * len(var), np.array(cols[0], int),
+                          problems)
+
+
+def gravity_as_imu(gravity: GravityRecording) -> ImuRecording:
+    """Return gravity rows as the Imu messages replay_ranges publishes: 9.80665 * up."""
+    k = len(gravity)
+    return ImuRecording(gravity.path, gravity.stamp_ns, list(gravity.frame),
+                        np.full((k, 4), np.nan), STANDARD_GRAVITY * gravity.up, gravity.line,
+                        list(gravity.problems))
+
+
 # ----------------------------------------------------------------------------- writing
 def _format_ns(ns: int) -> str:
     """Return integer nanoseconds as exact decimal seconds."""
@@ -348,6 +456,20 @@ def write_gravity_csv(path, t, frames: Sequence[str], up, comment: str = '') -> 
     out.append(','.join(GRAVITY_HEADER) + '\n')
     for k in range(len(up)):
         out.append(','.join([format_time(t[k]), frames[k]] + [_number(v) for v in up[k]])
+                   + '\n')
+    Path(path).write_text(''.join(out))
+
+
+def write_prior_csv(path, t, positions, quaternions, variances, comment: str = '') -> None:
+    """Write prior rows: t, positions (K, 3), quaternions (K, 4), variances (K, 6)."""
+    pos = np.asarray(positions, float).reshape(-1, 3)
+    quat = np.asarray(quaternions, float).reshape(-1, 4)
+    var = np.asarray(variances, float).reshape(-1, 6)
+    out = [f'# {c}\n' for c in comment.splitlines()]
+    out.append(','.join(PRIOR_HEADER) + '\n')
+    for k in range(len(pos)):
+        out.append(','.join([format_time(t[k])] + [_number(v) for v in pos[k]]
+                            + [_number(v) for v in quat[k]] + [_number(v) for v in var[k]])
                    + '\n')
     Path(path).write_text(''.join(out))
 
@@ -439,3 +561,9 @@ def event_order(*stamps) -> tuple:
     row = np.concatenate([np.arange(len(s)) for s in stamps])
     order = np.lexsort((row, stream, t))
     return stream[order], row[order], t[order]
+
+
+if __name__ == '__main__':
+    import sys
+    from uwb_relpose.bag import main
+    sys.exit(main())

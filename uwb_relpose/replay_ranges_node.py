@@ -1,19 +1,20 @@
 """replay_ranges: publish a recorded ranges CSV (and its truth and gravity) as live topics.
 
     ros2 run uwb_relpose replay_ranges --ros-args -p ranges_file:=R.csv \
-        [-p truth_file:=T.csv] [-p imu_file:=G.csv] [-p rate_scale:=2.0] [-p loop:=true] \
-        [-p restamp:=false]
+        [-p truth_file:=T.csv] [-p imu_file:=G.csv] [-p prior_file:=P.csv] \
+        [-p rate_scale:=2.0] [-p loop:=true] [-p restamp:=false]
 
 Each ranges row becomes one sensor_msgs/Range on uwb/ranges (DESIGN.md conventions), each
-truth row a PoseStamped on uwb/ground_truth and each gravity row a sensor_msgs/Imu on host/imu
-or tracked/imu, at the file's pace (scaled by rate_scale). The node exits with 0 at the end of
-the files unless `loop` is set. Formats: doc/recorded_data.md.
+truth row a PoseStamped on uwb/ground_truth, each gravity row a sensor_msgs/Imu on host/imu
+or tracked/imu and each prior row a PoseWithCovarianceStamped on uwb/prior (frame host_frame,
+diagonal covariance), at the file's pace (scaled by rate_scale). The node exits with 0 at the
+end of the files unless `loop` is set. Formats: doc/recorded_data.md.
 """
 
 import copy
 
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 import numpy as np
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -21,13 +22,14 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Imu, Range
 
 from uwb_relpose import node_common as nc
-from uwb_relpose.recording import (event_order, read_gravity_csv, read_ranges_csv,
-                                   read_truth_csv, RecordingError, STANDARD_GRAVITY)
+from uwb_relpose.recording import (event_order, read_gravity_csv, read_prior_csv,
+                                   read_ranges_csv, read_truth_csv, RecordingError,
+                                   STANDARD_GRAVITY)
 
 TICK = 0.001            # s: publishing timer period; the stamps do not depend on it
 LINGER = 0.5            # s: keep spinning after the last message so DDS delivers it
 MAX_WARNINGS = 10       # bad rows logged per file (all are counted)
-TRUTH, IMU, RANGE = 0, 1, 2     # at equal stamps: truth and gravity before the ranges
+TRUTH, IMU, PRIOR, RANGE = 0, 1, 2, 3   # at equal stamps: truth, gravity, priors, ranges
 
 
 class ReplayRangesNode(Node):
@@ -45,6 +47,8 @@ class ReplayRangesNode(Node):
                             'published on uwb/ground_truth (empty: none).'),
             'imu_file': d(self, 'imu_file', '', 'Gravity CSV t,frame,gx,gy,gz published as '
                           'sensor_msgs/Imu on host/imu and tracked/imu (empty: none).'),
+            'prior_file': d(self, 'prior_file', '', 'Prior CSV t,x,y,z,qx,qy,qz,qw,var_x,..,'
+                            'var_rz published on uwb/prior in host_frame (empty: none).'),
             'rate_scale': d(self, 'rate_scale', 1.0, 'Playback speed: 2.0 = twice as fast as '
                             'recorded.', lo=0.01, hi=1000.0),
             'loop': d(self, 'loop', False, 'Start over at the end of the files instead of '
@@ -77,11 +81,13 @@ class ReplayRangesNode(Node):
                 if p['truth_file'] else None
             self.gravity = read_gravity_csv(p['imu_file'], strict=p['strict']) \
                 if p['imu_file'] else None
+            self.prior = read_prior_csv(p['prior_file'], strict=p['strict']) \
+                if p['prior_file'] else None
         except RecordingError as exc:
             raise nc.StartupError(str(exc)) from None
         self.p = p
         self.skipped_rows = 0
-        for rec in (self.ranges, self.truth, self.gravity):
+        for rec in (self.ranges, self.truth, self.gravity, self.prior):
             if rec is not None:
                 self._warn_problems(rec.problems)
         self._schedule()
@@ -101,8 +107,11 @@ class ReplayRangesNode(Node):
             for frame in sorted(set(self.gravity.frame)):
                 self.pub_imu[frame] = self.create_publisher(Imu, f'{frame}/imu',
                                                             qos_profile_sensor_data)
+        # A prior is state, not a sensor stream: reliable, as the estimator subscribes.
+        self.pub_prior = self.create_publisher(PoseWithCovarianceStamped, 'uwb/prior', 10) \
+            if self.prior is not None else None
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self.sent = {TRUTH: 0, IMU: 0, RANGE: 0}
+        self.sent = {TRUTH: 0, IMU: 0, PRIOR: 0, RANGE: 0}
         self.loops = 0
         self.played = False
         self._finished_at = None
@@ -116,6 +125,7 @@ class ReplayRangesNode(Node):
             f'replaying {len(self.ranges)} ranges'
             + (f', {len(self.truth)} truth poses' if self.truth is not None else '')
             + (f', {len(self.gravity)} gravity rows' if self.gravity is not None else '')
+            + (f', {len(self.prior)} priors' if self.prior is not None else '')
             + f' over {span:.1f} s at x{p["rate_scale"]:g}'
             + (' (restamped)' if p['restamp'] else ' (file stamps)')
             + (', looping' if p['loop'] else ''))
@@ -145,8 +155,8 @@ class ReplayRangesNode(Node):
 
     def _schedule(self) -> None:
         """Merge the files into one event list ordered by stamp (file order within a kind)."""
-        streams = {TRUTH: self.truth, IMU: self.gravity, RANGE: self.ranges}
-        kinds = [k for k in (TRUTH, IMU, RANGE) if streams[k] is not None]
+        streams = {TRUTH: self.truth, IMU: self.gravity, PRIOR: self.prior, RANGE: self.ranges}
+        kinds = [k for k in (TRUTH, IMU, PRIOR, RANGE) if streams[k] is not None]
         stream, self.index, self.stamps = event_order(*(streams[k].stamp_ns for k in kinds))
         self.kinds = np.array(kinds)[stream]
         self.frame_ids = self.ranges.frame_ids()
@@ -202,7 +212,7 @@ class ReplayRangesNode(Node):
         self.timer.cancel()
         self.get_logger().info(
             f'end of file: {self.sent[RANGE]} ranges, {self.sent[TRUTH]} truth poses, '
-            f'{self.sent[IMU]} gravity messages published')
+            f'{self.sent[IMU]} gravity messages, {self.sent[PRIOR]} priors published')
 
     def _publish(self, kind: int, i: int, stamp: int) -> None:
         if kind == RANGE:
@@ -224,6 +234,16 @@ class ReplayRangesNode(Node):
             (msg.pose.orientation.x, msg.pose.orientation.y, msg.pose.orientation.z,
              msg.pose.orientation.w) = (float(v) for v in q)
             pub = self.pub_truth
+        elif kind == PRIOR:
+            msg = PoseWithCovarianceStamped()
+            msg.header.frame_id = self.p['host_frame']
+            pos, q = self.prior.position[i], self.prior.quaternion[i]
+            pose = msg.pose.pose
+            pose.position.x, pose.position.y, pose.position.z = (float(v) for v in pos)
+            (pose.orientation.x, pose.orientation.y, pose.orientation.z,
+             pose.orientation.w) = (float(v) for v in q)
+            msg.pose.covariance = [float(v) for v in self.prior.covariance[i].ravel()]
+            pub = self.pub_prior
         else:
             frame = self.gravity.frame[i]
             msg = Imu()
@@ -244,7 +264,8 @@ class ReplayRangesNode(Node):
     def _on_diagnostics(self) -> None:
         n = len(self.stamps)
         values = {'ranges_sent': self.sent[RANGE], 'truth_sent': self.sent[TRUTH],
-                  'imu_sent': self.sent[IMU], 'progress': self._next / n if n else 1.0,
+                  'imu_sent': self.sent[IMU], 'prior_sent': self.sent[PRIOR],
+                  'progress': self._next / n if n else 1.0,
                   'loops': self.loops, 'bad_rows_skipped': self.skipped_rows,
                   'rate_scale': self.p['rate_scale'], 'restamp': self.p['restamp']}
         level, message = nc.OK, 'replaying'
