@@ -597,3 +597,37 @@ def test_a_calibration_file_with_a_non_number_is_refused_in_one_line(tmp_path):
     with pytest.raises(LayoutError, match='not numbers') as err:
         load_calibration_file(LAYOUT, bad)
     assert '\n' not in str(err.value)
+
+
+def test_replay_publishes_the_prior_file_on_uwb_prior_in_the_host_frame(tmp_path, ros):
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from rclpy.node import Node
+    from uwb_relpose import node_common as nc
+
+    ranges, prior = tmp_path / 'R.csv', tmp_path / 'P.csv'
+    ranges.write_text('t,tag_id,anchor_id,range\n20.0,t0,a0,10.0\n20.1,t0,a1,10.0\n')
+    prior.write_text('t,x,y,z,qx,qy,qz,qw,var_x,var_y,var_z,var_rx,var_ry,var_rz\n'
+                     '20.000000001,0,0,1.5,0,0,0,2,1e12,1e12,0.18,1e12,1e12,1e12\n'
+                     '20.05,0,0,1.4,0,0,0,1,1e12,1e12,0.18,1e12,1e12,1e12\n'
+                     '20.07,0,0,1.4,0,0,0,1,1e12,1e12,-1,1e12,1e12,1e12\n')   # bad: skipped
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Range
+    rec = ros.add(Node('recorder', context=ros.context))
+    got, ranges_got = [], []
+    rec.create_subscription(PoseWithCovarianceStamped, 'uwb/prior', got.append, 10)
+    rec.create_subscription(Range, 'uwb/ranges', ranges_got.append, qos_profile_sensor_data)
+    # wait_for_subscribers counts uwb/ranges; start_delay gives the prior subscription the
+    # same time to match as the replay tests above give host/imu.
+    replay = make_replay(ros, ranges_file=ranges, prior_file=prior, restamp=False,
+                         host_frame='deck', wait_for_subscribers=1, start_delay=0.5)
+    assert replay.pub_prior.topic_name == '/uwb/prior'
+    assert ros.spin_until(lambda: replay.played, 10.0)
+    assert ros.spin_until(lambda: len(got) == 2, 3.0)
+    assert replay.skipped_rows == 1 and replay.sent == {0: 0, 1: 0, 2: 2, 3: 2}
+    first = got[0]
+    assert first.header.frame_id == 'deck'
+    assert nc.to_nanoseconds(first.header.stamp) == 20 * S + 1      # the row's own t (exact)
+    assert first.pose.pose.position.z == 1.5 and first.pose.pose.orientation.w == 1.0
+    cov = np.array(first.pose.covariance).reshape(6, 6)
+    assert np.array_equal(cov, np.diag([1e12, 1e12, 0.18, 1e12, 1e12, 1e12]))
+    assert nc.to_nanoseconds(got[1].header.stamp) == 20 * S + 50_000_000

@@ -563,7 +563,12 @@ def event_order(*stamps) -> tuple:
     return stream[order], row[order], t[order]
 
 
+def main(argv=None) -> int:
+    """Run the CSV <-> rosbag2 converter (uwb_relpose.bag, imported only here)."""
+    from uwb_relpose import bag
+    return bag.main(argv)
+
+
 if __name__ == '__main__':
     import sys
-    from uwb_relpose.bag import main
     sys.exit(main())
