@@ -144,6 +144,10 @@ def test_csv_to_bag_gives_the_same_poses_with_stamps_exact_to_the_nanosecond(tmp
     # A bag file given directly (not its folder) is read too.
     inner = next((tmp_path / 'b').glob('*.db3' if storage == 'sqlite3' else '*.mcap'))
     assert len(bag.read_bag(inner).ranges) == len(ranges)
+    # A rosbag2 folder named like a ROS 1 bag is still a rosbag2 (a general reader would not
+    # open it).
+    bag.write_bag(tmp_path / 'session.bag', ranges, storage=storage)
+    assert len(bag.read_bag(tmp_path / 'session.bag').ranges) == len(ranges)
 
 
 def test_bad_range_messages_reach_the_tracker_and_are_counted_as_live(tmp_path):

@@ -37,15 +37,15 @@ _NS = 10 ** 9
 
 
 def _rosbags():
-    """Return (AnyReader, Writer, StoragePlugin, typestore); one line naming the fix if absent."""
+    """Return (Reader, Writer, StoragePlugin, typestore); one line naming the fix if absent."""
     try:
-        from rosbags.highlevel import AnyReader
-        from rosbags.rosbag2 import StoragePlugin, Writer
+        # rosbag2's own reader, not AnyReader: that one takes a folder named *.bag for ROS 1.
+        from rosbags.rosbag2 import Reader, StoragePlugin, Writer
         from rosbags.typesys import get_typestore, Stores
     except ImportError:
         raise RecordingError('rosbag2 support needs the rosbags package: pip install rosbags') \
             from None
-    return AnyReader, Writer, StoragePlugin, get_typestore(Stores.ROS2_JAZZY)
+    return Reader, Writer, StoragePlugin, get_typestore(Stores.ROS2_JAZZY)
 
 
 def parse_topics(items: Optional[Sequence[str]]) -> Dict[str, str]:
@@ -123,11 +123,11 @@ def _stamp(header) -> int:
     return int(header.stamp.sec) * _NS + int(header.stamp.nanosec)
 
 
-def _open_reader(AnyReader, path: Path, typestore):
+def _open_reader(Reader, path: Path):
     if not path.exists():
         raise RecordingError(f'{path}: no such bag (give a rosbag2 folder, .db3 or .mcap file)')
     try:
-        return AnyReader([path], default_typestore=typestore)
+        return Reader(path)
     except Exception as exc:             # rosbags raises its own error types per storage
         raise RecordingError(f'{path}: not a readable rosbag2 ({exc})') from None
 
@@ -142,10 +142,10 @@ def read_bag(path, topics: Optional[Dict[str, str]] = None, strict: bool = False
     `reordered`). progress(done, total) is called per message; Ctrl-C stops the reading and
     returns the messages read so far with interrupted set.
     """
-    AnyReader, _, _, typestore = _rosbags()
+    Reader, _, _, typestore = _rosbags()
     path = Path(path)
     name = str(path)
-    reader = _open_reader(AnyReader, path, typestore)
+    reader = _open_reader(Reader, path)
     rows = {role: [] for role in ROLES}
     problems = []
     interrupted = False
@@ -162,7 +162,7 @@ def read_bag(path, topics: Optional[Dict[str, str]] = None, strict: bool = False
                     role = role_of[conn.id]
                     where = f'{conn.topic} message {len(rows[role]) + 1}'
                     try:
-                        msg = reader.deserialize(raw, conn.msgtype)
+                        msg = typestore.deserialize_cdr(raw, conn.msgtype)
                     except Exception as exc:
                         problem = RowProblem(name, done + 1, f'{where}: cannot be decoded '
                                              f'({exc}); message skipped')
