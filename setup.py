@@ -15,6 +15,9 @@ setup(
         ('share/' + package_name + '/launch', glob('launch/*_launch.py')),
     ],
     install_requires=['setuptools'],
+    # rosbag2 input/output of the offline tools (evaluate/calibrate --bag, the converter,
+    # sim_bag); the nodes do not need it.
+    extras_require={'bag': ['rosbags>=0.10']},
     zip_safe=True,
     maintainer='uwb_relpose maintainers',
     maintainer_email='maintainers@uwb-relpose.org',
