@@ -328,3 +328,17 @@ def test_gravity_rows_become_the_imu_messages_replay_publishes(tmp_path):
     assert np.allclose(imu.acceleration, [[0.0, 0.0, recording.STANDARD_GRAVITY]])
     with pytest.raises(RecordingError, match='role=name'):
         bag.parse_topics(['ranges'])
+
+
+def test_reading_a_bag_and_evaluating_it_does_not_import_rclpy(sim_session):
+    import subprocess
+    code = ('import sys; from uwb_relpose import bag, evaluate; '
+            'from uwb_relpose.layout_io import load_layout; '
+            f's = bag.read_bag({str(sim_session / "bag")!r}); '
+            f'ev = evaluate.run_tracker(load_layout({str(LAYOUT_FILE)!r}), s.ranges); '
+            'assert len(ev) > 0; '
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rosbag2_py')))")
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == '[]'

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, fields, replace
 import math
 from pathlib import Path
 import sys
-from typing import Optional
+from typing import Optional, Union
 
 import numpy as np
 from scipy.stats import chi2
@@ -30,7 +30,8 @@ from uwb_relpose.layout import Layout, LayoutError
 from uwb_relpose.layout_io import load_layout, parameters_from_yaml
 from uwb_relpose.progress import Progress
 from uwb_relpose.recording import (event_order, format_time, gravity_as_imu,
-                                   GravityRecording, interpolate_truth, PriorRecording,
+                                   GravityRecording, ImuRecording, interpolate_truth,
+                                   PriorRecording,
                                    RangeRecording, read_gravity_csv, read_prior_csv,
                                    read_ranges_csv, read_truth_csv, RecordingError,
                                    report_problems, TruthRecording)
@@ -147,7 +148,8 @@ def feed_prior(tracker: Tracker, frame_id: str, position, quaternion, covariance
 def run_tracker(layout: Layout, ranges: RangeRecording, config: TrackerConfig = None,
                 calibration: Optional[LinkCalibration] = None, epoch_mode: str = 'all_pairs',
                 rate: float = 10.0, min_range: float = DEFAULT_MIN_RANGE,
-                max_range: float = DEFAULT_MAX_RANGE, gravity=None,
+                max_range: float = DEFAULT_MAX_RANGE,
+                gravity: Optional[Union[GravityRecording, ImuRecording]] = None,
                 imu_lowpass: Optional[float] = None, prior: Optional[PriorRecording] = None,
                 host_frame: str = 'host', progress=None) -> Evaluation:
     """Feed the rows to a Tracker as the estimator node does; return the published poses.
