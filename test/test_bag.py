@@ -8,12 +8,11 @@ import sys
 import numpy as np
 import pytest
 
-from uwb_relpose import bag, calibrate, evaluate, Layout, sim_bag
+from uwb_relpose import bag, calibrate, evaluate, Layout, recording, sim_bag
 from uwb_relpose.layout_io import load_layout, save_layout
 from uwb_relpose.recording import (gravity_as_imu, PriorRecording, RangeRecording,
                                    read_gravity_csv, read_prior_csv, read_ranges_csv,
                                    RecordingError, write_ranges_csv)
-from uwb_relpose import recording
 
 ROOT = Path(__file__).resolve().parents[1]
 LAYOUT_FILE = ROOT / 'config/layout.yaml'
@@ -41,7 +40,7 @@ def sim_params(tmp_path, **extra) -> Path:
 
 @pytest.fixture(scope='module')
 def sim_session(tmp_path_factory):
-    """A 20 s simulated bag (sqlite3) and its CSV twin, made by the sim_bag tool."""
+    """Make a 20 s simulated bag (sqlite3) and its CSV twin with the sim_bag tool."""
     tmp = tmp_path_factory.mktemp('sim')
     (tmp / 'csv').mkdir()
     code = sim_bag.main(['--layout', str(LAYOUT_FILE), '--params', str(sim_params(tmp)),
@@ -125,8 +124,8 @@ def float32_session(tmp_path):
 
 
 @pytest.mark.parametrize('storage', bag.STORAGES)
-def test_csv_to_bag_gives_the_same_poses_with_stamps_exact_to_the_nanosecond(tmp_path,
-                                                                          storage):
+def test_csv_to_bag_gives_the_same_poses_with_stamps_exact_to_the_nanosecond(
+        tmp_path, storage):
     layout, ranges = float32_session(tmp_path)
     # Odd nanoseconds survive: the bag holds sec + nanosec, never a float time.
     ranges.stamp_ns = ranges.stamp_ns + 123
@@ -302,8 +301,8 @@ def test_ctrl_c_prints_the_summary_so_far_and_exits_130(tmp_path, capsys, monkey
     assert 'interrupted (Ctrl-C)' in out and '25 poses published' in out
 
 
-def test_the_sim_bag_tool_writes_mcap_with_exact_stamps_and_refuses_bad_params(tmp_path,
-                                                                              capsys):
+def test_the_sim_bag_tool_writes_mcap_with_exact_stamps_and_refuses_bad_params(
+        tmp_path, capsys):
     code, out, err = run_cli(capsys, sim_bag, '--layout', LAYOUT_FILE, '--params',
                              sim_params(tmp_path, schedule='burst', rate=5.0), '--duration',
                              '2', '--start', '3.5', '--out', tmp_path / 'm', '--storage',

@@ -84,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--layout', required=True, metavar='LAYOUT.yaml', help='layout params file')
     add_input_arguments(p)
     src = p.add_mutually_exclusive_group()
-    src.add_argument('--truth', metavar='T.csv', help="ground truth: t,x,y,z,qx,qy,qz,qw "
+    src.add_argument('--truth', metavar='T.csv', help='ground truth: t,x,y,z,qx,qy,qz,qw '
                      "(with --bag, default: the bag's uwb/ground_truth)")
     src.add_argument('--pose', nargs=7, type=float, metavar=('X', 'Y', 'Z', 'QX', 'QY', 'QZ',
                                                              'QW'),

@@ -421,7 +421,7 @@ def read_inputs(prog: str, args, layout: Layout, truth: bool = True, imu: bool =
         report_problems(session.problems, sys.stderr)
         if session.reordered:
             print(f'{prog}: note: {session.reordered} bag messages had a stamp before the '
-                  "previous one on their topic; they are used in stamp order", file=sys.stderr)
+                  'previous one on their topic; they are used in stamp order', file=sys.stderr)
         if session.interrupted:
             print(f'{prog}: interrupted while reading {args.bag}: using the messages read so '
                   'far', file=sys.stderr)

@@ -17,13 +17,13 @@ import sys
 
 import numpy as np
 
+from uwb_relpose import geometry
 from uwb_relpose.calibration import load_calibration_file
 from uwb_relpose.cli import finite, OneLineParser, positive, run_main, UsageError
 from uwb_relpose.layout import Layout, LayoutError
 from uwb_relpose.layout_io import load_layout, parameters_from_yaml
 from uwb_relpose.recording import (ImuRecording, RangeRecording, RecordingError,
                                    STANDARD_GRAVITY, TruthRecording)
-from uwb_relpose import geometry
 from uwb_relpose.sim import (gravity_up, Motion, MotionConfig, RangeSimulator, SCHEDULES)
 
 PROG = 'uwb_relpose sim_bag'
