@@ -341,3 +341,28 @@ def test_reading_a_bag_and_evaluating_it_does_not_import_rclpy(sim_session):
                          cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == '[]'
+
+
+def test_messages_recorded_out_of_stamp_order_are_used_in_stamp_order_and_counted(tmp_path):
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import get_typestore, Stores
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    T = ts.types
+    # Arrival (log time) order 0, 2, 1: the stamp of the third message is before the second's.
+    stamps = [5 * S, 5 * S + 200, 5 * S + 100]
+    with Writer(tmp_path / 'b', version=9) as w:
+        c = w.add_connection('/uwb/ranges', 'sensor_msgs/msg/Range', typestore=ts)
+        for k, ns in enumerate(stamps):
+            msg = T['sensor_msgs/msg/Range'](
+                header=T['std_msgs/msg/Header'](
+                    stamp=T['builtin_interfaces/msg/Time'](sec=ns // S, nanosec=ns % S),
+                    frame_id=f't0:a{k}'),
+                radiation_type=0, field_of_view=0.0, min_range=0.0, max_range=50.0,
+                range=float(k + 1), variance=0.0)
+            w.write(c, 6 * S + k, ts.serialize_cdr(msg, 'sensor_msgs/msg/Range'))
+    s = bag.read_bag(tmp_path / 'b')
+    assert s.reordered == 1
+    assert list(s.ranges.stamp_ns) == sorted(stamps)
+    assert s.ranges.frame_ids() == ['t0:a0', 't0:a2', 't0:a1']
+    assert list(s.ranges.range) == [1.0, 3.0, 2.0] and np.all(s.ranges.max_range == 50.0)
+    assert np.isnan(s.ranges.sigma).all() and np.all(s.ranges.variance() == 0.0)
