@@ -19,7 +19,6 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Imu, Range
 from visualization_msgs.msg import MarkerArray
 
-from uwb_relpose import geometry
 from uwb_relpose import markers
 from uwb_relpose import node_common as nc
 from uwb_relpose.crlb import AXIS_NAMES
@@ -59,6 +58,19 @@ TRACKER_PARAMETERS = {
                               'the stated sigma).', dict(lo=0, hi=100000, integer=True)),
     'adaptive_sigma_threshold': ('Scale sigma up only when real/stated noise exceeds this '
                                  'ratio.', dict(lo=1.0, hi=100.0)),
+    'imu_lowpass': ('Low-pass gain for gravity from linear_acceleration when an Imu has no '
+                    'orientation.', dict(lo=0.001, hi=1.0)),
+    'link_bias_sigma': ('Std (m) of the constant range bias of each uncalibrated link, '
+                        'carried into the published covariance (0.12: an uncalibrated radio; '
+                        'a calibration_file replaces it by each link\'s bias std error).',
+                        dict(lo=0.0, hi=10.0)),
+    'publish_unobservable': ('Publish epochs with an unobservable direction, with '
+                             'unobservable_variance along it (false: withhold them).', {}),
+    'unobservable_variance': ('Variance (m^2, rad^2) published along unobservable '
+                              'directions and rotations weaker than one radian.',
+                              dict(lo=1.0, hi=1e12)),
+    'level_sigma': ('4-DOF without fresh gravity: std (rad) of the level-robots assumption, '
+                    'carried into the covariance.', dict(lo=1e-4, hi=1.0)),
 }
 
 
@@ -104,10 +116,19 @@ def tracker_diagnostics(tracker: Tracker, pose_rate: float) -> tuple:
             weak = vecs[:, -1]
             values['worst_direction'] = ' '.join(
                 f'{c:+.2f}{n}' for c, n in zip(weak, AXIS_NAMES) if abs(c) >= 0.1)
+        if res.crlb is not None and np.all(np.isfinite(res.crlb)):
+            # The pure bound beside the published (honest) covariance.
+            values['crlb_position_sigma'] = float(np.sqrt(np.trace(res.crlb[:3, :3])))
+            values['crlb_rotation_sigma'] = float(np.sqrt(np.trace(res.crlb[3:, 3:])))
+        if res.covariance is not None:
+            values['position_sigma'] = float(np.sqrt(np.trace(res.covariance[:3, :3])))
+            values['rotation_sigma'] = float(np.sqrt(np.trace(res.covariance[3:, 3:])))
         if res.unobservable:
-            values['unobservable'] = res.unobservable[0]
+            values['unobservable'] = '; '.join(res.unobservable)
         values['ambiguity_resolution'] = res.resolution or ('unresolved' if res.ambiguous
                                                             else 'none needed')
+        if tracker.has_twin:
+            values['twin_unresolved_s'] = tracker.twin_unresolved_seconds()
         if res.ambiguous:
             level, message = nc.WARN, ('mirror ambiguity unresolved: a twin pose fits as '
                                        'well (covariance covers both); set half_space or '
@@ -140,7 +161,6 @@ class RobotTrack:
         self.latencies = deque(maxlen=1000)
         self.diag_counts = (0, 0)          # (accepted, published) at the last diagnostics
         self.new_pose = None               # (stamp, result) published since the markers
-        self.lowpass = None                # tracked/imu low-pass state
 
 
 class EstimatorNode(Node):
@@ -164,9 +184,6 @@ class EstimatorNode(Node):
                             "every pair has a new range; 'timer': solve at `rate` with the "
                             'ranges younger than max_range_age.'),
             'rate': d(self, 'rate', 10.0, 'Solve rate (Hz) in timer mode.', lo=0.1, hi=1000.0),
-            'imu_lowpass': d(self, 'imu_lowpass', 0.1, 'Low-pass gain for gravity from '
-                             'linear_acceleration when an Imu has no orientation.', lo=0.001,
-                             hi=1.0),
             'calibration_file': d(self, 'calibration_file', '', 'Optional link calibration '
                                   'params file (per-link bias and sigma); single-robot layout '
                                   'only.'),
@@ -203,7 +220,6 @@ class EstimatorNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.sub = self.create_subscription(Range, 'uwb/ranges', self._on_range,
                                             nc.ranges_qos(self.fleet))
-        self._host_lowpass = None
         self.create_subscription(Imu, 'host/imu', self._on_host_imu, qos_profile_sensor_data)
         for track in self.tracks:
             self.create_subscription(Imu, track.robot.topic('tracked/imu'),
@@ -303,39 +319,23 @@ class EstimatorNode(Node):
             self._warn(now, f'rejected range{who} frame_id={frame_id!r} range={msg.range!r}: '
                             f'{reason} (counts in /diagnostics)')
 
-    def _gravity_up(self, msg: Imu, lowpass, trackers):
-        """Return (up in the IMU's frame, new low-pass state), or (None, state) if rejected."""
-        # Gravity "up" in the robot frame (the IMU frame is taken as the robot frame):
-        # from the orientation when it is given, else low-passed specific force (at rest an
-        # accelerometer reads +g along up).
+    @staticmethod
+    def _imu_args(msg: Imu) -> dict:
+        """Return Tracker.add_imu's keywords for an Imu message."""
         if msg.orientation_covariance[0] >= 0.0:
             o = msg.orientation
-            try:
-                rot = geometry.quaternion_to_rotation(np.array([o.x, o.y, o.z, o.w]))
-            except ValueError:
-                for t in trackers:
-                    t.rejected_inputs['imu_bad_orientation'] += 1
-                return None, lowpass
-            return rot[2, :], lowpass                           # R^T e_z
+            return {'orientation_xyzw': (o.x, o.y, o.z, o.w)}
         a = msg.linear_acceleration
-        up = np.array([a.x, a.y, a.z])
-        if np.all(np.isfinite(up)) and np.linalg.norm(up) > 1e-6:
-            k = self.p['imu_lowpass']
-            up = up if lowpass is None else (1.0 - k) * lowpass + k * up
-            lowpass = up
-        return up, lowpass
+        return {'acceleration': (a.x, a.y, a.z)}
 
     def _on_host_imu(self, msg: Imu) -> None:
-        trackers = [t.tracker for t in self.tracks]
-        up, self._host_lowpass = self._gravity_up(msg, self._host_lowpass, trackers)
-        if up is not None:
-            for tracker in trackers:             # the host's gravity serves every robot
-                tracker.add_gravity('host', up, nc.to_nanoseconds(msg.header.stamp))
+        args = self._imu_args(msg)
+        for track in self.tracks:                # the host's gravity serves every robot
+            track.tracker.add_imu('host', nc.to_nanoseconds(msg.header.stamp), **args)
 
     def _on_tracked_imu(self, track: RobotTrack, msg: Imu) -> None:
-        up, track.lowpass = self._gravity_up(msg, track.lowpass, [track.tracker])
-        if up is not None:
-            track.tracker.add_gravity('tracked', up, nc.to_nanoseconds(msg.header.stamp))
+        track.tracker.add_imu('tracked', nc.to_nanoseconds(msg.header.stamp),
+                              **self._imu_args(msg))
 
     def _on_prior(self, track: RobotTrack, msg: PoseWithCovarianceStamped) -> None:
         # A prior is a relative pose of FB in FG: one in another frame (a map) is refused.
