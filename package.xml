@@ -7,6 +7,8 @@
     Relative 6-DOF pose of two robots from UWB tag-anchor ranges, without GNSS or fixed anchors:
     nonlinear least squares (Levenberg-Marquardt on SE(3)) with the Cramer-Rao lower bound as
     covariance, a range simulator, and a deployment planner for anchor and tag layouts.
+    Follows X. Li, S. Zheng, P. Zheng, H. Zhang, Z. Li and X. Zou, "Analysis on Multi-robot
+    Relative 6-DOF Pose Estimation Error Based on UWB Range" (see CITATION.cff).
   </description>
   <maintainer email="maintainers@uwb-relpose.org">uwb_relpose maintainers</maintainer>
   <license>Apache-2.0</license>

@@ -6,7 +6,7 @@ import signal
 import subprocess
 import time
 
-# DESIGN.md network safety: never discover beyond this machine; a private domain per run.
+# doc/design.md network safety: never discover beyond this machine; a private domain per run.
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 DOMAIN_ID = int(os.environ.get('UWB_RELPOSE_TEST_DOMAIN', random.Random(os.getpid()).randint(
     120, 220)))

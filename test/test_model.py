@@ -39,7 +39,7 @@ def test_jacobian_matches_finite_differences_of_a_left_perturbation(layout_name,
         plus = predict_ranges(lay.tags, lay.anchors, pos + H * eye[a], rot)
         minus = predict_ranges(lay.tags, lay.anchors, pos - H * eye[a], rot)
         assert np.abs((plus - minus) / (2 * H) - jac[..., a]).max() < FD_TOL
-        # Rotation: C = exp([dtheta]x) C_hat, the host-frame (left) error of DESIGN.md.
+        # Rotation: C = exp([dtheta]x) C_hat, the host-frame (left) error of doc/design.md.
         plus = predict_ranges(lay.tags, lay.anchors, pos, geometry.so3_exp(H * eye[a]) @ rot)
         minus = predict_ranges(lay.tags, lay.anchors, pos, geometry.so3_exp(-H * eye[a]) @ rot)
         assert np.abs((plus - minus) / (2 * H) - jac[..., 3 + a]).max() < FD_TOL

@@ -120,7 +120,7 @@ def test_errors_agree_with_the_published_covariance_over_100_poses(install, tmp_
         t_pos, t_rot = nc.pose_arrays(truth[key].pose)
         pos, rot = nc.pose_arrays(msg.pose.pose)
         cov = np.array(msg.pose.covariance).reshape(6, 6)
-        # Wire convention (DESIGN.md): position error and left rotation error in the host frame.
+        # Wire convention (doc/design.md): position and left rotation errors in the host frame.
         err = np.concatenate([pos - t_pos, geometry.so3_log(rot @ t_rot.T)])
         nees.append(err @ np.linalg.solve(cov, err))
     n = len(nees)

@@ -20,7 +20,7 @@ from uwb_relpose.recording import (
 from uwb_relpose.sim import gravity_up, Motion, MotionConfig, RangeSimulator
 from uwb_relpose.tracker import Tracker, TrackerConfig
 
-# DESIGN.md network safety, before any test imports rclpy (ros_helpers sets it too).
+# doc/design.md network safety, before any test imports rclpy (ros_helpers sets it too).
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
 ROOT = Path(__file__).resolve().parents[1]

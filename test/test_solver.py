@@ -90,7 +90,7 @@ def test_missing_pairs_are_skipped_and_reported_as_nan_residuals(paper_layout):
 
 def test_result_fields_are_consistent_with_the_model_and_the_crlb(paper_layout):
     # cost = chi-square of the residuals (metres / sigma), residual = measured - predicted,
-    # covariance = CRLB at the estimate (DESIGN.md), quaternion (x, y, z, w) of the rotation.
+    # covariance = CRLB at the estimate (doc/design.md), quaternion (x, y, z, w) of the rotation.
     pos, rot = np.array([10.0, 0.0, 1.0]), geometry.so3_exp(np.array([0.0, -1.5, 0.3]))
     sigma = np.full((3, 4), SIGMA)
     sigma[1] = 0.08

@@ -36,7 +36,7 @@ class Epoch:
 
 
 class RangeBuffer:
-    """Latest range per tag-anchor pair, with the rejection policy of DESIGN.md.
+    """Latest range per tag-anchor pair, with the rejection policy of doc/design.md.
 
     Times are integer nanoseconds (as in builtin_interfaces/Time), so a stamp passes through
     unchanged: float seconds since 1970 would round it by ~0.2 microseconds. Durations given

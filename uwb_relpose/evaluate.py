@@ -191,7 +191,7 @@ def run_tracker(layout: Layout, ranges: RangeRecording, config: TrackerConfig = 
 def score(evaluation: Evaluation, truth: TruthRecording) -> Scores:
     """Return the errors and NEES of each pose against the truth interpolated at its stamp.
 
-    NEES uses the error [t_hat - t, log(C_hat C^T)] (the left rotation error of DESIGN.md) and
+    NEES uses the error [t_hat - t, log(C_hat C^T)] (the left rotation error of doc/design.md) and
     the published covariance over the estimated axes (zero variance: not estimated, 4-DOF).
     """
     pos, rot, valid = interpolate_truth(evaluation.stamp_ns, truth)

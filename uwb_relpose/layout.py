@@ -54,7 +54,7 @@ class Layout:
 
     @classmethod
     def from_flat(cls, tag_ids, tag_positions, anchor_ids, anchor_positions, **kw) -> 'Layout':
-        """Build from the flat parameter arrays of DESIGN.md ([x0, y0, z0, x1, ...])."""
+        """Build from the flat parameter arrays of doc/design.md ([x0, y0, z0, x1, ...])."""
         return cls(tag_ids, _flat('tag_positions', tag_positions), anchor_ids,
                    _flat('anchor_positions', anchor_positions), **kw)
 
@@ -65,7 +65,7 @@ class Layout:
                    ['a0', 'a1', 'a2', 'a3'], geometry.regular_tetrahedron(anchor_edge))
 
     def to_parameters(self) -> dict:
-        """Return the layout as the flat ROS parameter dictionary of DESIGN.md."""
+        """Return the layout as the flat ROS parameter dictionary of doc/design.md."""
         return {
             'tag_ids': list(self.tag_ids),
             'tag_positions': [float(v) for v in self.tags.ravel()],

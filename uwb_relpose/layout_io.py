@@ -1,4 +1,4 @@
-"""Read and write layouts as ROS 2 parameter YAML files (DESIGN.md: `/**: ros__parameters:`)."""
+"""Read and write layouts as ROS 2 params YAML files (doc/design.md: `/**: ros__parameters:`)."""
 
 from pathlib import Path
 

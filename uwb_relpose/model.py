@@ -22,7 +22,7 @@ def ranges_and_jacobian(tags: np.ndarray, anchors: np.ndarray, position: np.ndar
     """Return (f, J): ranges (..., m, n) and Jacobian (..., m, n, 6).
 
     Columns of J are [dt_x, dt_y, dt_z, dtheta_x, dtheta_y, dtheta_z] with the rotation error
-    a left (host-frame) perturbation C = exp([dtheta]x) C_hat, as on the wire (DESIGN.md).
+    a left (host-frame) perturbation C = exp([dtheta]x) C_hat, as on the wire (doc/design.md).
     Row (i, j): [u_ij^T, (C p_i x u_ij)^T] with u_ij the unit vector of eq. 3-2; the rotation
     part is eq. 3-11/3-12 written for the left perturbation.
     """

@@ -55,7 +55,7 @@ def declare(node, name: str, default, text: str, **kw):
 
 
 def declare_layout(node) -> Layout:
-    """Declare the four layout parameters of DESIGN.md and build the (checked) Layout."""
+    """Declare the four layout parameters of doc/design.md and build the (checked) Layout."""
     arrays = {
         'tag_ids': Parameter.Type.STRING_ARRAY,
         'tag_positions': Parameter.Type.DOUBLE_ARRAY,

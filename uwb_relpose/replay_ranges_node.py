@@ -4,7 +4,7 @@
         [-p truth_file:=T.csv] [-p imu_file:=G.csv] [-p rate_scale:=2.0] [-p loop:=true] \
         [-p restamp:=false]
 
-Each ranges row becomes one sensor_msgs/Range on uwb/ranges (DESIGN.md conventions), each
+Each ranges row becomes one sensor_msgs/Range on uwb/ranges (doc/design.md conventions), each
 truth row a PoseStamped on uwb/ground_truth and each gravity row a sensor_msgs/Imu on host/imu
 or tracked/imu, at the file's pace (scaled by rate_scale). The node exits with 0 at the end of
 the files unless `loop` is set. Formats: doc/recorded_data.md.
