@@ -54,19 +54,26 @@ def test_regular_layout_is_the_papers_simplices():
     assert lay.check() == []
 
 
-def test_layout_round_trips_through_parameters_and_yaml(tmp_path):
+def test_parameters_round_trip_exactly_and_the_yaml_file_rounds_to_micrometres(tmp_path):
     lay = Layout.regular(2.5, 2.5)
     params = lay.to_parameters()
     assert set(params) == {'tag_ids', 'tag_positions', 'anchor_ids', 'anchor_positions'}
     assert len(params['tag_positions']) == 9 and len(params['anchor_positions']) == 12
+    # to_parameters is the nodes' in-memory form: no rounding at all, bit for bit.
     back = layout_from_parameters(params)
-    # to_parameters rounds to micrometres.
-    assert np.allclose(back.tags, lay.tags, atol=5e-7)
+    assert back == lay
+    # layout_io writes micrometres (readable files): every value within half a micrometre,
+    # and a coordinate with sub-micrometre digits comes back rounded, not as written.
+    fine = _layout(tag_positions=np.array(TAGS) + [[1.2345678e-3, 0.0, 0.0], [0.0] * 3,
+                                                    [0.0] * 3])
     path = tmp_path / 'layout.yaml'
-    save_layout(lay, path, comment='test layout')
+    save_layout(fine, path, comment='test layout')
     loaded = load_layout(path)
-    assert loaded.tag_ids == lay.tag_ids and loaded.anchor_ids == lay.anchor_ids
-    assert np.allclose(loaded.anchors, lay.anchors, atol=5e-7)
+    assert loaded.tag_ids == fine.tag_ids and loaded.anchor_ids == fine.anchor_ids
+    assert np.abs(loaded.tags - fine.tags).max() <= 5e-7
+    assert np.abs(loaded.anchors - fine.anchors).max() <= 5e-7
+    assert loaded.tags[0, 0] == round(fine.tags[0, 0], 6) != fine.tags[0, 0]
+    assert path.read_text().startswith('# test layout\n')
 
 
 # Each case: (what is wrong, a callable that must raise, the argument its message must name).
@@ -173,3 +180,41 @@ def test_flatness_tolerance_is_one_millimetre():
 def test_two_tags_with_a_horizontal_line_are_legal_in_4dof():
     lay = _layout(tag_ids=['t0', 't1'], tag_positions=[[0.8, 0, 0], [-0.8, 0, 0.3]])
     assert lay.check(4) == []
+
+
+def test_layouts_compare_equal_by_ids_and_positions_and_hash_alike():
+    # The dataclass-generated __eq__ compares the arrays as tuples and raises; __hash__ of a
+    # frozen dataclass hashes them and raises too. Equality is by value, exact in positions.
+    a, b = _layout(), _layout()
+    assert a == b and hash(a) == hash(b)
+    assert len({a, b}) == 1
+    moved = np.array(ANCHORS)
+    moved[3, 2] += 1e-9
+    assert a != _layout(anchor_positions=moved)
+    assert a != _layout(tag_ids=['t0', 't1', 'tx'])
+    assert a != _layout(anchor_ids=['a0', 'a1', 'a3', 'a2'])
+    assert a != Layout(TAG_IDS, TAGS, ANCHOR_IDS, ANCHORS, flat_tolerance=0.01)
+    assert a != 'a layout' and a != a.to_parameters()
+    # -0.0 == 0.0, so layouts differing only there are equal and must hash alike.
+    zero, minus = np.array(TAGS), np.array(TAGS)
+    zero[0, 0], minus[0, 0] = 0.0, -0.0
+    assert _layout(tag_positions=zero) == _layout(tag_positions=minus)
+    assert hash(_layout(tag_positions=zero)) == hash(_layout(tag_positions=minus))
+
+
+@pytest.mark.parametrize('call', [
+    lambda: Layout(TAG_IDS, TAGS, ANCHOR_IDS[:3], ANCHORS),
+    lambda: layout_from_parameters({'tag_ids': TAG_IDS}),
+    lambda: estimate_pose(_layout(tag_positions=[[0, 0, 0], [1, 0, 0], [2, 0, 0]]),
+                          np.full((3, 4), 10.0), 0.05),
+], ids=['constructor', 'parameters', 'solver'])
+def test_layout_problems_are_caught_by_callers_that_catch_value_error(call):
+    # Callers of the public API (the planner, the nodes' start-up) catch ValueError for every
+    # bad input: a layout problem must reach them as one, with its one-line message.
+    try:
+        call()
+    except ValueError as exc:
+        assert isinstance(exc, LayoutError)
+        assert '\n' not in str(exc) and ':' in str(exc)
+    else:
+        pytest.fail('no error for a bad layout')

@@ -244,9 +244,10 @@ def test_plan_cli_writes_a_layout_the_nodes_can_load(capsys, tmp_path):
     assert ans['translation'] <= 0.5 and ans['rotation'] <= 0.3
     loaded = load_layout(yaml_path)
     want = Layout.regular(ans['anchor_edge'], ans['tag_edge'])
-    # The params file rounds to micrometres (layout.to_parameters).
-    np.testing.assert_allclose(loaded.anchors, want.anchors, atol=1e-6)
-    np.testing.assert_allclose(loaded.tags, want.tags, atol=1e-6)
+    # layout_io writes the params file to the micrometre: within half a micrometre.
+    assert np.abs(loaded.anchors - want.anchors).max() <= 5e-7
+    assert np.abs(loaded.tags - want.tags).max() <= 5e-7
+    assert loaded.tag_ids == want.tag_ids and loaded.anchor_ids == want.anchor_ids
     assert yaml_path.read_text().startswith('# Planned by')
     assert ans['anchor_circumradius'] == pytest.approx(
         geometry.tetrahedron_circumradius(ans['anchor_edge']))

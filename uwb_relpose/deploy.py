@@ -64,12 +64,12 @@ class Study:
         """Return the orientation set (R, 3, 3) of the tracked robot."""
         return orientation_set(self.orientations, self.random_orientations)
 
-    def poses(self, distance: float, altitudes: Sequence[float] = None):
+    def poses(self, distance: float, altitudes: Optional[Sequence[float]] = None):
         """Return the poses at one horizontal distance: positions (K, 3), rotations (K, 3, 3)."""
         alts = self.altitudes if altitudes is None else altitudes
         return pose_set(distance, alts, self.azimuths, self.rotations())
 
-    def describe(self, altitudes: Sequence[float] = None) -> str:
+    def describe(self, altitudes: Optional[Sequence[float]] = None) -> str:
         """Return a one-line text of the pose set and noise settings."""
         alts = list(self.altitudes if altitudes is None else altitudes)
         n_rot = len(self.rotations())
@@ -210,7 +210,8 @@ def circumradius(points: np.ndarray) -> float:
 
 
 def evaluate_layout(layout: Layout, distance: float, study: Study, rng: np.random.Generator,
-                    altitudes: Sequence[float] = None, progress: Progress = None) -> dict:
+                    altitudes: Optional[Sequence[float]] = None,
+                    progress: Progress = None) -> dict:
     """Return the maxima over the pose set at distance d (eq. 4-3) of MC RMSE and CRLB errors.
 
     Also the Remark 1 / Remark 3 approximations at d (worst-axis standard deviations, so they
@@ -240,7 +241,8 @@ def evaluate_layout(layout: Layout, distance: float, study: Study, rng: np.rando
 
 
 def evaluate_regular(anchor_edge: float, tag_edge: float, distance: float, study: Study,
-                     rng: np.random.Generator, altitudes: Sequence[float] = None,
+                     rng: np.random.Generator,
+                     altitudes: Optional[Sequence[float]] = None,
                      progress: Progress = None) -> dict:
     """Return evaluate_layout of Layout.regular(anchor_edge, tag_edge) with the edges added."""
     row = {'anchor_edge': float(anchor_edge), 'tag_edge': float(tag_edge)}
@@ -438,7 +440,8 @@ def _best(rows, index) -> str:
 def plan_layout(d_max: float, translation_bound: float, rotation_bound: float, study: Study,
                 min_size: float = 0.25, max_size: float = 5.0, size_step: float = 0.25,
                 step1_tag_edge: float = 1.5, resolution: float = 0.01,
-                progress: Progress = None, result: PlanResult = None) -> PlanResult:
+                progress: Progress = None,
+                result: Optional[PlanResult] = None) -> PlanResult:
     """Find the smallest L_a, then L_t, meeting E_t and E_phi at d_max (section IV.C).
 
     Step (i): tags fixed at step1_tag_edge (E_t barely depends on them, Fig. 7), sweep L_a.

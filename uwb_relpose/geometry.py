@@ -1,6 +1,7 @@
 """Rotation algebra and simplex geometry (pure numpy, vectorised over leading axes)."""
 
 from itertools import combinations
+from typing import Optional
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -82,7 +83,7 @@ def rotation_error(rot_true: np.ndarray, rot_est: np.ndarray) -> np.ndarray:
     return np.linalg.norm(so3_log(rel), axis=-1)
 
 
-def kabsch(body: np.ndarray, host: np.ndarray, weights: np.ndarray = None):
+def kabsch(body: np.ndarray, host: np.ndarray, weights: Optional[np.ndarray] = None):
     """Return (t, C) minimising sum w |t + C body_i - host_i|^2 with C a proper rotation.
 
     body, host: (..., m, 3); weights (..., m) or None. Vectorised over leading axes.
@@ -157,7 +158,7 @@ def tetrahedron_altitudes(points: np.ndarray) -> np.ndarray:
     return out
 
 
-def shortest_altitude(points: np.ndarray, k: int = None) -> float:
+def shortest_altitude(points: np.ndarray, k: Optional[int] = None) -> float:
     """Return the shortest altitude of the best k-simplex in a point set (paper section III).
 
     k = 3: triangle altitudes (h_1 of the tags); k = 4: tetrahedron altitudes (z_a of the

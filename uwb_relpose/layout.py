@@ -1,7 +1,7 @@
 """Tags on the tracked robot (frame FB) and anchors on the host robot (frame FG)."""
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -16,7 +16,9 @@ class LayoutError(ValueError):
     """A layout that cannot be used; the message names the parameter and the fix."""
 
 
-@dataclass(frozen=True)
+# eq=False: the generated __eq__/__hash__ would compare and hash the position arrays as
+# tuples, which raises; Layout defines both below on ids, positions and tolerance.
+@dataclass(frozen=True, eq=False)
 class Layout:
     """Ids and positions of the m tags (in FB) and the n anchors (in FG)."""
 
@@ -51,6 +53,21 @@ class Layout:
             'tag': {k: i for i, k in enumerate(tag_ids)},
             'anchor': {k: j for j, k in enumerate(anchor_ids)},
         })
+
+    def __eq__(self, other) -> bool:
+        """Return True for the same ids, the same positions (exactly) and the same tolerance."""
+        if not isinstance(other, Layout):
+            return NotImplemented
+        return (self.tag_ids == other.tag_ids and self.anchor_ids == other.anchor_ids
+                and np.array_equal(self.tags, other.tags)
+                and np.array_equal(self.anchors, other.anchors)
+                and self.flat_tolerance == other.flat_tolerance)
+
+    def __hash__(self) -> int:
+        """Return a hash consistent with __eq__ (the arrays are read-only, so it is stable)."""
+        # + 0.0 maps -0.0 to 0.0: they are equal, so their bytes must hash alike.
+        return hash((self.tag_ids, self.anchor_ids, (self.tags + 0.0).tobytes(),
+                     (self.anchors + 0.0).tobytes(), self.flat_tolerance))
 
     @classmethod
     def from_flat(cls, tag_ids, tag_positions, anchor_ids, anchor_positions, **kw) -> 'Layout':
@@ -100,22 +117,22 @@ class Layout:
         """Return h_1, the shortest altitude of the (best) tag triangle (Remark 3)."""
         return geometry.shortest_altitude(self.tags, 3)
 
-    def anchors_coplanar(self, tol: float = None) -> bool:
+    def anchors_coplanar(self, tol: Optional[float] = None) -> bool:
         """Return True if all anchors lie within tol metres of one plane (mirror ambiguity)."""
         tol = self.flat_tolerance if tol is None else tol
         return self.n < 4 or geometry.planar_thickness(self.anchors)[0] <= tol
 
-    def tags_coplanar(self, tol: float = None) -> bool:
+    def tags_coplanar(self, tol: Optional[float] = None) -> bool:
         """Return True if all tags lie within tol metres of one plane (always so for 3 tags)."""
         tol = self.flat_tolerance if tol is None else tol
         return self.m < 4 or geometry.planar_thickness(self.tags)[0] <= tol
 
-    def anchors_collinear(self, tol: float = None) -> bool:
+    def anchors_collinear(self, tol: Optional[float] = None) -> bool:
         """Return True if all anchors lie within tol metres of one line."""
         tol = self.flat_tolerance if tol is None else tol
         return self.n < 3 or geometry.linear_thickness(self.anchors) <= tol
 
-    def tags_collinear(self, tol: float = None) -> bool:
+    def tags_collinear(self, tol: Optional[float] = None) -> bool:
         """Return True if all tags lie within tol metres of one line."""
         tol = self.flat_tolerance if tol is None else tol
         return self.m < 3 or geometry.linear_thickness(self.tags) <= tol
