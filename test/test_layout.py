@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from uwb_relpose import Layout, LayoutError, estimate_pose, geometry, predict_ranges
+from uwb_relpose import estimate_pose, geometry, Layout, LayoutError, predict_ranges
 from uwb_relpose.layout_io import layout_from_parameters, load_layout, save_layout
 
 TAGS = geometry.regular_triangle(1.0).tolist()
@@ -64,8 +64,9 @@ def test_parameters_round_trip_exactly_and_the_yaml_file_rounds_to_micrometres(t
     assert back == lay
     # layout_io writes micrometres (readable files): every value within half a micrometre,
     # and a coordinate with sub-micrometre digits comes back rounded, not as written.
-    fine = _layout(tag_positions=np.array(TAGS) + [[1.2345678e-3, 0.0, 0.0], [0.0] * 3,
-                                                    [0.0] * 3])
+    detail = np.zeros((3, 3))
+    detail[0, 0] = 1.2345678e-3
+    fine = _layout(tag_positions=np.array(TAGS) + detail)
     path = tmp_path / 'layout.yaml'
     save_layout(fine, path, comment='test layout')
     loaded = load_layout(path)
