@@ -26,6 +26,7 @@ from uwb_relpose.cli import (have_matplotlib, nonnegative, OneLineParser, positi
 from uwb_relpose.crlb import AXIS_NAMES, crlb_errors
 from uwb_relpose.layout import Layout, LayoutError
 from uwb_relpose.layout_io import load_layout, parameters_from_yaml
+from uwb_relpose.plotting import plot_errors  # noqa: F401 (its home is the plotting module)
 from uwb_relpose.recording import (event_order, format_time, GravityRecording,
                                    interpolate_truth, RangeRecording, read_gravity_csv,
                                    read_ranges_csv, read_truth_csv, RecordingError,
@@ -263,34 +264,6 @@ def write_epochs_csv(path, evaluation: Evaluation, scores: Optional[Scores] = No
                               + [f'{v:.9g}' for v in values]
                               + [str(int(evaluation.ambiguous[i]))]) + '\n')
     Path(path).write_text(''.join(lines))
-
-
-def plot_errors(path, evaluation: Evaluation, scores: Optional[Scores] = None) -> None:
-    """Write a PNG of the errors over time beside the CRLB 1-sigma (needs matplotlib)."""
-    import matplotlib
-    matplotlib.use('Agg')
-    from matplotlib import pyplot
-
-    t = (evaluation.stamp_ns - evaluation.stamp_ns[0]) * 1e-9 if len(evaluation) else []
-    c_pos, c_rot = crlb_errors(evaluation.covariance)
-    fig, axes = pyplot.subplots(2, 1, figsize=(9, 6), sharex=True)
-    for ax, c, name, unit, e in ((axes[0], c_pos, 'translation', 'm', 'err_pos'),
-                                 (axes[1], c_rot, 'rotation', 'rad', 'err_rot')):
-        if scores is not None:
-            ax.plot(t, getattr(scores, e), '.', ms=3, label=f'{name} error')
-            amb = evaluation.ambiguous & scores.scored
-            if amb.any():
-                ax.plot(np.asarray(t)[amb], getattr(scores, e)[amb], 'rx', ms=5,
-                        label='ambiguous epoch')
-        ax.plot(t, c, '-', lw=1, label='CRLB 1-sigma (sqrt trace)')
-        ax.set_ylabel(f'{name} ({unit})')
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc='upper right', fontsize=8)
-    axes[1].set_xlabel('time since the first pose (s)')
-    fig.suptitle('uwb_relpose evaluate: per-epoch error vs CRLB')
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    pyplot.close(fig)
 
 
 # ----------------------------------------------------------------------------- CLI helpers

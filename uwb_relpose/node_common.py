@@ -166,8 +166,6 @@ def _fmt(v) -> str:
 OK = DiagnosticStatus.OK[0] if isinstance(DiagnosticStatus.OK, bytes) else DiagnosticStatus.OK
 WARN = DiagnosticStatus.WARN[0] if isinstance(DiagnosticStatus.WARN, bytes) else \
     DiagnosticStatus.WARN
-ERROR = DiagnosticStatus.ERROR[0] if isinstance(DiagnosticStatus.ERROR, bytes) else \
-    DiagnosticStatus.ERROR
 
 
 def make_executor():

@@ -22,6 +22,7 @@ from uwb_relpose.cli import (count, EXIT_USAGE, finite, have_matplotlib, OneLine
                              UsageError)
 from uwb_relpose.layout import Layout, LayoutError
 from uwb_relpose.layout_io import load_layout, save_layout
+from uwb_relpose.plotting import FACTOR_LABEL, plot_bound, plot_plan, plot_sweep
 
 PROG = 'uwb_relpose plan'
 
@@ -34,8 +35,6 @@ DEFAULT_VALUES = {'distance': (2.0, 4.0, 6.0, 8.0, 10.0),
                   'anchor_size': (1.0, 1.5, 2.0, 2.5, 3.0),
                   'tag_size': (1.5, 2.0, 2.5, 3.0, 3.5),
                   'altitude': (-1.0, 0.0, 1.0, 2.0, 3.0)}
-FACTOR_LABEL = {'distance': 'd (m)', 'anchor_size': 'L_a (m)', 'tag_size': 'L_t (m)',
-                'altitude': 'z (m)'}
 SIZE_HELP = ('Sizes are edge lengths of regular simplices (anchors: tetrahedron, base on the '
              'host deck z = 0, apex up; tags: triangle in the tracked z = 0 plane), the optimal '
              'shape for a given circumradius or volume (paper appendix); circumradius = '
@@ -325,8 +324,9 @@ def run_sweep(args, study) -> int:
                          'tag_edge': args.tag_size},
                'study': asdict(study), 'rows': rows, 'fits': fits,
                'interrupted': interrupted, 'elapsed_seconds': prog.elapsed}
-    _finish(args, payload, rows, SWEEP_COLUMNS, lambda: _plot_sweep(args, study, factor, rows,
-                                                                    fits))
+    _finish(args, payload, rows, SWEEP_COLUMNS, lambda: plot_sweep(
+        args.plot, study, factor, rows, fits, args.distance, args.anchor_size, args.tag_size,
+        args.heatmap_altitude))
     if interrupted:
         print(f'{PROG}: interrupted: {len(rows)} of {len(values)} points kept', file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -387,7 +387,9 @@ def run_plan(args, study) -> int:
         save_layout(lay, args.layout_out, _plan_comment(args, study, answer))
         print(f'layout written to {args.layout_out}')
     _finish(args, payload, rows, PLAN_COLUMNS,
-            lambda: _plot_plan(args, study, result) if answer else False)
+            lambda: answer is not None and plot_plan(
+                args.plot, study, result, args.d_max, args.translation_bound,
+                args.rotation_bound, args.heatmap_altitude))
     if interrupted:
         print(f'{PROG}: interrupted: {len(rows)} evaluated rows kept', file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -462,7 +464,9 @@ def run_bound(args, study) -> int:
           '(--pose) or d (--distance)')
     payload = {'command': 'bound', 'layout': str(args.layout), 'study': asdict(study),
                'rows': rows}
-    _finish(args, payload, rows, BOUND_COLUMNS, lambda: _plot_bound(args, study, layout, rows))
+    _finish(args, payload, rows, BOUND_COLUMNS, lambda: plot_bound(
+        args.plot, study, layout, rows, Path(args.layout).name, args.distance,
+        args.heatmap_altitude))
     return 0
 
 
@@ -473,131 +477,6 @@ def _finish(args, payload, rows, columns, plot) -> None:
     if args.plot:
         if plot() is not False:
             print(f'plot written to {args.plot}')
-
-
-# ----------------------------------------------------------------------------- plots
-def _pyplot():
-    import matplotlib
-    matplotlib.use('Agg')
-    from matplotlib import pyplot
-    return pyplot
-
-
-def _heat_panels(axes, layout, half_width, study, altitude, title, rings=(), levels=None):
-    xs, ys, et, ephi = deploy.heat_map(layout, half_width, altitude, study.rotations(),
-                                       study.sigma)
-    for ax, grid, name, unit, level in zip(axes, (et, ephi), ('E_t', 'E_phi'), ('m', 'rad'),
-                                           levels or (None, None)):
-        mesh = ax.pcolormesh(xs, ys, grid, shading='auto', cmap='viridis')
-        ax.figure.colorbar(mesh, ax=ax, label=f'CRLB {name} ({unit})')
-        if level is not None and np.nanmin(grid) < level < np.nanmax(grid):
-            cs = ax.contour(xs, ys, grid, levels=[level], colors='w', linewidths=1.2)
-            ax.clabel(cs, fmt=f'{name} = {level:g}')
-        for r in rings:
-            ax.add_patch(_circle(r))
-        ax.plot(*layout.anchors[:, :2].T, 'r^', ms=4)
-        ax.set_aspect('equal')
-        ax.set_xlabel('x (m)')
-        ax.set_ylabel('y (m)')
-        ax.set_title(f'{title}: CRLB {name}, z = {altitude:g} m, worst orientation',
-                     fontsize=9)
-
-
-def _circle(radius):
-    from matplotlib.patches import Circle
-    return Circle((0.0, 0.0), radius, fill=False, ls='--', color='w')
-
-
-def _curve(ax, x, rows, key, style, label):
-    y = [r[key] for r in rows]
-    if not all(math.isnan(v) for v in y):
-        ax.plot(x, y, style, label=label)
-
-
-def _plot_sweep(args, study, factor, rows, fits):
-    if not rows:
-        return False
-    plt = _pyplot()
-    fig, axes = plt.subplots(2, 2, figsize=(11, 9))
-    x = [r['value'] for r in rows]
-    for ax, err, unit in ((axes[0, 0], 'translation', 'm'), (axes[0, 1], 'rotation', 'rad')):
-        _curve(ax, x, rows, f'mc_{err}_rmse', 'o-', 'Monte Carlo RMSE (max)')
-        _curve(ax, x, rows, f'crlb_{err}', 's--', 'sqrt(trace CRLB) (max)')
-        _curve(ax, x, rows, f'approx_{err}', ':', 'Remark 1' if err == 'translation'
-               else 'Remark 3')
-        fine = np.linspace(min(x), max(x), 100)
-        for f in fits:
-            if f['error'] == err and f['series'] == ('crlb' if study.crlb_only else 'mc'):
-                xfn = {e: fn for e, _, fn in deploy.RELATIONS[factor]}[err]
-                y = [f['slope'] * xfn(_fine_row(args, factor, v)) + f['intercept'] for v in fine]
-                ax.plot(fine, y, '-', lw=0.8, color='k',
-                        label=f'fit vs {f["x"]}, r = {f["r"]:.4f}')
-        ax.set_xlabel(FACTOR_LABEL[factor])
-        ax.set_ylabel(f'{"E_t" if err == "translation" else "E_phi"} ({unit})')
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    half = 1.2 * (max(x) if factor == 'distance' else args.distance)
-    _heat_panels(axes[1], Layout.regular(args.anchor_size, args.tag_size), half, study,
-                 args.heatmap_altitude, f'L_a {args.anchor_size:g}, L_t {args.tag_size:g}')
-    fig.tight_layout()
-    fig.savefig(args.plot, dpi=110)
-    plt.close(fig)
-
-
-def _fine_row(args, factor, value) -> dict:
-    la = value if factor == 'anchor_size' else args.anchor_size
-    lt = value if factor == 'tag_size' else args.tag_size
-    row = deploy.layout_geometry(Layout.regular(la, lt))
-    row['distance'] = value if factor == 'distance' else args.distance
-    return row
-
-
-def _plot_plan(args, study, result):
-    plt = _pyplot()
-    fig, axes = plt.subplots(2, 2, figsize=(11, 9))
-    for ax, rows, key, bound, chosen, xl, yl in (
-            (axes[0, 0], result.anchor_rows, 'translation', args.translation_bound,
-             result.anchor_edge, 'anchor_edge', 'E_t (m)'),
-            (axes[0, 1], result.tag_rows, 'rotation', args.rotation_bound, result.tag_edge,
-             'tag_edge', 'E_phi (rad)')):
-        x = [r[xl] for r in rows]
-        _curve(ax, x, rows, f'crlb_{key}', 's--', 'sqrt(trace CRLB) (max)')
-        mc = [r for r in rows if not math.isnan(r[f'mc_{key}_rmse'])]
-        _curve(ax, [r[xl] for r in mc], mc, f'mc_{key}_rmse', 'o-', 'Monte Carlo RMSE (max)')
-        ver = [r for r in result.verification if not math.isnan(r[f'mc_{key}_rmse'])]
-        _curve(ax, [r[xl] for r in ver], ver, f'mc_{key}_rmse', 'k*',
-               'verification MC (fresh noise)')
-        ax.axhline(bound, color='r', lw=0.8, label=f'bound {bound:g}')
-        ax.axvline(chosen, color='g', lw=0.8, label=f'chosen {chosen:g} m')
-        ax.set_xlabel('L_a (m)' if xl == 'anchor_edge' else 'L_t (m)')
-        ax.set_ylabel(yl)
-        ax.set_ylim(0.0, 3.0 * bound)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        ax.set_title(f'step ({"i" if xl == "anchor_edge" else "ii"}) at d = {args.d_max:g} m',
-                     fontsize=9)
-    _heat_panels(axes[1], Layout.regular(result.anchor_edge, result.tag_edge),
-                 1.2 * args.d_max, study, args.heatmap_altitude,
-                 f'L_a {result.anchor_edge:g}, L_t {result.tag_edge:g}', rings=(args.d_max,),
-                 levels=(args.translation_bound, args.rotation_bound))
-    fig.tight_layout()
-    fig.savefig(args.plot, dpi=110)
-    plt.close(fig)
-
-
-def _plot_bound(args, study, layout, rows):
-    plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.8))
-    half = 1.2 * max([r['distance'] for r in rows] + [1.0])
-    _heat_panels(axes, layout, half, study, args.heatmap_altitude, Path(args.layout).name,
-                 rings=tuple(args.distance))
-    for ax in axes:
-        pts = [(r['x'], r['y']) for r in rows if not math.isnan(r['x'])]
-        if pts:
-            ax.plot(*np.array(pts).T, 'wx', ms=8)
-    fig.tight_layout()
-    fig.savefig(args.plot, dpi=110)
-    plt.close(fig)
 
 
 # ----------------------------------------------------------------------------- main
