@@ -1,8 +1,62 @@
-"""Shared fixtures for the core (pure numpy) tests; no rclpy import here."""
+"""Shared fixtures for the core tests, and an independent reference for the CRLB; no rclpy."""
 
+import numpy as np
 import pytest
 
 from uwb_relpose import Layout
+
+# Central differences with step H on ranges of ~10 m: truncation ~H^2 |f'''| / 6 ~ 1e-12,
+# rounding ~eps * 10 m / H ~ 2e-9 per Jacobian entry (entries are O(1): unit vectors and lever
+# arms up to a few metres). Relative to the information matrix that is ~1e-8; amplified by
+# its condition number (a few hundred in these tests) a reference CRLB from it agrees with an
+# exact one to ~3e-6 relative at worst (measured: 6e-9). Tests compare at 1e-5.
+FD_STEP = 1e-6
+
+
+def rodrigues(phi) -> np.ndarray:
+    """Return exp([phi]x) by Rodrigues' formula, written out (no scipy, no uwb_relpose)."""
+    phi = np.asarray(phi, float)
+    ang = float(np.linalg.norm(phi))
+    if ang == 0.0:
+        return np.eye(3)
+    x, y, z = phi / ang
+    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + np.sin(ang) * k + (1.0 - np.cos(ang)) * (k @ k)
+
+
+def reference_ranges(tags, anchors, position, rotation) -> np.ndarray:
+    """Return |t + C p_i - a_j| (m, n) pair by pair: the paper's eq. 2-3 read literally."""
+    out = np.empty((len(tags), len(anchors)))
+    for i, p in enumerate(np.asarray(tags, float)):
+        for j, a in enumerate(np.asarray(anchors, float)):
+            out[i, j] = np.sqrt(np.sum((position + rotation @ p - a) ** 2))
+    return out
+
+
+def reference_jacobian(tags, anchors, position, rotation) -> np.ndarray:
+    """Return d ranges / d [dt, dtheta] (m*n, 6) by central differences, left perturbation."""
+    position = np.asarray(position, float)
+    rotation = np.asarray(rotation, float)
+    cols = []
+    for k in range(6):
+        e = np.zeros(6)
+        e[k] = FD_STEP
+        plus = reference_ranges(tags, anchors, position + e[:3], rodrigues(e[3:]) @ rotation)
+        minus = reference_ranges(tags, anchors, position - e[:3], rodrigues(-e[3:]) @ rotation)
+        cols.append(((plus - minus) / (2.0 * FD_STEP)).ravel())
+    return np.stack(cols, axis=1)
+
+
+def reference_crlb(layout: Layout, position, rotation, sigma, mask=None) -> np.ndarray:
+    """Return the CRLB (6, 6) as the sum over used pairs of g g^T / sigma^2, inverted."""
+    jac = reference_jacobian(layout.tags, layout.anchors, position, rotation)
+    sig = np.broadcast_to(np.asarray(sigma, float), (layout.m, layout.n)).ravel()
+    use = np.ones(layout.m * layout.n, bool) if mask is None else np.asarray(mask).ravel()
+    info = np.zeros((6, 6))
+    for g, s, u in zip(jac, sig, use):
+        if u:
+            info += np.outer(g, g) / s ** 2
+    return np.linalg.inv(info)
 
 
 @pytest.fixture(scope='session')

@@ -1,13 +1,14 @@
 """CRLB (eq. 2-6), its structure, the paper's Remarks 1/3, and Monte Carlo agreement."""
 
+from conftest import reference_crlb
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from uwb_relpose import (Layout, UnobservableError, crlb_covariance, crlb_covariance_4dof,
-                         estimate_pose_batch, fisher_information, geometry,
-                         orientation_error_approx, position_error_approx, predict_ranges,
-                         ranges_and_jacobian, smallest_singular_value)
+from uwb_relpose import (crlb_covariance, crlb_covariance_4dof, estimate_pose_batch,
+                         fisher_information, geometry, Layout, orientation_error_approx,
+                         position_error_approx, predict_ranges, smallest_singular_value,
+                         UnobservableError)
 
 SIGMA = 0.05           # the paper's range noise (section IV)
 # Facing: the body z axis (the tag triangle's normal) points back at the host from (10, 0, 1),
@@ -37,20 +38,25 @@ def _random_poses(k, seed, distance=10.0):
 
 
 # ----------------------------------------------------------------------------- structure
-def test_fisher_information_is_jt_sigma_inverse_j_with_per_pair_sigma_and_mask():
+def test_crlb_equals_an_independent_finite_difference_reference_with_sigma_and_mask():
+    # Reference (conftest): ranges pair by pair as eq. 2-3 reads, a central-difference
+    # Jacobian of the left perturbation, sum_ij g g^T / sigma_ij^2 over the used pairs,
+    # inverted. Nothing of uwb_relpose's model is reused. 1e-5 relative: see FD_STEP.
     lay = _harder_layout()
     sigma = _harder_sigma()
     mask = np.ones((4, 5), bool)
     mask[2, 4] = mask[0, 1] = False
     pos, rot = np.array([12.0, -4.0, 2.0]), geometry.so3_exp(np.array([0.3, 1.0, -2.0]))
-    _, jac = ranges_and_jacobian(lay.tags, lay.anchors, pos, rot)
-    rows = jac.reshape(-1, 6)[mask.ravel()]
-    w = 1.0 / sigma.ravel()[mask.ravel()] ** 2
-    expected = rows.T @ (rows * w[:, None])
-    info = fisher_information(lay, pos, rot, sigma, mask)
-    assert np.allclose(info, expected, rtol=1e-12, atol=0.0)
-    assert np.allclose(crlb_covariance(lay, pos, rot, sigma, mask) @ expected, np.eye(6),
-                       atol=1e-9)
+    want = reference_crlb(lay, pos, rot, sigma, mask)
+    got = crlb_covariance(lay, pos, rot, sigma, mask)
+    scale = np.sqrt(np.outer(np.diag(want), np.diag(want)))     # compare as correlations
+    assert np.abs((got - want) / scale).max() < 1e-5
+    assert np.allclose(fisher_information(lay, pos, rot, sigma, mask) @ want, np.eye(6),
+                       atol=1e-5)
+    # The mask and the per-pair sigma matter at this precision: ignoring either is caught.
+    assert np.abs((crlb_covariance(lay, pos, rot, sigma) - want) / scale).max() > 1e-3
+    assert np.abs((crlb_covariance(lay, pos, rot, sigma.mean(), mask) - want)
+                  / scale).max() > 1e-3
 
 
 def test_crlb_is_symmetric_positive_definite_and_scales_with_sigma_squared(paper_layout):

@@ -2,9 +2,9 @@
 
 from itertools import combinations
 
+from conftest import rodrigues
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from uwb_relpose import geometry
 
@@ -295,8 +295,23 @@ def test_planar_and_linear_thickness_measure_flatness():
     assert geometry.linear_thickness(pts) > 0.4
 
 
-def test_rotation_helpers_agree_with_scipy():
-    rot = Rotation.random(10, random_state=13)
-    assert np.allclose(geometry.so3_exp(rot.as_rotvec()), rot.as_matrix(), atol=EXACT)
-    assert np.allclose(np.abs(geometry.rotation_to_quaternion(rot.as_matrix())),
-                       np.abs(rot.as_quat()), atol=EXACT)
+def test_quaternions_match_the_axis_angle_closed_form_with_their_signs():
+    # q = (n sin(a/2), cos(a/2)) for angle a about unit axis n; for a in (pi, 2 pi) w < 0, so
+    # the w >= 0 convention returns -q. Compared signed (not under abs), against rotations
+    # built by Rodrigues' formula in the test (no scipy): a conjugate (inverse) quaternion or
+    # a missing sign flip fails. 1e-12: rounding of O(1) quantities.
+    rng = np.random.default_rng(13)
+    axes = rng.standard_normal((40, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([rng.uniform(1e-3, np.pi - 1e-3, 20),
+                             rng.uniform(np.pi + 1e-3, 2 * np.pi - 1e-3, 20)])
+    for n, a in zip(axes, angles):
+        rot = rodrigues(a * n)
+        want = np.append(n * np.sin(a / 2), np.cos(a / 2))
+        want = want if want[3] >= 0.0 else -want
+        assert np.allclose(geometry.rotation_to_quaternion(rot), want, atol=EXACT)
+        assert np.allclose(geometry.quaternion_to_rotation(want), rot, atol=EXACT)
+        assert np.allclose(geometry.so3_exp(a * n), rot, atol=EXACT)
+        # The log returns the equivalent vector of angle <= pi: a n, or (2 pi - a)(-n).
+        back = a * n if a <= np.pi else (a - 2 * np.pi) * n
+        assert np.allclose(geometry.so3_log(rot), back, atol=1e-10)

@@ -7,12 +7,12 @@ from pathlib import Path
 import subprocess
 import sys
 
+from conftest import reference_crlb, reference_jacobian, reference_ranges, rodrigues
 import numpy as np
 import pytest
 
 from uwb_relpose import crlb_covariance, deploy, geometry, Layout, plan
-from uwb_relpose.crlb import (crlb_errors, orientation_error_approx, position_error_approx,
-                              smallest_singular_value)
+from uwb_relpose.crlb import crlb_errors
 from uwb_relpose.layout_io import load_layout, save_layout
 
 REPO = Path(__file__).resolve().parents[1]
@@ -67,39 +67,60 @@ def test_circumradius_of_regular_simplices_matches_geometry():
 
 
 # ----------------------------------------------------------------------------- CRLB
-def test_crlb_only_sweep_agrees_with_core_crlb():
+def _level_pose_set(distance):
+    """Return SMALL's pose set written out from eq. 4-3: 3 azimuths x z in {0, 2} x 4 yaws."""
+    poses = []
+    for az in (0.0, 2 * np.pi / 3, 4 * np.pi / 3):
+        for z in SMALL['altitudes']:
+            for yaw in (0.0, np.pi / 2, np.pi, 3 * np.pi / 2):
+                poses.append((np.array([distance * np.cos(az), distance * np.sin(az), z]),
+                              rodrigues([0.0, 0.0, yaw])))
+    return poses
+
+
+def _reference_errors(cov):
+    return np.sqrt(np.trace(cov[:3, :3])), np.sqrt(np.trace(cov[3:, 3:]))
+
+
+def test_crlb_only_sweep_is_the_worst_independent_crlb_over_the_pose_set():
+    # Reference: the pose set of eq. 4-3 written out here, each pose's CRLB from the
+    # finite-difference reference (conftest, 1e-5 relative), the max over poses; Remarks 1
+    # and 3 from the closed-form altitudes of the regular simplices, z_a = L_a sqrt(2/3) and
+    # h_1 = L_t sqrt(3)/2.
     study = small_study(crlb_only=True)
-    rows = list(deploy.sweep('distance', [4.0, 8.0], study, anchor_edge=2.0, tag_edge=2.5))
-    layout = Layout.regular(2.0, 2.5)
+    la, lt = 2.0, 2.5
+    layout = Layout.regular(la, lt)
+    za, h1 = la * np.sqrt(2.0 / 3.0), lt * np.sqrt(3.0) / 2.0
+    rows = list(deploy.sweep('distance', [4.0, 8.0], study, anchor_edge=la, tag_edge=lt))
     for row, d in zip(rows, [4.0, 8.0]):
-        pos, rot = study.poses(d)
-        et, ephi = crlb_errors(np.stack([crlb_covariance(layout, p, r, study.sigma)
-                                         for p, r in zip(pos, rot)]))
-        # Same arithmetic, pose by pose versus batched: agreement to rounding (1e-12).
-        assert row['crlb_translation'] == pytest.approx(et.max(), rel=1e-12)
-        assert row['crlb_rotation'] == pytest.approx(ephi.max(), rel=1e-12)
-        za, h1 = layout.anchor_shortest_altitude(), layout.tag_shortest_altitude()
-        assert row['approx_translation'] == pytest.approx(position_error_approx(0.05, d, za))
-        assert row['approx_rotation'] == pytest.approx(orientation_error_approx(0.05, d, za,
-                                                                                h1))
+        errs = np.array([_reference_errors(reference_crlb(layout, p, r, study.sigma))
+                         for p, r in _level_pose_set(d)])
+        assert row['poses'] == 24
+        assert row['crlb_translation'] == pytest.approx(errs[:, 0].max(), rel=1e-5)
+        assert row['crlb_rotation'] == pytest.approx(errs[:, 1].max(), rel=1e-5)
+        assert (row['z_a'], row['h_1']) == pytest.approx((za, h1), rel=1e-12)
+        assert row['approx_translation'] == pytest.approx(2 * 0.05 * d / (3 * za), rel=1e-12)
+        assert row['approx_rotation'] == pytest.approx(
+            2 * 0.05 * d / (np.sqrt(3.0) * za * h1), rel=1e-12)
         assert math.isnan(row['mc_translation_rmse']) and row['trials'] == 0
 
 
-def test_bound_pose_agrees_with_core_crlb_and_singular_value():
+def test_bound_pose_matches_the_independent_crlb_jacobian_and_section_2b():
     layout = Layout.regular(2.5, 2.5)
-    pos, rot = np.array([6.0, -3.0, 1.0]), geometry.so3_exp(np.array([0.1, -0.2, 0.7]))
+    pos, rot = np.array([6.0, -3.0, 1.0]), rodrigues([0.1, -0.2, 0.7])
     row = deploy.bound_pose(layout, pos, rot, 0.05)
-    cov = crlb_covariance(layout, pos, rot, 0.05)
-    et, ephi = crlb_errors(cov)
-    assert row['crlb_translation'] == pytest.approx(et, rel=1e-12)
-    assert row['crlb_rotation'] == pytest.approx(ephi, rel=1e-12)
+    ref = reference_crlb(layout, pos, rot, 0.05)      # finite differences, 1e-5 relative
+    assert (row['crlb_translation'], row['crlb_rotation']) == pytest.approx(
+        _reference_errors(ref), rel=1e-5)
     np.testing.assert_allclose([row[f'std_{n}'] for n in ('x', 'y', 'z', 'rx', 'ry', 'rz')],
-                               np.sqrt(np.diag(cov)), rtol=1e-12)
-    s6 = smallest_singular_value(layout, pos, rot)
-    assert row['smallest_singular_value'] == pytest.approx(s6, rel=1e-12)
-    # Section II.B: the CRLB's largest eigenvalue is sigma^2 / s_6^2 (exact algebra, 1e-9).
-    assert row['largest_std'] == pytest.approx(np.sqrt(np.linalg.eigvalsh(cov)[-1]), rel=1e-9)
-    assert row['distance'] == pytest.approx(np.linalg.norm(pos))
+                               np.sqrt(np.diag(ref)), rtol=1e-5)
+    # s_6 of the unweighted Jacobian (eq. 2-7), from the reference Jacobian's SVD.
+    s = np.linalg.svd(reference_jacobian(layout.tags, layout.anchors, pos, rot),
+                      compute_uv=False)
+    assert row['smallest_singular_value'] == pytest.approx(s[-1], rel=1e-6)
+    # Section II.B: with one sigma for all pairs the CRLB's largest eigenvalue is sigma^2/s_6^2.
+    assert row['largest_std'] == pytest.approx(np.sqrt(np.linalg.eigvalsh(ref)[-1]), rel=1e-5)
+    assert row['distance'] == pytest.approx(np.sqrt(36.0 + 9.0 + 1.0), rel=1e-12)
 
 
 def test_crlb_sweeps_are_monotonic_and_linear_in_the_papers_coordinates():
@@ -123,15 +144,25 @@ def test_crlb_sweeps_are_monotonic_and_linear_in_the_papers_coordinates():
             assert f['slope'] > 0.0     # error grows with d, 1/z_a and 1/(z_a h_1)
 
 
-def test_heat_map_is_worst_crlb_over_the_orientation_set():
+def test_heat_map_is_the_worst_independent_crlb_and_blanks_the_overlap_disc():
     layout = Layout.regular(1.5, 1.5)
-    rots = deploy.orientation_set('level')
-    xs, ys, et, ephi = deploy.heat_map(layout, 10.0, 1.0, rots, 0.05, cells=5)
-    assert et.shape == (5, 5) and np.isnan(et[2, 2])      # the host's own footprint
-    pos = np.array([[xs[4], ys[0], 1.0]])
-    want_t, want_phi = deploy.crlb_pose_errors(layout, np.repeat(pos, 4, 0), rots, 0.05)
-    assert et[0, 4] == pytest.approx(want_t.max(), rel=1e-12)
-    assert ephi[0, 4] == pytest.approx(want_phi.max(), rel=1e-12)
+    yaws = (0.0, np.pi / 2, np.pi, 3 * np.pi / 2)
+    xs, ys, et, ephi = deploy.heat_map(layout, 10.0, 1.0, deploy.orientation_set('level'),
+                                       0.05, cells=5)
+    np.testing.assert_allclose(xs, [-10.0, -5.0, 0.0, 5.0, 10.0], atol=1e-12)
+    for iy, ix in ((0, 4), (3, 1)):              # rows are y, columns x (meshgrid 'xy')
+        pos = np.array([xs[ix], ys[iy], 1.0])
+        errs = np.array([_reference_errors(reference_crlb(layout, pos, rodrigues([0, 0, a]),
+                                                          0.05)) for a in yaws])
+        assert et[iy, ix] == pytest.approx(errs[:, 0].max(), rel=1e-5)
+        assert ephi[iy, ix] == pytest.approx(errs[:, 1].max(), rel=1e-5)
+    # Closer than R_a + R_t (L sqrt(3/8) + L / sqrt(3) = 1.78 m) the robots would overlap.
+    xs, ys, et, _ = deploy.heat_map(layout, 2.0, 0.0, deploy.orientation_set('level'), 0.05,
+                                    cells=5)
+    gx, gy = np.meshgrid(xs, ys)
+    reach = 1.5 * np.sqrt(3.0 / 8.0) + 1.5 / np.sqrt(3.0)
+    np.testing.assert_array_equal(np.isnan(et), np.hypot(gx, gy) < reach)
+    assert np.isnan(et).sum() == 9                # (0, 0), (+-1, 0), (0, +-1), (+-1, +-1)
 
 
 # ----------------------------------------------------------------------------- Monte Carlo
@@ -175,9 +206,33 @@ def test_monte_carlo_is_reproducible_with_seed():
     np.testing.assert_array_equal(a.translation, b.translation)
     np.testing.assert_array_equal(a.rotation, b.rotation)
     assert not np.array_equal(a.translation, c.translation)
-    d = deploy.monte_carlo_errors(layout, pos, rot, 0.05, 5, np.random.default_rng(7),
-                                  start='truth')
-    assert d.translation.shape == (len(pos),)
+
+
+def test_monte_carlo_truth_start_warms_each_trial_at_its_own_pose(monkeypatch):
+    # start='truth' must hand every trial its own true pose (trials are grouped by pose): a
+    # spy on the batched solver checks the warm starts line up with the noisy ranges.
+    layout = Layout.regular(2.5, 2.5)
+    pos, rot = deploy.pose_set(3.0, (0.5,), 4, np.eye(3)[None])
+    trials, calls = 200, []
+    real = deploy.estimate_pose_batch
+
+    def spy(lay, ranges, sigma, initial=None, **kw):
+        calls.append((ranges, initial))
+        return real(lay, ranges, sigma, initial=initial, **kw)
+    monkeypatch.setattr(deploy, 'estimate_pose_batch', spy)
+    mc = deploy.monte_carlo_errors(layout, pos, rot, 0.05, trials, np.random.default_rng(1),
+                                   start='truth')
+    (ranges, (p0, r0)), = calls
+    np.testing.assert_array_equal(p0, np.repeat(pos, trials, axis=0))
+    np.testing.assert_array_equal(r0, np.repeat(rot, trials, axis=0))
+    clean = np.stack([reference_ranges(layout.tags, layout.anchors, p, r)
+                      for p, r in zip(p0, r0)])
+    assert np.abs(ranges - clean).max() < 6 * 0.05        # 2,400 draws: 6 sigma never seen
+    # Started at the truth the estimator is efficient here: RMSE / CRLB = 1 within the 10%
+    # of the uninformed test above (4 standard errors of the 4-pose mean).
+    et, ephi = deploy.crlb_pose_errors(layout, pos, rot, 0.05)
+    assert np.mean(mc.translation / et) == pytest.approx(1.0, abs=0.10)
+    assert np.mean(mc.rotation / ephi) == pytest.approx(1.0, abs=0.10)
 
 
 def test_fit_line_recovers_a_line_and_pearson_r():
