@@ -1,0 +1,75 @@
+"""The estimator node's published covariance against an independently computed CRLB (DDS)."""
+
+from conftest import reference_crlb, reference_ranges, rodrigues
+import numpy as np
+import pytest
+
+from ros_helpers import RosSession
+
+from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: I100
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Range
+
+from uwb_relpose import Layout
+from uwb_relpose import node_common as nc
+from uwb_relpose.estimator_node import EstimatorNode
+
+LAYOUT = Layout.regular(2.5, 2.5)
+TRUE_POS = np.array([9.0, 3.0, 1.5])
+TRUE_ROT = rodrigues([0.1, -0.2, 0.8])
+# Per-pair noise: tag t1's ranges say 8 cm in Range.variance, the others 0 ("use
+# range_sigma", 5 cm), so a node that ignored the message's variance would publish another
+# covariance.
+SIGMA = np.full((3, 4), 0.05)
+SIGMA[1] = 0.08
+
+
+@pytest.fixture
+def ros():
+    session = RosSession()
+    yield session
+    session.close()
+
+
+def test_published_covariance_is_the_crlb_at_the_published_pose(ros):
+    # The link-bias consider term is switched off (an override of a parameter the node may
+    # not declare is ignored), so what is published must be the CRLB alone: P = (sum over
+    # pairs of g g^T / sigma^2)^-1 with g from central differences of eq. 2-3 (conftest), at
+    # the pose the message itself carries. Tolerance 1e-3 relative (as correlations): the
+    # reference is good to 1e-5, the covariance goes over the wire as float64, and the node
+    # computes it at its estimate, which the message carries to float64 too.
+    over = [Parameter(k, value=v) for k, v in LAYOUT.to_parameters().items()]
+    over += [Parameter('range_sigma', value=0.05), Parameter('link_bias_sigma', value=0.0)]
+    est = ros.add(EstimatorNode(context=ros.context, parameter_overrides=over))
+    feeder = ros.add(Node('covariance_feeder', context=ros.context))
+    pub = feeder.create_publisher(Range, 'uwb/ranges', nc.ranges_qos(LAYOUT))
+    poses = []
+    feeder.create_subscription(PoseWithCovarianceStamped, 'uwb/pose', poses.append, 10)
+    assert ros.spin_until(lambda: pub.get_subscription_count() > 0
+                          and est.pub_pose.get_subscription_count() > 0, 10.0)
+    d = reference_ranges(LAYOUT.tags, LAYOUT.anchors, TRUE_POS, TRUE_ROT)
+    stamp = feeder.get_clock().now().nanoseconds * 1e-9
+    for i, tag in enumerate(LAYOUT.tag_ids):
+        for j, anchor in enumerate(LAYOUT.anchor_ids):
+            msg = Range()
+            nc.from_seconds(msg.header.stamp, stamp)
+            msg.header.frame_id = f'{tag}:{anchor}'
+            msg.range = float(d[i, j])
+            msg.variance = 0.0 if SIGMA[i, j] == 0.05 else float(SIGMA[i, j] ** 2)
+            msg.min_range, msg.max_range = 0.0, 100.0
+            pub.publish(msg)
+    assert ros.spin_until(lambda: poses, 5.0), 'no pose published'
+    msg = poses[0]
+    assert msg.header.frame_id == 'host'
+    pos, rot = nc.pose_arrays(msg.pose.pose)
+    # Noise-free ranges, rounded to float32 on the wire (~1e-6 m): the pose is the truth.
+    assert np.allclose(pos, TRUE_POS, atol=1e-4)
+    assert np.abs(rot - TRUE_ROT).max() < 1e-4
+    got = np.array(msg.pose.covariance).reshape(6, 6)
+    want = reference_crlb(LAYOUT, pos, rot, SIGMA)
+    scale = np.sqrt(np.outer(np.diag(want), np.diag(want)))
+    assert np.abs((got - want) / scale).max() < 1e-3
+    # The per-pair sigma matters at this tolerance: one sigma for every pair is another matrix.
+    other = reference_crlb(LAYOUT, pos, rot, 0.05)
+    assert np.abs((other - want) / scale).max() > 1e-2
