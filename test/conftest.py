@@ -1,5 +1,8 @@
 """Shared fixtures for the core tests, and an independent reference for the CRLB; no rclpy."""
 
+import os
+import sys
+
 import numpy as np
 import pytest
 
@@ -63,3 +66,15 @@ def reference_crlb(layout: Layout, position, rotation, sigma, mask=None) -> np.n
 def paper_layout() -> Layout:
     """Return the paper's layout (section IV.C): 3 tags x 4 anchors, regular, 2.5 m edges."""
     return Layout.regular(2.5, 2.5)
+
+
+def pytest_sessionfinish(session, exitstatus) -> None:
+    """Fail a UWB_RELPOSE_REQUIRE_ROS=1 run (CI) in which no ROS session was ever opened."""
+    if os.environ.get('UWB_RELPOSE_REQUIRE_ROS', '') != '1' or exitstatus != 0:
+        return
+    helpers = sys.modules.get('ros_helpers')
+    if helpers is None or helpers.RosSession.started == 0:
+        # pytest returns session.exitstatus after this hook, so this turns the run red.
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+        sys.stderr.write('UWB_RELPOSE_REQUIRE_ROS=1: no test opened a ROS session, so none of '
+                         'the wire-level tests ran; run the whole suite with rclpy\n')

@@ -14,7 +14,18 @@ os.environ['ROS_DOMAIN_ID'] = str(DOMAIN_ID)
 
 import pytest  # noqa: E402
 
-rclpy = pytest.importorskip('rclpy')
+# CI (.ci/run) always has rclpy and sets this: there a missing rclpy is a failure, not a
+# skip, so a broken environment cannot pass by running none of the wire-level tests.
+REQUIRE_ROS = os.environ.get('UWB_RELPOSE_REQUIRE_ROS', '') == '1'
+try:
+    import rclpy  # noqa: E402
+except ImportError as exc:
+    if REQUIRE_ROS:
+        pytest.fail(f'rclpy: cannot import it ({exc}) but UWB_RELPOSE_REQUIRE_ROS=1 demands the '
+                    'ROS tests; source tools/env.sh (or a ROS 2 Jazzy setup) first',
+                    pytrace=False)
+    pytest.skip(f'rclpy not importable ({exc}); set UWB_RELPOSE_REQUIRE_ROS=1 to make this '
+                'an error', allow_module_level=True)
 from rclpy.context import Context  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
@@ -22,9 +33,12 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 class RosSession:
     """A private rclpy context with an executor; ends everything it made on close()."""
 
+    started = 0     # sessions opened in this process: conftest fails CI if it stays 0
+
     def __init__(self, domain_id: int = DOMAIN_ID):
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain_id)
+        RosSession.started += 1
         self.executor = SingleThreadedExecutor(context=self.context)
         self.nodes = []
 
