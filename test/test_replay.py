@@ -450,33 +450,56 @@ def test_replay_into_the_estimator_node_gives_the_offline_poses(tmp_path, ros):
     from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
     from rclpy.node import Node
     from rclpy.parameter import Parameter
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Imu
     from uwb_relpose import node_common as nc
     from uwb_relpose.estimator_node import EstimatorNode
 
-    t, pos, rot, d = simulate(HELIX, 40, t0=100.0)
+    # DDS does not order the IMU topics against uwb/ranges, so which gravity sample is the
+    # latest at a solve depends on arrival order (a loaded machine once gave 3.7 mm). Made
+    # order-free: the tracked robot only yaws (no rocking), so each robot's noise-free up
+    # vector is the same in every sample and any arrival order leaves the same gravity state;
+    # the node holds it before the first range (sent below, waited for by state), and
+    # imu_timeout covers the whole session on both sides, so no sample is ever too old.
+    level_helix = MotionConfig(motion='helix', radius=4.0, tilt_amplitude=0.0)
+    t, pos, rot, d = simulate(level_helix, 40, t0=100.0)
     _, ranges, truth = write_session(tmp_path, t, pos, rot, d)
-    # Gravity 50 ms before each burst: DDS does not order messages across topics, so a
-    # gravity row stamped with the burst could reach the estimator after its solve. Real-time
-    # replay keeps those 50 ms as wall time (at 2x a loaded machine reordered them).
-    rng = np.random.default_rng(5)
-    ups = [gravity_up(r, 0.01, rng) for r in rot]
+    ups = np.array([gravity_up(r, 0.0, None) for r in rot])
+    assert np.allclose(ups, [0.0, 0.0, 1.0], atol=1e-12)      # the same vector every epoch
     imu = tmp_path / 'gravity.csv'
     write_gravity_csv(imu, np.repeat(t - 0.05, 2), ['host', 'tracked'] * len(t),
-                      np.array(ups).reshape(-1, 3))
+                      ups.reshape(-1, 3))
     offline = evaluate.run_tracker(LAYOUT, read_ranges_csv(ranges),
+                                   TrackerConfig(imu_timeout=60.0),
                                    gravity=read_gravity_csv(imu))
     assert offline.tracker.last_priors == 'gravity'
     over = [Parameter(k, value=v) for k, v in LAYOUT.to_parameters().items()]
-    ros.add(EstimatorNode(context=ros.context, parameter_overrides=over))
+    over.append(Parameter('imu_timeout', value=60.0))
+    est = ros.add(EstimatorNode(context=ros.context, parameter_overrides=over))
     rec = ros.add(Node('pose_recorder', context=ros.context))
     poses, truths = [], []
     rec.create_subscription(PoseWithCovarianceStamped, 'uwb/pose', poses.append, 100)
     rec.create_subscription(PoseStamped, 'uwb/ground_truth', truths.append, 100)
+    imu_pubs = {robot: rec.create_publisher(Imu, f'{robot}/imu', qos_profile_sensor_data)
+                for robot in ('host', 'tracked')}
+    assert ros.spin_until(lambda: all(p.get_subscription_count() for p in imu_pubs.values()),
+                          10.0)
+    seed = Imu()
+    nc.from_seconds(seed.header.stamp, t[0] - 0.05)
+    seed.linear_acceleration.z = STANDARD_GRAVITY           # up = +z, as in the file
+    seed.orientation_covariance[0] = -1.0                    # no orientation: use the force
+    for _ in range(100):                      # best effort: send again until both arrived
+        for pub in imu_pubs.values():
+            pub.publish(seed)
+        if ros.spin_until(lambda: {'host', 'tracked'} <= set(est.tracker.gravity), 0.1):
+            break
+    assert {'host', 'tracked'} <= set(est.tracker.gravity), 'seed gravity not received'
     replay = make_replay(ros, ranges_file=ranges, truth_file=truth, imu_file=imu,
                          restamp=False, rate_scale=1.0, wait_for_subscribers=1,
                          start_delay=0.5)
     assert ros.spin_until(lambda: replay.played, 15.0), 'replay did not finish'
     assert ros.spin_until(lambda: len(poses) >= len(offline) and len(truths) == len(t), 3.0)
+    assert est.tracker.last_priors == 'gravity'
     want = {int(s): k for k, s in enumerate(offline.stamp_ns)}
     got = {nc.to_nanoseconds(m.header.stamp): m for m in poses}
     # Best-effort ranges could in principle drop a message; here nothing is lost, and every
@@ -488,7 +511,8 @@ def test_replay_into_the_estimator_node_gives_the_offline_poses(tmp_path, ros):
         # Range.range is float32: each range is rounded by up to 2^-24 * 8 m ~ 5e-7 m, which
         # moves the fit by ~(CRLB / sigma) * 5e-7 ~ 1e-6 m or rad at 4 m; the solver stops
         # once a step is below 1e-4 CRLB standard deviations (~3e-6 m here). 1e-5 bounds both
-        # (measured: 6e-7 m, 3e-7 rad) and is 1e-3 of the pose's own uncertainty.
+        # and is 1e-3 of the pose's own uncertainty; a solve without the gravity prior
+        # differs by 0.6 mm and 3.5 mrad or more at every epoch (measured).
         assert np.allclose(p, offline.position[k], atol=1e-5)
         assert geometry.rotation_error(offline.rotation[k], r) < 1e-5
         cov = np.array(msg.pose.covariance).reshape(6, 6)
