@@ -454,18 +454,23 @@ def test_replay_into_the_estimator_node_gives_the_offline_poses(tmp_path, ros):
     from sensor_msgs.msg import Imu
     from uwb_relpose import node_common as nc
     from uwb_relpose.estimator_node import EstimatorNode
+    from uwb_relpose.sim import rpy_to_rotation
 
     # DDS does not order the IMU topics against uwb/ranges, so which gravity sample is the
     # latest at a solve depends on arrival order (a loaded machine once gave 3.7 mm). Made
-    # order-free: the tracked robot only yaws (no rocking), so each robot's noise-free up
-    # vector is the same in every sample and any arrival order leaves the same gravity state;
-    # the node holds it before the first range (sent below, waited for by state), and
-    # imu_timeout covers the whole session on both sides, so no sample is ever too old.
-    level_helix = MotionConfig(motion='helix', radius=4.0, tilt_amplitude=0.0)
-    t, pos, rot, d = simulate(level_helix, 40, t0=100.0)
+    # order-free: the tracked robot drives the helix with a fixed tilt (yaw only changes), so
+    # each robot's noise-free up vector is the same in every sample and any arrival order
+    # leaves the same gravity state; the node holds it before the first range (sent below,
+    # waited for by state), and imu_timeout covers the whole session on both sides, so no
+    # sample is ever too old.
+    t, pos, rot, _ = simulate(MotionConfig(motion='helix', radius=4.0, tilt_amplitude=0.0), 40,
+                              t0=100.0)
+    rot = rot @ rpy_to_rotation(0.15, -0.1, 0.0)
+    d = RangeSimulator(LAYOUT, SIGMA, seed=1).ranges(pos, rot)
     _, ranges, truth = write_session(tmp_path, t, pos, rot, d)
-    ups = np.array([gravity_up(r, 0.0, None) for r in rot])
-    assert np.allclose(ups, [0.0, 0.0, 1.0], atol=1e-12)      # the same vector every epoch
+    ups = np.array([gravity_up(r, 0.0, None) for r in rot])      # (epoch, host/tracked, 3)
+    assert np.allclose(ups, ups[0], atol=1e-12)                  # the same every epoch
+    assert ups[0, 1] @ ups[0, 0] < np.cos(0.1)                   # and the tracked one tilted
     imu = tmp_path / 'gravity.csv'
     write_gravity_csv(imu, np.repeat(t - 0.05, 2), ['host', 'tracked'] * len(t),
                       ups.reshape(-1, 3))
@@ -484,13 +489,16 @@ def test_replay_into_the_estimator_node_gives_the_offline_poses(tmp_path, ros):
                 for robot in ('host', 'tracked')}
     assert ros.spin_until(lambda: all(p.get_subscription_count() for p in imu_pubs.values()),
                           10.0)
-    seed = Imu()
-    nc.from_seconds(seed.header.stamp, t[0] - 0.05)
-    seed.linear_acceleration.z = STANDARD_GRAVITY           # up = +z, as in the file
-    seed.orientation_covariance[0] = -1.0                    # no orientation: use the force
+    seeds = {}
+    for robot, up in zip(('host', 'tracked'), ups[0]):
+        seeds[robot] = msg = Imu()
+        nc.from_seconds(msg.header.stamp, t[0] - 0.05)
+        (msg.linear_acceleration.x, msg.linear_acceleration.y,
+         msg.linear_acceleration.z) = (float(v) for v in STANDARD_GRAVITY * up)   # as the file
+        msg.orientation_covariance[0] = -1.0                  # no orientation: use the force
     for _ in range(100):                      # best effort: send again until both arrived
-        for pub in imu_pubs.values():
-            pub.publish(seed)
+        for robot, pub in imu_pubs.items():
+            pub.publish(seeds[robot])
         if ros.spin_until(lambda: {'host', 'tracked'} <= set(est.tracker.gravity), 0.1):
             break
     assert {'host', 'tracked'} <= set(est.tracker.gravity), 'seed gravity not received'
@@ -512,7 +520,7 @@ def test_replay_into_the_estimator_node_gives_the_offline_poses(tmp_path, ros):
         # moves the fit by ~(CRLB / sigma) * 5e-7 ~ 1e-6 m or rad at 4 m; the solver stops
         # once a step is below 1e-4 CRLB standard deviations (~3e-6 m here). 1e-5 bounds both
         # and is 1e-3 of the pose's own uncertainty; a solve without the gravity prior
-        # differs by 0.6 mm and 3.5 mrad or more at every epoch (measured).
+        # differs by 1.4 mm and 2.5 mrad or more at every epoch (measured).
         assert np.allclose(p, offline.position[k], atol=1e-5)
         assert geometry.rotation_error(offline.rotation[k], r) < 1e-5
         cov = np.array(msg.pose.covariance).reshape(6, 6)
