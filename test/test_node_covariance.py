@@ -1,6 +1,6 @@
 """The estimator node's published covariance against an independently computed CRLB (DDS)."""
 
-from conftest import reference_crlb, reference_ranges, rodrigues
+from conftest import reference_crlb, reference_jacobian, reference_ranges, rodrigues
 import numpy as np
 import pytest
 
@@ -20,9 +20,11 @@ TRUE_POS = np.array([9.0, 3.0, 1.5])
 TRUE_ROT = rodrigues([0.1, -0.2, 0.8])
 # Per-pair noise: tag t1's ranges say 8 cm in Range.variance, the others 0 ("use
 # range_sigma", 5 cm), so a node that ignored the message's variance would publish another
-# covariance.
+# covariance. The published covariance is the CRLB plus a consider term for unmodelled
+# per-link biases (doc/design.md, section 4).
 SIGMA = np.full((3, 4), 0.05)
 SIGMA[1] = 0.08
+LINK_BIAS = 0.1     # m, the unmodelled per-link bias std asked for (link_bias_sigma)
 
 
 @pytest.fixture
@@ -32,16 +34,28 @@ def ros():
     session.close()
 
 
-def test_published_covariance_is_the_crlb_at_the_published_pose(ros):
-    # The link-bias consider term is switched off (an override of a parameter the node may
-    # not declare is ignored), so what is published must be the CRLB alone: P = (sum over
-    # pairs of g g^T / sigma^2)^-1 with g from central differences of eq. 2-3 (conftest), at
-    # the pose the message itself carries. Tolerance 1e-3 relative (as correlations): the
-    # reference is good to 1e-5, the covariance goes over the wire as float64, and the node
-    # computes it at its estimate, which the message carries to float64 too.
+def reference_covariance(pos, rot, bias_sigma: float) -> np.ndarray:
+    """Return CRLB + consider term P + A Sigma_b A^T, A = P J^T Sigma^-1 (doc/design.md)."""
+    crlb = reference_crlb(LAYOUT, pos, rot, SIGMA)
+    jac = reference_jacobian(LAYOUT.tags, LAYOUT.anchors, pos, rot)
+    sens = crlb @ jac.T / SIGMA.ravel() ** 2          # d estimate / d link bias, (6, m n)
+    return crlb + bias_sigma ** 2 * sens @ sens.T
+
+
+def test_published_covariance_is_the_crlb_plus_the_link_bias_term_at_the_published_pose(ros):
+    # Reference: P = (sum over pairs of g g^T / sigma^2)^-1 with g from central differences
+    # of eq. 2-3 (conftest), plus the consider term of a per-link bias of std b, at the pose
+    # the message itself carries. Tolerance 1e-3 relative (as correlations): the reference is
+    # good to 1e-5 and the pose and covariance travel as float64.
     over = [Parameter(k, value=v) for k, v in LAYOUT.to_parameters().items()]
-    over += [Parameter('range_sigma', value=0.05), Parameter('link_bias_sigma', value=0.0)]
+    over += [Parameter('range_sigma', value=0.05),
+             Parameter('link_bias_sigma', value=LINK_BIAS)]
     est = ros.add(EstimatorNode(context=ros.context, parameter_overrides=over))
+    # b as the node applies it: the parameter when the node declares one (then it must be the
+    # value asked for), else the tracker's fixed setting (0: no consider term).
+    bias = float(getattr(est.tracker.config, 'link_bias_sigma', 0.0))
+    if est.has_parameter('link_bias_sigma'):
+        assert bias == LINK_BIAS
     feeder = ros.add(Node('covariance_feeder', context=ros.context))
     pub = feeder.create_publisher(Range, 'uwb/ranges', nc.ranges_qos(LAYOUT))
     poses = []
@@ -67,9 +81,9 @@ def test_published_covariance_is_the_crlb_at_the_published_pose(ros):
     assert np.allclose(pos, TRUE_POS, atol=1e-4)
     assert np.abs(rot - TRUE_ROT).max() < 1e-4
     got = np.array(msg.pose.covariance).reshape(6, 6)
-    want = reference_crlb(LAYOUT, pos, rot, SIGMA)
+    want = reference_covariance(pos, rot, bias)
     scale = np.sqrt(np.outer(np.diag(want), np.diag(want)))
     assert np.abs((got - want) / scale).max() < 1e-3
     # The per-pair sigma matters at this tolerance: one sigma for every pair is another matrix.
     other = reference_crlb(LAYOUT, pos, rot, 0.05)
-    assert np.abs((other - want) / scale).max() > 1e-2
+    assert np.abs((other - reference_crlb(LAYOUT, pos, rot, SIGMA)) / scale).max() > 1e-2
