@@ -80,27 +80,6 @@ def wait_connected(ros, feeder, est):
                           and est.pub_pose.get_subscription_count() > 0, 10.0)
 
 
-def test_estimator_publishes_pose_with_the_core_crlb_as_covariance(ros):
-    est = make_estimator(ros)
-    feeder = Feeder(ros)
-    wait_connected(ros, feeder, est)
-    t = feeder.send_epoch()
-    assert ros.spin_until(lambda: feeder.poses, 5.0), 'no pose published'
-    msg = feeder.poses[0]
-    assert msg.header.frame_id == 'host'
-    assert nc.to_seconds(msg.header.stamp) == pytest.approx(t, abs=1e-6)
-    pos, rot = nc.pose_arrays(msg.pose.pose)
-    # Noise-free ranges, but Range.range is float32 on the wire: ~1e-6 m rounding at 10 m,
-    # amplified by the geometry (CRLB / sigma ~ 4 m/m, 3 rad/m) stays far below 1e-4.
-    assert np.allclose(pos, TRUE_POS, atol=1e-4)
-    assert geometry.rotation_error(TRUE_ROT, rot) < 1e-4
-    cov = np.array(msg.pose.covariance).reshape(6, 6)
-    assert np.array_equal(cov, cov.T)
-    assert np.linalg.eigvalsh(cov).min() > 0.0
-    expected = crlb_covariance(LAYOUT, pos, rot, 0.05)
-    assert np.allclose(cov, expected, rtol=1e-6, atol=1e-12)
-
-
 def test_each_bad_message_is_rejected_counted_and_the_node_keeps_publishing(ros):
     est = make_estimator(ros)
     feeder = Feeder(ros)

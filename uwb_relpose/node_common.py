@@ -59,7 +59,7 @@ def declare(node, name: str, default, text: str, **kw):
 
 
 def declare_layout(node) -> Layout:
-    """Declare the four layout parameters of DESIGN.md and build the (checked) Layout."""
+    """Declare the four layout parameters of doc/design.md and build the (checked) Layout."""
     arrays = {
         'tag_ids': Parameter.Type.STRING_ARRAY,
         'tag_positions': Parameter.Type.DOUBLE_ARRAY,
@@ -231,8 +231,6 @@ def _fmt(v) -> str:
 OK = DiagnosticStatus.OK[0] if isinstance(DiagnosticStatus.OK, bytes) else DiagnosticStatus.OK
 WARN = DiagnosticStatus.WARN[0] if isinstance(DiagnosticStatus.WARN, bytes) else \
     DiagnosticStatus.WARN
-ERROR = DiagnosticStatus.ERROR[0] if isinstance(DiagnosticStatus.ERROR, bytes) else \
-    DiagnosticStatus.ERROR
 
 
 def make_executor():

@@ -4,7 +4,7 @@
         [-p truth_file:=T.csv] [-p imu_file:=G.csv] [-p prior_file:=P.csv] \
         [-p rate_scale:=2.0] [-p loop:=true] [-p restamp:=false]
 
-Each ranges row becomes one sensor_msgs/Range on uwb/ranges (DESIGN.md conventions), each
+Each ranges row becomes one sensor_msgs/Range on uwb/ranges (doc/design.md conventions), each
 truth row a PoseStamped on uwb/ground_truth, each gravity row a sensor_msgs/Imu on host/imu
 or tracked/imu and each prior row a PoseWithCovarianceStamped on uwb/prior (frame host_frame,
 diagonal covariance), at the file's pace (scaled by rate_scale). The node exits with 0 at the
