@@ -64,7 +64,11 @@ def test_the_node_and_the_offline_path_give_the_same_up_vectors(ros):
     offline = Tracker(LAYOUT, evaluate.config_from_parameters({'imu_lowpass': 0.3}))
     stamps = [S + k * S // 10 for k in range(len(SEQUENCE))]
     for (robot, quat, acc), ns in zip(SEQUENCE, stamps):
-        node._on_imu(robot, imu_message(robot, quat, acc, ns))
+        msg = imu_message(robot, quat, acc, ns)
+        if robot == 'host':
+            node._on_host_imu(msg)
+        else:
+            node._on_tracked_imu(node.tracks[0], msg)
         q = np.array(quat, float)
         offline.add_imu(robot, ns, None if np.isnan(q).all() else q, acc)
         # After every message both hold the same (stamp, up) per robot, to the bit.

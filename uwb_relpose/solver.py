@@ -863,7 +863,12 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
                                                     | (twin & ~close).any(1))
         else:
             ruled = np.ones(k, bool)
-        for kk in np.flatnonzero(ruled & ~cand.any(1)):
+        # Other minima on the same side (a weakly held tilt) are ambiguities of their own, not
+        # the mirror twin's: only a candidate across the plane keeps the twin open.
+        normal, centroid = layout.anchor_plane()
+        side = np.sign((pos_s - centroid) @ normal)
+        across = cand & (side != side[ar, best][:, None])
+        for kk in np.flatnonzero(ruled & ~across.any(1)):
             resolution[kk] = 'prior' if priors is not None else 'data'
     excluded = (cand & ~allowed).any(1)
     for kk in np.flatnonzero(excluded):

@@ -14,7 +14,8 @@ from scipy.stats import chi2
 from uwb_relpose import geometry
 from uwb_relpose.epoch import Epoch, RangeBuffer
 from uwb_relpose.layout import Layout
-from uwb_relpose.solver import HALF_SPACES, PoseResult, estimate_pose
+from uwb_relpose.solver import (HALF_SPACES, PoseResult, anchors_nearly_coplanar,
+                               estimate_pose)
 
 LOSSES = ('linear', 'huber', 'cauchy')
 
@@ -105,6 +106,10 @@ class Tracker:
         self.config = config or TrackerConfig()
         self.config.validate()
         self.warnings = layout.check(self.config.dof)
+        if self.config.half_space != 'auto' and not anchors_nearly_coplanar(layout):
+            raise ValueError(f'half_space: {self.config.half_space!r} needs (near-)coplanar '
+                             'anchors, whose mirror twin it rules out; these anchors span 3-D: '
+                             "use 'auto'")
         c = self.config
         self.buffer = RangeBuffer(layout, c.range_sigma, c.max_range_age, c.max_future,
                                   calibration=calibration)
