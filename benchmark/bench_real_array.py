@@ -14,8 +14,8 @@ poses against the truth:
 
 Printed per configuration: translation and rotation median / mean, the share of published poses
 inside the chi-square(6) 95% bound of the published covariance, the mean NEES, the share of
-epochs published, on the wrong mirror twin, flagged ambiguous, and on the wrong twin without
-the flag. The targets are printed beside them; nothing is asserted.
+epochs published, on the wrong mirror twin (evaluate's definition: clearly nearer the truth's
+mirror image than the truth), flagged ambiguous, and on the wrong twin without the flag. The targets are printed beside them; nothing is asserted.
 
     python benchmark/bench_real_array.py               # 600 epochs per configuration
     python benchmark/bench_real_array.py --epochs 3000
@@ -29,6 +29,7 @@ from scipy.stats import chi2
 
 from uwb_relpose import Layout, geometry
 from uwb_relpose.calibration import estimate_calibration
+from uwb_relpose.evaluate import on_wrong_twin
 from uwb_relpose.model import predict_ranges
 from uwb_relpose.sim import rpy_to_rotation
 from uwb_relpose.tracker import Tracker, TrackerConfig
@@ -94,13 +95,6 @@ class Radio:
         return np.abs(out + hit * rng.exponential(NLOS_MEAN, d.shape))
 
 
-def mirror_truth(layout: Layout, pos, rot):
-    """Return the mirror twin of each true pose about the anchors' plane (z = 0)."""
-    host = pos[:, None, :] + np.einsum('kab,mb->kma', rot, layout.tags)
-    host = host * np.array([1.0, 1.0, -1.0])
-    return geometry.kabsch(layout.tags, host, np.ones(host.shape[:2]))
-
-
 def run_session(layout, pos, rot, d, rng, config, calibration, gravity, altitude):
     """Feed a session to a Tracker as `evaluate` does; return per-epoch outputs."""
     tr = Tracker(layout, config, calibration=calibration)
@@ -129,7 +123,6 @@ def run_session(layout, pos, rot, d, rng, config, calibration, gravity, altitude
 
 def score(layout, pos, rot, outs):
     """Return the figures of one configuration."""
-    twin_t, _ = mirror_truth(layout, pos, rot)
     ep, er, nees, amb, wrong, dof = [], [], [], [], [], []
     for k, o in enumerate(outs):
         if o is None or not o.publish:
@@ -144,11 +137,8 @@ def score(layout, pos, rot, outs):
         ep.append(np.linalg.norm(e[:3]))
         er.append(np.linalg.norm(e[3:]))
         amb.append(bool(r.ambiguous))
-        sep = np.linalg.norm(twin_t[k] - pos[k])
-        # On the wrong twin: clearly nearer the truth's mirror image than the truth (within
-        # half the distance), where the two are apart at all (an estimate on the anchors'
-        # plane, halfway, is on neither).
-        wrong.append(sep > 0.3 and np.linalg.norm(r.position - twin_t[k]) < 0.5 * ep[-1])
+        wrong.append(bool(on_wrong_twin(layout, r.position[None], pos[k][None],
+                                        rot[k][None])[0]))
     ep, er, nees, amb, wrong, dof = map(np.array, (ep, er, nees, amb, wrong, dof))
     n = len(ep)
     if not n:

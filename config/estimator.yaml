@@ -21,5 +21,12 @@ estimator:
     prior_timeout: 1.0       # s, an older uwb/prior is not used
     adaptive_sigma_window: 50      # epochs whose fits measure the real range noise (0: off)
     adaptive_sigma_threshold: 1.2  # scale sigma up only beyond this real/stated ratio
+    # Unmodelled constant link biases, in the published covariance. The simulator's links are
+    # unbiased (sim_ranges link_bias_sigma 0), so 0 here; an uncalibrated real radio needs
+    # about 0.12 (the node's default). A calibration_file replaces it per link.
+    link_bias_sigma: 0.0     # m
+    publish_unobservable: true     # publish epochs with an unobservable direction...
+    unobservable_variance: 1.0e+6  # ...with this variance (m^2, rad^2) along it
+    level_sigma: 0.05        # rad, 4-DOF without gravity: std of the level-robots assumption
     calibration_file: ''     # optional per-link bias/sigma params file (uwb_relpose.calibrate)
     diagnostics_period: 1.0  # s

@@ -14,7 +14,8 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Range
 from visualization_msgs.msg import Marker, MarkerArray
 
-from uwb_relpose import Layout, crlb_covariance, geometry
+from uwb_relpose import Layout, crlb_covariance, estimate_pose, geometry
+from uwb_relpose.tracker import TrackerConfig
 from uwb_relpose import node_common as nc
 from uwb_relpose.estimator_node import EstimatorNode, TRACKER_PARAMETERS
 from uwb_relpose.model import predict_ranges
@@ -106,8 +107,16 @@ def test_each_robot_gets_its_own_pose_from_the_shared_ranges_topic(ros):
         assert np.allclose(pos, POSES[r][0], atol=1e-4), r
         assert geometry.rotation_error(POSES[r][1], rot) < 1e-4, r
         cov = np.array(msg.pose.covariance).reshape(6, 6)
-        assert np.allclose(cov, crlb_covariance(LAYOUTS[r], pos, rot, 0.05), rtol=1e-6,
-                           atol=1e-12)
+        # Each robot's covariance is its own layout's: the core's published covariance with
+        # the tracker's settings (the pose agrees to 1e-6 m, so 1e-3 relative); another
+        # robot's layout or a bare CRLB would be off by far more.
+        d = predict_ranges(LAYOUTS[r].tags, LAYOUTS[r].anchors, *POSES[r])
+        c = TrackerConfig()
+        want = estimate_pose(LAYOUTS[r], d, 0.05, initial=POSES[r],
+                             link_bias_sigma=c.link_bias_sigma,
+                             unobservable_variance=c.unobservable_variance).covariance
+        assert np.allclose(cov, want, rtol=1e-3, atol=1e-9), r
+        assert not np.allclose(cov, crlb_covariance(LAYOUTS[r], pos, rot, 0.05), rtol=0.1)
     assert [t.robot.tracked_frame for t in est.tracks] == list(ROBOTS)
 
 

@@ -125,8 +125,8 @@ def test_estimator_reinitialises_after_a_gap_and_a_clock_reset(ros):
     assert np.allclose(nc.pose_arrays(feeder.poses[2].pose.pose)[0], TRUE_POS, atol=1e-4)
 
 
-def test_unobservable_epoch_publishes_nothing_and_says_why(ros):
-    est = make_estimator(ros, epoch_mode='timer', rate=20.0)
+def test_unobservable_epoch_is_withheld_when_publish_unobservable_is_off(ros):
+    est = make_estimator(ros, epoch_mode='timer', rate=20.0, publish_unobservable=False)
     feeder = Feeder(ros)
     wait_connected(ros, feeder, est)
     d = predict_ranges(LAYOUT.tags, LAYOUT.anchors, TRUE_POS, TRUE_ROT)
@@ -139,6 +139,24 @@ def test_unobservable_epoch_publishes_nothing_and_says_why(ros):
     assert ros.spin_until(lambda: any(
         kv.key == 'skipped_unobservable' for d in feeder.diags for s in d.status
         for kv in s.values), 3.0)
+
+
+def test_unobservable_epoch_is_published_with_the_declared_variance_and_named(ros):
+    est = make_estimator(ros, epoch_mode='timer', rate=20.0, unobservable_variance=1e5)
+    feeder = Feeder(ros)
+    wait_connected(ros, feeder, est)
+    d = predict_ranges(LAYOUT.tags, LAYOUT.anchors, TRUE_POS, TRUE_ROT)
+    for i in range(2):
+        for j, anc in enumerate(LAYOUT.anchor_ids):
+            feeder.send(f'{LAYOUT.tag_ids[i]}:{anc}', float(d[i, j]))
+    assert ros.spin_until(lambda: len(feeder.poses) >= 1, 5.0)
+    cov = np.array(feeder.poses[0].pose.covariance).reshape(6, 6)
+    # The rotation about the tag line carries the declared variance (a mixture of minima
+    # along that line may spread it over their slightly different axes: half at least).
+    assert np.linalg.eigvalsh(cov)[-1] >= 0.5e5
+    assert ros.spin_until(lambda: any(
+        kv.key == 'unobservable' and 'unobservable direction' in kv.value
+        for d in feeder.diags for s in d.status for kv in s.values), 3.0)
 
 
 @pytest.mark.parametrize('name, value, needle', [

@@ -128,6 +128,9 @@ def test_csv_round_trip_evaluation_equals_a_direct_tracker_and_meets_the_crlb(tm
     # dominant axes), so [0.8, 1.2] is ~5 sigma; the mean NEES of chi-square(6) draws has
     # std sqrt(12 / 200) = 0.24, so 6 +- 1.2 is 5 sigma; the fraction inside the 95 % bound
     # has std 1.5 %, so >= 0.89 is 4 sigma. The seeds are fixed: the test is deterministic.
+    # The simulated links are unbiased: no bias consider term (the default assumes 0.12 m).
+    ev = evaluate.run_tracker(load_layout(layout), read_ranges_csv(ranges),
+                              TrackerConfig(link_bias_sigma=0.0))
     stats = evaluate.statistics(ev, evaluate.score(ev, read_truth_csv(truth)))
     assert stats['scored'] == 200
     assert 0.8 < stats['pos_rmse'] / stats['crlb_pos_rms_scored'] < 1.2

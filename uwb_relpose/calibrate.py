@@ -57,7 +57,7 @@ def calibration_yaml(layout: Layout, cal: LinkCalibration, comment: str = '') ->
     """Return the calibration as a params file text under `/**` (read by both nodes)."""
     params = cal.to_parameters(layout)
     # Micrometres: readable files, far below any UWB accuracy.
-    for key in ('link_biases', 'link_sigmas'):
+    for key in ('link_biases', 'link_sigmas', 'link_bias_stderrs'):
         params[key] = [round(v, 6) + 0.0 for v in params[key]]
     head = ''.join(f'# {line}\n' for line in comment.splitlines())
     return head + yaml.safe_dump({'/**': {'ros__parameters': params}}, default_flow_style=None,

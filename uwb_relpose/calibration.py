@@ -49,6 +49,11 @@ class LinkCalibration:
             'link_ids': links,
             'link_biases': [float(v) for v in self.bias.ravel()],
             'link_sigmas': [float(v) if np.isfinite(v) else 0.0 for v in self.sigma.ravel()],
+            # The bias' standard error: what is left of each link's bias after calibration,
+            # carried into the published covariance (0: not known, the default is used).
+            'link_bias_stderrs': [float(v) if self.bias_stderr is not None and np.isfinite(v)
+                                  else 0.0 for v in (self.bias_stderr if self.bias_stderr
+                                                     is not None else self.bias).ravel()],
         }
 
     @classmethod
@@ -62,11 +67,21 @@ class LinkCalibration:
         ids = list(params.get('link_ids', []))
         biases = list(params.get('link_biases', []))
         sigmas = list(params.get('link_sigmas', [])) or [0.0] * len(ids)
-        if not (len(ids) == len(biases) == len(sigmas)):
-            raise LayoutError(f'link_ids/link_biases/link_sigmas: lengths {len(ids)}, '
-                              f'{len(biases)}, {len(sigmas)} differ; give one value per link')
+        stderrs = list(params.get('link_bias_stderrs', [])) or [0.0] * len(ids)
+        if not (len(ids) == len(biases) == len(sigmas) == len(stderrs)):
+            raise LayoutError(f'link_ids/link_biases/link_sigmas/link_bias_stderrs: lengths '
+                              f'{len(ids)}, {len(biases)}, {len(sigmas)}, {len(stderrs)} '
+                              'differ; give one value per link')
         cal = cls.zero(layout)
-        for link, b, s in zip(ids, biases, sigmas):
+        cal.bias_stderr = np.full(cal.bias.shape, np.nan)
+        for link, b, s, se in zip(ids, biases, sigmas, stderrs):
+            try:
+                se = float(se)
+            except (TypeError, ValueError):
+                raise LayoutError(f'link_bias_stderrs: {link}: {se!r} is not a number '
+                                  '(metres)') from None
+            if not np.isfinite(se) or se < 0.0:
+                raise LayoutError(f'link_bias_stderrs: bad value for {link} ({se})')
             parts = str(link).split(':')
             i = layout.tag_index(parts[0]) if len(parts) == 2 else -1
             j = layout.anchor_index(parts[1]) if len(parts) == 2 else -1
@@ -82,6 +97,7 @@ class LinkCalibration:
                 raise LayoutError(f'link_biases/link_sigmas: bad value for {link} ({b}, {s})')
             cal.bias[i, j] = b
             cal.sigma[i, j] = s if s > 0.0 else np.nan
+            cal.bias_stderr[i, j] = se if se > 0.0 else np.nan
         return cal
 
 

@@ -36,6 +36,7 @@ from uwb_relpose.recording import (event_order, format_time, gravity_as_imu,
                                    RangeRecording, read_gravity_csv, read_prior_csv,
                                    read_ranges_csv, read_truth_csv, RecordingError,
                                    report_problems, TruthRecording)
+from uwb_relpose.solver import mirror_pose
 from uwb_relpose.tracker import Tracker, TrackerConfig
 
 PROG = 'uwb_relpose evaluate'
@@ -63,6 +64,9 @@ class Evaluation:
     solves: int                 # epochs handed to the solver or skipped (TrackOutputs)
     inputs: Counter = field(default_factory=Counter)   # imu/prior rows accepted, rejected
     interrupted: bool = False   # stopped by Ctrl-C: the poses up to there
+    crlb: Optional[np.ndarray] = None            # (K, 6, 6) the pure bound of each pose
+    twin_unresolved: Optional[np.ndarray] = None  # (K,) s the mirror twin was unresolved
+    unobservable: Optional[np.ndarray] = None    # (K,) bool: published with a declared variance
 
     def __len__(self) -> int:
         """Return the number of published poses."""
@@ -88,6 +92,7 @@ class Scores:
     err_rot: np.ndarray         # (K,) radians, |log(C^T C_hat)| (eq. 4-2)
     nees: np.ndarray            # (K,) normalised estimation error squared
     dof: np.ndarray             # (K,) degrees of freedom of each NEES (6, or 4 in 4-DOF mode)
+    wrong_twin: Optional[np.ndarray] = None   # (K,) on the truth's mirror twin (flat anchors)
 
 
 # ----------------------------------------------------------------------------- core
@@ -241,7 +246,10 @@ def run_tracker(layout: Layout, ranges: RangeRecording, config: TrackerConfig = 
         np.array([o.result.rotation for o in pub], float).reshape(n, 3, 3),
         np.array([o.result.covariance for o in pub], float).reshape(n, 6, 6),
         np.array([o.result.ambiguous for o in pub], bool), tracker, len(outputs),
-        inputs, interrupted)
+        inputs, interrupted,
+        np.array([o.result.crlb for o in pub], float).reshape(n, 6, 6),
+        np.array([o.twin_unresolved for o in pub], float),
+        np.array([bool(o.result.unobservable) for o in pub], bool))
 
 
 def score(evaluation: Evaluation, truth: TruthRecording) -> Scores:
@@ -270,8 +278,28 @@ def score(evaluation: Evaluation, truth: TruthRecording) -> Scores:
         nees[valid] = np.einsum('ki,ki->k', err_m[valid], sol)
     err_rot = np.full(k, np.nan)
     err_rot[valid] = np.linalg.norm(err[valid, 3:], axis=-1)
-    return Scores(valid, np.linalg.norm(err[:, :3], axis=-1), err_rot, nees,
-                  free.sum(-1))
+    err_pos = np.linalg.norm(err[:, :3], axis=-1)
+    wrong = None
+    if evaluation.tracker.has_twin and k:
+        wrong = np.zeros(k, bool)
+        if valid.any():
+            wrong[valid] = on_wrong_twin(evaluation.tracker.layout, evaluation.position[valid],
+                                         pos[valid], rot[valid])
+    return Scores(valid, err_pos, err_rot, nees, free.sum(-1), wrong)
+
+
+def on_wrong_twin(layout: Layout, estimate: np.ndarray, position: np.ndarray,
+                  rotation: np.ndarray, apart: float = 0.3) -> np.ndarray:
+    """Return (K,) True where an estimate sits on the truth's mirror twin.
+
+    That is: clearly nearer the mirror image of the true pose about the anchors' plane than
+    the truth (within half the distance), where the two are more than `apart` metres apart
+    (an estimate on the plane, halfway, is on neither).
+    """
+    twin, _ = mirror_pose(layout, position, rotation)
+    sep = np.linalg.norm(twin - position, axis=-1)
+    near_twin = np.linalg.norm(estimate - twin, axis=-1)
+    return (sep > apart) & (near_twin < 0.5 * np.linalg.norm(estimate - position, axis=-1))
 
 
 def statistics(evaluation: Evaluation, scores: Optional[Scores] = None) -> dict:
@@ -281,6 +309,19 @@ def statistics(evaluation: Evaluation, scores: Optional[Scores] = None) -> dict:
         c_pos, c_rot = crlb_errors(evaluation.covariance)
         out['crlb_pos_rms'] = float(np.sqrt(np.mean(c_pos ** 2)))
         out['crlb_rot_rms'] = float(np.sqrt(np.mean(c_rot ** 2)))
+        if evaluation.crlb is not None:
+            finite = np.all(np.isfinite(evaluation.crlb), (-1, -2)) & ~evaluation.unobservable
+            if finite.any():
+                p_pos, p_rot = crlb_errors(evaluation.crlb[finite])
+                out['pure_crlb_pos_rms'] = float(np.sqrt(np.mean(p_pos ** 2)))
+                out['pure_crlb_rot_rms'] = float(np.sqrt(np.mean(p_rot ** 2)))
+            out['unobservable_published'] = int(evaluation.unobservable.sum())
+        if evaluation.twin_unresolved is not None and evaluation.tracker.has_twin:
+            # NaN where the twin was ruled out; else seconds it has been open.
+            open_ = np.isfinite(evaluation.twin_unresolved)
+            out['twin_unresolved_share'] = float(np.mean(open_))
+            out['twin_unresolved_max_s'] = float(np.max(evaluation.twin_unresolved[open_])) \
+                if open_.any() else 0.0
     if scores is None:
         return out
     s = scores.scored
@@ -294,6 +335,10 @@ def statistics(evaluation: Evaluation, scores: Optional[Scores] = None) -> dict:
     c_pos, c_rot = crlb_errors(evaluation.covariance[s])
     out['crlb_pos_rms_scored'] = float(np.sqrt(np.mean(c_pos ** 2)))
     out['crlb_rot_rms_scored'] = float(np.sqrt(np.mean(c_rot ** 2)))
+    if scores.wrong_twin is not None:
+        wrong = scores.wrong_twin[s]
+        out['wrong_twin'] = float(np.mean(wrong))
+        out['wrong_twin_unflagged'] = float(np.mean(wrong & ~evaluation.ambiguous[s]))
     nees, dof = scores.nees[s], scores.dof[s]
     out['nees_mean'] = float(np.mean(nees))
     out['nees_dof'] = int(np.max(dof))
@@ -430,6 +475,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--calibration', metavar='CAL.yaml',
                    help='per-link calibration made by `python -m uwb_relpose.calibrate` '
                    "(default: the params file's calibration_file, if any)")
+    p.add_argument('--link-bias-sigma', type=nonnegative, default=None, metavar='M',
+                   help='std (m) of the uncalibrated links\' constant bias, carried into the '
+                   'covariance (default: the params file, else 0.12; a calibration replaces it '
+                   'per link)')
     p.add_argument('--params', metavar='ESTIMATOR.yaml',
                    help='estimator params file (as config/estimator.yaml); default: defaults')
     p.add_argument('--epoch-mode', choices=EPOCH_MODES, default=None,
@@ -455,6 +504,8 @@ def _setup(args):
         config = config_from_parameters(params)
     except ValueError as exc:
         raise UsageError(f'{where}: {exc}') from None
+    if getattr(args, 'link_bias_sigma', None) is not None:
+        config = replace(config, link_bias_sigma=args.link_bias_sigma)
     mode = args.epoch_mode or params.get('epoch_mode', 'all_pairs')
     if mode not in EPOCH_MODES:
         raise UsageError(f'{where}: epoch_mode: must be one of {EPOCH_MODES}, got {mode!r}')
@@ -501,6 +552,20 @@ def _print_summary(ev: Evaluation, inp: Inputs, stats: dict, mode: str) -> None:
               f'{100 * NEES_LEVEL:.0f}% bound {stats["nees_bound"]:.2f}')
         print(f'scored: {stats["scored"]} of {len(ev)} poses (the others are outside the '
               "truth's time span)")
+    if 'pure_crlb_pos_rms' in stats:
+        print(f'pure CRLB 1-sigma (without the bias, tilt, twin and bend terms): translation '
+              f'{stats["pure_crlb_pos_rms"]:.4f} m, rotation {stats["pure_crlb_rot_rms"]:.4f} '
+              'rad')
+    if stats.get('unobservable_published'):
+        print(f'published with an unobservable direction (declared variance): '
+              f'{stats["unobservable_published"]} poses')
+    if 'twin_unresolved_share' in stats:
+        line = (f'mirror twin unresolved: {100.0 * stats["twin_unresolved_share"]:.1f}% of poses'
+                f', longest run {stats["twin_unresolved_max_s"]:.1f} s')
+        if 'wrong_twin' in stats:
+            line += (f'; on the wrong twin {100.0 * stats["wrong_twin"]:.1f}%, of them '
+                     f'unflagged {100.0 * stats["wrong_twin_unflagged"]:.1f}% of poses')
+        print(line)
     if inp.prior is not None:
         rejected = {k: v for k, v in tr.rejected_inputs.items() if k.startswith('prior_')}
         print(f'prior rows: {ev.inputs["prior_accepted"]} used, '

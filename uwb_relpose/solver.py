@@ -965,6 +965,13 @@ def _half_space_mask(layout, pos_s, half_space):
     return side >= 0.0 if half_space == 'above' else side <= 0.0
 
 
+def mirror_pose(layout: Layout, position: np.ndarray, rotation: np.ndarray):
+    """Return the mirror twin(s) (K, 3), (K, 3, 3) of poses about the anchors' plane."""
+    position = np.atleast_2d(np.asarray(position, float))
+    rotation = np.asarray(rotation, float).reshape(-1, 3, 3)
+    return _mirror_pose(layout, position, rotation, FREE_6DOF, None)
+
+
 def _mirror_pose(layout, t, c, free, tilt, level=None):
     """Return the pose whose tags are the mirror images of (t, c)'s about the anchor plane."""
     normal, centroid = layout.anchor_plane()

@@ -96,6 +96,7 @@ class TrackOutput:
     publish: bool                       # True if the pose is fit to publish
     reason: str = ''                    # why not, when publish is False
     epoch: Optional[Epoch] = field(default=None, repr=False)
+    twin_unresolved: float = float('nan')   # s the mirror twin has been open (NaN: ruled out)
 
 
 class Tracker:
@@ -306,7 +307,9 @@ class Tracker:
         self.last = (epoch.stamp, res.position, res.rotation)
         self._update_twin(res, epoch.stamp)
         self._update_sigma_scale(res, epoch, c.dof)
-        return TrackOutput(epoch.stamp, res, True, '', epoch)
+        open_ = self.has_twin and not self.twin_resolved
+        return TrackOutput(epoch.stamp, res, True, '', epoch,
+                           self.twin_unresolved_seconds(epoch.stamp) if open_ else float('nan'))
 
     def _update_twin(self, res: PoseResult, stamp: int) -> None:
         """Track whether the published pose's mirror twin is ruled out, and since when not."""
