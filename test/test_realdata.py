@@ -140,7 +140,7 @@ def test_each_mechanism_resolves_the_mirror_twin(mechanism):
         assert fresh.ambiguous and fresh.resolution == ''
     else:
         # A tilted tracked robot: its twin is tilted the other way, which gravity rules out.
-        rot = geometry.so3_exp(np.array([0.4, 0.0, 0.7]))
+        rot = geometry.so3_exp(np.array([0.6, 0.0, 0.7]))
         d = predict_ranges(layout.tags, layout.anchors, pos, rot)
         res = estimate_pose(layout, d, 0.05, gravity=(UP, rot.T @ UP, 0.02))
         assert res.resolution == 'prior'

@@ -39,6 +39,10 @@ LAMBDA_MAX = 1e12
 # Two minima closer than this in chi-square are not told apart by the data: a likelihood ratio
 # below e^(4/2) ~ 7 is weak evidence, so such a pair is reported as an ambiguity.
 AMBIGUITY_CHI2 = 4.0
+# A mirror twin is not called ruled out before its cost is this much higher (likelihood ratio
+# e^(9/2) ~ 90): once ruled out, continuity carries that choice on, so weak evidence (a
+# slight tilt against gravity) must not make it. Up to it the twin stays in the mixture.
+MIRROR_CHI2 = 9.0
 
 _EYE3 = np.eye(3)
 
@@ -823,8 +827,11 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     exact = layout_twin_exact(layout)
     if exact:
         # Flat tags over flat anchors: the best's mirror image fits the ranges exactly as well.
-        # Solved from there, it is the twin minimum that the priors (if any) leave; one that
-        # falls back onto the best had no minimum left on the other side.
+        # The twin is that image re-solved with its height across the plane held, every other
+        # direction free: what the priors still hold against it then is the evidence (a
+        # rotation that gravity dislikes is free to turn; an altitude prior is not satisfied
+        # on the wrong side whatever the rest does). A free re-solve could drift back across
+        # a flat valley and pass for evidence that is not there.
         tm, cm = _mirror_pose(layout, pos_s[ar, best], rot_s[ar, best], free, tilt_k, level)
         # Apart in the data's own metric: the quadratic cost of the step to the mirror image
         # (off^T I off) beyond the ambiguity band. A mirror image within the best's own
@@ -836,9 +843,17 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         off = np.concatenate([tm - pos_s[ar, best],
                               geometry.so3_log(cm @ np.swapaxes(rot_s[ar, best], 1, 2))], -1)
         apart = np.einsum('ki,kij,kj->k', off, info_b, off) > AMBIGUITY_CHI2
-        # What the priors alone hold against the mirror image as it is (not re-solved).
-        prior_gap = _cost(layout, d0, sw, tm, cm, loss, loss_scale, priors) - cost_s[ar, best]
-        more = _run_hypotheses(run, ar, tm[:, None], cm[:, None])
+        held = _height_held_basis(layout, k) if basis is None else None
+        if held is None:         # 4-DOF: the image as it is
+            fm, jm = ranges_and_jacobian(layout.tags, layout.anchors, tm, cm)
+            more = [tm[:, None], cm[:, None],
+                    _cost(layout, d0, sw, tm, cm, loss, loss_scale, priors)[:, None],
+                    np.zeros((k, 1), int), np.full((k, 1), STATUS_CONVERGED), jm[:, None],
+                    ((d0 - fm) * sw)[:, None]]
+        else:
+            more = _levenberg_marquardt(layout.tags, layout.anchors, d0, sw, tm, cm, held, loss,
+                                        loss_scale, priors, max_iterations)
+            more = [a[:, None] for a in more]
         sols = [np.concatenate([a, b], 1) for a, b in
                 zip([pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s], more)]
         pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s = sols
@@ -856,11 +871,8 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         # the best, near the anchors' plane, tells nothing). 3-D tags: a twin that fits clearly
         # worse, or fell back onto the best, is ruled out by the priors or by the data.
         if exact:
-            fell_back = ~twin[:, -1] & conv_s[:, -1]
-            # Falling back is evidence only where the priors also weigh against the image
-            # itself: a weakly held direction (a flat valley) lets a re-solve drift back.
-            ruled = apart & (priors is not None) & ((fell_back & (prior_gap > AMBIGUITY_CHI2))
-                                                    | (twin & ~close).any(1))
+            # The last column is the height-held twin: ruled out where it fits clearly worse.
+            ruled = apart & (priors is not None) & conv_s[:, -1] & ~close[:, -1]
         else:
             ruled = np.ones(k, bool)
         # Other minima on the same side (a weakly held tilt) are ambiguities of their own, not
@@ -868,6 +880,10 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         normal, centroid = layout.anchor_plane()
         side = np.sign((pos_s - centroid) @ normal)
         across = cand & (side != side[ar, best][:, None])
+        if exact:
+            # Ruled out by the re-solved twin: its image (which may sit in the band) goes too.
+            cand &= ~(across & ruled[:, None])
+            across &= ~ruled[:, None]
         for kk in np.flatnonzero(ruled & ~across.any(1)):
             resolution[kk] = 'prior' if priors is not None else 'data'
     excluded = (cand & ~allowed).any(1)
@@ -892,8 +908,16 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     # The orbit chart turns the tracked robot about axes across the line of sight: a 6-DOF
     # chart (in 4-DOF the pose stays on the given tilt).
     orbit = (lambda p_, r_: (p_, r_, center)) if dof == 6 else (lambda p_, r_: None)
+    curv = None
+    if dof == 6:
+        # The residuals' own curvature at the estimate (the observed information's difference
+        # from the expected one), for the covariance below.
+        r_b = res_s[ar, best]
+        with np.errstate(divide='ignore', invalid='ignore'):
+            f_b = np.where(sw > 0.0, d0 - r_b / np.where(sw > 0.0, sw, 1.0), 1.0)
+        curv = _residual_curvature(layout.tags, rot, f_b, jac_s[ar, best], r_b * sw)
     crlb, cov, unobs = _pose_covariance(jac_s[ar, best], sw, basis, info_prior,
-                                        pose=orbit(pos, rot), **cov_args)
+                                        pose=orbit(pos, rot), curvature=curv, **cov_args)
     amb = cand.any(1)
     alts = [[] for _ in range(k)]
     pairs = [(kk, _distinct(pos_s[kk], rot_s[kk], np.flatnonzero(cand[kk])))
@@ -955,6 +979,18 @@ def _cost(layout, d, sw, t, c, loss, loss_scale, priors) -> np.ndarray:
     return cost
 
 
+def _height_held_basis(layout: Layout, k: int) -> np.ndarray:
+    """Return (K, 6, 5): every direction but translation across the anchors' plane."""
+    normal, _ = layout.anchor_plane()
+    e1 = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
+    b = np.zeros((6, 5))
+    b[:3, 0], b[:3, 1] = e1, e2
+    b[3:, 2:] = np.eye(3)
+    return np.broadcast_to(b, (k, 6, 5)).copy()
+
+
 def _half_space_mask(layout, pos_s, half_space):
     """Return (K, S) True where a solution lies on the wanted side of the anchors' plane."""
     if half_space == 'auto':
@@ -1014,7 +1050,10 @@ def _twins(pos_s, rot_s, cost_s, best, jac_s, sw, strict=None):
         other = side != side[ar, best][:, None]
         lim_p[other] = lim_r[other] = 1e-4
     distinct = (dpos > lim_p + 1e-6) | (drot > lim_r + 1e-6)
-    close = (cost_s - cost_s[ar, best][:, None]) <= AMBIGUITY_CHI2
+    band = np.full((k, s), AMBIGUITY_CHI2)
+    if strict is not None:
+        band[other] = MIRROR_CHI2
+    close = (cost_s - cost_s[ar, best][:, None]) <= band
     return distinct, close
 
 
@@ -1105,7 +1144,7 @@ WEAK_ROTATION_VARIANCE = 1.0
 
 
 def _pose_covariance(jac, sw, basis, info_prior=None, bias_sd=None, tilt_sd=None,
-                     unobs_var=None, pose=None):
+                     unobs_var=None, pose=None, curvature=None):
     """Return (pure CRLB (K, 6, 6), published covariance (K, 6, 6), direction texts per K).
 
     The CRLB is (B^T (J^T W J + prior) B)^-1 mapped back by B (the 4-DOF basis, or I): a
@@ -1115,6 +1154,10 @@ def _pose_covariance(jac, sw, basis, info_prior=None, bias_sd=None, tilt_sd=None
     - in 4-DOF, the error of the roll/pitch taken as known (std tilt_sd about two axes
       perpendicular to the yaw axis): its own variance and what it drags into the estimated
       directions, G Sigma_t G^T with G = B_t - B H^-1 B^T I B_t;
+    - curvature (6-DOF): sum_ij r_ij Hess(f_ij) at the estimate. Where the observed
+      information (J^T W J - curvature + prior) is positive definite and its inverse exceeds
+      the CRLB, the excess is added (Efron and Hinkley: the observed information measures
+      the estimate's own spread better where the expected one, at a noisy estimate, is off);
     - pose = (positions, rotations, host array centre): the bend of the likelihood's valley
       (see _orbit_covariance), for the observable epochs;
     - with unobs_var, that variance along each unobservable direction and along rotation
@@ -1152,6 +1195,16 @@ def _pose_covariance(jac, sw, basis, info_prior=None, bias_sd=None, tilt_sd=None
         bt[:, 3:, 0], bt[:, 3:, 1] = e1, e2
         g = bt - gain @ info @ bt
         cov += tilt_sd ** 2 * (g @ np.swapaxes(g, 1, 2))
+    if curvature is not None and basis is None:
+        h_obs = info - curvature
+        with np.errstate(all='ignore'):
+            ev = np.linalg.eigvalsh(h_obs)
+        pd = np.all(np.isfinite(ev), -1) & (ev[:, 0] > UNOBSERVABLE_RCOND * ev[:, -1]) & \
+            ~bad.any(-1)
+        if pd.any():
+            extra = np.linalg.inv(h_obs[pd]) - gain[pd]
+            dv, dvec = np.linalg.eigh(0.5 * (extra + np.swapaxes(extra, 1, 2)))
+            cov[pd] += (dvec * np.maximum(dv, 0.0)[:, None, :]) @ np.swapaxes(dvec, 1, 2)
     if pose is not None:
         ok = ~bad.any(-1)
         if ok.any():
@@ -1182,9 +1235,8 @@ def _pose_covariance(jac, sw, basis, info_prior=None, bias_sd=None, tilt_sd=None
     return crlb, 0.5 * (cov + np.swapaxes(cov, 1, 2)), texts
 
 
-# Beyond this std (rad) of the bearing seen from the host the orbit chart's sigma points
-# would wrap around the host: the covariance is left to its linear value there.
-ORBIT_MAX_BEARING_STD = 0.5
+# The orbit chart's sigma points turn about the host by at most this much (rad).
+ORBIT_MAX_TURN = np.pi / 2
 
 
 def _orbit_covariance(cov: np.ndarray, pos: np.ndarray, rot: np.ndarray,
@@ -1219,15 +1271,17 @@ def _orbit_covariance(cov: np.ndarray, pos: np.ndarray, rot: np.ndarray,
     p_xi = minv @ cov @ np.swapaxes(minv, 1, 2)
     p_xi = 0.5 * (p_xi + np.swapaxes(p_xi, 1, 2))
     vals, vecs = np.linalg.eigh(p_xi)
-    bearing_sd = np.sqrt(np.maximum(np.diagonal(p_xi, axis1=1, axis2=2)[:, 1:3], 0.0)).max(-1)
-    use = np.all(vals > -1e-12 * np.abs(vals).max(-1, keepdims=True), -1) & \
-        (bearing_sd <= ORBIT_MAX_BEARING_STD)
+    use = np.all(vals > -1e-12 * np.abs(vals).max(-1, keepdims=True), -1)
     if not use.any():
         return cov
     n = 6
     root = vecs[use] * np.sqrt(np.maximum(vals[use], 0.0) * n)[:, None, :]
     pts = np.concatenate([np.swapaxes(root, 1, 2), -np.swapaxes(root, 1, 2)], 1)  # (K, 12, 6)
     s_, a, psi = pts[..., 0], pts[..., 1:3], pts[..., 3:]
+    # A bearing the data hardly hold (two flat arrays near equal heights) reaches at most a
+    # quarter turn: the arc's end, where the tracked robot would sit straight above the host.
+    norm_a = np.linalg.norm(a, axis=-1, keepdims=True)
+    a = a * np.minimum(1.0, ORBIT_MAX_TURN / np.maximum(norm_a, 1e-300))
     turn_vec = np.einsum('kab,ksb->ksa', perp[use], a)
     turn = geometry.so3_exp(turn_vec)                                   # (K, 12, 3, 3)
     vu, rhou = v[use], rho[use]
