@@ -1,9 +1,13 @@
-"""estimator: relative pose of FB in FG from UWB ranges, published with its CRLB covariance.
+"""estimator: relative pose of FB in FG from UWB ranges, published with an honest covariance.
 
 One node tracks one robot (the single-robot layout: `tag_ids`, `tag_positions`) or N robots
 against the same host (`robots: [...]`, each with its own tags and tracked_frame; see
 uwb_relpose.fleet). Every robot has its own Tracker; the ranges of all of them arrive on the one
-`uwb/ranges` topic and are routed by tag id.
+`uwb/ranges` topic and are routed by tag id. The covariance on `uwb/pose` is the CRLB plus what
+it leaves out (link biases, the 4-DOF tilt, the likelihood's bend, an unresolved mirror twin,
+unobservable directions: doc/design.md section 4); /diagnostics carries the pure CRLB beside it.
+In 4-DOF mode (`dof: 4`) the yaw turns about the host's up axis: roll and pitch come from both
+robots' gravity when it is fresh (a tilted host included), else level robots are assumed.
 """
 
 from collections import Counter, deque
@@ -39,7 +43,8 @@ TRACKER_PARAMETERS = {
                    dict(lo=0.0, hi=3600.0)),
     'warm_start_timeout': ('Warm-start from the last pose if it is younger than this (s); '
                            'else solve uninformed.', dict(lo=0.0, hi=3600.0)),
-    'dof': ('6 (full pose) or 4 (x, y, z, yaw; roll = pitch = 0).',
+    'dof': ('6 (full pose) or 4 (x, y, z and yaw about the host\'s up; roll and pitch from '
+            'both gravity directions when fresh, else level, their error in the covariance).',
             dict(lo=4, hi=6, integer=True)),
     'loss': (f'Range loss: {LOSSES} (robust ones in sigmas).', {}),
     'loss_scale': ('Robust loss scale (in sigmas).', dict(lo=0.1, hi=100.0)),
