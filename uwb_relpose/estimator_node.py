@@ -27,6 +27,19 @@ from uwb_relpose.tf_pose import pose_transform
 from uwb_relpose.tracker import LOSSES, Tracker, TrackerConfig
 
 EPOCH_MODES = ('all_pairs', 'timer')
+# Defaults of the node's own parameters (the tracker's are TrackerConfig's): declared from here
+# only, and documented from the declarations (doc/parameters.md, tools/param_docs.py).
+NODE_DEFAULTS = {
+    'host_frame': 'host',
+    'tracked_frame': 'tracked',
+    'epoch_mode': 'all_pairs',
+    'rate': 10.0,
+    'calibration_file': '',
+    'diagnostics_period': 1.0,
+    'publish_markers': True,
+    'marker_rate': 2.0,
+    'publish_tf': False,
+}
 
 # Every TrackerConfig field is a node parameter of the same name, shared by all robots:
 # name -> (description, range keywords of node_common.declare). The default is the field's.
@@ -170,31 +183,34 @@ class EstimatorNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
-        d = nc.declare
+
+        def d(name, text, **kw):
+            return nc.declare(self, name, NODE_DEFAULTS[name], text, **kw)
+
         p = {
-            'host_frame': d(self, 'host_frame', 'host', nc.DESCRIPTIONS['host_frame']),
-            'tracked_frame': d(self, 'tracked_frame', 'tracked',
+            'host_frame': d('host_frame', nc.DESCRIPTIONS['host_frame']),
+            'tracked_frame': d('tracked_frame',
                                nc.DESCRIPTIONS['tracked_frame'] + ' Single-robot layout '
                                'only: with `robots`, each has <name>.tracked_frame.'),
         }
         self.fleet = nc.declare_fleet(self, p['tracked_frame'])
         config = declare_tracker_config(self)
         p.update({
-            'epoch_mode': d(self, 'epoch_mode', 'all_pairs', "'all_pairs': solve as soon as "
+            'epoch_mode': d('epoch_mode', "'all_pairs': solve as soon as "
                             "every pair has a new range; 'timer': solve at `rate` with the "
                             'ranges younger than max_range_age.'),
-            'rate': d(self, 'rate', 10.0, 'Solve rate (Hz) in timer mode.', lo=0.1, hi=1000.0),
-            'calibration_file': d(self, 'calibration_file', '', 'Optional link calibration '
+            'rate': d('rate', 'Solve rate (Hz) in timer mode.', lo=0.1, hi=1000.0),
+            'calibration_file': d('calibration_file', 'Optional link calibration '
                                   'params file (per-link bias and sigma); single-robot layout '
                                   'only.'),
-            'diagnostics_period': d(self, 'diagnostics_period', 1.0, 'Seconds between '
+            'diagnostics_period': d('diagnostics_period', 'Seconds between '
                                     '/diagnostics messages.', lo=0.05, hi=60.0),
-            'publish_markers': d(self, 'publish_markers', True, 'Publish uwb/markers for rviz: '
+            'publish_markers': d('publish_markers', 'Publish uwb/markers for rviz: '
                                  'anchors, tags at the estimate, 1-sigma ellipsoid, the '
                                  'mirror twin while ambiguous.'),
-            'marker_rate': d(self, 'marker_rate', 2.0, 'Rate (Hz) of uwb/markers.', lo=0.1,
+            'marker_rate': d('marker_rate', 'Rate (Hz) of uwb/markers.', lo=0.1,
                              hi=100.0),
-            'publish_tf': d(self, 'publish_tf', False, 'Broadcast host_frame -> tracked_frame '
+            'publish_tf': d('publish_tf', 'Broadcast host_frame -> tracked_frame '
                             'on /tf at each pose (needs tf2_ros, from a system ROS 2).'),
         })
         if p['epoch_mode'] not in EPOCH_MODES:
