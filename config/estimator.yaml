@@ -1,4 +1,6 @@
 # estimator: relative pose from UWB ranges (use together with config/layout.yaml).
+# Values equal the node's declared defaults (doc/parameters.md), except those marked
+# "override"; test/test_param_docs.py checks both.
 estimator:
   ros__parameters:
     host_frame: host
@@ -24,7 +26,7 @@ estimator:
     # Unmodelled constant link biases, in the published covariance. The simulator's links are
     # unbiased (sim_ranges link_bias_sigma 0), so 0 here; an uncalibrated real radio needs
     # about 0.12 (the node's default). A calibration_file replaces it per link.
-    link_bias_sigma: 0.0     # m
+    link_bias_sigma: 0.0     # m, override (default 0.12)
     publish_unobservable: true     # publish epochs with an unobservable direction...
     unobservable_variance: 1.0e+6  # ...with this variance (m^2, rad^2) along it
     level_sigma: 0.05        # rad, 4-DOF without gravity: std of the level-robots assumption

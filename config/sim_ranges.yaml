@@ -1,4 +1,6 @@
 # sim_ranges: simulated two-way ranging (use together with config/layout.yaml).
+# Values equal the node's declared defaults (doc/parameters.md), except those marked
+# "override"; test/test_param_docs.py checks both.
 sim_ranges:
   ros__parameters:
     host_frame: host
@@ -17,7 +19,7 @@ sim_ranges:
     calibration_file: ''   # or a calibration params file whose biases/sigmas are simulated
     imu_rate: 0.0          # Hz of simulated host/imu and tracked/imu (0: off)
     imu_noise: 0.01        # rad of tilt noise per gravity direction
-    motion: helix          # static | circle | helix | random_walk
+    motion: helix          # override (default circle): static | circle | helix | random_walk
     position: [10.0, 0.0, 1.0]   # static pose / random-walk start (m, in the host frame)
     rpy: [0.0, 0.0, 0.0]         # static orientation (rad)
     radius: 10.0           # circle/helix: the paper's d = 10 m

@@ -54,6 +54,15 @@ without it (the layout comes from `config/layout.yaml` or `config/multi_robot.ya
 no default, optional. The shipped `config/*.yaml` files repeat some defaults for reading;
 `test/test_param_docs.py` checks that every value there equals the default below, except the
 overrides it lists (and says why).
+
+**Layout.** `tag_ids`, `tag_positions`, `anchor_ids`, `anchor_positions` are shared by all
+nodes (one file, `/**` wildcard). `config/layout.yaml` is the paper's layout: a regular
+tetrahedron of anchors with 2.5 m edges (base on the host deck at z = 0, apex 2.041 m up) and a
+regular triangle of tags with 2.5 m edges. An invalid layout stops the node at start-up with
+one line naming the parameter and the fix (length not a multiple of 3, id/position count
+mismatch, duplicate ids, NaN, `:` in an id, fewer than 3 non-collinear tags or collinear
+anchors for 6-DOF). Coplanar anchors are legal but warned about: every pose then has a mirror
+twin (doc/design.md, twin policy).
 """
 
 
