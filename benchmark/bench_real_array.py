@@ -123,7 +123,7 @@ def run_session(layout, pos, rot, d, rng, config, calibration, gravity, altitude
 
 def score(layout, pos, rot, outs):
     """Return the figures of one configuration."""
-    ep, er, nees, amb, wrong, dof = [], [], [], [], [], []
+    ep, er, nees, amb, wrong, dof, bound = [], [], [], [], [], [], []
     for k, o in enumerate(outs):
         if o is None or not o.publish:
             continue
@@ -135,6 +135,8 @@ def score(layout, pos, rot, outs):
         nees.append(float(e[free] @ np.linalg.solve(sub, e[free])))
         dof.append(int(free.sum()))
         ep.append(np.linalg.norm(e[:3]))
+        if r.crlb is not None and np.all(np.isfinite(r.crlb)) and not r.unobservable:
+            bound.append(np.sqrt(np.trace(r.crlb[:3, :3])))
         er.append(np.linalg.norm(e[3:]))
         amb.append(bool(r.ambiguous))
         wrong.append(bool(on_wrong_twin(layout, r.position[None], pos[k][None],
@@ -152,6 +154,9 @@ def score(layout, pos, rot, outs):
         'dof': int(dof.max()),
         'wrong': float(np.mean(wrong)), 'ambiguous': float(np.mean(amb)),
         'wrong_unflagged': float(np.mean(wrong & ~amb)),
+        # What even an efficient single-epoch estimate cannot beat: the pure CRLB's position
+        # sigma (observable epochs), beside the errors.
+        'crlb_pos_median': float(np.median(bound)) if bound else float('nan'),
     }
 
 
@@ -213,7 +218,7 @@ def main() -> None:
 
 HEADER = (f'{"configuration":38s}{"pos med/mean [m]":>18}{"rot med/mean [deg]":>20}'
           f'{"published":>10}{"inside95":>9}{"NEES mean/med":>15}{"wrong":>7}{"flagged":>8}'
-          f'{"wrong&unfl":>11}{"s":>6}')
+          f'{"wrong&unfl":>11}{"CRLB pos med":>13}{"s":>6}')
 _printed = []
 
 
@@ -229,7 +234,7 @@ def print_row(label: str, s: dict, flush: bool = False) -> None:
           f'{s["rot_median"]:>10.2f}/{s["rot_mean"]:<9.2f}{s["published"]:>10.1%}'
           f'{s["inside"]:>9.1%}{s["nees_mean"]:>9.1f}/{s["nees_median"]:<5.1f}'
           f'{s["wrong"]:>7.1%}{s["ambiguous"]:>8.1%}{s["wrong_unflagged"]:>11.1%}'
-          f'{s["seconds"]:>6.0f}', flush=flush)
+          f'{s["crlb_pos_median"]:>13.3f}{s["seconds"]:>6.0f}', flush=flush)
 
 
 if __name__ == '__main__':

@@ -907,7 +907,8 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     center = layout.anchors.mean(0)
     # The orbit chart turns the tracked robot about axes across the line of sight: a 6-DOF
     # chart (in 4-DOF the pose stays on the given tilt).
-    orbit = (lambda p_, r_: (p_, r_, center)) if dof == 6 else (lambda p_, r_: None)
+    orbit = (lambda p_, r_: (p_, r_, center, layout.tags, layout.anchors)) if dof == 6 \
+        else (lambda p_, r_: None)
     curv = None
     if dof == 6:
         # The residuals' own curvature at the estimate (the observed information's difference
@@ -1158,7 +1159,9 @@ def _pose_covariance(jac, sw, basis, info_prior=None, bias_sd=None, tilt_sd=None
       information (J^T W J - curvature + prior) is positive definite and its inverse exceeds
       the CRLB, the excess is added (Efron and Hinkley: the observed information measures
       the estimate's own spread better where the expected one, at a noisy estimate, is off);
-    - pose = (positions, rotations, host array centre): the bend of the likelihood's valley
+    - pose = (positions, rotations, host array centre, tags, anchors): the bound averaged
+      over the estimate's own uncertainty (see _averaged_bound) and the bend of the
+      likelihood's valley
       (see _orbit_covariance), for the observable epochs;
     - with unobs_var, that variance along each unobservable direction and along rotation
       directions weaker than WEAK_ROTATION_VARIANCE (the observable part keeps its value).
@@ -1208,6 +1211,9 @@ def _pose_covariance(jac, sw, basis, info_prior=None, bias_sd=None, tilt_sd=None
     if pose is not None:
         ok = ~bad.any(-1)
         if ok.any():
+            cov[ok] = _averaged_bound(cov[ok], gain[ok], sw[ok], info_prior if info_prior is
+                                      None else info_prior[ok], pose[0][ok], pose[1][ok],
+                                      pose[3], pose[4])
             cov[ok] = _orbit_covariance(cov[ok], pose[0][ok], pose[1][ok], pose[2])
     texts = [[] for _ in range(k)]
     names = AXIS_NAMES
@@ -1296,3 +1302,35 @@ def _orbit_covariance(cov: np.ndarray, pos: np.ndarray, rot: np.ndarray,
     out = cov.copy()
     out[use] += (dvec * np.maximum(dv, 0.0)[:, None, :]) @ np.swapaxes(dvec, 1, 2)
     return out
+
+
+def _averaged_bound(cov: np.ndarray, crlb: np.ndarray, sw: np.ndarray,
+                    info_prior: Optional[np.ndarray], pos: np.ndarray, rot: np.ndarray,
+                    tags: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+    """Return cov plus what the CRLB averaged over the estimate's uncertainty exceeds it by.
+
+    The bound is taken at the estimate, which is itself off by about one sigma: at 10 m the
+    bound's axes there turn with the rotation error, and the one point is optimistic along the
+    axis it happens to favour (mean NEES ~8 on the paper layout). Averaged over the 12
+    unscented sigma points of cov (rotations clipped at a radian), the bound is not.
+    """
+    k = len(cov)
+    vals, vecs = np.linalg.eigh(cov)
+    root = vecs * np.sqrt(np.maximum(vals, 0.0) * 6.0)[:, None, :]
+    pts = np.concatenate([np.swapaxes(root, 1, 2), -np.swapaxes(root, 1, 2)], 1)  # (K, 12, 6)
+    pts[..., 3:] = np.clip(pts[..., 3:], -1.0, 1.0)
+    t_p = (pos[:, None] + pts[..., :3]).reshape(-1, 3)
+    r_p = (geometry.so3_exp(pts[..., 3:]) @ rot[:, None]).reshape(-1, 3, 3)
+    _, jac = ranges_and_jacobian(tags, anchors, t_p, r_p)
+    jn = (jac * np.repeat(sw, 12, 0)[..., None]).reshape(k * 12, -1, 6)
+    info = np.swapaxes(jn, 1, 2) @ jn
+    if info_prior is not None:
+        info = info + np.repeat(info_prior, 12, 0)
+    iv, ivec = np.linalg.eigh(info)
+    good = (iv[:, 0] > UNOBSERVABLE_RCOND * iv[:, -1]).reshape(k, 12).all(-1)
+    inv = (ivec / np.where(iv > 0.0, iv, 1.0)[:, None, :]) @ np.swapaxes(ivec, 1, 2)
+    mean = inv.reshape(k, 12, 6, 6).mean(1)
+    extra = mean - crlb
+    dv, dvec = np.linalg.eigh(0.5 * (extra + np.swapaxes(extra, 1, 2)))
+    add = (dvec * np.maximum(dv, 0.0)[:, None, :]) @ np.swapaxes(dvec, 1, 2)
+    return np.where(good[:, None, None], cov + add, cov)
