@@ -8,21 +8,7 @@ from uwb_relpose import Layout, crlb_covariance, estimate_pose, geometry
 from uwb_relpose.model import predict_ranges
 from uwb_relpose.tracker import Tracker, TrackerConfig
 
-UP = np.array([0.0, 0.0, 1.0])
-
-
-def hexagon_layout():
-    """Return two flat hexagons (6 radios, 0.32 m radius) in their robots' z = 0 planes."""
-    ang = np.arange(6) * np.pi / 3
-    hexa = np.stack([0.32 * np.cos(ang), 0.32 * np.sin(ang), 0 * ang], -1)
-    return Layout([f't{i}' for i in range(6)], hexa, [f'a{i}' for i in range(6)], hexa)
-
-
-def coplanar_layout():
-    """Return 3 tags over 4 anchors in the host's z = 0 plane (an exact mirror twin)."""
-    anchors = np.array([[1.5, 0, 0], [-1.5, 0, 0], [0, 1.5, 0], [0, -1.5, 0.0]])
-    return Layout(['t0', 't1', 't2'], geometry.regular_triangle(2.5), ['a0', 'a1', 'a2', 'a3'],
-                  anchors)
+from test_realdata import coplanar_layout, hexagon_layout, UP  # noqa: I100 (the test dir)
 
 
 def feed(tr, layout, d, stamp):

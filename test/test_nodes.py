@@ -125,8 +125,9 @@ def test_estimator_reinitialises_after_a_gap_and_a_clock_reset(ros):
     assert np.allclose(nc.pose_arrays(feeder.poses[2].pose.pose)[0], TRUE_POS, atol=1e-4)
 
 
-def test_unobservable_epoch_is_withheld_when_publish_unobservable_is_off(ros):
-    est = make_estimator(ros, epoch_mode='timer', rate=20.0, publish_unobservable=False)
+def _two_tag_epoch(ros, **params):
+    """Start an estimator and send one epoch of two tags' ranges; return (est, feeder)."""
+    est = make_estimator(ros, epoch_mode='timer', rate=20.0, **params)
     feeder = Feeder(ros)
     wait_connected(ros, feeder, est)
     d = predict_ranges(LAYOUT.tags, LAYOUT.anchors, TRUE_POS, TRUE_ROT)
@@ -134,6 +135,11 @@ def test_unobservable_epoch_is_withheld_when_publish_unobservable_is_off(ros):
     for i in range(2):
         for j, anc in enumerate(LAYOUT.anchor_ids):
             feeder.send(f'{LAYOUT.tag_ids[i]}:{anc}', float(d[i, j]))
+    return est, feeder
+
+
+def test_unobservable_epoch_is_withheld_when_publish_unobservable_is_off(ros):
+    est, feeder = _two_tag_epoch(ros, publish_unobservable=False)
     assert ros.spin_until(lambda: est.skips['unobservable'] >= 1, 5.0)
     assert not feeder.poses
     assert ros.spin_until(lambda: any(
@@ -142,13 +148,7 @@ def test_unobservable_epoch_is_withheld_when_publish_unobservable_is_off(ros):
 
 
 def test_unobservable_epoch_is_published_with_the_declared_variance_and_named(ros):
-    est = make_estimator(ros, epoch_mode='timer', rate=20.0, unobservable_variance=1e5)
-    feeder = Feeder(ros)
-    wait_connected(ros, feeder, est)
-    d = predict_ranges(LAYOUT.tags, LAYOUT.anchors, TRUE_POS, TRUE_ROT)
-    for i in range(2):
-        for j, anc in enumerate(LAYOUT.anchor_ids):
-            feeder.send(f'{LAYOUT.tag_ids[i]}:{anc}', float(d[i, j]))
+    _, feeder = _two_tag_epoch(ros, unobservable_variance=1e5)
     assert ros.spin_until(lambda: len(feeder.poses) >= 1, 5.0)
     cov = np.array(feeder.poses[0].pose.covariance).reshape(6, 6)
     # The rotation about the tag line carries the declared variance (a mixture of minima
