@@ -11,7 +11,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Range
 
-from uwb_relpose import Layout
+from uwb_relpose import estimate_pose, Layout
 from uwb_relpose import node_common as nc
 from uwb_relpose.estimator_node import EstimatorNode
 
@@ -63,6 +63,7 @@ def test_published_covariance_is_the_crlb_plus_the_link_bias_term_at_the_publish
     assert ros.spin_until(lambda: pub.get_subscription_count() > 0
                           and est.pub_pose.get_subscription_count() > 0, 10.0)
     d = reference_ranges(LAYOUT.tags, LAYOUT.anchors, TRUE_POS, TRUE_ROT)
+    sent = []
     stamp = feeder.get_clock().now().nanoseconds * 1e-9
     for i, tag in enumerate(LAYOUT.tag_ids):
         for j, anchor in enumerate(LAYOUT.anchor_ids):
@@ -73,6 +74,7 @@ def test_published_covariance_is_the_crlb_plus_the_link_bias_term_at_the_publish
             msg.variance = 0.0 if SIGMA[i, j] == 0.05 else float(SIGMA[i, j] ** 2)
             msg.min_range, msg.max_range = 0.0, 100.0
             pub.publish(msg)
+            sent.append(msg)
     assert ros.spin_until(lambda: poses, 5.0), 'no pose published'
     msg = poses[0]
     assert msg.header.frame_id == 'host'
@@ -83,13 +85,19 @@ def test_published_covariance_is_the_crlb_plus_the_link_bias_term_at_the_publish
     got = np.array(msg.pose.covariance).reshape(6, 6)
     want = reference_covariance(pos, rot, bias)
     scale = np.sqrt(np.outer(np.diag(want), np.diag(want)))
-    # On top the published covariance carries the bend of the likelihood's valley (the
-    # orbit chart's positive semi-definite addition): never below the reference, and a few
-    # percent of it at this pose (without it the match is 1e-3; a wrong consider term or
-    # sigma is off by far more, see below).
+    # On top the published covariance carries positive semi-definite terms for the estimator's
+    # nonlinearity (the bound averaged over the estimate's sigma points, the bend of the
+    # likelihood's valley): never below the reference, and within 50% of it at this pose
+    # (a wrong consider term or sigma is off by far more, see below). Exactly, it is what the
+    # core publishes for the same ranges and settings (the pose agrees to 1e-6 m: 1e-3).
     extra = np.linalg.eigvalsh((got - want) / scale)
     assert extra.min() > -1e-3
-    assert np.abs((got - want) / scale).max() < 0.05
+    assert np.abs((got - want) / scale).max() < 0.5
+    d32 = np.array([[r.range for r in sent[i * LAYOUT.n:(i + 1) * LAYOUT.n]]
+                    for i in range(LAYOUT.m)])
+    core = estimate_pose(LAYOUT, d32, SIGMA, initial=(TRUE_POS, TRUE_ROT), link_bias_sigma=bias,
+                         unobservable_variance=est.tracker.config.unobservable_variance)
+    assert np.allclose(got, core.covariance, rtol=1e-3, atol=1e-12)
     # The per-pair sigma matters at this tolerance: one sigma for every pair is another matrix.
     other = reference_crlb(LAYOUT, pos, rot, 0.05)
     assert np.abs((other - reference_crlb(LAYOUT, pos, rot, SIGMA)) / scale).max() > 1e-2
