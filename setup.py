@@ -17,7 +17,7 @@ setup(
     install_requires=['setuptools'],
     # rosbag2 input/output of the offline tools (evaluate/calibrate --bag, the converter,
     # sim_bag); the nodes do not need it.
-    extras_require={'bag': ['rosbags>=0.10']},
+    extras_require={'bag': ['rosbags>=0.10'], 'test': ['pytest']},
     zip_safe=True,
     maintainer='uwb_relpose maintainers',
     maintainer_email='maintainers@uwb-relpose.org',
