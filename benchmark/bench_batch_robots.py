@@ -1,4 +1,5 @@
-"""Time N robots' epochs solved in one batch against N estimate_pose calls.
+"""
+Time N robots' epochs solved in one batch against N estimate_pose calls.
 
     python benchmark/bench_batch_robots.py [--robots 3] [--repeat 200]
 
@@ -29,7 +30,7 @@ def layouts() -> dict:
 
 def main() -> int:
     """Time N single solves against one batch of N, per layout."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('--robots', type=int, default=3)
     ap.add_argument('--repeat', type=int, default=200)
     args = ap.parse_args()

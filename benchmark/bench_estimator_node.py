@@ -1,4 +1,5 @@
-"""Benchmark the installed estimator node: throughput, latency and CPU, one or N robots.
+"""
+Benchmark the installed estimator node: throughput, latency and CPU, one or N robots.
 
 Run inside the built environment (tools/env.sh sourced):
 
@@ -239,7 +240,7 @@ def report(label: str, f: dict, args) -> None:
 
 def main() -> int:
     """Run the benchmark and print its figures."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('--seconds', type=float, default=20.0)
     ap.add_argument('--rate', type=float, default=100.0, help='epochs/s per robot')
     ap.add_argument('--layout', choices=sorted(LAYOUTS), default='paper')

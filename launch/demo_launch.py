@@ -1,4 +1,5 @@
-"""Launch sim_ranges and estimator with the default layout; every file can be overridden.
+"""
+Launch sim_ranges and estimator with the default layout; every file can be overridden.
 
     ros2 launch uwb_relpose demo_launch.py
     ros2 launch uwb_relpose demo_launch.py layout:=/path/to/layout.yaml namespace:=robot2

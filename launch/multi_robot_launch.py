@@ -1,4 +1,5 @@
-"""Launch three simulated robots around one host, tracked by one estimator node.
+"""
+Launch three simulated robots around one host, tracked by one estimator node.
 
     ros2 launch uwb_relpose multi_robot_launch.py
     ros2 launch uwb_relpose multi_robot_launch.py rviz:=true

@@ -197,7 +197,8 @@ def test_crlb_grows_linearly_with_distance(paper_layout):
 
 # ----------------------------------------------------------------------------- Monte Carlo
 def _monte_carlo(layout, pos, rot, sigma, trials, seed, warm, mask=None, dof=6):
-    """Return per-trial (|e_t|^2, |e_rot|^2, e^T P^-1 e / p) normalised by the CRLB at truth.
+    """
+    Return per-trial (|e_t|^2, |e_rot|^2, e^T P^-1 e / p) normalised by the CRLB at truth.
 
     e = [t_hat - t, log(C_hat C^T)]: the left (host-frame) error of the covariance ordering.
     """
@@ -222,7 +223,8 @@ def _monte_carlo(layout, pos, rot, sigma, trials, seed, warm, mask=None, dof=6):
 
 
 def _assert_efficient(stats, bias):
-    """Assert each mean ratio is 1 within 4 Monte Carlo standard errors plus the bias term.
+    """
+    Assert each mean ratio is 1 within 4 Monte Carlo standard errors plus the bias term.
 
     Tolerance = 4 * std(x)/sqrt(N) (the MC standard error of the mean of x, so a correct CRLB
     fails with probability ~6e-5 per statistic) + `bias`, the O(sigma^2) excess of the ML

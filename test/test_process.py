@@ -1,4 +1,5 @@
-"""Process-level tests: colcon-build into a temporary folder and run the installed executables.
+"""
+Process-level tests: colcon-build into a temporary folder and run the installed executables.
 
 They run exactly what `ros2 run uwb_relpose <exe> --ros-args --params-file ...` runs on a ROS
 machine: install/uwb_relpose/lib/uwb_relpose/<exe> with the installed config files.

@@ -1,4 +1,5 @@
-"""uwb_relpose: relative 6-DOF pose of two robots from UWB tag-anchor ranges, with its CRLB.
+"""
+uwb_relpose: relative 6-DOF pose of two robots from UWB tag-anchor ranges, with its CRLB.
 
 The core (this package without its *_node modules) needs only numpy and scipy.
 """

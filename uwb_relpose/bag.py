@@ -1,4 +1,5 @@
-"""Recorded sessions as rosbag2 (sqlite3 or MCAP), read and written without ROS.
+"""
+Recorded sessions as rosbag2 (sqlite3 or MCAP), read and written without ROS.
 
 The topics are the estimator's own: uwb/ranges (sensor_msgs/Range),
 uwb/ground_truth (PoseStamped), host/imu and tracked/imu (Imu) and uwb/prior
@@ -134,7 +135,8 @@ def _open_reader(Reader, path: Path):
 
 def read_bag(path, topics: Optional[Dict[str, str]] = None, strict: bool = False,
              progress=None) -> BagSession:
-    """Read a rosbag2 folder, .db3 or .mcap file into recordings (see the module docstring).
+    """
+    Read a rosbag2 folder, .db3 or .mcap file into recordings (see the module docstring).
 
     topics: role -> topic name overrides (ROLES). A message that cannot be decoded, or a pose
     with a zero quaternion on uwb/ground_truth, is a problem (skipped; strict: RecordingError).
@@ -300,7 +302,8 @@ def write_bag(path, ranges: RangeRecording, truth: Optional[TruthRecording] = No
               imu: Optional[ImuRecording] = None, prior: Optional[PriorRecording] = None,
               storage: str = 'sqlite3', min_range: float = 0.0, max_range: float = 100.0,
               host_frame: str = 'host', tracked_frame: str = 'tracked') -> int:
-    """Write the recordings to a new rosbag2 folder as the replay node publishes them.
+    """
+    Write the recordings to a new rosbag2 folder as the replay node publishes them.
 
     Each message's log time is its header stamp; at equal stamps truth, Imu and priors come
     before the ranges. CSV ranges get Range.min_range / max_range from the arguments (the
@@ -401,7 +404,8 @@ CSV_NAMES = {'ranges': 'ranges.csv', 'truth': 'truth.csv', 'imu': 'gravity.csv',
 
 
 def write_csv(session: BagSession, out_dir, host_frame: str = 'host') -> List[str]:
-    """Write a bag's recordings as the CSV files of uwb_relpose.recording; return notes.
+    """
+    Write a bag's recordings as the CSV files of uwb_relpose.recording; return notes.
 
     What a CSV cannot hold is left out and said in a note: ranges with a malformed frame id,
     Imu messages without a usable direction, priors in another frame or with a non-positive

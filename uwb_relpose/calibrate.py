@@ -1,4 +1,5 @@
-"""Per-link range calibration from a recorded session at known poses.
+"""
+Per-link range calibration from a recorded session at known poses.
 
     python -m uwb_relpose.calibrate --layout LAYOUT.yaml (--ranges R.csv | --bag BAG)
         (--truth T.csv | --pose X Y Z QX QY QZ QW) --out CAL.yaml [--strict]
@@ -33,7 +34,8 @@ PROG = 'uwb_relpose calibrate'
 
 
 def calibrate(layout: Layout, ranges: RangeRecording, truth: TruthRecording):
-    """Return (LinkCalibration, counts dict) from ranges and the truth at each range's time.
+    """
+    Return (LinkCalibration, counts dict) from ranges and the truth at each range's time.
 
     Rows outside the truth's time span and NaN / inf / negative ranges are not used (counted);
     so are, from a bag, ranges outside their message's [min_range, max_range] and frame ids

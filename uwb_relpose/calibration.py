@@ -1,4 +1,5 @@
-"""Per-link range calibration: constant bias and noise std of every tag-anchor pair (pure).
+"""
+Per-link range calibration: constant bias and noise std of every tag-anchor pair (pure).
 
 Real UWB links carry constant offsets of tens of centimetres (antenna delays, cables) and a
 noise larger than the radio reports. Recorded ranges at known relative poses (or a static
@@ -103,7 +104,8 @@ class LinkCalibration:
 
 def estimate_calibration(layout: Layout, ranges: np.ndarray, positions: np.ndarray,
                          rotations: np.ndarray) -> LinkCalibration:
-    """Estimate per-link bias and sigma from ranges (K, m, n; NaN missing) at known poses.
+    """
+    Estimate per-link bias and sigma from ranges (K, m, n; NaN missing) at known poses.
 
     bias = mean of (measured - true range); sigma = its sample std; the bias' standard error
     is sigma / sqrt(samples). Links with no sample keep bias 0 and no sigma.

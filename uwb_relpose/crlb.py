@@ -68,7 +68,8 @@ def invert_information(info: np.ndarray, names=AXIS_NAMES) -> np.ndarray:
 
 def crlb_covariance(layout: Layout, position, rotation, sigma, mask=None,
                     prior_information=None) -> np.ndarray:
-    """Return the 6x6 CRLB (J^T Sigma^-1 J + prior)^-1 at a pose (eq. 2-6), wire ordering.
+    """
+    Return the 6x6 CRLB (J^T Sigma^-1 J + prior)^-1 at a pose (eq. 2-6), wire ordering.
 
     Raises UnobservableError (a ValueError naming the directions) for a singular FIM.
     """
@@ -88,7 +89,8 @@ def crlb_covariance_4dof(layout: Layout, position, rotation, sigma, mask=None) -
 
 
 def smallest_singular_value(layout: Layout, position, rotation, mask=None):
-    """Return s_6 of the unweighted Jacobian J (eq. 2-7); CRLB's largest eigen is sigma^2/s_6^2.
+    """
+    Return s_6 of the unweighted Jacobian J (eq. 2-7); CRLB's largest eigen is sigma^2/s_6^2.
 
     Batched poses ((K, 3), (K, 3, 3)) give (K,) values, one per pose.
     """

@@ -1,4 +1,5 @@
-"""Deployment study numerics: pose sets (eq. 4-3), Monte Carlo RMSE, sweeps, fits, planning.
+"""
+Deployment study numerics: pose sets (eq. 4-3), Monte Carlo RMSE, sweeps, fits, planning.
 
 Pure numpy (no rclpy): `uwb_relpose.plan` is the command line around it. Sizes are the edge
 lengths of the regular simplices of `Layout.regular` (anchors: tetrahedron with its base on the
@@ -100,7 +101,8 @@ def orientation_set(kind: str = 'random', count: int = DEFAULT_RANDOM_ORIENTATIO
 
 def pose_set(distance: float, altitudes: Sequence[float], azimuths: int,
              rotations: np.ndarray):
-    """Return every (azimuth, altitude, rotation) pose at horizontal distance d (eq. 4-3, Fig. 6).
+    """
+    Return every (azimuth, altitude, rotation) pose at horizontal distance d (eq. 4-3, Fig. 6).
 
     The tracked origin is at (d cos a, d sin a, z) in FG for a = 0, 360/azimuths, ... degrees.
     """
@@ -115,7 +117,8 @@ def pose_set(distance: float, altitudes: Sequence[float], azimuths: int,
 
 # ----------------------------------------------------------------------------- errors
 def crlb_pose_errors(layout: Layout, positions, rotations, sigma: float):
-    """Return sqrt(trace) of the CRLB position and rotation blocks per pose (eq. 2-6).
+    """
+    Return sqrt(trace) of the CRLB position and rotation blocks per pose (eq. 2-6).
 
     A pose whose Fisher information is singular gets inf (no finite bound) instead of raising.
     """
@@ -148,7 +151,8 @@ class MonteCarlo:
 def monte_carlo_errors(layout: Layout, positions, rotations, sigma: float, trials: int,
                        rng: np.random.Generator, start: str = 'uninformed',
                        progress: Progress = None) -> MonteCarlo:
-    """Return the per-pose RMSE over `trials` noisy range sets, solving all of them batched.
+    """
+    Return the per-pose RMSE over `trials` noisy range sets, solving all of them batched.
 
     start: 'uninformed' (the estimator as deployed) or 'truth' (warm start at the true pose,
     which measures the estimator's local accuracy only and runs several times faster).
@@ -212,7 +216,8 @@ def circumradius(points: np.ndarray) -> float:
 def evaluate_layout(layout: Layout, distance: float, study: Study, rng: np.random.Generator,
                     altitudes: Optional[Sequence[float]] = None,
                     progress: Progress = None) -> dict:
-    """Return the maxima over the pose set at distance d (eq. 4-3) of MC RMSE and CRLB errors.
+    """
+    Return the maxima over the pose set at distance d (eq. 4-3) of MC RMSE and CRLB errors.
 
     Also the Remark 1 / Remark 3 approximations at d (worst-axis standard deviations, so they
     sit below the sqrt(trace) figures).
@@ -262,7 +267,8 @@ def errors_of(row: dict, crlb_only: bool):
 def sweep(factor: str, values: Sequence[float], study: Study, distance: float = 10.0,
           anchor_edge: float = 1.5, tag_edge: float = 1.5,
           progress: Progress = None) -> Iterator[dict]:
-    """Yield one evaluated row per value of `factor`, the others fixed (paper Fig. 7 and 8).
+    """
+    Yield one evaluated row per value of `factor`, the others fixed (paper Fig. 7 and 8).
 
     factor: 'distance' (d), 'anchor_size' (L_a), 'tag_size' (L_t) or 'altitude' (z: the pose
     set then uses that one altitude). A generator, so a caller keeps the rows done so far when
@@ -374,7 +380,8 @@ def size_grid(min_size: float, max_size: float, step: float) -> np.ndarray:
 
 
 def interpolate_size(lo: float, err_lo: float, hi: float, err_hi: float, target: float) -> float:
-    """Return the size where the error crosses target, linear in 1/size between two sizes.
+    """
+    Return the size where the error crosses target, linear in 1/size between two sizes.
 
     For the regular shapes z_a = L_a sqrt(2/3) and h_1 = L_t sqrt(3)/2, so 1/size is the paper's
     1/z_a (step i) and, with z_a fixed, 1/(z_a h_1) (step ii): the coordinates in which
@@ -393,7 +400,8 @@ def round_up(size: float, resolution: float) -> float:
 
 
 def _smallest_size(sizes, rows, index, target, study, run_mc):
-    """Return (size, note): the smallest size whose error (index 0: E_t, 1: E_phi) <= target.
+    """
+    Return (size, note): the smallest size whose error (index 0: E_t, 1: E_phi) <= target.
 
     The CRLB is computed for every size first (cheap); it is a lower bound of the RMSE, so the
     Monte Carlo runs start at the first size the CRLB admits, jump up to the first size that
@@ -442,7 +450,8 @@ def plan_layout(d_max: float, translation_bound: float, rotation_bound: float, s
                 step1_tag_edge: float = 1.5, resolution: float = 0.01,
                 progress: Progress = None,
                 result: Optional[PlanResult] = None) -> PlanResult:
-    """Find the smallest L_a, then L_t, meeting E_t and E_phi at d_max (section IV.C).
+    """
+    Find the smallest L_a, then L_t, meeting E_t and E_phi at d_max (section IV.C).
 
     Step (i): tags fixed at step1_tag_edge (E_t barely depends on them, Fig. 7), sweep L_a.
     Step (ii): L_a fixed at its answer, sweep L_t. Both by interpolation on the sweep; then the
@@ -471,7 +480,7 @@ def plan_layout(d_max: float, translation_bound: float, rotation_bound: float, s
         return run
 
     def step(stage, rows, col, bound, option, unit, what):
-        """Return the smallest size of one step (rounded up), or raise PlanError."""
+        """Return the smallest size for this step, rounded up, or raise PlanError."""
         size, note = _smallest_size(sizes, rows, col, bound, study, mc_runner(rows, col + 1))
         if size is None:
             raise PlanError(f'{option} {bound:g} {unit}: not met at d_max = {d_max:g} m by any '
@@ -563,7 +572,8 @@ def bound_distance(layout: Layout, distance: float, study: Study) -> dict:
 
 def heat_map(layout: Layout, half_width: float, altitude: float, rotations: np.ndarray,
              sigma: float, cells: int = 41):
-    """Return (xs, ys, E_t, E_phi): worst CRLB over rotations at each (x, y) of a square grid.
+    """
+    Return (xs, ys, E_t, E_phi): worst CRLB over rotations at each (x, y) of a square grid.
 
     Cells closer than the sum of the two circumradii to the host's origin are NaN: there the
     robots would overlap and the far-field analysis does not apply.

@@ -1,4 +1,5 @@
-"""Range intake for the estimator: validation, rejection counting and epoch assembly (pure).
+"""
+Range intake for the estimator: validation, rejection counting and epoch assembly (pure).
 
 The estimator node converts each sensor_msgs/Range into plain values and hands them here, so
 the whole policy (what is rejected and why, when an epoch is complete, what is stale) is
@@ -36,7 +37,8 @@ class Epoch:
 
 
 class RangeBuffer:
-    """Latest range per tag-anchor pair, with the rejection policy of doc/design.md.
+    """
+    Latest range per tag-anchor pair, with the rejection policy of doc/design.md.
 
     Times are integer nanoseconds (as in builtin_interfaces/Time), so a stamp passes through
     unchanged: float seconds since 1970 would round it by ~0.2 microseconds. Durations given
@@ -127,7 +129,8 @@ class RangeBuffer:
         return bool(self._fresh.all())
 
     def starts_new_cycle(self, frame_id: str, stamp: int) -> bool:
-        """Return True if this range re-measures a pair already new in the current epoch.
+        """
+        Return True if this range re-measures a pair already new in the current epoch.
 
         Then the radio has started its next cycle before every pair of this one arrived (a
         lost message): the epoch so far should be solved before this range joins the next.
@@ -148,7 +151,8 @@ class RangeBuffer:
         return None if newest == _NEVER else newest
 
     def take(self, now: int = None, fresh_only: bool = False) -> Epoch:
-        """Return the current epoch: ranges younger than max_range_age (vs `now` or newest).
+        """
+        Return the current epoch: ranges younger than max_range_age (vs `now` or newest).
 
         fresh_only keeps only the ranges new since the last take (one measurement cycle).
         """

@@ -1,4 +1,5 @@
-"""estimator: relative pose of FB in FG from UWB ranges, published with its CRLB covariance.
+"""
+estimator: relative pose of FB in FG from UWB ranges, published with its CRLB covariance.
 
 One node tracks one robot (the single-robot layout: `tag_ids`, `tag_positions`) or N robots
 against the same host (`robots: [...]`, each with its own tags and tracked_frame; see

@@ -1,4 +1,5 @@
-"""Many tracked robots against one host: their layouts, topics and range routing (pure).
+"""
+Many tracked robots against one host: their layouts, topics and range routing (pure).
 
 One estimator tracks N robots that share the host's anchors. Each robot has its own tags (ids
 and positions in its own frame) and its own tracked_frame; the ranges of all of them arrive on
@@ -87,7 +88,8 @@ class Fleet:
         return len(self.robots) == 1 and not self.robots[0].name
 
     def route(self, frame_id: str) -> tuple:
-        """Return (robot index, None), or (None, reason) for a range no robot can take.
+        """
+        Return (robot index, None), or (None, reason) for a range no robot can take.
 
         Only the tag decides; the anchor and the value are checked by that robot's buffer.
         """
@@ -132,7 +134,8 @@ def check_robot_names(names: Sequence[str]) -> Optional[str]:
 
 
 def fleet_from_parameters(params: dict) -> Fleet:
-    """Build the fleet from a flat or nested params dict (a YAML file's ros__parameters).
+    """
+    Build the fleet from a flat or nested params dict (a YAML file's ros__parameters).
 
     Accepts both `robot1.tag_ids` keys (what rclpy reports) and nested `robot1: {tag_ids}`
     maps (what yaml.safe_load gives), so offline tools read the same file as the nodes.

@@ -84,7 +84,8 @@ def rotation_error(rot_true: np.ndarray, rot_est: np.ndarray) -> np.ndarray:
 
 
 def kabsch(body: np.ndarray, host: np.ndarray, weights: Optional[np.ndarray] = None):
-    """Return (t, C) minimising sum w |t + C body_i - host_i|^2 with C a proper rotation.
+    """
+    Return (t, C) minimising sum w |t + C body_i - host_i|^2 with C a proper rotation.
 
     body, host: (..., m, 3); weights (..., m) or None. Vectorised over leading axes.
     """
@@ -116,7 +117,8 @@ def regular_triangle(edge: float, center=(0.0, 0.0, 0.0)) -> np.ndarray:
 
 
 def regular_tetrahedron(edge: float, center=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """Return the 4 vertices (4, 3) of a regular tetrahedron: a z=0 base triangle and an apex.
+    """
+    Return the 4 vertices (4, 3) of a regular tetrahedron: a z=0 base triangle and an apex.
 
     The base lies in the plane z = 0 centred on the xy origin (so the host's anchors sit on its
     deck) and the apex is above it at the tetrahedron's altitude edge*sqrt(2/3).
@@ -159,7 +161,8 @@ def tetrahedron_altitudes(points: np.ndarray) -> np.ndarray:
 
 
 def shortest_altitude(points: np.ndarray, k: Optional[int] = None) -> float:
-    """Return the shortest altitude of the best k-simplex in a point set (paper section III).
+    """
+    Return the shortest altitude of the best k-simplex in a point set (paper section III).
 
     k = 3: triangle altitudes (h_1 of the tags); k = 4: tetrahedron altitudes (z_a of the
     anchors); default: 4 if there are at least 4 points, else 3. For exactly k points this is

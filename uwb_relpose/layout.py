@@ -157,7 +157,8 @@ class Layout:
         return cache['coplanar']
 
     def check(self, dof: int = 6) -> list:
-        """Raise LayoutError if the layout cannot give a `dof` pose; return warnings otherwise.
+        """
+        Raise LayoutError if the layout cannot give a `dof` pose; return warnings otherwise.
 
         6-DOF needs 3 non-collinear tags (section III.C) and anchors that span 3-D or at least
         a plane (section III.A: coplanar anchors leave a mirror ambiguity, which is legal but

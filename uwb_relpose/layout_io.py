@@ -45,7 +45,8 @@ def load_layout(path) -> Layout:
 
 
 def layout_yaml(layout: Layout, comment: str = '') -> str:
-    """Return a params file text with the layout under `/**` (read by both nodes).
+    """
+    Return a params file text with the layout under `/**` (read by both nodes).
 
     Positions are written to the micrometre: readable files, and far below any UWB accuracy.
     """

@@ -1,4 +1,5 @@
-"""rviz markers of one epoch: anchors, tags at the estimate, 1-sigma ellipsoid, mirror twin.
+"""
+rviz markers of one epoch: anchors, tags at the estimate, 1-sigma ellipsoid, mirror twin.
 
 Pure message building (visualization_msgs ships with the message wheels; no rclpy here), so
 the markers' content is tested without DDS. Every marker is in the host frame FG.
@@ -22,7 +23,8 @@ RADIO_DIAMETER = 0.15                     # m, the size a radio is drawn at
 
 
 def ellipsoid_axes(covariance) -> tuple:
-    """Return (diameters (3,), rotation (3, 3)) of the 1-sigma ellipsoid of a 3x3 covariance.
+    """
+    Return (diameters (3,), rotation (3, 3)) of the 1-sigma ellipsoid of a 3x3 covariance.
 
     The diameters are 2 sqrt(eigenvalues) (a SPHERE marker's scale is its diameter); the
     rotation's columns are the eigenvectors, made a proper rotation (det +1) for a quaternion.
@@ -110,7 +112,8 @@ def twins(result) -> list:
 
 def robot_markers(result, tags, robot: str, frame: str, stamp, lifetime: float = 1.0,
                   max_twins: int = 3) -> list:
-    """Return the markers of one robot's published result (a PoseResult-like object).
+    """
+    Return the markers of one robot's published result (a PoseResult-like object).
 
     Namespaces `<robot>/tags`, `<robot>/ellipsoid`, `<robot>/twin` ('tags', ... for an
     unnamed single robot); the twin ids are deleted when the epoch is not ambiguous, so a

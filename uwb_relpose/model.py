@@ -19,7 +19,8 @@ def predict_ranges(tags: np.ndarray, anchors: np.ndarray, position: np.ndarray,
 
 def ranges_and_jacobian(tags: np.ndarray, anchors: np.ndarray, position: np.ndarray,
                         rotation: np.ndarray):
-    """Return (f, J): ranges (..., m, n) and Jacobian (..., m, n, 6).
+    """
+    Return (f, J): ranges (..., m, n) and Jacobian (..., m, n, 6).
 
     Columns of J are [dt_x, dt_y, dt_z, dtheta_x, dtheta_y, dtheta_z] with the rotation error
     a left (host-frame) perturbation C = exp([dtheta]x) C_hat, as on the wire (doc/design.md).

@@ -1,4 +1,5 @@
-"""monitor: print the estimator's error against the simulator's ground truth, once a second.
+"""
+monitor: print the estimator's error against the simulator's ground truth, once a second.
 
     ros2 run uwb_relpose monitor --ros-args -p duration:=10.0
 

@@ -84,7 +84,8 @@ def declare_layout(node) -> Layout:
 
 
 def declare_fleet(node, tracked_frame: str = 'tracked') -> Fleet:
-    """Declare `robots` and the layout parameters of every robot; return the checked Fleet.
+    """
+    Declare `robots` and the layout parameters of every robot; return the checked Fleet.
 
     With `robots` empty this is the single-robot layout of declare_layout(), unchanged, whose
     robot takes the node's own tracked_frame parameter.
@@ -132,7 +133,8 @@ def _declare_array(node, name: str, ptype, text: str):
 
 
 def ranges_qos(layout) -> QoSProfile:
-    """Return qos_profile_sensor_data with a history deep enough for bursts of ranges.
+    """
+    Return qos_profile_sensor_data with a history deep enough for bursts of ranges.
 
     The stock depth of 5 drops most of an epoch when a driver (or sim_ranges' burst schedule)
     sends all m x n pairs at once; 4 epochs of history keep them while staying best-effort.
@@ -234,7 +236,8 @@ WARN = DiagnosticStatus.WARN[0] if isinstance(DiagnosticStatus.WARN, bytes) else
 
 
 def make_executor():
-    """Return the executor for the nodes: rclpy's EventsExecutor where available.
+    """
+    Return the executor for the nodes: rclpy's EventsExecutor where available.
 
     The default SingleThreadedExecutor rebuilds its wait set in Python for every callback,
     which at 1,200 ranges/s costs more CPU than the solves; the events executor dispatches
@@ -251,7 +254,8 @@ def make_executor():
 
 
 def run_node(node_class, args=None) -> int:
-    """Run a node the Jazzy-demo way; a StartupError is one line on stderr and exit code 2.
+    """
+    Run a node the Jazzy-demo way; a StartupError is one line on stderr and exit code 2.
 
     A node with a `finished()` method (a replay at its end, a timed monitor) ends the loop
     when it returns True; its `exit_code` attribute (default 0) is returned.

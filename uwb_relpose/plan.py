@@ -1,4 +1,5 @@
-"""Deployment planner CLI: sweep, plan and bound (paper section IV, Fig. 7-9, IV.C).
+"""
+Deployment planner CLI: sweep, plan and bound (paper section IV, Fig. 7-9, IV.C).
 
 `python -m uwb_relpose.plan {sweep,plan,bound} ...` (`ros2 run uwb_relpose plan ...`). The
 numerics live in `uwb_relpose.deploy`; this module parses, reports, writes files and plots.

@@ -1,4 +1,5 @@
-"""Every figure of the package (matplotlib, an optional dependency imported only when plotting).
+"""
+Every figure of the package (matplotlib, an optional dependency imported only when plotting).
 
 The planner (`plan --plot`) and the offline evaluator (`evaluate --plot`) call these; the
 numbers they draw come from `deploy` and `evaluate`, so nothing here computes a result.
@@ -157,7 +158,8 @@ def plot_bound(path, study: deploy.Study, layout: Layout, rows: Sequence[dict], 
 
 # ----------------------------------------------------------------------------- evaluator
 def plot_errors(path, evaluation, scores: Optional[object] = None) -> None:
-    """Write a PNG of the errors over time beside the CRLB 1-sigma (needs matplotlib).
+    """
+    Write a PNG of the errors over time beside the CRLB 1-sigma (needs matplotlib).
 
     evaluation: an `evaluate.Evaluation`; scores: its `evaluate.Scores` (None: bounds only).
     """

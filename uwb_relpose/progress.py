@@ -6,7 +6,8 @@ from typing import Optional, TextIO
 
 
 class Progress:
-    """Print 'prog: what 1234/5678 (22%)' to a stream, throttled to once per `period` s.
+    """
+    Print 'prog: what 1234/5678 (22%)' to a stream, throttled to once per `period` s.
 
     On a terminal the line is rewritten in place; otherwise (a log file) one line each time.
     The wall clock only throttles printing: the run's results never depend on it.

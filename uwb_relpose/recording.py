@@ -1,4 +1,5 @@
-"""Recorded sessions as CSV files: ranges, truth, gravity, priors (pure; see recorded_data.md).
+"""
+Recorded sessions as CSV files: ranges, truth, gravity, priors (pure; see recorded_data.md).
 
 Four plain CSV formats, each with a required header line, `#` comment lines and blank lines
 allowed, no quoting (ids contain no commas or colons), times `t` in seconds of any epoch:
@@ -140,7 +141,8 @@ class GravityRecording:
 
 @dataclass
 class ImuRecording:
-    """sensor_msgs/Imu inputs of the host and tracked robots as the estimator takes them.
+    """
+    sensor_msgs/Imu inputs of the host and tracked robots as the estimator takes them.
 
     orientation is NaN on the rows without one (orientation_covariance[0] < 0 on the wire);
     nothing is validated here: the Tracker rejects and counts bad values as it does live.
@@ -363,7 +365,8 @@ def read_gravity_csv(path, strict: bool = False) -> GravityRecording:
 
 
 def read_prior_csv(path, strict: bool = False) -> PriorRecording:
-    """Read a prior CSV: a pose of FB in FG and its diagonal covariance per row.
+    """
+    Read a prior CSV: a pose of FB in FG and its diagonal covariance per row.
 
     Variances are m^2 / rad^2 in wire order; one >= UNKNOWN_VARIANCE leaves that DOF free. A
     zero quaternion or a variance that is not a positive number is a bad row.
@@ -489,7 +492,8 @@ def constant_truth(position, quaternion, path: str = '--pose') -> TruthRecording
 
 
 def interpolate_truth(times, truth: TruthRecording):
-    """Return (positions (K, 3), rotations (K, 3, 3), valid (K,)) of the truth at times.
+    """
+    Return (positions (K, 3), rotations (K, 3, 3), valid (K,)) of the truth at times.
 
     times: float seconds, or integer nanoseconds (compared exactly with the truth's stamps, so
     a pose stamped at the last truth row is inside the span; float seconds may miss it by an
@@ -527,7 +531,8 @@ def interpolate_truth(times, truth: TruthRecording):
 
 
 def range_matrix(layout, recording: RangeRecording):
-    """Return per-row (K, m, n) ranges, NaN but for the row's own pair, and the pair indices.
+    """
+    Return per-row (K, m, n) ranges, NaN but for the row's own pair, and the pair indices.
 
     Rows with an id outside the layout get index -1 and an all-NaN matrix.
     """
@@ -550,7 +555,8 @@ def report_problems(problems: Sequence[RowProblem], stream, limit: int = 10) -> 
 
 
 def event_order(*stamps) -> tuple:
-    """Return (stream, row, stamp) arrays that visit the rows of several streams in time order.
+    """
+    Return (stream, row, stamp) arrays that visit the rows of several streams in time order.
 
     stamps: one int64 ns array per stream. At equal stamps the earlier stream comes first
     (the replay node publishes truth and gravity before the ranges of the same instant) and

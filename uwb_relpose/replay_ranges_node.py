@@ -1,4 +1,5 @@
-"""replay_ranges: publish a recorded ranges CSV (and its truth and gravity) as live topics.
+"""
+replay_ranges: publish a recorded ranges CSV (and its truth and gravity) as live topics.
 
     ros2 run uwb_relpose replay_ranges --ros-args -p ranges_file:=R.csv \
         [-p truth_file:=T.csv] [-p imu_file:=G.csv] [-p prior_file:=P.csv] \

@@ -114,7 +114,8 @@ class Motion:
 
 
 class RangeSimulator:
-    """Noisy ranges for every tag-anchor pair at given poses (eq. 2-3 plus radio effects).
+    """
+    Noisy ranges for every tag-anchor pair at given poses (eq. 2-3 plus radio effects).
 
     Besides the paper's Gaussian noise it can add what real links show: a constant bias per
     link (m, n), one-sided non-line-of-sight outliers (with probability `nlos_probability` a
@@ -160,7 +161,8 @@ class RangeSimulator:
 
 
 def gravity_up(rotation, noise: float, rng) -> tuple:
-    """Return noisy unit up vectors (host in FG, tracked in FB) for a level host.
+    """
+    Return noisy unit up vectors (host in FG, tracked in FB) for a level host.
 
     noise: std (rad) of each robot's tilt error, applied as a small random rotation.
     """

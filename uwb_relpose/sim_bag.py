@@ -1,4 +1,5 @@
-"""Simulate a session straight into a rosbag2: ranges, ground truth and Imu, no ROS needed.
+"""
+Simulate a session straight into a rosbag2: ranges, ground truth and Imu, no ROS needed.
 
     python -m uwb_relpose.sim_bag --layout config/layout.yaml --params config/sim_ranges.yaml
         --duration 60 --out sim_bag [--storage mcap] [--csv-dir DIR] [--start 100]
@@ -40,7 +41,8 @@ MOTION_KEYS = ('motion', 'position', 'rpy', 'radius', 'angular_speed', 'altitude
 
 
 def simulate_session(layout: Layout, params: dict, duration: float, start_ns: int = 0):
-    """Return (RangeRecording, TruthRecording, ImuRecording or None) of a simulated session.
+    """
+    Return (RangeRecording, TruthRecording, ImuRecording or None) of a simulated session.
 
     params: sim_ranges parameters (missing ones take the node's defaults). As the node: one
     truth pose per epoch (at its first slot), a lost range (dropout) or one beyond

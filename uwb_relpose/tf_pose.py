@@ -1,4 +1,5 @@
-"""The relative pose as a TF transform host_frame -> tracked_frame (pure message building).
+"""
+The relative pose as a TF transform host_frame -> tracked_frame (pure message building).
 
 tf2_ros (the broadcaster) comes with a system ROS 2 install, not with the PyPI wheels, so the
 message is built here, where it can be tested anywhere, and only the estimator broadcasts it.
@@ -12,7 +13,8 @@ from uwb_relpose import geometry
 
 def pose_transform(stamp_ns: int, host_frame: str, tracked_frame: str, position,
                    rotation) -> TransformStamped:
-    """Return the TransformStamped of FB in FG: parent host_frame, child tracked_frame.
+    """
+    Return the TransformStamped of FB in FG: parent host_frame, child tracked_frame.
 
     TF's transform parent -> child maps child coordinates into the parent, which is exactly
     (t, C) of the range model d_ij = |t + C p_i - a_j|.

@@ -1,0 +1,31 @@
+"""Check the docstrings with ament_pep257, as a ROS 2 ament_python package does."""
+
+import os
+from pathlib import Path
+
+from ament_pep257.main import main
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+# The repository is its own colcon workspace, so colcon's output sits inside it (ament_pep257
+# already skips hidden folders such as .venv).
+NOT_SOURCE = ['build', 'install', 'log']
+# TODO(lead): remove once linted
+NOT_YET_LINTED = ['uwb_relpose/solver.py', 'uwb_relpose/tracker.py', 'uwb_relpose/evaluate.py',
+                  'benchmark/bench_core.py', 'benchmark/bench_real_array.py',
+                  'test/test_honest.py']
+
+
+@pytest.mark.linter
+@pytest.mark.pep257
+def test_pep257(monkeypatch, capsys):
+    monkeypatch.chdir(REPO)  # the exclusions are relative to the working directory
+    rc = main(argv=['.', '--exclude', *NOT_SOURCE, *NOT_YET_LINTED])
+    out, err = capsys.readouterr()
+    checked = {os.path.normpath(line.split(' ', 1)[1]) for line in out.splitlines()
+               if line.startswith('checking ')}
+    assert rc == 0, 'Found code style errors / warnings:\n' + err
+    # A linter that looked at the wrong files would pass without having checked anything.
+    assert 'uwb_relpose/geometry.py' in checked and 'test/test_pep257.py' in checked
+    assert not [f for f in checked if f.split(os.sep)[0] in NOT_SOURCE + ['.venv']]
+    assert not set(NOT_YET_LINTED) & checked
