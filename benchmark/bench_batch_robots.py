@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from uwb_relpose import Layout, geometry
+from uwb_relpose import geometry, Layout
 from uwb_relpose.model import predict_ranges
 from uwb_relpose.solver import estimate_pose, estimate_pose_batch
 
@@ -35,7 +35,7 @@ def main() -> int:
     ap.add_argument('--repeat', type=int, default=200)
     args = ap.parse_args()
     rng = np.random.default_rng(0)
-    kw = dict(loss='huber', loss_scale=1.345)
+    kw = {'loss': 'huber', 'loss_scale': 1.345}
     for name, (lay, radius) in layouts().items():
         k = args.robots
         ang = 2 * np.pi * np.arange(k) / k

@@ -34,12 +34,12 @@ import yaml
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 50))
 
-import rclpy  # noqa: E402
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402, I100
 from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: E402
+import rclpy  # noqa: E402
 from sensor_msgs.msg import Range  # noqa: E402
 
-from uwb_relpose import Layout, geometry  # noqa: E402
+from uwb_relpose import geometry, Layout  # noqa: E402
 from uwb_relpose import node_common as nc  # noqa: E402
 from uwb_relpose.model import predict_ranges  # noqa: E402
 

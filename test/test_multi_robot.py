@@ -12,14 +12,13 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: I100
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Range
-from visualization_msgs.msg import Marker, MarkerArray
 
-from uwb_relpose import Layout, crlb_covariance, estimate_pose, geometry
-from uwb_relpose.tracker import TrackerConfig
+from uwb_relpose import crlb_covariance, estimate_pose, geometry, Layout
 from uwb_relpose import node_common as nc
 from uwb_relpose.estimator_node import EstimatorNode, TRACKER_PARAMETERS
 from uwb_relpose.model import predict_ranges
 from uwb_relpose.tracker import TrackerConfig
+from visualization_msgs.msg import Marker, MarkerArray
 
 PAPER = Layout.regular(2.5, 2.5)
 ROBOTS = ('r1', 'r2', 'r3')

@@ -10,7 +10,7 @@ from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Range
 
-from uwb_relpose import Layout, crlb_covariance, geometry
+from uwb_relpose import geometry, Layout
 from uwb_relpose import node_common as nc
 from uwb_relpose.estimator_node import EstimatorNode
 from uwb_relpose.model import predict_ranges

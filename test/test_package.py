@@ -5,10 +5,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from uwb_relpose import Layout
 from uwb_relpose.layout_io import load_layout, parameters_from_yaml
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 EXECUTABLES = {'sim_ranges', 'estimator', 'plan', 'monitor', 'replay_ranges', 'evaluate',

@@ -135,11 +135,11 @@ def test_errors_agree_with_the_published_covariance_over_100_poses(install, tmp_
 
 def test_installed_executable_exits_with_one_line_on_a_bad_layout(install, tmp_path):
     bad = tmp_path / 'bad.yaml'
-    bad.write_text("/**:\n  ros__parameters:\n    tag_ids: [t0, t1, t2]\n"
-                   "    tag_positions: [0.0, 0.0, 0.0, 1.0, 0.0]\n"
-                   "    anchor_ids: [a0, a1, a2, a3]\n"
-                   "    anchor_positions: [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0,"
-                   " 0.0, 1.0]\n")
+    bad.write_text('/**:\n  ros__parameters:\n    tag_ids: [t0, t1, t2]\n'
+                   '    tag_positions: [0.0, 0.0, 0.0, 1.0, 0.0]\n'
+                   '    anchor_ids: [a0, a1, a2, a3]\n'
+                   '    anchor_positions: [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0,'
+                   ' 0.0, 1.0]\n')
     for exe in ('estimator', 'sim_ranges'):
         proc = start(install, exe, bad)
         try:

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from uwb_relpose import Layout, crlb_covariance, estimate_pose, fisher_information, geometry
+from uwb_relpose import crlb_covariance, estimate_pose, fisher_information, geometry, Layout
 from uwb_relpose.model import predict_ranges
 from uwb_relpose.sim import RangeSimulator
 from uwb_relpose.solver import make_priors

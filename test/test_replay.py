@@ -628,7 +628,7 @@ def test_a_calibration_file_with_a_non_number_is_refused_in_one_line(tmp_path):
     from uwb_relpose.calibration import load_calibration_file
     bad = tmp_path / 'cal.yaml'
     bad.write_text("/**:\n  ros__parameters:\n    link_ids: ['t0:a0']\n"
-                   "    link_biases: [abc]\n    link_sigmas: [0.1]\n")
+                   '    link_biases: [abc]\n    link_sigmas: [0.1]\n')
     with pytest.raises(LayoutError, match='not numbers') as err:
         load_calibration_file(LAYOUT, bad)
     assert '\n' not in str(err.value)

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from uwb_relpose import (Layout, LayoutError, crlb_covariance, crlb_covariance_4dof,
-                         estimate_pose, estimate_pose_batch, geometry, multilaterate,
-                         predict_ranges, solver)
+from uwb_relpose import (crlb_covariance, crlb_covariance_4dof, estimate_pose,
+                         estimate_pose_batch, geometry, Layout, multilaterate, predict_ranges,
+                         solver)
 
 SIGMA = 0.05
 # Noise-free ranges have an exact zero-cost solution; Gauss-Newton converges quadratically on a

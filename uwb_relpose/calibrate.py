@@ -18,7 +18,6 @@ from pathlib import Path
 import sys
 
 import numpy as np
-import yaml
 
 from uwb_relpose.calibration import (estimate_calibration, layout_fingerprint,
                                      LinkCalibration, MIN_SAMPLES_FOR_SIGMA)
@@ -29,6 +28,7 @@ from uwb_relpose.layout import Layout, LayoutError
 from uwb_relpose.layout_io import load_layout
 from uwb_relpose.recording import (constant_truth, interpolate_truth, range_matrix,
                                    RangeRecording, RecordingError, TruthRecording)
+import yaml
 
 PROG = 'uwb_relpose calibrate'
 

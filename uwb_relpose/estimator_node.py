@@ -18,7 +18,6 @@ import numpy as np
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Imu, Range
-from visualization_msgs.msg import MarkerArray
 
 from uwb_relpose import markers
 from uwb_relpose import node_common as nc
@@ -26,6 +25,7 @@ from uwb_relpose.crlb import AXIS_NAMES
 from uwb_relpose.fleet import Robot
 from uwb_relpose.tf_pose import pose_transform
 from uwb_relpose.tracker import LOSSES, Tracker, TrackerConfig
+from visualization_msgs.msg import MarkerArray
 
 EPOCH_MODES = ('all_pairs', 'timer')
 
@@ -33,45 +33,45 @@ EPOCH_MODES = ('all_pairs', 'timer')
 # name -> (description, range keywords of node_common.declare). The default is the field's.
 TRACKER_PARAMETERS = {
     'range_sigma': ('Range std (m) used where a message has variance 0 (and no calibration).',
-                    dict(lo=1e-4, hi=10.0)),
+                    {'lo': 1e-4, 'hi': 10.0}),
     'max_range_age': ('Ranges older than this (s, vs the newest) are stale and not used.',
-                      dict(lo=0.001, hi=60.0)),
+                      {'lo': 0.001, 'hi': 60.0}),
     'max_future': ('Reject ranges stamped more than this (s) ahead of the node clock.',
-                   dict(lo=0.0, hi=3600.0)),
+                   {'lo': 0.0, 'hi': 3600.0}),
     'warm_start_timeout': ('Warm-start from the last pose if it is younger than this (s); '
-                           'else solve uninformed.', dict(lo=0.0, hi=3600.0)),
+                           'else solve uninformed.', {'lo': 0.0, 'hi': 3600.0}),
     'dof': ('6 (full pose) or 4 (x, y, z, yaw; roll = pitch = 0).',
-            dict(lo=4, hi=6, integer=True)),
+            {'lo': 4, 'hi': 6, 'integer': True}),
     'loss': (f'Range loss: {LOSSES} (robust ones in sigmas).', {}),
-    'loss_scale': ('Robust loss scale (in sigmas).', dict(lo=0.1, hi=100.0)),
+    'loss_scale': ('Robust loss scale (in sigmas).', {'lo': 0.1, 'hi': 100.0}),
     'max_residual_rms': ('Do not publish a fit whose range residual RMS exceeds this (m).',
-                         dict(lo=1e-4, hi=100.0)),
+                         {'lo': 1e-4, 'hi': 100.0}),
     'gate_sigma': ('Drop ranges whose residual exceeds this many sigmas and re-solve.',
-                   dict(lo=1.0, hi=1000.0)),
+                   {'lo': 1.0, 'hi': 1000.0}),
     'half_space': ("Mirror ambiguity of flat anchor layouts: 'above'/'below' the anchors' "
                    "plane (+z up), or 'auto' (priors and continuity).", {}),
     'gravity_sigma': ('Combined tilt std (rad) of the host/imu and tracked/imu gravity '
-                      'directions.', dict(lo=1e-4, hi=1.0)),
-    'imu_timeout': ('Gravity older than this (s) is not used.', dict(lo=0.001, hi=60.0)),
+                      'directions.', {'lo': 1e-4, 'hi': 1.0}),
+    'imu_timeout': ('Gravity older than this (s) is not used.', {'lo': 0.001, 'hi': 60.0}),
     'prior_timeout': ('A uwb/prior older than this (s) is not used.',
-                      dict(lo=0.001, hi=3600.0)),
+                      {'lo': 0.001, 'hi': 3600.0}),
     'adaptive_sigma_window': ('Epochs whose fit costs estimate the real range noise (0: trust '
-                              'the stated sigma).', dict(lo=0, hi=100000, integer=True)),
+                              'the stated sigma).', {'lo': 0, 'hi': 100000, 'integer': True}),
     'adaptive_sigma_threshold': ('Scale sigma up only when real/stated noise exceeds this '
-                                 'ratio.', dict(lo=1.0, hi=100.0)),
+                                 'ratio.', {'lo': 1.0, 'hi': 100.0}),
     'imu_lowpass': ('Low-pass gain for gravity from linear_acceleration when an Imu has no '
-                    'orientation.', dict(lo=0.001, hi=1.0)),
+                    'orientation.', {'lo': 0.001, 'hi': 1.0}),
     'link_bias_sigma': ('Std (m) of the constant range bias of each uncalibrated link, '
                         'carried into the published covariance (0.12: an uncalibrated radio; '
-                        'a calibration_file replaces it by each link\'s bias std error).',
-                        dict(lo=0.0, hi=10.0)),
+                        "a calibration_file replaces it by each link's bias std error).",
+                        {'lo': 0.0, 'hi': 10.0}),
     'publish_unobservable': ('Publish epochs with an unobservable direction, with '
                              'unobservable_variance along it (false: withhold them).', {}),
     'unobservable_variance': ('Variance (m^2, rad^2) published along unobservable '
                               'directions and rotations weaker than one radian.',
-                              dict(lo=1.0, hi=1e12)),
+                              {'lo': 1.0, 'hi': 1e12}),
     'level_sigma': ('4-DOF without fresh gravity: std (rad) of the level-robots assumption, '
-                    'carried into the covariance.', dict(lo=1e-4, hi=1.0)),
+                    'carried into the covariance.', {'lo': 1e-4, 'hi': 1.0}),
 }
 
 
@@ -103,7 +103,7 @@ def tracker_diagnostics(tracker: Tracker, pose_rate: float) -> tuple:
         values[f'gated_{link}'] = n
     values['priors_used'] = tracker.last_priors or 'none'
     values['sigma_scale'] = tracker.sigma_scale
-    values.update({k: v for k, v in sorted(tracker.stats.items())})
+    values.update(sorted(tracker.stats.items()))
     level, message = nc.OK, 'tracking'
     res = tracker.last_result
     if res is not None:
@@ -199,7 +199,7 @@ class EstimatorNode(Node):
                             'on /tf at each pose (needs tf2_ros, from a system ROS 2).'),
         })
         if p['epoch_mode'] not in EPOCH_MODES:
-            raise nc.StartupError(f"epoch_mode: must be one of {EPOCH_MODES}, got "
+            raise nc.StartupError(f'epoch_mode: must be one of {EPOCH_MODES}, got '
                                   f"{p['epoch_mode']!r}")
         if p['calibration_file'] and not self.fleet.single:
             raise nc.StartupError('calibration_file: a link calibration is per robot and not '

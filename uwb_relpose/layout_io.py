@@ -2,9 +2,8 @@
 
 from pathlib import Path
 
-import yaml
-
 from uwb_relpose.layout import Layout, LayoutError
+import yaml
 
 LAYOUT_KEYS = ('tag_ids', 'tag_positions', 'anchor_ids', 'anchor_positions')
 

@@ -11,9 +11,9 @@ from builtin_interfaces.msg import Duration, Time
 from geometry_msgs.msg import Point
 import numpy as np
 from std_msgs.msg import ColorRGBA
-from visualization_msgs.msg import Marker
 
 from uwb_relpose import geometry
+from visualization_msgs.msg import Marker
 
 ANCHOR_COLOR = (0.2, 0.4, 1.0, 1.0)
 TAG_COLOR = (0.1, 0.8, 0.2, 1.0)

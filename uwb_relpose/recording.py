@@ -72,7 +72,8 @@ class RangeRecording:
     stamp_ns: np.ndarray        # (K,) int64 nanoseconds, parsed exactly from the text of t
     tag_id: List[str]
     anchor_id: List[str]
-    range: np.ndarray           # (K,) metres (NaN / inf are kept: the estimator rejects them)
+    # The name is the CSV column's and sensor_msgs/Range's, so it shadows the builtin here.
+    range: np.ndarray  # noqa: A003  (K,) metres (NaN / inf are kept: the estimator rejects them)
     sigma: np.ndarray           # (K,) metres, NaN where blank or 0 (use range_sigma)
     line: np.ndarray            # (K,) line number of each row in the file
     problems: List[RowProblem] = field(default_factory=list)

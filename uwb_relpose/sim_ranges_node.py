@@ -9,8 +9,8 @@ from sensor_msgs.msg import Imu, Range
 
 from uwb_relpose import geometry
 from uwb_relpose import node_common as nc
-from uwb_relpose.sim import (MOTIONS, SCHEDULES, Motion, MotionConfig, RangeSimulator,
-                             gravity_up)
+from uwb_relpose.sim import (gravity_up, Motion, MotionConfig, MOTIONS, RangeSimulator,
+                             SCHEDULES)
 
 
 class SimRangesNode(Node):
