@@ -1,7 +1,9 @@
 """Check the package's Python with ament_flake8, as a ROS 2 ament_python package does."""
 
+import configparser
 from pathlib import Path
 
+import ament_flake8
 from ament_flake8.main import main_with_errors
 import pytest
 
@@ -13,6 +15,19 @@ NOT_SOURCE = ['./build', './install', './log']
 NOT_YET_LINTED = ['./uwb_relpose/solver.py', './uwb_relpose/tracker.py',
                   './uwb_relpose/evaluate.py', './benchmark/bench_core.py',
                   './benchmark/bench_real_array.py', './test/test_honest.py']
+
+
+def single_process_config(tmp_path: Path) -> Path:
+    """Return a copy of ament_flake8's configuration that checks in this process (jobs = 1)."""
+    # By default flake8 forks one worker per core; forking pytest once rclpy and BLAS have
+    # started threads can deadlock a child, and the sources take seconds to check serially.
+    config = configparser.ConfigParser()
+    config.read(Path(ament_flake8.__file__).parent / 'configuration' / 'ament_flake8.ini')
+    config['flake8']['jobs'] = '1'
+    path = tmp_path / 'ament_flake8.ini'
+    with path.open('w') as f:
+        config.write(f)
+    return path
 
 
 def python_sources() -> set:
@@ -29,10 +44,12 @@ def python_sources() -> set:
 
 @pytest.mark.flake8
 @pytest.mark.linter
-def test_flake8(monkeypatch, capsys):
+def test_flake8(monkeypatch, capsys, tmp_path):
+    config = single_process_config(tmp_path)
     # ament_flake8 looks for AMENT_IGNORE markers from the working directory down.
     monkeypatch.chdir(REPO)
-    rc, errors = main_with_errors(argv=['.', '--exclude', *NOT_SOURCE, *NOT_YET_LINTED])
+    rc, errors = main_with_errors(argv=['--config', str(config), '.',
+                                        '--exclude', *NOT_SOURCE, *NOT_YET_LINTED])
     checked = {str(Path(line[2:])) for line in capsys.readouterr().out.splitlines()
                if line.startswith('* ')}
     assert rc == 0, \
