@@ -27,6 +27,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import Optional
 
 import numpy as np
 import yaml
@@ -83,7 +84,8 @@ def write_params(path: Path, layouts: dict, fleet: bool) -> None:
     path.write_text(yaml.safe_dump({'/**': {'ros__parameters': params}}))
 
 
-def start_estimators(install: Path, layouts: dict, fleet: bool, tmp: Path, profile=None):
+def start_estimators(install: Path, layouts: dict, fleet: bool, tmp: Path,
+                     profile: Optional[str] = None):
     """Start one N-robot estimator, or one single-robot estimator per robot (namespaced)."""
     exe = install / 'uwb_relpose/lib/uwb_relpose/estimator'
     share = install / 'uwb_relpose/share/uwb_relpose/config'

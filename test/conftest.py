@@ -2,8 +2,10 @@
 
 import os
 import sys
+from typing import Optional
 
 import numpy as np
+from numpy.typing import ArrayLike
 import pytest
 
 from uwb_relpose import Layout
@@ -50,7 +52,8 @@ def reference_jacobian(tags, anchors, position, rotation) -> np.ndarray:
     return np.stack(cols, axis=1)
 
 
-def reference_crlb(layout: Layout, position, rotation, sigma, mask=None) -> np.ndarray:
+def reference_crlb(layout: Layout, position, rotation, sigma,
+                   mask: Optional[ArrayLike] = None) -> np.ndarray:
     """Return the CRLB (6, 6) as the sum over used pairs of g g^T / sigma^2, inverted."""
     jac = reference_jacobian(layout.tags, layout.anchors, position, rotation)
     sig = np.broadcast_to(np.asarray(sigma, float), (layout.m, layout.n)).ravel()

@@ -1,7 +1,10 @@
 """CRLB (eq. 2-6), its structure, the paper's Remarks 1/3, and Monte Carlo agreement."""
 
+from typing import Optional
+
 from conftest import reference_crlb
 import numpy as np
+from numpy.typing import ArrayLike
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -196,7 +199,8 @@ def test_crlb_grows_linearly_with_distance(paper_layout):
 
 
 # ----------------------------------------------------------------------------- Monte Carlo
-def _monte_carlo(layout, pos, rot, sigma, trials, seed, warm, mask=None, dof=6):
+def _monte_carlo(layout, pos, rot, sigma, trials, seed, warm,
+                 mask: Optional[ArrayLike] = None, dof=6):
     """
     Return per-trial (|e_t|^2, |e_rot|^2, e^T P^-1 e / p) normalised by the CRLB at truth.
 

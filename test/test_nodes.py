@@ -1,5 +1,7 @@
 """In-process node tests: private rclpy context, real publishers and subscribers over DDS."""
 
+from typing import Optional
+
 import numpy as np
 import pytest
 
@@ -47,14 +49,16 @@ class Feeder:
     def now(self):
         return self.node.get_clock().now().nanoseconds * 1e-9
 
-    def send(self, frame_id, value, stamp=None, variance=0.0, lo=0.0, hi=100.0):
+    def send(self, frame_id, value, stamp: Optional[float] = None, variance=0.0, lo=0.0,
+             hi=100.0):
         msg = Range()
         nc.from_seconds(msg.header.stamp, self.now() if stamp is None else stamp)
         msg.header.frame_id = frame_id
         msg.range, msg.variance, msg.min_range, msg.max_range = value, variance, lo, hi
         self.pub.publish(msg)
 
-    def send_epoch(self, pos=TRUE_POS, rot=TRUE_ROT, stamp=None, noise=0.0, rng=None):
+    def send_epoch(self, pos=TRUE_POS, rot=TRUE_ROT, stamp: Optional[float] = None, noise=0.0,
+                   rng: Optional[np.random.Generator] = None):
         d = predict_ranges(LAYOUT.tags, LAYOUT.anchors, pos, rot)
         if noise:
             d = d + rng.normal(size=d.shape) * noise

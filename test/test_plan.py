@@ -6,6 +6,7 @@ import math
 from pathlib import Path
 import subprocess
 import sys
+from typing import Optional
 
 from conftest import reference_crlb, reference_jacobian, reference_ranges, rodrigues
 import numpy as np
@@ -216,7 +217,7 @@ def test_monte_carlo_truth_start_warms_each_trial_at_its_own_pose(monkeypatch):
     trials, calls = 200, []
     real = deploy.estimate_pose_batch
 
-    def spy(lay, ranges, sigma, initial=None, **kw):
+    def spy(lay, ranges, sigma, initial: Optional[tuple] = None, **kw):
         calls.append((ranges, initial))
         return real(lay, ranges, sigma, initial=initial, **kw)
     monkeypatch.setattr(deploy, 'estimate_pose_batch', spy)

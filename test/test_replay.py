@@ -5,8 +5,10 @@ from pathlib import Path
 import subprocess
 import sys
 import time
+from typing import Optional
 
 import numpy as np
+from numpy.typing import ArrayLike
 import pytest
 
 from uwb_relpose import calibrate, evaluate, geometry, Layout
@@ -31,7 +33,7 @@ S = 1_000_000_000       # ns per second
 
 # ----------------------------------------------------------------------------- helpers
 def simulate(motion: MotionConfig, epochs: int, rate: float = 10.0, seed: int = 1,
-             bias=None, t0: float = 0.0):
+             bias: Optional[ArrayLike] = None, t0: float = 0.0):
     """Return (t (K,), positions, rotations, ranges (K, m, n)): a burst schedule."""
     m = Motion(motion, seed=0)
     t = t0 + np.arange(epochs) / rate
@@ -52,7 +54,7 @@ def burst_rows(t, d):
             d[k, i, j])
 
 
-def write_session(tmp_path, t, pos, rot, d, sigma=None, name='s'):
+def write_session(tmp_path, t, pos, rot, d, sigma: Optional[ArrayLike] = None, name='s'):
     """Write layout.yaml, <name>_ranges.csv and <name>_truth.csv; return their paths."""
     layout = tmp_path / 'layout.yaml'
     save_layout(LAYOUT, layout)

@@ -17,7 +17,7 @@ rest of uwb_relpose (and the nodes) does not need it.
 from dataclasses import dataclass, field
 import math
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
@@ -134,7 +134,7 @@ def _open_reader(Reader, path: Path):
 
 
 def read_bag(path, topics: Optional[Dict[str, str]] = None, strict: bool = False,
-             progress=None) -> BagSession:
+             progress: Optional[Callable[[int, int], None]] = None) -> BagSession:
     """
     Read a rosbag2 folder, .db3 or .mcap file into recordings (see the module docstring).
 
@@ -560,7 +560,7 @@ def run(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Parse the command line, convert, and map bad input to one line on stderr and exit 2."""
     from uwb_relpose.cli import run_main
     return run_main(PROG, build_parser, run, (RecordingError,), argv)

@@ -16,6 +16,7 @@ import argparse
 import datetime
 from pathlib import Path
 import sys
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -152,7 +153,7 @@ def run(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Parse the command line, run, and map bad input to one line on stderr and exit 2."""
     return run_main(PROG, build_parser, run, (UsageError, LayoutError, RecordingError), argv)
 

@@ -3,6 +3,7 @@
 import argparse
 import math
 import sys
+from typing import Optional, Sequence
 
 EXIT_USAGE = 2
 
@@ -64,7 +65,8 @@ def have_matplotlib() -> bool:
     return True
 
 
-def run_main(prog: str, build_parser, run, errors, argv=None) -> int:
+def run_main(prog: str, build_parser, run, errors,
+             argv: Optional[Sequence[str]] = None) -> int:
     """Parse argv and run; the given error types become one line on stderr and exit 2."""
     try:
         args = build_parser().parse_args(argv)

@@ -1,6 +1,9 @@
 """Cramer-Rao lower bound (eq. 2-6) and the paper's analytic error approximations."""
 
+from typing import Optional
+
 import numpy as np
+from numpy.typing import ArrayLike
 
 from uwb_relpose.layout import Layout
 from uwb_relpose.model import ranges_and_jacobian
@@ -43,7 +46,8 @@ def sigma_grid(sigma, shape) -> np.ndarray:
     return s
 
 
-def fisher_information(layout: Layout, position, rotation, sigma, mask=None) -> np.ndarray:
+def fisher_information(layout: Layout, position, rotation, sigma,
+                       mask: Optional[ArrayLike] = None) -> np.ndarray:
     """Return the FIM J^T Sigma^-1 J (..., 6, 6) at pose(s); mask (m, n) marks usable pairs."""
     position = np.asarray(position, float)
     rotation = np.asarray(rotation, float)
@@ -66,8 +70,9 @@ def invert_information(info: np.ndarray, names=AXIS_NAMES) -> np.ndarray:
     return (vecs / vals) @ vecs.T
 
 
-def crlb_covariance(layout: Layout, position, rotation, sigma, mask=None,
-                    prior_information=None) -> np.ndarray:
+def crlb_covariance(layout: Layout, position, rotation, sigma,
+                    mask: Optional[ArrayLike] = None,
+                    prior_information: Optional[ArrayLike] = None) -> np.ndarray:
     """
     Return the 6x6 CRLB (J^T Sigma^-1 J + prior)^-1 at a pose (eq. 2-6), wire ordering.
 
@@ -81,14 +86,16 @@ def crlb_covariance(layout: Layout, position, rotation, sigma, mask=None,
     return invert_information(info)
 
 
-def crlb_covariance_4dof(layout: Layout, position, rotation, sigma, mask=None) -> np.ndarray:
+def crlb_covariance_4dof(layout: Layout, position, rotation, sigma,
+                         mask: Optional[ArrayLike] = None) -> np.ndarray:
     """Return the 4x4 CRLB on (x, y, z, yaw) with roll and pitch known (section III.C end)."""
     info = fisher_information(layout, position, rotation, sigma, mask)
     sel = [0, 1, 2, 5]
     return invert_information(info[np.ix_(sel, sel)], tuple(AXIS_NAMES[i] for i in sel))
 
 
-def smallest_singular_value(layout: Layout, position, rotation, mask=None):
+def smallest_singular_value(layout: Layout, position, rotation,
+                            mask: Optional[ArrayLike] = None):
     """
     Return s_6 of the unweighted Jacobian J (eq. 2-7); CRLB's largest eigen is sigma^2/s_6^2.
 

@@ -9,9 +9,11 @@ testable without ROS.
 from collections import Counter
 from dataclasses import dataclass
 import math
+from typing import Optional
 
 import numpy as np
 
+from uwb_relpose.calibration import LinkCalibration
 from uwb_relpose.layout import Layout
 
 _NEVER = np.iinfo(np.int64).min
@@ -46,7 +48,8 @@ class RangeBuffer:
     """
 
     def __init__(self, layout: Layout, default_sigma: float, max_range_age: float = 0.5,
-                 max_future: float = 1.0, clock_reset: float = 2.0, calibration=None):
+                 max_future: float = 1.0, clock_reset: float = 2.0,
+                 calibration: Optional[LinkCalibration] = None):
         self.layout = layout
         # Per-link calibration (calibration.LinkCalibration): the bias is subtracted from each
         # accepted range and a calibrated sigma replaces the radio's reported one.
@@ -150,7 +153,7 @@ class RangeBuffer:
         newest = int(self._stamp.max())
         return None if newest == _NEVER else newest
 
-    def take(self, now: int = None, fresh_only: bool = False) -> Epoch:
+    def take(self, now: Optional[int] = None, fresh_only: bool = False) -> Epoch:
         """
         Return the current epoch: ranges younger than max_range_age (vs `now` or newest).
 

@@ -11,6 +11,7 @@ from collections import Counter, deque
 from dataclasses import fields
 from functools import partial
 import time
+from typing import List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
@@ -456,7 +457,7 @@ class EstimatorNode(Node):
         self.pub_diag.publish(arr)
 
 
-def main(args=None) -> int:
+def main(args: Optional[List[str]] = None) -> int:
     """Run the estimator node."""
     return nc.run_node(EstimatorNode, args)
 

@@ -12,6 +12,7 @@ prints one line per robot and second, from `<robot>/uwb/pose` and `<robot>/uwb/g
 
 from collections import deque
 from functools import partial
+from typing import List, Optional
 
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 import numpy as np
@@ -157,7 +158,7 @@ def _interpolate(samples, stamp: float):
     return p0 + a * (p1 - p0), rot
 
 
-def main(args=None) -> int:
+def main(args: Optional[List[str]] = None) -> int:
     """Run the monitor node."""
     return nc.run_node(MonitorNode, args)
 

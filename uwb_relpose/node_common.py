@@ -4,6 +4,7 @@ import copy
 import os
 import signal
 import sys
+from typing import List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Pose
@@ -37,8 +38,8 @@ class StartupError(Exception):
     """A bad parameter at start-up: main() prints the one-line message and exits 2."""
 
 
-def descriptor(name: str, text: str, read_only: bool = True, lo: float = None,
-               hi: float = None, integer: bool = False) -> ParameterDescriptor:
+def descriptor(name: str, text: str, read_only: bool = True, lo: Optional[float] = None,
+               hi: Optional[float] = None, integer: bool = False) -> ParameterDescriptor:
     """Return a ParameterDescriptor so `ros2 param describe` explains the parameter."""
     d = ParameterDescriptor(name=name, description=text, read_only=read_only)
     if lo is not None:
@@ -253,7 +254,7 @@ def make_executor():
     return SingleThreadedExecutor()
 
 
-def run_node(node_class, args=None) -> int:
+def run_node(node_class, args: Optional[List[str]] = None) -> int:
     """
     Run a node the Jazzy-demo way; a StartupError is one line on stderr and exit code 2.
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import sys
 import textwrap
 import time
+from typing import Optional, Sequence, TextIO, Tuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -173,7 +174,7 @@ def _check_output_paths(args) -> None:
 class ProgressReport:
     """Count finished solves and show progress on stderr (in place on a terminal)."""
 
-    def __init__(self, total: int = 0, quiet: bool = False, stream=None):
+    def __init__(self, total: int = 0, quiet: bool = False, stream: Optional[TextIO] = None):
         """Start the clock; total is the expected number of solves (0: unknown)."""
         self.total, self.done, self.quiet = total, 0, quiet
         self.stream = stream or sys.stderr
@@ -229,7 +230,7 @@ ROW_FORMAT = [('L_a', 'anchor_edge'), ('L_t', 'tag_edge'), ('z_a', 'z_a'), ('h_1
               ('CRLB Ephi', 'crlb_rotation'), ('Rem.3', 'approx_rotation')]
 
 
-def format_rows(rows, first=None) -> str:
+def format_rows(rows, first: Optional[Tuple[str, str]] = None) -> str:
     """Return a fixed-width table of evaluated rows (errors in m and rad)."""
     cols = ([first] if first else []) + ROW_FORMAT
     lines = [''.join(_cell(h) for h, _ in cols) + _cell('conv %')]
@@ -481,7 +482,7 @@ def _finish(args, payload, rows, columns, plot) -> None:
 
 
 # ----------------------------------------------------------------------------- main
-def main(argv=None) -> int:
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the planner command line; return the exit status."""
     try:
         args = build_parser().parse_args(argv)

@@ -28,7 +28,8 @@ def pyplot():
 
 # ----------------------------------------------------------------------------- planner
 def _heat_panels(axes, layout: Layout, half_width: float, study: deploy.Study, altitude: float,
-                 title: str, rings: Sequence[float] = (), levels=None) -> None:
+                 title: str, rings: Sequence[float] = (),
+                 levels: Optional[Sequence[float]] = None) -> None:
     xs, ys, et, ephi = deploy.heat_map(layout, half_width, altitude, study.rotations(),
                                        study.sigma)
     for ax, grid, name, unit, level in zip(axes, (et, ephi), ('E_t', 'E_phi'), ('m', 'rad'),

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Iterable, List, Optional, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from uwb_relpose import geometry
 
@@ -295,7 +296,8 @@ def _not_backwards(t_ns: int, rows, strict_increase: bool) -> None:
                           f'{_format_ns(last)} (time going backwards; sort the file by t)')
 
 
-def read_ranges_csv(path, tag_ids: Sequence[str] = None, anchor_ids: Sequence[str] = None,
+def read_ranges_csv(path, tag_ids: Optional[Sequence[str]] = None,
+                    anchor_ids: Optional[Sequence[str]] = None,
                     strict: bool = False) -> RangeRecording:
     """Read a ranges CSV; ids outside tag_ids / anchor_ids (when given) are bad rows."""
     tags = None if tag_ids is None else list(tag_ids)
@@ -426,7 +428,7 @@ def _number(v: float) -> str:
 
 
 def write_ranges_csv(path, t, tag_ids: Sequence[str], anchor_ids: Sequence[str], ranges,
-                     sigma=None, comment: str = '') -> None:
+                     sigma: Optional[ArrayLike] = None, comment: str = '') -> None:
     """Write range rows; t: float seconds or int nanoseconds per row; sigma NaN/None: blank."""
     n = len(tag_ids)
     ranges = np.asarray(ranges, float).reshape(n)
@@ -570,7 +572,7 @@ def event_order(*stamps) -> tuple:
     return stream[order], row[order], t[order]
 
 
-def main(argv=None) -> int:
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the CSV <-> rosbag2 converter (uwb_relpose.bag, imported only here)."""
     from uwb_relpose import bag
     return bag.main(argv)

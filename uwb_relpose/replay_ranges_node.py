@@ -13,6 +13,7 @@ end of the files unless `loop` is set. Formats: doc/recorded_data.md.
 """
 
 import copy
+from typing import List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
@@ -281,7 +282,7 @@ class ReplayRangesNode(Node):
             hardware_id='uwb_relpose_replay'))
 
 
-def main(args=None) -> int:
+def main(args: Optional[List[str]] = None) -> int:
     """Run the replay node until the end of the files (or Ctrl-C); 2 on a start-up error."""
     return nc.run_node(ReplayRangesNode, args)
 

@@ -1,8 +1,10 @@
 """Simulated relative motion and UWB ranging (pure numpy; sim_ranges is its thin ROS wrapper)."""
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from uwb_relpose import geometry
 from uwb_relpose.layout import Layout
@@ -122,7 +124,8 @@ class RangeSimulator:
     range is longer by an exponential amount of mean `nlos_mean`), and dropouts (NaN).
     """
 
-    def __init__(self, layout: Layout, sigma: float = 0.05, seed: int = 0, bias=None,
+    def __init__(self, layout: Layout, sigma: float = 0.05, seed: int = 0,
+                 bias: Optional[ArrayLike] = None,
                  nlos_probability: float = 0.0, nlos_mean: float = 1.0,
                  dropout_probability: float = 0.0):
         if not np.isfinite(sigma) or sigma < 0.0:

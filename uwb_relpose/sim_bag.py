@@ -15,6 +15,7 @@ truth.csv, gravity.csv) by converting the bag, so both hold the same data.
 import argparse
 from pathlib import Path
 import sys
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -179,7 +180,7 @@ def run(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Parse the command line, run, and map bad input to one line on stderr and exit 2."""
     return run_main(PROG, build_parser, run, (UsageError, LayoutError, RecordingError), argv)
 

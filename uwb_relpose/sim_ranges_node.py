@@ -1,5 +1,7 @@
 """sim_ranges: publish simulated UWB ranges (one sensor_msgs/Range per pair) and the true pose."""
 
+from typing import List, Optional
+
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 import numpy as np
@@ -248,7 +250,7 @@ class SimRobot:
         return self.turn @ pos, self.turn @ rot
 
 
-def main(args=None) -> int:
+def main(args: Optional[List[str]] = None) -> int:
     """Run the sim_ranges node."""
     return nc.run_node(SimRangesNode, args)
 
