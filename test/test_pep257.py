@@ -1,15 +1,11 @@
 """Check the docstrings with ament_pep257, as a ROS 2 ament_python package does."""
 
 import os
-from pathlib import Path
 
 from ament_pep257.main import main
+from lint_scope import NOT_SOURCE, python_sources, REPO
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-# The repository is its own colcon workspace, so colcon's output sits inside it (ament_pep257
-# already skips hidden folders such as .venv).
-NOT_SOURCE = ['build', 'install', 'log']
 # TODO(lead): remove once linted
 NOT_YET_LINTED = ['uwb_relpose/solver.py', 'uwb_relpose/tracker.py', 'uwb_relpose/evaluate.py',
                   'benchmark/bench_core.py', 'benchmark/bench_real_array.py',
@@ -26,6 +22,4 @@ def test_pep257(monkeypatch, capsys):
                if line.startswith('checking ')}
     assert rc == 0, 'Found code style errors / warnings:\n' + err
     # A linter that looked at the wrong files would pass without having checked anything.
-    assert 'uwb_relpose/geometry.py' in checked and 'test/test_pep257.py' in checked
-    assert not [f for f in checked if f.split(os.sep)[0] in NOT_SOURCE + ['.venv']]
-    assert not set(NOT_YET_LINTED) & checked
+    assert checked == python_sources(NOT_YET_LINTED)
