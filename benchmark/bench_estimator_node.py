@@ -1,4 +1,5 @@
-"""Benchmark the installed estimator node: throughput, latency and CPU, one or N robots.
+"""
+Benchmark the installed estimator node: throughput, latency and CPU, one or N robots.
 
 Run inside the built environment (tools/env.sh sourced):
 
@@ -26,6 +27,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import Optional
 
 import numpy as np
 import yaml
@@ -33,12 +35,12 @@ import yaml
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 50))
 
-import rclpy  # noqa: E402
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402, I100
 from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: E402
+import rclpy  # noqa: E402
 from sensor_msgs.msg import Range  # noqa: E402
 
-from uwb_relpose import Layout, geometry  # noqa: E402
+from uwb_relpose import geometry, Layout  # noqa: E402
 from uwb_relpose import node_common as nc  # noqa: E402
 from uwb_relpose.model import predict_ranges  # noqa: E402
 
@@ -82,7 +84,8 @@ def write_params(path: Path, layouts: dict, fleet: bool) -> None:
     path.write_text(yaml.safe_dump({'/**': {'ros__parameters': params}}))
 
 
-def start_estimators(install: Path, layouts: dict, fleet: bool, tmp: Path, profile=None):
+def start_estimators(install: Path, layouts: dict, fleet: bool, tmp: Path,
+                     profile: Optional[str] = None):
     """Start one N-robot estimator, or one single-robot estimator per robot (namespaced)."""
     exe = install / 'uwb_relpose/lib/uwb_relpose/estimator'
     share = install / 'uwb_relpose/share/uwb_relpose/config'
@@ -239,7 +242,7 @@ def report(label: str, f: dict, args) -> None:
 
 def main() -> int:
     """Run the benchmark and print its figures."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('--seconds', type=float, default=20.0)
     ap.add_argument('--rate', type=float, default=100.0, help='epochs/s per robot')
     ap.add_argument('--layout', choices=sorted(LAYOUTS), default='paper')

@@ -1,4 +1,5 @@
-"""Per-link range calibration from a recorded session at known poses.
+"""
+Per-link range calibration from a recorded session at known poses.
 
     python -m uwb_relpose.calibrate --layout LAYOUT.yaml (--ranges R.csv | --bag BAG)
         (--truth T.csv | --pose X Y Z QX QY QZ QW) --out CAL.yaml [--strict]
@@ -15,9 +16,9 @@ import argparse
 import datetime
 from pathlib import Path
 import sys
+from typing import Optional, Sequence
 
 import numpy as np
-import yaml
 
 from uwb_relpose.calibration import (estimate_calibration, layout_fingerprint,
                                      LinkCalibration, MIN_SAMPLES_FOR_SIGMA)
@@ -28,12 +29,14 @@ from uwb_relpose.layout import Layout, LayoutError
 from uwb_relpose.layout_io import load_layout
 from uwb_relpose.recording import (constant_truth, interpolate_truth, range_matrix,
                                    RangeRecording, RecordingError, TruthRecording)
+import yaml
 
 PROG = 'uwb_relpose calibrate'
 
 
 def calibrate(layout: Layout, ranges: RangeRecording, truth: TruthRecording):
-    """Return (LinkCalibration, counts dict) from ranges and the truth at each range's time.
+    """
+    Return (LinkCalibration, counts dict) from ranges and the truth at each range's time.
 
     Rows outside the truth's time span and NaN / inf / negative ranges are not used (counted);
     so are, from a bag, ranges outside their message's [min_range, max_range] and frame ids
@@ -150,7 +153,7 @@ def run(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Parse the command line, run, and map bad input to one line on stderr and exit 2."""
     return run_main(PROG, build_parser, run, (UsageError, LayoutError, RecordingError), argv)
 

@@ -2,9 +2,8 @@
 
 from pathlib import Path
 
-import yaml
-
 from uwb_relpose.layout import Layout, LayoutError
+import yaml
 
 LAYOUT_KEYS = ('tag_ids', 'tag_positions', 'anchor_ids', 'anchor_positions')
 
@@ -45,7 +44,8 @@ def load_layout(path) -> Layout:
 
 
 def layout_yaml(layout: Layout, comment: str = '') -> str:
-    """Return a params file text with the layout under `/**` (read by both nodes).
+    """
+    Return a params file text with the layout under `/**` (read by both nodes).
 
     Positions are written to the micrometre: readable files, and far below any UWB accuracy.
     """

@@ -4,17 +4,18 @@ import copy
 import os
 import signal
 import sys
+from typing import List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Pose
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
+import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.parameter import Parameter
-from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import qos_profile_sensor_data, QoSProfile
+from rclpy.signals import SignalHandlerOptions
 
 from uwb_relpose import geometry
 from uwb_relpose.fleet import check_robot_names, Fleet, fleet_from_parameters, Robot
@@ -37,8 +38,8 @@ class StartupError(Exception):
     """A bad parameter at start-up: main() prints the one-line message and exits 2."""
 
 
-def descriptor(name: str, text: str, read_only: bool = True, lo: float = None,
-               hi: float = None, integer: bool = False) -> ParameterDescriptor:
+def descriptor(name: str, text: str, read_only: bool = True, lo: Optional[float] = None,
+               hi: Optional[float] = None, integer: bool = False) -> ParameterDescriptor:
     """Return a ParameterDescriptor so `ros2 param describe` explains the parameter."""
     d = ParameterDescriptor(name=name, description=text, read_only=read_only)
     if lo is not None:
@@ -84,7 +85,8 @@ def declare_layout(node) -> Layout:
 
 
 def declare_fleet(node, tracked_frame: str = 'tracked') -> Fleet:
-    """Declare `robots` and the layout parameters of every robot; return the checked Fleet.
+    """
+    Declare `robots` and the layout parameters of every robot; return the checked Fleet.
 
     With `robots` empty this is the single-robot layout of declare_layout(), unchanged, whose
     robot takes the node's own tracked_frame parameter.
@@ -132,7 +134,8 @@ def _declare_array(node, name: str, ptype, text: str):
 
 
 def ranges_qos(layout) -> QoSProfile:
-    """Return qos_profile_sensor_data with a history deep enough for bursts of ranges.
+    """
+    Return qos_profile_sensor_data with a history deep enough for bursts of ranges.
 
     The stock depth of 5 drops most of an epoch when a driver (or sim_ranges' burst schedule)
     sends all m x n pairs at once; 4 epochs of history keep them while staying best-effort.
@@ -234,7 +237,8 @@ WARN = DiagnosticStatus.WARN[0] if isinstance(DiagnosticStatus.WARN, bytes) else
 
 
 def make_executor():
-    """Return the executor for the nodes: rclpy's EventsExecutor where available.
+    """
+    Return the executor for the nodes: rclpy's EventsExecutor where available.
 
     The default SingleThreadedExecutor rebuilds its wait set in Python for every callback,
     which at 1,200 ranges/s costs more CPU than the solves; the events executor dispatches
@@ -250,8 +254,9 @@ def make_executor():
     return SingleThreadedExecutor()
 
 
-def run_node(node_class, args=None) -> int:
-    """Run a node the Jazzy-demo way; a StartupError is one line on stderr and exit code 2.
+def run_node(node_class, args: Optional[List[str]] = None) -> int:
+    """
+    Run a node the Jazzy-demo way; a StartupError is one line on stderr and exit code 2.
 
     A node with a `finished()` method (a replay at its end, a timed monitor) ends the loop
     when it returns True; its `exit_code` attribute (default 0) is returned.

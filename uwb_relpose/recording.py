@@ -1,4 +1,5 @@
-"""Recorded sessions as CSV files: ranges, truth, gravity, priors (pure; see recorded_data.md).
+"""
+Recorded sessions as CSV files: ranges, truth, gravity, priors (pure; see recorded_data.md).
 
 Four plain CSV formats, each with a required header line, `#` comment lines and blank lines
 allowed, no quoting (ids contain no commas or colons), times `t` in seconds of any epoch:
@@ -30,6 +31,7 @@ from pathlib import Path
 from typing import Iterable, List, Optional, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from uwb_relpose import geometry
 
@@ -71,7 +73,8 @@ class RangeRecording:
     stamp_ns: np.ndarray        # (K,) int64 nanoseconds, parsed exactly from the text of t
     tag_id: List[str]
     anchor_id: List[str]
-    range: np.ndarray           # (K,) metres (NaN / inf are kept: the estimator rejects them)
+    # The name is the CSV column's and sensor_msgs/Range's, so it shadows the builtin here.
+    range: np.ndarray  # noqa: A003  (K,) metres (NaN / inf are kept: the estimator rejects them)
     sigma: np.ndarray           # (K,) metres, NaN where blank or 0 (use range_sigma)
     line: np.ndarray            # (K,) line number of each row in the file
     problems: List[RowProblem] = field(default_factory=list)
@@ -140,7 +143,8 @@ class GravityRecording:
 
 @dataclass
 class ImuRecording:
-    """sensor_msgs/Imu inputs of the host and tracked robots as the estimator takes them.
+    """
+    sensor_msgs/Imu inputs of the host and tracked robots as the estimator takes them.
 
     orientation is NaN on the rows without one (orientation_covariance[0] < 0 on the wire);
     nothing is validated here: the Tracker rejects and counts bad values as it does live.
@@ -292,7 +296,8 @@ def _not_backwards(t_ns: int, rows, strict_increase: bool) -> None:
                           f'{_format_ns(last)} (time going backwards; sort the file by t)')
 
 
-def read_ranges_csv(path, tag_ids: Sequence[str] = None, anchor_ids: Sequence[str] = None,
+def read_ranges_csv(path, tag_ids: Optional[Sequence[str]] = None,
+                    anchor_ids: Optional[Sequence[str]] = None,
                     strict: bool = False) -> RangeRecording:
     """Read a ranges CSV; ids outside tag_ids / anchor_ids (when given) are bad rows."""
     tags = None if tag_ids is None else list(tag_ids)
@@ -363,7 +368,8 @@ def read_gravity_csv(path, strict: bool = False) -> GravityRecording:
 
 
 def read_prior_csv(path, strict: bool = False) -> PriorRecording:
-    """Read a prior CSV: a pose of FB in FG and its diagonal covariance per row.
+    """
+    Read a prior CSV: a pose of FB in FG and its diagonal covariance per row.
 
     Variances are m^2 / rad^2 in wire order; one >= UNKNOWN_VARIANCE leaves that DOF free. A
     zero quaternion or a variance that is not a positive number is a bad row.
@@ -422,7 +428,7 @@ def _number(v: float) -> str:
 
 
 def write_ranges_csv(path, t, tag_ids: Sequence[str], anchor_ids: Sequence[str], ranges,
-                     sigma=None, comment: str = '') -> None:
+                     sigma: Optional[ArrayLike] = None, comment: str = '') -> None:
     """Write range rows; t: float seconds or int nanoseconds per row; sigma NaN/None: blank."""
     n = len(tag_ids)
     ranges = np.asarray(ranges, float).reshape(n)
@@ -489,7 +495,8 @@ def constant_truth(position, quaternion, path: str = '--pose') -> TruthRecording
 
 
 def interpolate_truth(times, truth: TruthRecording):
-    """Return (positions (K, 3), rotations (K, 3, 3), valid (K,)) of the truth at times.
+    """
+    Return (positions (K, 3), rotations (K, 3, 3), valid (K,)) of the truth at times.
 
     times: float seconds, or integer nanoseconds (compared exactly with the truth's stamps, so
     a pose stamped at the last truth row is inside the span; float seconds may miss it by an
@@ -527,7 +534,8 @@ def interpolate_truth(times, truth: TruthRecording):
 
 
 def range_matrix(layout, recording: RangeRecording):
-    """Return per-row (K, m, n) ranges, NaN but for the row's own pair, and the pair indices.
+    """
+    Return per-row (K, m, n) ranges, NaN but for the row's own pair, and the pair indices.
 
     Rows with an id outside the layout get index -1 and an all-NaN matrix.
     """
@@ -550,7 +558,8 @@ def report_problems(problems: Sequence[RowProblem], stream, limit: int = 10) -> 
 
 
 def event_order(*stamps) -> tuple:
-    """Return (stream, row, stamp) arrays that visit the rows of several streams in time order.
+    """
+    Return (stream, row, stamp) arrays that visit the rows of several streams in time order.
 
     stamps: one int64 ns array per stream. At equal stamps the earlier stream comes first
     (the replay node publishes truth and gravity before the ranges of the same instant) and
@@ -563,7 +572,7 @@ def event_order(*stamps) -> tuple:
     return stream[order], row[order], t[order]
 
 
-def main(argv=None) -> int:
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the CSV <-> rosbag2 converter (uwb_relpose.bag, imported only here)."""
     from uwb_relpose import bag
     return bag.main(argv)

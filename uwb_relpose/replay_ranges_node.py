@@ -1,4 +1,5 @@
-"""replay_ranges: publish a recorded ranges CSV (and its truth and gravity) as live topics.
+"""
+replay_ranges: publish a recorded ranges CSV (and its truth and gravity) as live topics.
 
     ros2 run uwb_relpose replay_ranges --ros-args -p ranges_file:=R.csv \
         [-p truth_file:=T.csv] [-p imu_file:=G.csv] [-p prior_file:=P.csv] \
@@ -12,6 +13,7 @@ end of the files unless `loop` is set. Formats: doc/recorded_data.md.
 """
 
 import copy
+from typing import List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
@@ -280,7 +282,7 @@ class ReplayRangesNode(Node):
             hardware_id='uwb_relpose_replay'))
 
 
-def main(args=None) -> int:
+def main(args: Optional[List[str]] = None) -> int:
     """Run the replay node until the end of the files (or Ctrl-C); 2 on a start-up error."""
     return nc.run_node(ReplayRangesNode, args)
 

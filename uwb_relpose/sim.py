@@ -1,8 +1,10 @@
 """Simulated relative motion and UWB ranging (pure numpy; sim_ranges is its thin ROS wrapper)."""
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from uwb_relpose import geometry
 from uwb_relpose.layout import Layout
@@ -114,14 +116,16 @@ class Motion:
 
 
 class RangeSimulator:
-    """Noisy ranges for every tag-anchor pair at given poses (eq. 2-3 plus radio effects).
+    """
+    Noisy ranges for every tag-anchor pair at given poses (eq. 2-3 plus radio effects).
 
     Besides the paper's Gaussian noise it can add what real links show: a constant bias per
     link (m, n), one-sided non-line-of-sight outliers (with probability `nlos_probability` a
     range is longer by an exponential amount of mean `nlos_mean`), and dropouts (NaN).
     """
 
-    def __init__(self, layout: Layout, sigma: float = 0.05, seed: int = 0, bias=None,
+    def __init__(self, layout: Layout, sigma: float = 0.05, seed: int = 0,
+                 bias: Optional[ArrayLike] = None,
                  nlos_probability: float = 0.0, nlos_mean: float = 1.0,
                  dropout_probability: float = 0.0):
         if not np.isfinite(sigma) or sigma < 0.0:
@@ -160,7 +164,8 @@ class RangeSimulator:
 
 
 def gravity_up(rotation, noise: float, rng) -> tuple:
-    """Return noisy unit up vectors (host in FG, tracked in FB) for a level host.
+    """
+    Return noisy unit up vectors (host in FG, tracked in FB) for a level host.
 
     noise: std (rad) of each robot's tilt error, applied as a small random rotation.
     """

@@ -1,4 +1,5 @@
-"""Simulate a session straight into a rosbag2: ranges, ground truth and Imu, no ROS needed.
+"""
+Simulate a session straight into a rosbag2: ranges, ground truth and Imu, no ROS needed.
 
     python -m uwb_relpose.sim_bag --layout config/layout.yaml --params config/sim_ranges.yaml
         --duration 60 --out sim_bag [--storage mcap] [--csv-dir DIR] [--start 100]
@@ -14,6 +15,7 @@ truth.csv, gravity.csv) by converting the bag, so both hold the same data.
 import argparse
 from pathlib import Path
 import sys
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -40,7 +42,8 @@ MOTION_KEYS = ('motion', 'position', 'rpy', 'radius', 'angular_speed', 'altitude
 
 
 def simulate_session(layout: Layout, params: dict, duration: float, start_ns: int = 0):
-    """Return (RangeRecording, TruthRecording, ImuRecording or None) of a simulated session.
+    """
+    Return (RangeRecording, TruthRecording, ImuRecording or None) of a simulated session.
 
     params: sim_ranges parameters (missing ones take the node's defaults). As the node: one
     truth pose per epoch (at its first slot), a lost range (dropout) or one beyond
@@ -177,7 +180,7 @@ def run(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Parse the command line, run, and map bad input to one line on stderr and exit 2."""
     return run_main(PROG, build_parser, run, (UsageError, LayoutError, RecordingError), argv)
 
