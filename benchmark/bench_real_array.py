@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Benchmark the honesty of the published pose on a realistic flat-array session (simulated).
+"""
+Benchmark the honesty of the published pose on a realistic flat-array session (simulated).
 
 The setup imitates recorded UWB data of two ground robots that each carry a flat hexagon of six
 radios (0.32 m radius): 36 ranges per 1-s epoch, robots 2-10 m apart, the tracked robot about
@@ -15,7 +16,8 @@ poses against the truth:
 Printed per configuration: translation and rotation median / mean, the share of published poses
 inside the chi-square(6) 95% bound of the published covariance, the mean NEES, the share of
 epochs published, on the wrong mirror twin (evaluate's definition: clearly nearer the truth's
-mirror image than the truth), flagged ambiguous, and on the wrong twin without the flag. The targets are printed beside them; nothing is asserted.
+mirror image than the truth), flagged ambiguous, and on the wrong twin without the flag. The
+targets are printed beside them; nothing is asserted.
 
     python benchmark/bench_real_array.py               # 600 epochs per configuration
     python benchmark/bench_real_array.py --epochs 3000
@@ -27,7 +29,7 @@ import time
 import numpy as np
 from scipy.stats import chi2
 
-from uwb_relpose import Layout, geometry
+from uwb_relpose import geometry, Layout
 from uwb_relpose.calibration import estimate_calibration
 from uwb_relpose.evaluate import on_wrong_twin
 from uwb_relpose.model import predict_ranges
@@ -49,7 +51,7 @@ TARGETS = {'inside': 0.85, 'nees': 2.0, 'wrong_unflagged': 0.0,
 
 
 def hexagon() -> np.ndarray:
-    """Return the six radio positions of the flat hexagon (z = 0)."""
+    """Return the six radio positions of the flat hexagon in its z = 0 plane."""
     ang = np.arange(6) * np.pi / 3
     return np.stack([RADIUS * np.cos(ang), RADIUS * np.sin(ang), 0 * ang], -1)
 
@@ -88,7 +90,7 @@ class Radio:
         self.sigma = REAL_SIGMA * np.exp(0.25 * rng.standard_normal(shape))
 
     def ranges(self, pos, rot, rng) -> np.ndarray:
-        """Return noisy ranges (K, m, n) at the poses."""
+        """Return noisy (K, m, n) ranges at the poses."""
         d = predict_ranges(self.layout.tags, self.layout.anchors, pos, rot)
         out = d + self.bias + self.sigma * rng.standard_normal(d.shape)
         hit = rng.random(d.shape) < NLOS_P
@@ -162,7 +164,7 @@ def score(layout, pos, rot, outs):
 
 def main() -> None:
     """Run every configuration and print the table."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('--epochs', type=int, default=600, help='epochs per session (1 s each)')
     ap.add_argument('--seed', type=int, default=7)
     ap.add_argument('--only', default='', help='comma-separated configuration names to run')

@@ -11,8 +11,7 @@ import pytest
 
 # TODO(lead): remove once linted
 NOT_YET_LINTED = ['./uwb_relpose/solver.py', './uwb_relpose/tracker.py',
-                  './uwb_relpose/evaluate.py', './benchmark/bench_core.py',
-                  './benchmark/bench_real_array.py', './test/test_honest.py']
+                  './benchmark/bench_core.py']
 
 
 def single_process_config(tmp_path: Path) -> Path:

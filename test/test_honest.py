@@ -1,10 +1,14 @@
-"""An honest published covariance: link-bias consider term, twin policy, unobservable epochs,
-and the 4-DOF and half-space defects."""
+"""
+Check that the published covariance is honest.
+
+The link-bias consider term, the twin policy, unobservable epochs, and the 4-DOF and
+half-space defects.
+"""
 
 import numpy as np
 import pytest
 
-from uwb_relpose import Layout, crlb_covariance, estimate_pose, geometry
+from uwb_relpose import estimate_pose, geometry, Layout
 from uwb_relpose.model import predict_ranges
 from uwb_relpose.tracker import Tracker, TrackerConfig
 

@@ -7,9 +7,8 @@ from lint_scope import NOT_SOURCE, python_sources, REPO
 import pytest
 
 # TODO(lead): remove once linted
-NOT_YET_LINTED = ['uwb_relpose/solver.py', 'uwb_relpose/tracker.py', 'uwb_relpose/evaluate.py',
-                  'benchmark/bench_core.py', 'benchmark/bench_real_array.py',
-                  'test/test_honest.py']
+NOT_YET_LINTED = ['uwb_relpose/solver.py', 'uwb_relpose/tracker.py',
+                  'benchmark/bench_core.py']
 
 
 @pytest.mark.linter

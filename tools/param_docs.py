@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Write doc/parameters.md from the nodes' own parameter declarations and descriptors.
+"""
+Write doc/parameters.md from the nodes' own parameter declarations and descriptors.
 
 Each node is instantiated in a private rclpy context (localhost discovery, so nothing leaves
 the machine); the defaults are recorded as the node declares them, the type, range, read-only

@@ -1,4 +1,5 @@
-"""Offline evaluation of a recorded session: the estimator's poses from a ranges CSV, scored.
+"""
+Offline evaluation of a recorded session: the estimator's poses from a ranges CSV, scored.
 
     python -m uwb_relpose.evaluate --layout LAYOUT.yaml (--ranges R.csv | --bag BAG)
         [--truth T.csv] [--imu G.csv] [--prior P.csv] [--topic ROLE=NAME]
@@ -16,7 +17,7 @@ from dataclasses import dataclass, field, fields, replace
 import math
 from pathlib import Path
 import sys
-from typing import Optional, Union
+from typing import List, Optional, TextIO, Union
 
 import numpy as np
 from scipy.stats import chi2
@@ -97,7 +98,8 @@ class Scores:
 
 # ----------------------------------------------------------------------------- core
 def config_from_parameters(params: dict) -> TrackerConfig:
-    """Return the TrackerConfig of an estimator params dict (fields that exist; others kept).
+    """
+    Return the TrackerConfig of an estimator params dict (fields that exist; others kept).
 
     Types follow the defaults: a YAML `1` for a float setting is 1.0, `6.0` for dof is refused.
     """
@@ -133,7 +135,8 @@ def _coerce(name: str, value, default):
 
 def feed_prior(tracker: Tracker, frame_id: str, position, quaternion, covariance,
                stamp: int, host_frame: str = 'host'):
-    """Give one uwb/prior message to the tracker as the node's `_on_prior` does.
+    """
+    Give one uwb/prior message to the tracker as the node's `_on_prior` does.
 
     Return None if accepted, else the reason (counted in tracker.rejected_inputs).
     """
@@ -151,14 +154,15 @@ def feed_prior(tracker: Tracker, frame_id: str, position, quaternion, covariance
     return reason
 
 
-def run_tracker(layout: Layout, ranges: RangeRecording, config: TrackerConfig = None,
+def run_tracker(layout: Layout, ranges: RangeRecording, config: Optional[TrackerConfig] = None,
                 calibration: Optional[LinkCalibration] = None, epoch_mode: str = 'all_pairs',
                 rate: float = 10.0, min_range: float = DEFAULT_MIN_RANGE,
                 max_range: float = DEFAULT_MAX_RANGE,
                 gravity: Optional[Union[GravityRecording, ImuRecording]] = None,
                 imu_lowpass: Optional[float] = None, prior: Optional[PriorRecording] = None,
-                host_frame: str = 'host', progress=None) -> Evaluation:
-    """Feed the rows to a Tracker as the estimator node does; return the published poses.
+                host_frame: str = 'host', progress: Optional[Progress] = None) -> Evaluation:
+    """
+    Feed the rows to a Tracker as the estimator node does; return the published poses.
 
     Rows are visited in time order, gravity and priors before the ranges of the same stamp
     (the order the replay node publishes them in). all_pairs: each range goes through
@@ -253,7 +257,8 @@ def run_tracker(layout: Layout, ranges: RangeRecording, config: TrackerConfig = 
 
 
 def score(evaluation: Evaluation, truth: TruthRecording) -> Scores:
-    """Return the errors and NEES of each pose against the truth interpolated at its stamp.
+    """
+    Return the errors and NEES of each pose against the truth interpolated at its stamp.
 
     NEES uses the error [t_hat - t, log(C_hat C^T)] (the left rotation error of doc/design.md) and
     the published covariance over the estimated axes (zero variance: not estimated, 4-DOF).
@@ -290,7 +295,8 @@ def score(evaluation: Evaluation, truth: TruthRecording) -> Scores:
 
 def on_wrong_twin(layout: Layout, estimate: np.ndarray, position: np.ndarray,
                   rotation: np.ndarray, apart: float = 0.3) -> np.ndarray:
-    """Return (K,) True where an estimate sits on the truth's mirror twin.
+    """
+    Return (K,) True where an estimate sits on the truth's mirror twin.
 
     That is: clearly nearer the mirror image of the true pose about the anchors' plane than
     the truth (within half the distance), where the two are more than `apart` metres apart
@@ -367,7 +373,7 @@ def write_epochs_csv(path, evaluation: Evaluation, scores: Optional[Scores] = No
 
 
 # ----------------------------------------------------------------------------- CLI helpers
-def read_recording(reader, path, strict: bool, stream=None, **kw):
+def read_recording(reader, path, strict: bool, stream: Optional[TextIO] = None, **kw):
     """Read a CSV with `reader`, print its skipped rows as warnings; RecordingError if unusable."""
     rec = reader(path, strict=strict, **kw)
     report_problems(rec.problems, stream or sys.stderr)
@@ -476,7 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help='per-link calibration made by `python -m uwb_relpose.calibrate` '
                    "(default: the params file's calibration_file, if any)")
     p.add_argument('--link-bias-sigma', type=nonnegative, default=None, metavar='M',
-                   help='std (m) of the uncalibrated links\' constant bias, carried into the '
+                   help="std (m) of the uncalibrated links' constant bias, carried into the "
                    'covariance (default: the params file, else 0.12; a calibration replaces it '
                    'per link)')
     p.add_argument('--params', metavar='ESTIMATOR.yaml',
@@ -621,7 +627,7 @@ def run(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
+def main(argv: Optional[List[str]] = None) -> int:
     """Parse the command line, run, and map bad input to one line on stderr and exit 2."""
     return run_main(PROG, build_parser, run, (UsageError, LayoutError, RecordingError), argv)
 
