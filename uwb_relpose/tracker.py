@@ -99,6 +99,23 @@ class TrackOutput:
     twin_unresolved: float = float('nan')   # s the mirror twin has been open (NaN: ruled out)
 
 
+@dataclass
+class SolveRequest:
+    """One epoch ready for estimate_pose: its arguments and what finish() needs besides."""
+
+    epoch: Epoch
+    kw: dict                            # estimate_pose keywords shared with the gate re-solve
+    need: int                           # fewest ranges the DOF needs
+    initial: Optional[tuple] = None     # warm start (position, rotation), None: uninformed
+    carry_resolution: bool = False
+
+    @property
+    def arguments(self) -> dict:
+        """Return estimate_pose's arguments for this epoch (all but the layout)."""
+        return dict(ranges=self.epoch.ranges, sigma=self.epoch.sigma, initial=self.initial,
+                    carry_resolution=self.carry_resolution, **self.kw)
+
+
 class Tracker:
     """Range intake, epoch assembly, warm-started solving and the publish decision."""
 
@@ -252,6 +269,21 @@ class Tracker:
         fresh_only: only this cycle's ranges (an epoch cut short by a lost message), so the
         pose is not a blend of two cycles.
         """
+        request = self.prepare(now, fresh_only)
+        if isinstance(request, TrackOutput):
+            return request
+        try:
+            result = estimate_pose(self.layout, **request.arguments)
+        except ValueError:                    # defensive: the buffer only passes valid data
+            result = None
+        return self.finish(request, result)
+
+    def prepare(self, now: int = None, fresh_only: bool = False):
+        """Take the current epoch and return its SolveRequest, or a TrackOutput saying why not.
+
+        The request holds estimate_pose's arguments, so a caller may solve many trackers'
+        requests together (uwb_relpose.batch) and hand each result back to finish().
+        """
         c = self.config
         if now is not None and not self.buffer.any_fresh():
             # A timer tick with nothing new: solving again would republish the same pose with
@@ -284,11 +316,20 @@ class Tracker:
                           tilt_sigma=c.gravity_sigma)
             else:
                 kw['tilt_sigma'] = c.level_sigma
+        return SolveRequest(epoch, kw, need, initial,
+                            initial is not None and self.twin_resolved)
+
+    def finish(self, request: 'SolveRequest', result: Optional[PoseResult]) -> TrackOutput:
+        """Gate the request's result, decide whether to publish it and update the track.
+
+        result: estimate_pose's answer to request.arguments, or None if it refused them.
+        """
+        c = self.config
+        epoch = request.epoch
+        if result is None:
+            return self._skip(epoch.stamp, 'solver_input_error', epoch=epoch)
         try:
-            res = estimate_pose(self.layout, epoch.ranges, epoch.sigma, initial=initial,
-                                carry_resolution=initial is not None and self.twin_resolved,
-                                **kw)
-            res = self._gate(epoch, res, kw, need)
+            res = self._gate(epoch, result, request.kw, request.need)
         except ValueError:                    # defensive: the buffer only passes valid data
             return self._skip(epoch.stamp, 'solver_input_error', epoch=epoch)
         self.stats['solves'] += 1
