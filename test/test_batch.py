@@ -193,3 +193,69 @@ def test_a_tracker_listed_twice_is_refused():
     tr = make_trackers()['r1']
     with pytest.raises(ValueError, match='appears twice'):
         solve_trackers([(tr, 1), (tr, 1)])
+
+
+@pytest.fixture
+def fleet():
+    """Return test_multi_robot's three-robot node helpers and a private ROS session."""
+    # Imported here so the core tests above run where rclpy is missing (ros_helpers skips).
+    import test_multi_robot as mr
+    session = mr.RosSession()
+    yield mr, session
+    session.close()
+
+
+def test_timer_mode_publishes_every_robots_pose(fleet):
+    mr, ros = fleet
+    est, feeder = mr.start(ros, epoch_mode='timer', rate=20.0)
+    for r in mr.ROBOTS:
+        feeder.send_epoch(r)
+    # Every range taken by a tick (none fresh left), and a pose out for every robot.
+    trackers = [t.tracker for t in est.tracks]
+    assert ros.spin_until(lambda: all(t.buffer.accepted == 12 and not t.buffer.any_fresh()
+                                      for t in trackers), 10.0)
+    assert ros.spin_until(lambda: all(feeder.poses[r] for r in mr.ROBOTS), 5.0), \
+        {r: len(v) for r, v in feeder.poses.items()}
+    for r in mr.ROBOTS:
+        pos, rot = mr.nc.pose_arrays(feeder.poses[r][-1].pose.pose)
+        # Noise-free ranges rounded to float32 on the wire (see test_nodes): 1e-4 m / rad.
+        assert np.allclose(pos, mr.POSES[r][0], atol=1e-4), r
+        assert geometry.rotation_error(mr.POSES[r][1], rot) < 1e-4, r
+
+
+def test_one_timer_tick_solves_the_three_robots_in_one_batch(fleet, monkeypatch):
+    mr, ros = fleet
+    sizes = []
+    solve = batch._solve
+
+    def counting(layout, d, *args):
+        sizes.append(len(d))
+        return solve(layout, d, *args)
+
+    monkeypatch.setattr(batch, '_solve', counting)
+    # Ranges stay fresh for a minute, and the tick is called here (its timer stopped), so
+    # the test does not depend on when the timer fires on a loaded machine.
+    est, feeder = mr.start(ros, epoch_mode='timer', rate=1.0, max_range_age=60.0)
+    est.solve_timer.cancel()
+    for r in mr.ROBOTS:
+        feeder.send_epoch(r)
+    assert ros.spin_until(lambda: all(t.tracker.buffer.accepted == 12 for t in est.tracks),
+                          10.0)
+    est._on_timer()
+    assert sizes == [3], sizes
+    assert ros.spin_until(lambda: all(feeder.poses[r] for r in mr.ROBOTS), 5.0)
+    for r, track in zip(mr.ROBOTS, est.tracks):
+        assert track.tracker.stats['published'] == 1, r
+        msg = feeder.poses[r][-1]
+        pos, _ = mr.nc.pose_arrays(msg.pose.pose)
+        assert np.allclose(pos, mr.POSES[r][0], atol=1e-4), r
+        # The published covariance is what estimate_pose gives this robot's epoch alone (the
+        # noise-free ranges as float32 on the wire, the tracker's defaults, no gating).
+        c = TrackerConfig()
+        d = predict_ranges(PAPER.tags, PAPER.anchors, *mr.POSES[r]).astype(np.float32)
+        want = estimate_pose(track.tracker.layout, d.astype(float), c.range_sigma,
+                             loss=c.loss, loss_scale=c.loss_scale,
+                             link_bias_sigma=c.link_bias_sigma,
+                             unobservable_variance=c.unobservable_variance).covariance
+        assert np.allclose(np.array(msg.pose.covariance).reshape(6, 6), 0.5 * (want + want.T),
+                           rtol=0.0, atol=TOL), r

@@ -25,6 +25,7 @@ from visualization_msgs.msg import MarkerArray
 
 from uwb_relpose import markers
 from uwb_relpose import node_common as nc
+from uwb_relpose.batch import solve_trackers
 from uwb_relpose.crlb import AXIS_NAMES
 from uwb_relpose.fleet import Robot
 from uwb_relpose.tf_pose import pose_transform
@@ -374,10 +375,16 @@ class EstimatorNode(Node):
 
     def _on_timer(self) -> None:
         now = self._now()
-        for track in self.tracks:
-            if track.tracker.buffer.newest_stamp() is not None:
-                t0 = time.perf_counter()
-                self._emit(track, track.tracker.solve(now), t0)
+        tracks = [t for t in self.tracks if t.tracker.buffer.newest_stamp() is not None]
+        if not tracks:
+            return
+        # Every robot is solved at this tick, so the robots whose epochs can share a batched
+        # solve get one (same answers as one solve each). A robot's solve time is then the
+        # tick's, from its start to that robot's result: what its pose waited for.
+        t0 = time.perf_counter()
+        outputs = solve_trackers([(t.tracker, now) for t in tracks])
+        for track, out in zip(tracks, outputs):
+            self._emit(track, out, t0)
 
     # ------------------------------------------------------------------ outputs
     def _emit(self, track: RobotTrack, out, t0: float) -> None:
