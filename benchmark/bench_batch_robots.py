@@ -1,4 +1,5 @@
-"""Time N robots' epochs solved in one batch against N estimate_pose calls.
+"""
+Time N robots' epochs solved in one batch against N estimate_pose calls.
 
     python benchmark/bench_batch_robots.py [--robots 3] [--repeat 200] [--ticks 100]
 
@@ -66,13 +67,13 @@ def tick_times(lay: Layout, pos: np.ndarray, rot: np.ndarray, ticks: int, rng) -
 
 def main() -> int:
     """Time N single solves against one batch of N, per layout."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('--robots', type=int, default=3)
     ap.add_argument('--repeat', type=int, default=200)
     ap.add_argument('--ticks', type=int, default=100)
     args = ap.parse_args()
     rng = np.random.default_rng(0)
-    kw = dict(loss='huber', loss_scale=1.345)
+    kw = {'loss': 'huber', 'loss_scale': 1.345}
     for name, (lay, radius) in layouts().items():
         k = args.robots
         ang = 2 * np.pi * np.arange(k) / k

@@ -28,7 +28,7 @@ def robot_layout(r: str) -> Layout:
 
 def make_trackers() -> dict:
     # Warm starts survive the 1.5 s gap of the last tick; gravity and the prior do not.
-    cfg = dict(warm_start_timeout=2.0, imu_timeout=0.5, prior_timeout=1.0)
+    cfg = {'warm_start_timeout': 2.0, 'imu_timeout': 0.5, 'prior_timeout': 1.0}
     return {r: Tracker(robot_layout(r), TrackerConfig(**cfg)) for r in ROBOTS}
 
 
@@ -141,11 +141,11 @@ def test_estimate_pose_list_matches_estimate_pose_in_4dof_with_tilt_and_link_bia
         tilt = geometry.so3_exp(np.array([0.05 * k, -0.03, 0.0]))
         rot = geometry.so3_exp(np.array([0.0, 0.0, 0.7 * k])) @ tilt
         d = predict_ranges(PAPER.tags, PAPER.anchors, pos, rot) + rng.normal(size=(3, 4)) * 0.05
-        requests.append(dict(ranges=d, sigma=np.full((3, 4), 0.05 + 0.01 * k), dof=4,
-                             tilt=tilt, up=UP, tilt_sigma=0.03, loss='huber',
-                             link_bias_sigma=rng.uniform(0.05, 0.15, (3, 4)),
-                             initial=(pos + 0.05, rot), carry_resolution=bool(k % 2),
-                             unobservable_variance=1e6))
+        requests.append({'ranges': d, 'sigma': np.full((3, 4), 0.05 + 0.01 * k), 'dof': 4,
+                         'tilt': tilt, 'up': UP, 'tilt_sigma': 0.03, 'loss': 'huber',
+                         'link_bias_sigma': rng.uniform(0.05, 0.15, (3, 4)),
+                         'initial': (pos + 0.05, rot), 'carry_resolution': bool(k % 2),
+                         'unobservable_variance': 1e6})
     for request, got in zip(requests, estimate_pose_list(PAPER, requests)):
         same_result(estimate_pose(PAPER, **request), got, 'dof 4')
 
@@ -162,9 +162,9 @@ def test_estimate_pose_list_keeps_each_epochs_twin_resolution_on_flat_arrays():
         pos = np.array([3.0 - k, 1.0 + 0.5 * k, 0.8])
         rot = geometry.so3_exp(np.array([0.1, 0.0, 1.0 + 0.3 * k]))
         d = predict_ranges(lay.tags, lay.anchors, pos, rot) + rng.normal(size=(6, 6)) * 0.05
-        requests.append(dict(ranges=d, sigma=0.05, initial=(pos, rot), loss='huber',
-                             carry_resolution=k % 2 == 1, unobservable_variance=1e6,
-                             link_bias_sigma=0.12))
+        requests.append({'ranges': d, 'sigma': 0.05, 'initial': (pos, rot), 'loss': 'huber',
+                         'carry_resolution': k % 2 == 1, 'unobservable_variance': 1e6,
+                         'link_bias_sigma': 0.12})
     got = estimate_pose_list(lay, requests)
     for request, res in zip(requests, got):
         same_result(estimate_pose(lay, **request), res, 'flat')
@@ -176,7 +176,7 @@ def test_estimate_pose_list_keeps_each_epochs_twin_resolution_on_flat_arrays():
 def test_a_bad_request_fails_alone_with_its_own_error():
     d = predict_ranges(PAPER.tags, PAPER.anchors, *POSES['r1'])
     few = np.where(np.arange(12).reshape(3, 4) < 5, d, np.nan)
-    requests = [dict(ranges=d), dict(ranges=few), dict(ranges=d, sigma=-1.0)]
+    requests = [{'ranges': d}, {'ranges': few}, {'ranges': d, 'sigma': -1.0}]
     out = estimate_pose_list(PAPER, requests, errors='return')
     same_result(estimate_pose(PAPER, d), out[0], 'good')
     for k, request in ((1, requests[1]), (2, requests[2])):
@@ -186,7 +186,7 @@ def test_a_bad_request_fails_alone_with_its_own_error():
     with pytest.raises(ValueError, match='usable ranges'):
         estimate_pose_list(PAPER, requests)
     with pytest.raises(ValueError, match='unknown estimate_pose argument'):
-        estimate_pose_list(PAPER, [dict(ranges=d, sigmas=0.05)])
+        estimate_pose_list(PAPER, [{'ranges': d, 'sigmas': 0.05}])
 
 
 def test_a_tracker_listed_twice_is_refused():

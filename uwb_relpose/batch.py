@@ -1,4 +1,5 @@
-"""Many epochs of estimate_pose solved together: one batched solve per compatible group (pure).
+"""
+Many epochs of estimate_pose solved together: one batched solve per compatible group (pure).
 
 The estimator node in timer mode solves every robot at the same tick. Each robot's epoch is an
 estimate_pose call of its own; the solver's batched core solves K epochs in one pass of
@@ -6,6 +7,7 @@ vectorised iterations, so the epochs that can share a call (same settings, same 
 and priors, same tag/anchor geometry) are stacked and solved at once, each getting exactly the
 PoseResult its own estimate_pose call would have built.
 """
+
 
 from typing import List, Optional, Sequence, Tuple, Union
 
@@ -17,10 +19,11 @@ from uwb_relpose.solver import (_check_ranges, _solve, estimate_pose, layout_twi
 from uwb_relpose.tracker import Tracker, TrackOutput
 
 # estimate_pose's arguments after the layout, with its defaults.
-DEFAULTS = dict(sigma=0.05, initial=None, dof=6, tilt=None, loss='linear', loss_scale=1.345,
-                prior=None, gravity=None, half_space='auto', max_iterations=MAX_ITERATIONS,
-                link_bias_sigma=0.0, carry_resolution=False, unobservable_variance=None,
-                up=None, tilt_sigma=0.0)
+DEFAULTS = {'sigma': 0.05, 'initial': None, 'dof': 6, 'tilt': None, 'loss': 'linear',
+            'loss_scale': 1.345, 'prior': None, 'gravity': None, 'half_space': 'auto',
+            'max_iterations': MAX_ITERATIONS, 'link_bias_sigma': 0.0,
+            'carry_resolution': False, 'unobservable_variance': None, 'up': None,
+            'tilt_sigma': 0.0}
 ARGUMENTS = ('ranges',) + tuple(DEFAULTS)
 
 
@@ -60,16 +63,16 @@ def _stack(args: Sequence[dict], shape: tuple) -> dict:
         return tuple(np.stack([np.asarray(p[i], float).reshape(s) for p in parts])
                      for i, s in enumerate(shapes))
 
-    out = dict(d=np.stack([a['_d'] for a in args]), sigma=grid('sigma'),
-               link_bias_sigma=grid('link_bias_sigma'),
-               carry_resolution=np.array([bool(a['carry_resolution']) for a in args]),
-               initial=pair('initial', ((3,), (3, 3))),
-               prior=pair('prior', ((3,), (3, 3), (6, 6))),
-               gravity=pair('gravity', ((3,), (3,), ())),
-               tilt=None if first['tilt'] is None else np.stack(
-                   [np.asarray(a['tilt'], float).reshape(3, 3) for a in args]),
-               up=None if first['up'] is None else np.stack(
-                   [np.asarray(a['up'], float).reshape(3) for a in args]))
+    out = {'d': np.stack([a['_d'] for a in args]), 'sigma': grid('sigma'),
+           'link_bias_sigma': grid('link_bias_sigma'),
+           'carry_resolution': np.array([bool(a['carry_resolution']) for a in args]),
+           'initial': pair('initial', ((3,), (3, 3))),
+           'prior': pair('prior', ((3,), (3, 3), (6, 6))),
+           'gravity': pair('gravity', ((3,), (3,), ())),
+           'tilt': None if first['tilt'] is None else np.stack(
+               [np.asarray(a['tilt'], float).reshape(3, 3) for a in args]),
+           'up': None if first['up'] is None else np.stack(
+               [np.asarray(a['up'], float).reshape(3) for a in args])}
     for name in ('dof', 'loss', 'loss_scale', 'half_space', 'max_iterations',
                  'unobservable_variance', 'tilt_sigma'):
         out[name] = first[name]
@@ -114,7 +117,8 @@ def _alone(layout: Layout, a: dict) -> Union[PoseResult, ValueError]:
 
 def estimate_pose_list(layout: Layout, requests: Sequence[dict],
                        errors: str = 'raise') -> list:
-    """Return estimate_pose(layout, **request) for every request, solved in batched groups.
+    """
+    Return estimate_pose(layout, **request) for every request, solved in batched groups.
 
     requests: dicts of estimate_pose's arguments (ranges required, the rest its defaults).
     Epochs with the same settings (loss, loss_scale, dof, half_space, ...), the same kind of
@@ -158,7 +162,8 @@ def _geometry_key(layout: Layout) -> tuple:
 
 
 def solve_trackers(pairs: Sequence[Tuple[Tracker, Optional[int]]]) -> List[TrackOutput]:
-    """Solve each (tracker, now) pair's current epoch, batched; return their TrackOutputs.
+    """
+    Solve each (tracker, now) pair's current epoch, batched; return their TrackOutputs.
 
     Same outputs and tracker states as calling tracker.solve(now) for each pair in turn:
     each tracker prepares its request, the requests of trackers whose layouts have the same
