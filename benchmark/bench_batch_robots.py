@@ -1,14 +1,15 @@
 """
 Time N robots' epochs solved in one batch against N estimate_pose calls.
 
-    python benchmark/bench_batch_robots.py [--robots 3] [--repeat 200] [--ticks 100]
+    python benchmark/bench_batch_robots.py [--robots 3] [--repeat 200]
 
 The estimator node solves each robot with its own Tracker (estimate_pose per epoch). Robots
 whose tags have the same geometry could share one estimate_pose_batch call when their epochs
 complete together; this times both ways on the same warm-started epochs (paper and hexagon
 layouts, d as in the node benchmark), with the robust loss the node uses. It then times the
 node's timer tick: N Trackers (default settings, the robots' own tag ids on one geometry) fed
-the same noisy epochs, solved by N Tracker.solve calls or by one batch.solve_trackers.
+the same noisy epochs, solved by N Tracker.solve calls or by one batch.solve_trackers
+(--ticks 100 ticks).
 """
 
 import argparse
