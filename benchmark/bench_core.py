@@ -1,19 +1,31 @@
 #!/usr/bin/env python3
-"""Benchmark the core solver: speed vs a scipy baseline, global-optimum rate, efficiency.
+"""Benchmark the core solver: speed vs scipy and GTSAM, global-optimum rate, efficiency.
 
 Problems (one set, measured in one run): the paper's layout (3 tags x 4 anchors, regular,
 2.5 m edges), tracked robot at 10 m horizontal distance, random azimuth, altitude in
 [-2, 4] m, range noise sigma = 5 cm, and two orientation sets: (a) level robots with a random
-yaw, (b) uniformly random orientations. Prints figures and the targets beside them; asserts
-nothing except the correctness of the baseline's Jacobian.
+yaw, (b) uniformly random orientations. Besides: a flat 6-antenna array on both robots (the
+public data set's hexagon, 36 ranges) through the Tracker with its defaults, a cProfile of a
+warm single solve and of a hexagon Tracker epoch (where the time goes), and the start-up time
+of a fresh process. Prints figures and the targets beside them; asserts nothing except the
+correctness of the scipy baseline's Jacobian.
 
-    python benchmark/bench_core.py            # default run (about 1-3 minutes)
+GTSAM (the `gtsam` wheel, optional, benchmark-only) is a second baseline: the same epochs from
+the same warm start, one Pose3 with RangeFactorWithTransform3D per range (tag offsets as the
+body-to-sensor transform, anchors held fixed), Levenberg-Marquardt with GTSAM's defaults.
+Without the wheel that section is skipped with a note.
+
+    python benchmark/bench_core.py            # default run (about 2-4 minutes)
     python benchmark/bench_core.py --quick    # small sizes, a smoke test
 """
 
 import argparse
+import cProfile
+import io
 import os
 import platform
+import pstats
+import subprocess
 import sys
 import time
 
@@ -24,12 +36,22 @@ from scipy.spatial.transform import Rotation
 
 from uwb_relpose import (Layout, crlb_covariance, estimate_pose, estimate_pose_batch, geometry,
                          predict_ranges, ranges_and_jacobian, solver)
+from uwb_relpose.sim import Motion, MotionConfig, RangeSimulator
+from uwb_relpose.tracker import Tracker
+
+try:                      # optional baseline: pip install gtsam (not a package dependency)
+    import gtsam
+except ImportError as exc:
+    gtsam = None
+    GTSAM_MISSING = str(exc)
 
 SIGMA = 0.05
 DISTANCE = 10.0
 ALTITUDE = (-2.0, 4.0)
 WARM_OFFSET = (0.3, 0.1)          # metres, radians: the warm start's distance from the truth
 OPTIMUM_TOL = 1e-6                # chi-square slack for "landed on the best restart's cost"
+GTSAM_REL_TOL = 1e-9              # "ours at least as good as GTSAM": cost <= GTSAM's (1 + tol)
+HEX_RATE = 10.0                   # Hz, epoch rate of the simulated hexagon run
 
 
 # ----------------------------------------------------------------------------- problems
@@ -120,6 +142,180 @@ def check_scipy_jacobian(layout, rng):
         assert err < 1e-5, f'scipy baseline Jacobian off by {err:.2e}'
 
 
+# ----------------------------------------------------------------------------- GTSAM baseline
+class GtsamProblem:
+    """Eq. 2-9 as a GTSAM factor graph: one Pose3 (FB in FG), anchors fixed, one range factor each.
+
+    RangeFactorWithTransform3D(pose, anchor, d_ij, sigma, body_T_sensor = tag i's offset)
+    measures |pose * p_i - a_j|; the anchors are Point3 variables held by NonlinearEquality, so
+    the problem is exactly ours (same residuals, same weights), solved by GTSAM's LM.
+    """
+
+    def __init__(self, layout, sigma):
+        self.tags, self.anchors = layout.tags, layout.anchors
+        self.noise = gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+        self.offsets = [gtsam.Pose3(gtsam.Rot3(), p) for p in layout.tags]
+        self.pose_key = gtsam.symbol('x', 0)
+        self.anchor_keys = [gtsam.symbol('a', j) for j in range(len(layout.anchors))]
+        self.params = gtsam.LevenbergMarquardtParams()       # GTSAM's defaults
+
+    def solve(self, d, pos0, rot0):
+        """Return (position, rotation) from the warm start, building the graph per epoch."""
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        values.insert(self.pose_key, gtsam.Pose3(gtsam.Rot3(rot0), pos0))
+        for key, a in zip(self.anchor_keys, self.anchors):
+            values.insert(key, a)
+            graph.add(gtsam.NonlinearEqualityPoint3(key, a))
+        for i, offset in enumerate(self.offsets):
+            for j, key in enumerate(self.anchor_keys):
+                if np.isfinite(d[i, j]):
+                    graph.add(gtsam.RangeFactorWithTransform3D(self.pose_key, key, d[i, j],
+                                                               self.noise, offset))
+        out = gtsam.LevenbergMarquardtOptimizer(graph, values, self.params).optimize()
+        pose = out.atPose3(self.pose_key)
+        return np.asarray(pose.translation()), np.asarray(pose.rotation().matrix())
+
+
+def chi_square(layout, d, sigma, pos, rot):
+    """Return sum ((d - f) / sigma)^2 over the finite ranges: one metric for both solvers."""
+    r = (d - predict_ranges(layout.tags, layout.anchors, pos, rot)) / sigma
+    return float(np.nansum(r * r))
+
+
+def compare_gtsam(layout, prob, n):
+    """Time ours vs GTSAM on the first n epochs from the same warm start; compare their costs."""
+    d, (wp, wr) = prob['d'], prob['warm']
+    gt = GtsamProblem(layout, SIGMA)
+    ours, theirs = [None] * n, [None] * n
+
+    def run_ours(i):
+        res = estimate_pose(layout, d[i], SIGMA, initial=(wp[i], wr[i]))
+        ours[i] = (res.position, res.rotation)
+
+    def run_gtsam(i):
+        theirs[i] = gt.solve(d[i], wp[i], wr[i])
+
+    for fn in (run_ours, run_gtsam):          # one untimed pass: first-call costs aside
+        fn(0)
+    t_ours = time_singles(run_ours, n)
+    t_gtsam = time_singles(run_gtsam, n)
+    c_ours = np.array([chi_square(layout, d[i], SIGMA, *ours[i]) for i in range(n)])
+    c_gtsam = np.array([chi_square(layout, d[i], SIGMA, *theirs[i]) for i in range(n)])
+    return {'ours': t_ours, 'gtsam': t_gtsam, 'n': n,
+            'as_good': float(np.mean(c_ours <= c_gtsam * (1.0 + GTSAM_REL_TOL))),
+            'median_rel': float(np.median((c_ours - c_gtsam) / c_gtsam))}
+
+
+# ----------------------------------------------------------------------------- hexagon
+def hexagon_layout():
+    """Return the public data set's flat array: 6 radios per robot on a 0.32 m circle, z = 0."""
+    ang = np.arange(6) * np.pi / 3
+    hexa = np.stack([0.32 * np.cos(ang), 0.32 * np.sin(ang), 0 * ang], -1)
+    return Layout([f't{i}' for i in range(6)], hexa, [f'a{i}' for i in range(6)], hexa)
+
+
+def hexagon_epochs(layout, n, seed):
+    """Return n epochs (stamp ns, truth pos, truth rot, ranges (6, 6)) along the default circle."""
+    motion = Motion(MotionConfig(), seed=seed)
+    sim = RangeSimulator(layout, SIGMA, seed=seed)
+    out = []
+    for k in range(n):
+        pos, rot = motion.pose(k / HEX_RATE)
+        out.append((int((k + 1) * 1e9 / HEX_RATE), pos, rot, sim.ranges(pos, rot)))
+    return out
+
+
+def feed(tracker, layout, epoch):
+    """Feed one epoch's ranges to the Tracker as the node would, and solve it."""
+    stamp, _, _, d = epoch
+    for i, tag in enumerate(layout.tag_ids):
+        for j, anchor in enumerate(layout.anchor_ids):
+            tracker.add_range(f'{tag}:{anchor}', float(d[i, j]), 0.0, 0.0, 100.0, stamp, stamp)
+    return tracker.solve()
+
+
+def hexagon_rate(n, seed):
+    """Return hexagon Tracker figures: epochs/s, published share, GTSAM warm solve of the same."""
+    layout = hexagon_layout()
+    epochs = hexagon_epochs(layout, n + 1, seed)
+    tracker = Tracker(layout)
+    feed(tracker, layout, epochs[0])        # the first epoch is uninformed: not in the rate
+    warm = []
+    t = time.perf_counter()
+    published = 0
+    for ep in epochs[1:]:
+        warm.append(tracker.last)
+        published += feed(tracker, layout, ep).publish
+    out = {'rate': n / (time.perf_counter() - t), 'published': published / n, 'n': n,
+           'stats': dict(tracker.stats)}
+    if gtsam is not None:
+        gt = GtsamProblem(layout, SIGMA)
+        picks = [k for k in range(n) if warm[k] is not None]
+        m = min(len(picks), 50)
+        out['gtsam'] = time_singles(
+            lambda i: gt.solve(epochs[picks[i] + 1][3], warm[picks[i]][1], warm[picks[i]][2]),
+            m)
+        out['gtsam_n'] = m
+    return out
+
+
+# ----------------------------------------------------------------------------- profile
+def profile_text(fn, top):
+    """Return the cProfile top functions (by own time) of fn() as text."""
+    prof = cProfile.Profile()
+    prof.enable()
+    fn()
+    prof.disable()
+    buf = io.StringIO()
+    stats = pstats.Stats(prof, stream=buf).sort_stats('tottime')
+    stats.print_stats(top)
+    lines = buf.getvalue().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.lstrip().startswith('ncalls'))
+    total = next(line for line in lines if 'function calls' in line).strip()
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__))) + os.sep
+    return [total] + [line.replace(root, '').replace(sys.prefix + os.sep, '<env>/')
+                      for line in lines[start:] if line.strip()]
+
+
+def profiles(layout, prob, n, top):
+    """Profile n warm single solves of the paper layout and n hexagon Tracker epochs."""
+    d, (wp, wr) = prob['d'], prob['warm']
+    warm = profile_text(lambda: [estimate_pose(layout, d[i], SIGMA, initial=(wp[i], wr[i]))
+                                 for i in range(n)], top)
+    hexa = hexagon_layout()
+    epochs = hexagon_epochs(hexa, n + 1, 7)
+    tracker = Tracker(hexa)
+    feed(tracker, hexa, epochs[0])
+    tracked = profile_text(lambda: [feed(tracker, hexa, ep) for ep in epochs[1:]], top)
+    return warm, tracked
+
+
+# ----------------------------------------------------------------------------- start-up
+STARTUP_SCRIPT = """
+import time
+t0 = time.perf_counter()
+import numpy as np
+from uwb_relpose import Layout, estimate_pose
+t1 = time.perf_counter()
+lay = Layout.regular(2.5, 2.5)
+d = np.full((3, 4), 10.0) + np.arange(12).reshape(3, 4) * 0.01
+estimate_pose(lay, d, 0.05)
+t2 = time.perf_counter()
+print(t1 - t0, t2 - t1)
+"""
+
+
+def startup():
+    """Return (import s, first uninformed solve s, process wall s) of a fresh interpreter."""
+    t = time.perf_counter()
+    out = subprocess.run([sys.executable, '-c', STARTUP_SCRIPT], capture_output=True,
+                         text=True, check=True, env=dict(os.environ))
+    wall = time.perf_counter() - t
+    imp, first = (float(v) for v in out.stdout.split())
+    return imp, first, wall
+
+
 # ----------------------------------------------------------------------------- measurements
 def time_singles(fn, n):
     """Return the median wall time (s) of fn(i) for i < n."""
@@ -208,6 +404,8 @@ def run_set(layout, name, prob, sizes, rng):
     out['eff_cold'] = efficiency(layout, prob, cold.position, cold.rotation)
     out['eff_warm'] = efficiency(layout, prob, warm_res.position, warm_res.rotation)
     out['converged'] = cold.converged.mean()
+    if gtsam is not None:
+        out['gtsam'] = compare_gtsam(layout, prob, n1)
     out['k'] = k_batch
     out['scipy_n'] = ns
     out['single_n'] = n1
@@ -215,7 +413,7 @@ def run_set(layout, name, prob, sizes, rng):
 
 
 # ----------------------------------------------------------------------------- report
-def report(results, sizes, elapsed):
+def report(results, extra, sizes, elapsed):
     def ms(s):
         return f'{1e3 * s:8.3f} ms'
 
@@ -237,8 +435,18 @@ def report(results, sizes, elapsed):
         for mode in ('cold', 'warm'):
             ours, base = r[f'batch_{mode}'], r[f'scipy_loop_{mode}']
             label = 'uninformed' if mode == 'cold' else 'warm 0.3 m/0.1 rad'
+            target = '20,000' if mode == 'cold' else '100,000'
             print(f'  {label:20s} {rate(ours)}   scipy lm {rate(base)}   speed-up '
-                  f'{base / ours:6.1f}x   (target >= 20,000 solves/s)')
+                  f'{base / ours:6.1f}x   (target >= {target} solves/s)')
+        if 'gtsam' in r:
+            g = r['gtsam']
+            print(f'GTSAM warm single solve (RangeFactorWithTransform3D, LM defaults, graph built '
+                  f'per epoch), median of {g["n"]}, same epochs and warm starts:')
+            print(f'  estimate_pose {ms(g["ours"])}   GTSAM {ms(g["gtsam"])}   ours / GTSAM '
+                  f'{g["ours"] / g["gtsam"]:6.2f}x   (target <= 0.5x)')
+            print(f"  ours at least as good (chi-square <= GTSAM's x (1 + {GTSAM_REL_TOL:g})): "
+                  f'{100 * g["as_good"]:.1f}% of {g["n"]}   (target >= 99%); median '
+                  f'(ours - GTSAM) / GTSAM = {g["median_rel"]:.2e}')
         print(f'global optimum (uninformed, cost <= best of {sizes["restarts"]} random restarts '
               f'+ {OPTIMUM_TOL:g}):')
         print(f'  estimate_pose        {100 * r["optimum"]:7.2f}% of {r["optimum_n"]:,}'
@@ -252,7 +460,60 @@ def report(results, sizes, elapsed):
         print(f'  warm 0.3 m/0.1 rad   translation {tw:6.3f}   rotation {rw:6.3f}')
         print(f'  converged (uninformed): {100 * r["converged"]:.2f}%')
         print()
+    hexa = extra['hexagon']
+    print('=== flat hexagon (6 tags, 6 anchors, 0.32 m radius, z = 0; 36 ranges) through the '
+          'Tracker, defaults ===')
+    print(f'  default circle motion (10 m radius) at {HEX_RATE:g} Hz, {hexa["n"]} warm epochs: '
+          f'{hexa["rate"]:8.1f} epochs/s   (target >= 1,000), published '
+          f'{100 * hexa["published"]:.1f}%')
+    print(f'  tracker counters: {hexa["stats"]}')
+    if 'gtsam' in hexa:
+        print(f"  GTSAM warm solve of the same epochs (36 ranges, from the Tracker's warm start),"
+              f' median of {hexa["gtsam_n"]}: {ms(hexa["gtsam"])} = '
+              f'{1.0 / hexa["gtsam"]:8.1f} solves/s')
+    print()
+    imp, first, wall = extra['startup']
+    print('=== start-up of a fresh interpreter (core only; the node adds rclpy) ===')
+    print(f'  import uwb_relpose {imp:6.3f} s, first uninformed solve {first:6.3f} s, process '
+          f'wall {wall:6.3f} s   (target: first pose within 3 s of start)')
+    print()
+    for title, lines in (('warm single estimate_pose, paper layout', extra['profile'][0]),
+                         ('hexagon Tracker epoch (default pipeline)', extra['profile'][1])):
+        print(f'=== profile: {title}, {sizes["profile"]} calls, top {sizes["top"]} by own '
+              'time (cProfile inflates Python-call overhead) ===')
+        for line in lines:
+            print('  ' + line)
+        print()
+    figures_table(results, hexa, extra['startup'])
     print(f'total benchmark time {elapsed:.1f} s')
+
+
+def figures_table(results, hexa, start):
+    """Print each target beside its measured value."""
+    rows = []
+    for r in results:
+        tag = r['name'][:3]
+        if 'gtsam' in r:
+            g = r['gtsam']
+            rows.append((f'{tag} warm single solve / GTSAM', '<= 0.5x',
+                         f'{g["ours"] / g["gtsam"]:.2f}x ({1e3 * g["ours"]:.3f} vs '
+                         f'{1e3 * g["gtsam"]:.3f} ms)'))
+            rows.append((f'{tag} optimum at least as good as GTSAM', '>= 99%',
+                         f'{100 * g["as_good"]:.1f}%'))
+        else:
+            rows.append((f'{tag} warm single solve / GTSAM', '<= 0.5x', 'skipped (no gtsam)'))
+        rows.append((f'{tag} batched warm solves/s', '>= 100,000', f'{1 / r["batch_warm"]:,.0f}'))
+        rows.append((f'{tag} batched uninformed solves/s', '>= 20,000',
+                     f'{1 / r["batch_cold"]:,.0f}'))
+    gt = f' (GTSAM one warm solve {1e3 * hexa["gtsam"]:.3f} ms)' if 'gtsam' in hexa else ''
+    rows.append(('hexagon Tracker epochs/s', '>= 1,000', f'{hexa["rate"]:,.1f}{gt}'))
+    rows.append(('start-up: import + first solve', '<= 3 s (node)',
+                 f'{start[0] + start[1]:.2f} s (process {start[2]:.2f} s)'))
+    width = max(len(r[0]) for r in rows)
+    print('=== figures vs targets ===')
+    print(f'  {"figure":{width}s}  {"target":14s}  measured')
+    for name, target, value in rows:
+        print(f'  {name:{width}s}  {target:14s}  {value}')
 
 
 def main(argv=None):
@@ -260,9 +521,11 @@ def main(argv=None):
     parser.add_argument('--quick', action='store_true', help='small sizes (smoke test)')
     parser.add_argument('--seed', type=int, default=1, help='random seed (default 1)')
     args = parser.parse_args(argv)
-    sizes = ({'batch': 300, 'single': 20, 'scipy': 50, 'optimum': 100, 'restarts': 50}
+    sizes = ({'batch': 300, 'single': 20, 'scipy': 50, 'optimum': 100, 'restarts': 50,
+              'hexagon': 30, 'profile': 20, 'top': 12}
              if args.quick else
-             {'batch': 10000, 'single': 200, 'scipy': 1000, 'optimum': 1000, 'restarts': 50})
+             {'batch': 10000, 'single': 200, 'scipy': 1000, 'optimum': 1000, 'restarts': 50,
+              'hexagon': 300, 'profile': 100, 'top': 15})
     rng = np.random.default_rng(args.seed)
     layout = Layout.regular(2.5, 2.5)
     start = time.perf_counter()
@@ -281,12 +544,20 @@ def main(argv=None):
           'C = exp(phi) C0 (Jacobian checked against finite differences: ok);')
     print("  started from the solver's first uninformed hypothesis (multilateration + Kabsch) "
           'or the same warm start: one start, no alternative hypotheses')
+    if gtsam is None:
+        print(f'GTSAM baseline skipped: {GTSAM_MISSING} (pip install gtsam; benchmark-only)')
+    else:
+        print(f'GTSAM baseline: gtsam {getattr(gtsam, "__version__", "?")}, one Pose3 and '
+              'RangeFactorWithTransform3D per range, anchors fixed, LM defaults')
     results = []
     for name, level in (('(a) level robots, random yaw', True),
                         ('(b) uniformly random orientations', False)):
         prob = make_problems(layout, sizes['batch'], rng, level)
         results.append(run_set(layout, name, prob, sizes, rng))
-    report(results, sizes, time.perf_counter() - start)
+    extra = {'hexagon': hexagon_rate(sizes['hexagon'], args.seed),
+             'startup': startup(),
+             'profile': profiles(layout, prob, sizes['profile'], sizes['top'])}
+    report(results, extra, sizes, time.perf_counter() - start)
     return 0
 
 
