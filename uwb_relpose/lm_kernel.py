@@ -1,0 +1,571 @@
+"""Compiled Levenberg-Marquardt kernel (numba): eq. 2-9 for K problems, one problem per loop.
+
+A drop-in for `solver._levenberg_marquardt` with the same inputs and outputs, except that the
+free directions are a `basis` (None for 6-DOF, or (K, 6, p) columns spanning each problem's free
+directions) instead of an index tuple. The 6x6 normal equations are accumulated range by range
+in closed form (no per-pair temporaries), so the cost is the arithmetic, not the interpreter.
+Each problem runs the numpy version's iteration exactly: the same loss, priors, damping, Newton
+fallback after a rejected step, stopping rules and constants; only the rounding differs.
+"""
+
+import math
+
+import numba
+from numba import njit, prange
+import numpy as np
+
+# The solver's constants (solver.py takes them from here once it calls this kernel; the tests
+# check that both agree until then). numba freezes module globals at compile time.
+STEP_TOL = 1e-4
+FTOL = 1e-12
+GTOL = 1e-10
+MAX_ITERATIONS = 100
+LAMBDA_INIT = 1e-3
+LAMBDA_MAX = 1e12
+STATUS_CONVERGED = 0
+STATUS_MAX_ITER = 1
+STATUS_STALLED = 2
+
+LOSS_CODES = {'linear': 0, 'huber': 1, 'cauchy': 2}
+# Below this many problems a thread pool's dispatch costs more than it saves.
+PARALLEL_MIN = 64
+
+
+# ----------------------------------------------------------------------------- SO(3)
+@njit(cache=True)
+def _exp_left(phi, c, out):
+    """Write exp([phi]x) @ c into out (the quaternion route of scipy's from_rotvec)."""
+    angle = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
+    if angle <= 1e-3:     # Taylor series of sin(a/2)/a, as scipy: exact to rounding there
+        a2 = angle * angle
+        scale = 0.5 - a2 / 48.0 + a2 * a2 / 3840.0
+    else:
+        scale = math.sin(0.5 * angle) / angle
+    x, y, z, w = scale * phi[0], scale * phi[1], scale * phi[2], math.cos(0.5 * angle)
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    e00, e01, e02 = x2 - y2 - z2 + w2, 2.0 * (xy - zw), 2.0 * (xz + yw)
+    e10, e11, e12 = 2.0 * (xy + zw), -x2 + y2 - z2 + w2, 2.0 * (yz - xw)
+    e20, e21, e22 = 2.0 * (xz - yw), 2.0 * (yz + xw), -x2 - y2 + z2 + w2
+    for b in range(3):
+        c0, c1, c2 = c[0, b], c[1, b], c[2, b]
+        out[0, b] = e00 * c0 + e01 * c1 + e02 * c2
+        out[1, b] = e10 * c0 + e11 * c1 + e12 * c2
+        out[2, b] = e20 * c0 + e21 * c1 + e22 * c2
+
+
+@njit(cache=True)
+def _log(m, out):
+    """Write the rotation vector of m into out (|phi| <= pi, scipy's from_matrix/as_rotvec)."""
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    # The largest of (m00, m11, m22, trace), first one on ties (numpy's argmax, as scipy).
+    choice, best = 0, m[0, 0]
+    if m[1, 1] > best:
+        choice, best = 1, m[1, 1]
+    if m[2, 2] > best:
+        choice, best = 2, m[2, 2]
+    if tr > best:
+        choice = 3
+    if choice == 0:
+        x, y, z = 1.0 - tr + 2.0 * m[0, 0], m[1, 0] + m[0, 1], m[2, 0] + m[0, 2]
+        w = m[2, 1] - m[1, 2]
+    elif choice == 1:
+        x, y, z = m[0, 1] + m[1, 0], 1.0 - tr + 2.0 * m[1, 1], m[2, 1] + m[1, 2]
+        w = m[0, 2] - m[2, 0]
+    elif choice == 2:
+        x, y, z = m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], 1.0 - tr + 2.0 * m[2, 2]
+        w = m[1, 0] - m[0, 1]
+    else:
+        x, y, z = m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]
+        w = 1.0 + tr
+    nq = math.sqrt(x * x + y * y + z * z + w * w)
+    if w < 0.0:
+        nq = -nq
+    x, y, z, w = x / nq, y / nq, z / nq, w / nq
+    angle = 2.0 * math.atan2(math.sqrt(x * x + y * y + z * z), w)
+    if angle <= 1e-3:
+        a2 = angle * angle
+        scale = 2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0
+    else:
+        scale = angle / math.sin(0.5 * angle)
+    out[0], out[1], out[2] = scale * x, scale * y, scale * z
+
+
+# ----------------------------------------------------------------------------- model
+@njit(cache=True)
+def _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr):
+    """Fill q = C p_i, ranges f, Jacobian, normalised residuals r and loss weights wr.
+
+    Returns the range part of the cost, sum rho(r^2). Jacobian rows are [u, q x u], the left
+    (host-frame) rotation perturbation of model.ranges_and_jacobian.
+    """
+    m, n = dk.shape
+    c2 = scale * scale
+    cost = 0.0
+    for i in range(m):
+        for a in range(3):
+            q[i, a] = c[a, 0] * tags[i, 0] + c[a, 1] * tags[i, 1] + c[a, 2] * tags[i, 2]
+        q0, q1, q2 = q[i, 0], q[i, 1], q[i, 2]
+        for j in range(n):
+            d0 = t[0] + q0 - anchors[j, 0]
+            d1 = t[1] + q1 - anchors[j, 1]
+            d2 = t[2] + q2 - anchors[j, 2]
+            fij = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            inv = max(fij, 1e-12)
+            u0, u1, u2 = d0 / inv, d1 / inv, d2 / inv
+            f[i, j] = fij
+            jac[i, j, 0] = u0
+            jac[i, j, 1] = u1
+            jac[i, j, 2] = u2
+            jac[i, j, 3] = q1 * u2 - q2 * u1
+            jac[i, j, 4] = q2 * u0 - q0 * u2
+            jac[i, j, 5] = q0 * u1 - q1 * u0
+            rij = (dk[i, j] - fij) * swk[i, j]
+            r[i, j] = rij
+            r2 = rij * rij
+            if loss == 0:
+                wr[i, j] = 1.0
+                cost += r2
+            elif loss == 1:
+                if r2 > c2:
+                    ra = math.sqrt(r2)
+                    wr[i, j] = scale / max(ra, 1e-300)
+                    cost += 2.0 * scale * ra - c2
+                else:
+                    wr[i, j] = 1.0
+                    cost += r2
+            else:
+                wr[i, j] = 1.0 / (1.0 + r2 / c2)
+                cost += c2 * math.log1p(r2 / c2)
+    return cost
+
+
+@njit(cache=True)
+def _prior_terms(t, c, has_pose, t0, c0, info, has_grav, up_g, up_b, gw, ph, pg, rel, e, jr):
+    """Fill the prior information ph (6, 6) and descent vector pg (6,); return its cost.
+
+    Priors.terms for one problem: pose prior on [t - t0, log(C C0^T)] and the gravity residual
+    (C u_B - u_G) / sigma with Jacobian -[C u_B]x / sigma (left perturbation). rel (3, 3),
+    e (6,) and jr (3, 3) are scratch.
+    """
+    ph[:, :] = 0.0
+    pg[:] = 0.0
+    cost = 0.0
+    if has_pose:
+        for a in range(3):
+            for b in range(3):
+                rel[a, b] = c[a, 0] * c0[b, 0] + c[a, 1] * c0[b, 1] + c[a, 2] * c0[b, 2]
+        e[0], e[1], e[2] = t[0] - t0[0], t[1] - t0[1], t[2] - t0[2]
+        _log(rel, e[3:])
+        for a in range(6):
+            ie = 0.0
+            for b in range(6):
+                ie += info[a, b] * e[b]
+                ph[a, b] += info[a, b]
+            cost += e[a] * ie
+            pg[a] -= ie
+    if has_grav:
+        cu0 = c[0, 0] * up_b[0] + c[0, 1] * up_b[1] + c[0, 2] * up_b[2]
+        cu1 = c[1, 0] * up_b[0] + c[1, 1] * up_b[1] + c[1, 2] * up_b[2]
+        cu2 = c[2, 0] * up_b[0] + c[2, 1] * up_b[1] + c[2, 2] * up_b[2]
+        res = ((cu0 - up_g[0]) * gw, (cu1 - up_g[1]) * gw, (cu2 - up_g[2]) * gw)
+        cost += res[0] * res[0] + res[1] * res[1] + res[2] * res[2]
+        jr[:, :] = 0.0          # -[C u_B]x / sigma
+        jr[0, 1], jr[0, 2] = cu2 * gw, -cu1 * gw
+        jr[1, 0], jr[1, 2] = -cu2 * gw, cu0 * gw
+        jr[2, 0], jr[2, 1] = cu1 * gw, -cu0 * gw
+        for a in range(3):
+            s = 0.0
+            for b in range(3):
+                s += jr[b, a] * res[b]
+                hab = 0.0
+                for e3 in range(3):
+                    hab += jr[e3, a] * jr[e3, b]
+                ph[3 + a, 3 + b] += hab
+            pg[3 + a] -= s
+    return cost
+
+
+@njit(cache=True)
+def _curvature(q, f, jac, r, swk, wr, out, sq):
+    """Write sum_ij w_ij r_ij Hess(f_ij) (6, 6) into out (solver._residual_curvature).
+
+    Hess f = A^T (I - u u^T) A / f + [0, 0; 0, (u q^T + q u^T)/2 - (u.q) I] with
+    A = [I, -[q]x]; the weighted residual is r sw wr (r already carries one sw). sq (3, 3) is
+    scratch.
+    """
+    m, n = f.shape
+    out[:, :] = 0.0
+    sq[:, :] = 0.0
+    sdotq = 0.0
+    for i in range(m):
+        q0, q1, q2 = q[i, 0], q[i, 1], q[i, 2]
+        csum = 0.0
+        s0 = s1 = s2 = 0.0
+        for j in range(n):
+            if swk[i, j] == 0.0:
+                continue
+            wres = r[i, j] * swk[i, j] * wr[i, j]
+            cij = wres / max(f[i, j], 1e-12)
+            csum += cij
+            for a in range(6):
+                ja = cij * jac[i, j, a]
+                for b in range(6):
+                    out[a, b] -= ja * jac[i, j, b]
+            s0 += wres * jac[i, j, 0]
+            s1 += wres * jac[i, j, 1]
+            s2 += wres * jac[i, j, 2]
+        # csum * A^T A with A^T A = [I, -[q]x; [q]x, -[q]x^2].
+        qq = q0 * q0 + q1 * q1 + q2 * q2
+        for a in range(3):
+            out[a, a] += csum
+        out[0, 4] += csum * q2
+        out[0, 5] -= csum * q1
+        out[1, 3] -= csum * q2
+        out[1, 5] += csum * q0
+        out[2, 3] += csum * q1
+        out[2, 4] -= csum * q0
+        out[4, 0] += csum * q2
+        out[5, 0] -= csum * q1
+        out[3, 1] -= csum * q2
+        out[5, 1] += csum * q0
+        out[3, 2] += csum * q1
+        out[4, 2] -= csum * q0
+        qv = (q0, q1, q2)
+        sv = (s0, s1, s2)
+        for a in range(3):
+            out[3 + a, 3 + a] += csum * qq
+            for b in range(3):
+                out[3 + a, 3 + b] -= csum * qv[a] * qv[b]
+                sq[a, b] += sv[a] * qv[b]
+            sdotq += sv[a] * qv[a]
+    for a in range(3):
+        for b in range(3):
+            out[3 + a, 3 + b] += 0.5 * (sq[a, b] + sq[b, a])
+        out[3 + a, 3 + a] -= sdotq
+
+
+# ----------------------------------------------------------------------------- linear algebra
+@njit(cache=True)
+def _cholesky_ok(a, p, low):
+    """Return True if the leading p x p block of a is positive definite (Cholesky succeeds).
+
+    low (6, 6) is scratch for the factor.
+    """
+    for j in range(p):
+        s = a[j, j]
+        for k in range(j):
+            s -= low[j, k] * low[j, k]
+        if not s > 0.0:               # also catches NaN
+            return False
+        low[j, j] = math.sqrt(s)
+        for i in range(j + 1, p):
+            s = a[i, j]
+            for k in range(j):
+                s -= low[i, k] * low[j, k]
+            low[i, j] = s / low[j, j]
+    return True
+
+
+@njit(cache=True)
+def _solve_linear(m, v, p, x):
+    """Solve m[:p, :p] x = v[:p] by Gaussian elimination with partial pivoting (as LAPACK).
+
+    m and v are overwritten (the caller's scratch).
+    """
+    for col in range(p):
+        piv = col
+        for i in range(col + 1, p):
+            if abs(m[i, col]) > abs(m[piv, col]):
+                piv = i
+        if piv != col:
+            for k in range(p):
+                m[col, k], m[piv, k] = m[piv, k], m[col, k]
+            v[col], v[piv] = v[piv], v[col]
+        for i in range(col + 1, p):
+            fac = m[i, col] / m[col, col]
+            for k in range(col + 1, p):
+                m[i, k] -= fac * m[col, k]
+            v[i] -= fac * v[col]
+    for i in range(p - 1, -1, -1):
+        s = v[i]
+        for k in range(i + 1, p):
+            s -= m[i, k] * x[k]
+        x[i] = s / m[i, i]
+
+
+@njit(cache=True)
+def _reduce(full, bas, use_basis, p, out, tmp):
+    """Write B^T full B (p, p) into out (full itself for 6-DOF); tmp (6, 6) is scratch."""
+    if not use_basis:
+        out[:6, :6] = full
+        return
+    for a in range(6):
+        for k in range(p):
+            s = 0.0
+            for b in range(6):
+                s += full[a, b] * bas[b, k]
+            tmp[a, k] = s
+    for i in range(p):
+        for k in range(p):
+            s = 0.0
+            for a in range(6):
+                s += bas[a, i] * tmp[a, k]
+            out[i, k] = s
+
+
+# ----------------------------------------------------------------------------- one problem
+@njit(cache=True)
+def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale, has_pose,
+               pt0, pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations, out_pos, out_rot,
+               out_cost, out_iter, out_status, out_jac, out_res, ws):
+    """Run LM for problem kk and write its outputs (the per-problem body of the numpy LM).
+
+    ws: the workspace of _workspace, reused from problem to problem (no allocation here).
+    """
+    m, n = d.shape[1], d.shape[2]
+    p = basis.shape[2] if use_basis else 6
+    bas = basis[kk] if use_basis else basis[0]
+    dk, swk = d[kk], sw[kk]
+    # kk - kk, not 0: a prange index is unsigned, and numba unifies uint64 with int64 as float.
+    kp = kk if has_pose else kk - kk
+    kg = kk if has_grav else kk - kk
+    has_prior = has_pose or has_grav
+    # State (current) and trial buffers, swapped on acceptance, then scratch.
+    ws_mn, ws_jac, ws_q, ws66, ws6, ws33 = ws
+    f, r, wr, f_new, r_new, wr_new = ws_mn[0], ws_mn[1], ws_mn[2], ws_mn[3], ws_mn[4], ws_mn[5]
+    jac, jac_new, q, q_new = ws_jac[0], ws_jac[1], ws_q[0], ws_q[1]
+    ph, ph_new, h, h_use = ws66[0], ws66[1], ws66[2], ws66[3]
+    damped, red, curv, tmp66 = ws66[4], ws66[5], ws66[6], ws66[7]
+    pg, pg_new, g, jb, step = ws6[0], ws6[1], ws6[2], ws6[3], ws6[4]
+    full, diag, rhs, e6, t, t_new = ws6[5], ws6[6], ws6[7], ws6[8], ws6[9], ws6[10]
+    c, c_new, rel, jr, sq = ws33[0], ws33[1], ws33[2], ws33[3], ws33[4]
+    t[:3] = pos[kk]
+    c[:, :] = rot[kk]
+
+    cost = _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr)
+    if has_prior:
+        cost += _prior_terms(t, c, has_pose, pt0[kp], pc0[kp], pinfo[kp], has_grav, up_g[kg],
+                             up_b[kg], gw[kg], ph, pg, rel, e6, jr)
+    lam = LAMBDA_INIT
+    newton = False
+    status = STATUS_MAX_ITER
+    iters = 0
+    for it in range(1, max_iterations + 1):
+        iters = it
+        # Normal equations J^T W J and J^T W r, one range at a time.
+        h[:, :] = 0.0
+        g[:] = 0.0
+        for i in range(m):
+            for j in range(n):
+                s = swk[i, j]
+                if s == 0.0:
+                    continue
+                if use_basis:
+                    for a in range(p):
+                        acc = 0.0
+                        for b in range(6):
+                            acc += jac[i, j, b] * bas[b, a]
+                        jb[a] = acc * s
+                else:
+                    for a in range(6):
+                        jb[a] = jac[i, j, a] * s
+                w = wr[i, j]
+                rij = r[i, j]
+                for a in range(p):
+                    ja = jb[a] * w
+                    g[a] += ja * rij
+                    for b in range(a + 1):
+                        h[a, b] += ja * jb[b]
+        for a in range(p):
+            for b in range(a):
+                h[b, a] = h[a, b]
+        if has_prior:
+            _reduce(ph, bas, use_basis, p, red, tmp66)
+            for a in range(p):
+                for b in range(p):
+                    h[a, b] += red[a, b]
+            if use_basis:
+                for a in range(p):
+                    acc = 0.0
+                    for b in range(6):
+                        acc += bas[b, a] * pg[b]
+                    g[a] += acc
+            else:
+                for a in range(6):
+                    g[a] += pg[a]
+        for a in range(p):
+            diag[a] = max(h[a, a], 1e-12)
+        h_use[:p, :p] = h[:p, :p]
+        if newton:
+            # Newton where its Hessian is positive definite, Gauss-Newton elsewhere.
+            _curvature(q, f, jac, r, swk, wr, curv, sq)
+            _reduce(curv, bas, use_basis, p, red, tmp66)
+            for a in range(p):
+                for b in range(p):
+                    red[a, b] = h[a, b] - red[a, b]
+            if _cholesky_ok(red, p, tmp66):
+                h_use[:p, :p] = red[:p, :p]
+        damped[:p, :p] = h_use[:p, :p]
+        for a in range(p):
+            damped[a, a] += lam * diag[a]
+        rhs[:] = g
+        _solve_linear(damped, rhs, p, step)
+        if use_basis:
+            for a in range(6):
+                acc = 0.0
+                for b in range(p):
+                    acc += bas[a, b] * step[b]
+                full[a] = acc
+        else:
+            full[:] = step
+        for a in range(3):
+            t_new[a] = t[a] + full[a]
+        _exp_left(full[3:], c, c_new)
+        cost_new = _evaluate(tags, anchors, dk, swk, t_new, c_new, loss, scale, q_new, f_new,
+                             jac_new, r_new, wr_new)
+        if has_prior:
+            cost_new += _prior_terms(t_new, c_new, has_pose, pt0[kp], pc0[kp], pinfo[kp],
+                                     has_grav, up_g[kg], up_b[kg], gw[kg], ph_new, pg_new, rel,
+                                     e6, jr)
+        accept = cost_new <= cost
+        if not accept:
+            # A rejected Gauss-Newton step: its quadratic model is poor here (the curved
+            # valley of a weakly observed rotation), so this problem continues with Newton.
+            newton = True
+        shs = 0.0
+        gmax = 0.0
+        for a in range(p):
+            hs = 0.0
+            for b in range(p):
+                hs += h[a, b] * step[b]
+            shs += step[a] * hs
+            gmax = max(gmax, abs(g[a]))
+        conv = (shs <= STEP_TOL * STEP_TOL) or (accept and cost - cost_new <= FTOL * cost) \
+            or gmax <= GTOL
+        lam = max(lam * 0.1, 1e-15) if accept else lam * 10.0
+        if accept:
+            t, t_new = t_new, t
+            c, c_new = c_new, c
+            q, q_new = q_new, q
+            f, f_new = f_new, f
+            jac, jac_new = jac_new, jac
+            r, r_new = r_new, r
+            wr, wr_new = wr_new, wr
+            ph, ph_new = ph_new, ph
+            pg, pg_new = pg_new, pg
+            cost = cost_new
+        stalled = lam > LAMBDA_MAX
+        if conv:
+            status = STATUS_CONVERGED
+            break
+        if stalled:
+            status = STATUS_STALLED
+            break
+    if iters == 0:
+        status = STATUS_MAX_ITER
+    out_pos[kk] = t[:3]
+    out_rot[kk] = c
+    out_cost[kk] = cost
+    out_iter[kk] = iters
+    out_status[kk] = status
+    out_jac[kk] = jac
+    out_res[kk] = r
+
+
+@njit(cache=True)
+def _workspace(m, n):
+    """Return the buffers of one running problem (see _solve_one for their roles)."""
+    return (np.zeros((6, m, n)), np.zeros((2, m, n, 6)), np.zeros((2, m, 3)),
+            np.zeros((8, 6, 6)), np.zeros((11, 6)), np.zeros((5, 3, 3)))
+
+
+@njit(cache=True)
+def _lm_range(lo, hi, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale, has_pose,
+              pt0, pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations, out_pos, out_rot,
+              out_cost, out_iter, out_status, out_jac, out_res):
+    """Solve problems lo..hi-1 with one workspace."""
+    ws = _workspace(d.shape[1], d.shape[2])
+    for kk in range(lo, hi):
+        _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale,
+                   has_pose, pt0, pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations,
+                   out_pos, out_rot, out_cost, out_iter, out_status, out_jac, out_res, ws)
+
+
+@njit(cache=True, parallel=True)
+def _lm_parallel(chunks, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale,
+                 has_pose, pt0, pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations, out_pos,
+                 out_rot, out_cost, out_iter, out_status, out_jac, out_res):
+    """Solve the problems in `chunks` contiguous blocks, one block per thread at a time."""
+    k = len(pos)
+    for b in prange(chunks):
+        _lm_range(b * k // chunks, (b + 1) * k // chunks, tags, anchors, d, sw, pos, rot,
+                  basis, use_basis, loss, scale, has_pose, pt0, pc0, pinfo, has_grav, up_g,
+                  up_b, gw, max_iterations, out_pos, out_rot, out_cost, out_iter, out_status,
+                  out_jac, out_res)
+
+
+# ----------------------------------------------------------------------------- Python entry
+def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis=None, loss='linear',
+                        loss_scale=1.345, prior=None, max_iterations=MAX_ITERATIONS,
+                        parallel=None):
+    """Solve K problems of eq. 2-9 at once; the arrays of solver._levenberg_marquardt.
+
+    d: (K, m, n) ranges with 0 where missing; sw: (K, m, n) 1/sigma, 0 where missing.
+    pos (K, 3), rot (K, 3, 3): starts. basis: None (6-DOF) or (K, 6, p) free directions in
+    (t, left dtheta). prior: None or an object with `pose` (t0 (K, 3), C0 (K, 3, 3), info
+    (K, 6, 6)) and `gravity` (up_G (K, 3), up_B (K, 3), 1/sigma (K,)) tuples, each None if
+    absent (solver.Priors). parallel: None picks threads for K >= PARALLEL_MIN. Returns pos,
+    rot, cost, iterations, status, the Jacobian (K, m, n, 6) and the normalised residuals.
+    """
+    if loss not in LOSS_CODES:
+        raise ValueError(f"loss: must be 'linear', 'huber' or 'cauchy', got {loss!r}")
+    f64 = (lambda a: np.ascontiguousarray(a, dtype=np.float64))
+    tags, anchors, d, sw, pos, rot = (f64(a) for a in (tags, anchors, d, sw, pos, rot))
+    k = len(pos)
+    use_basis = basis is not None
+    basis = f64(basis) if use_basis else np.zeros((1, 6, 6))
+    if use_basis and (basis.ndim != 3 or basis.shape[0] != k or basis.shape[1] != 6
+                      or not 1 <= basis.shape[2] <= 6):
+        raise ValueError(f'basis: must be None or (K={k}, 6, p) with 1 <= p <= 6, got '
+                         f'{basis.shape}')
+    pose = None if prior is None else prior.pose
+    grav = None if prior is None else prior.gravity
+    if pose is None:
+        pt0, pc0, pinfo = np.zeros((1, 3)), np.zeros((1, 3, 3)), np.zeros((1, 6, 6))
+    else:
+        pt0, pc0, pinfo = (f64(a) for a in pose)
+    if grav is None:
+        up_g, up_b, gw = np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1)
+    else:
+        up_g, up_b, gw = (f64(a) for a in grav)
+    out_pos, out_rot = np.empty((k, 3)), np.empty((k, 3, 3))
+    out_cost, out_iter = np.empty(k), np.zeros(k, np.int64)
+    out_status = np.full(k, STATUS_MAX_ITER, np.int64)
+    out_jac, out_res = np.empty(d.shape + (6,)), np.empty(d.shape)
+    args = (tags, anchors, d, sw, pos, rot, basis, use_basis, LOSS_CODES[loss],
+            float(loss_scale), pose is not None, pt0, pc0, pinfo, grav is not None, up_g, up_b,
+            gw, int(max_iterations), out_pos, out_rot, out_cost, out_iter, out_status, out_jac,
+            out_res)
+    if parallel is None:
+        parallel = k >= PARALLEL_MIN and numba.get_num_threads() > 1
+    if parallel:
+        _lm_parallel(4 * numba.get_num_threads(), *args)
+    else:
+        _lm_range(0, k, *args)
+    return out_pos, out_rot, out_cost, out_iter, out_status, out_jac, out_res
+
+
+def free_basis(free, k: int) -> np.ndarray:
+    """Return the (K, 6, p) basis of unit columns for an index tuple of free directions."""
+    return np.broadcast_to(np.eye(6)[:, list(free)], (k, 6, len(free))).copy()
+
+
+def yaw_basis(up) -> np.ndarray:
+    """Return the 4-DOF basis (K, 6, 4): e_x, e_y, e_z and a rotation about the unit axis up."""
+    up = np.atleast_2d(np.asarray(up, float))
+    up = up / np.linalg.norm(up, axis=-1, keepdims=True)
+    out = np.zeros((len(up), 6, 4))
+    out[:, 0, 0] = out[:, 1, 1] = out[:, 2, 2] = 1.0
+    out[:, 3:, 3] = up
+    return out
