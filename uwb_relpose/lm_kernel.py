@@ -9,6 +9,10 @@ fallback after a rejected step, stopping rules and constants; only the rounding 
 """
 
 import math
+import os
+import stat
+import tempfile
+import warnings
 
 import numba
 from numba import njit, prange
@@ -31,8 +35,48 @@ LOSS_CODES = {'linear': 0, 'huber': 1, 'cauchy': 2}
 PARALLEL_MIN = 64
 
 
+# ----------------------------------------------------------------------------- compile cache
+def _private_cache_dir():
+    """Return a cache directory only this user can write (made if missing), or None."""
+    path = os.path.join(tempfile.gettempdir(), f'uwb_relpose-numba-{os.getuid()}')
+    try:
+        os.makedirs(path, mode=0o700, exist_ok=True)
+        st = os.lstat(path)
+    except OSError:
+        return None
+    # Cached code is loaded and run: never use a directory someone else could have filled.
+    if st.st_uid != os.getuid() or not stat.S_ISDIR(st.st_mode) or st.st_mode & 0o022:
+        return None
+    return path
+
+
+def _jit(**options):
+    """Return njit(cache=True, ...), keeping the cache where numba finds no place for it.
+
+    numba caches beside the source when that directory is writable, else in the user's cache
+    directory (~/.cache/numba); with neither (a read-only install run by a user without a
+    home) it refuses cache=True at import. Then a private temporary directory serves, and
+    failing that the kernel compiles in every process (slow start, but it runs).
+    """
+    def decorate(fn):
+        try:
+            return njit(cache=True, **options)(fn)
+        except RuntimeError:
+            if not numba.config.CACHE_DIR:
+                numba.config.CACHE_DIR = _private_cache_dir() or ''
+            if numba.config.CACHE_DIR:
+                try:
+                    return njit(cache=True, **options)(fn)
+                except RuntimeError:
+                    pass
+            warnings.warn('uwb_relpose.lm_kernel: no writable numba cache directory (set '
+                          'NUMBA_CACHE_DIR); compiling the LM kernel in this process')
+            return njit(cache=False, **options)(fn)
+    return decorate
+
+
 # ----------------------------------------------------------------------------- SO(3)
-@njit(cache=True)
+@_jit()
 def _exp_left(phi, c, out):
     """Write exp([phi]x) @ c into out (the quaternion route of scipy's from_rotvec)."""
     angle = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
@@ -54,7 +98,7 @@ def _exp_left(phi, c, out):
         out[2, b] = e20 * c0 + e21 * c1 + e22 * c2
 
 
-@njit(cache=True)
+@_jit()
 def _log(m, out):
     """Write the rotation vector of m into out (|phi| <= pi, scipy's from_matrix/as_rotvec)."""
     tr = m[0, 0] + m[1, 1] + m[2, 2]
@@ -92,7 +136,7 @@ def _log(m, out):
 
 
 # ----------------------------------------------------------------------------- model
-@njit(cache=True)
+@_jit()
 def _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr):
     """Fill q = C p_i, ranges f, Jacobian, normalised residuals r and loss weights wr.
 
@@ -140,7 +184,7 @@ def _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr):
     return cost
 
 
-@njit(cache=True)
+@_jit()
 def _prior_terms(t, c, has_pose, t0, c0, info, has_grav, up_g, up_b, gw, ph, pg, rel, e, jr):
     """Fill the prior information ph (6, 6) and descent vector pg (6,); return its cost.
 
@@ -186,7 +230,7 @@ def _prior_terms(t, c, has_pose, t0, c0, info, has_grav, up_g, up_b, gw, ph, pg,
     return cost
 
 
-@njit(cache=True)
+@_jit()
 def _curvature(q, f, jac, r, swk, wr, out, sq):
     """Write sum_ij w_ij r_ij Hess(f_ij) (6, 6) into out (solver._residual_curvature).
 
@@ -246,7 +290,7 @@ def _curvature(q, f, jac, r, swk, wr, out, sq):
 
 
 # ----------------------------------------------------------------------------- linear algebra
-@njit(cache=True)
+@_jit()
 def _cholesky_ok(a, p, low):
     """Return True if the leading p x p block of a is positive definite (Cholesky succeeds).
 
@@ -267,7 +311,7 @@ def _cholesky_ok(a, p, low):
     return True
 
 
-@njit(cache=True)
+@_jit()
 def _solve_linear(m, v, p, x):
     """Solve m[:p, :p] x = v[:p] by Gaussian elimination with partial pivoting (as LAPACK).
 
@@ -294,7 +338,7 @@ def _solve_linear(m, v, p, x):
         x[i] = s / m[i, i]
 
 
-@njit(cache=True)
+@_jit()
 def _reduce(full, bas, use_basis, p, out, tmp):
     """Write B^T full B (p, p) into out (full itself for 6-DOF); tmp (6, 6) is scratch."""
     if not use_basis:
@@ -315,7 +359,7 @@ def _reduce(full, bas, use_basis, p, out, tmp):
 
 
 # ----------------------------------------------------------------------------- one problem
-@njit(cache=True)
+@_jit()
 def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale, has_pose,
                pt0, pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations, out_pos, out_rot,
                out_cost, out_iter, out_status, out_jac, out_res, ws):
@@ -473,14 +517,14 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
     out_res[kk] = r
 
 
-@njit(cache=True)
+@_jit()
 def _workspace(m, n):
     """Return the buffers of one running problem (see _solve_one for their roles)."""
     return (np.zeros((6, m, n)), np.zeros((2, m, n, 6)), np.zeros((2, m, 3)),
             np.zeros((8, 6, 6)), np.zeros((11, 6)), np.zeros((5, 3, 3)))
 
 
-@njit(cache=True)
+@_jit()
 def _lm_range(lo, hi, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale, has_pose,
               pt0, pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations, out_pos, out_rot,
               out_cost, out_iter, out_status, out_jac, out_res):
@@ -492,7 +536,7 @@ def _lm_range(lo, hi, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, sc
                    out_pos, out_rot, out_cost, out_iter, out_status, out_jac, out_res, ws)
 
 
-@njit(cache=True, parallel=True)
+@_jit(parallel=True)
 def _lm_parallel(chunks, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale,
                  has_pose, pt0, pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations, out_pos,
                  out_rot, out_cost, out_iter, out_status, out_jac, out_res):
