@@ -21,6 +21,7 @@ Without the wheel that section is skipped with a note.
 
 import argparse
 import cProfile
+from importlib import metadata
 import io
 import os
 import platform
@@ -700,7 +701,7 @@ def main(argv=None):
     if gtsam is None:
         print(f'GTSAM baseline skipped: {GTSAM_MISSING} (pip install gtsam; benchmark-only)')
     else:
-        print(f'GTSAM baseline: gtsam {getattr(gtsam, "__version__", "?")}, one Pose3 and '
+        print(f'GTSAM baseline: gtsam {metadata.version("gtsam")}, one Pose3 and '
               'RangeFactorWithTransform3D per range, anchors fixed, LM defaults')
     results = []
     for name, level in (('(a) level robots, random yaw', True),

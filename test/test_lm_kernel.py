@@ -1,5 +1,6 @@
 """The compiled LM kernel reproduces solver._levenberg_marquardt problem for problem."""
 
+import os
 import zlib
 
 import numpy as np
@@ -249,3 +250,14 @@ def test_bad_arguments_are_refused_with_a_reason():
     with pytest.raises(ValueError, match='basis'):
         lm_kernel.levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0,
                                       basis=np.zeros((2, 3, 4)))
+
+
+def test_private_cache_dir_is_made_private_and_refuses_one_others_can_write(tmp_path,
+                                                                            monkeypatch):
+    # Cached machine code is loaded and run, so the read-only-install fallback must never
+    # adopt a directory another user could have filled.
+    monkeypatch.setattr(lm_kernel.tempfile, 'gettempdir', lambda: str(tmp_path))
+    path = lm_kernel._private_cache_dir()
+    assert path is not None and (os.stat(path).st_mode & 0o777) == 0o700
+    os.chmod(path, 0o777)
+    assert lm_kernel._private_cache_dir() is None

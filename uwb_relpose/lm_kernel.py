@@ -31,8 +31,6 @@ STATUS_MAX_ITER = 1
 STATUS_STALLED = 2
 
 LOSS_CODES = {'linear': 0, 'huber': 1, 'cauchy': 2}
-# Below this many problems a thread pool's dispatch costs more than it saves.
-PARALLEL_MIN = 64
 
 
 # ----------------------------------------------------------------------------- compile cache
@@ -552,14 +550,15 @@ def _lm_parallel(chunks, tags, anchors, d, sw, pos, rot, basis, use_basis, loss,
 # ----------------------------------------------------------------------------- Python entry
 def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis=None, loss='linear',
                         loss_scale=1.345, prior=None, max_iterations=MAX_ITERATIONS,
-                        parallel=None):
+                        parallel=False):
     """Solve K problems of eq. 2-9 at once; the arrays of solver._levenberg_marquardt.
 
     d: (K, m, n) ranges with 0 where missing; sw: (K, m, n) 1/sigma, 0 where missing.
     pos (K, 3), rot (K, 3, 3): starts. basis: None (6-DOF) or (K, 6, p) free directions in
     (t, left dtheta). prior: None or an object with `pose` (t0 (K, 3), C0 (K, 3, 3), info
     (K, 6, 6)) and `gravity` (up_G (K, 3), up_B (K, 3), 1/sigma (K,)) tuples, each None if
-    absent (solver.Priors). parallel: None picks threads for K >= PARALLEL_MIN. Returns pos,
+    absent (solver.Priors). parallel: spread the problems over numba's threads (opt-in: its
+    first use compiles a second kernel, and on 2 shared cores it gained nothing). Returns pos,
     rot, cost, iterations, status, the Jacobian (K, m, n, 6) and the normalised residuals.
     """
     if loss not in LOSS_CODES:
@@ -591,9 +590,7 @@ def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis=None, loss='linear
             float(loss_scale), pose is not None, pt0, pc0, pinfo, grav is not None, up_g, up_b,
             gw, int(max_iterations), out_pos, out_rot, out_cost, out_iter, out_status, out_jac,
             out_res)
-    if parallel is None:
-        parallel = k >= PARALLEL_MIN and numba.get_num_threads() > 1
-    if parallel:
+    if parallel and numba.get_num_threads() > 1:
         _lm_parallel(4 * numba.get_num_threads(), *args)
     else:
         _lm_range(0, k, *args)
