@@ -487,15 +487,17 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
             or gmax <= GTOL
         lam = max(lam * 0.1, 1e-15) if accept else lam * 10.0
         if accept:
-            t, t_new = t_new, t
-            c, c_new = c_new, c
-            q, q_new = q_new, q
-            f, f_new = f_new, f
-            jac, jac_new = jac_new, jac
-            r, r_new = r_new, r
-            wr, wr_new = wr_new, wr
-            ph, ph_new = ph_new, ph
-            pg, pg_new = pg_new, pg
+            # Copy rather than swap references: a swap costs atomic reference counts.
+            t[:] = t_new
+            c[:, :] = c_new
+            q[:, :] = q_new
+            f[:, :] = f_new
+            jac[:, :, :] = jac_new
+            r[:, :] = r_new
+            wr[:, :] = wr_new
+            if has_prior:
+                ph[:, :] = ph_new
+                pg[:] = pg_new
             cost = cost_new
         stalled = lam > LAMBDA_MAX
         if conv:
