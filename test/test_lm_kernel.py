@@ -261,3 +261,15 @@ def test_private_cache_dir_is_made_private_and_refuses_one_others_can_write(tmp_
     assert path is not None and (os.stat(path).st_mode & 0o777) == 0o700
     os.chmod(path, 0o777)
     assert lm_kernel._private_cache_dir() is None
+
+
+def test_warm_up_leaves_the_serial_kernel_compiled_for_the_one_signature_calls_use():
+    # No timing asserted (the cache may be cold or warm): the kernel must be ready after it,
+    # with the single signature that 6-DOF, 4-DOF, with and without priors all share.
+    lm_kernel.warm_up()
+    layout = LAYOUTS['paper']
+    d, sw, pos0, rot0, pos, rot = problems(layout, 2, 8, dof=4)
+    lm_kernel.levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0,
+                                  lm_kernel.free_basis(solver.FREE_4DOF, 2), 'huber', 1.345,
+                                  priors_for(2, pos, rot, 9))
+    assert len(lm_kernel._lm_range.signatures) == 1

@@ -612,3 +612,20 @@ def yaw_basis(up) -> np.ndarray:
     out[:, 0, 0] = out[:, 1, 1] = out[:, 2, 2] = 1.0
     out[:, 3:, 3] = up
     return out
+
+
+def warm_up() -> float:
+    """Compile (or load from the cache) the serial kernel; return the seconds it took.
+
+    Every call of levenberg_marquardt uses one signature (absent basis and priors are passed
+    as dummy arrays of the same types), so one tiny solve readies it for all of them: run it
+    at start-up or after installing, not inside the first epoch.
+    """
+    import time
+    start = time.perf_counter()
+    tags = np.eye(3)
+    anchors = np.vstack([np.zeros(3), np.eye(3)]) * 2.0
+    d = np.linalg.norm(tags[:, None] + [10.0, 0.0, 0.0] - anchors, axis=-1)[None]
+    levenberg_marquardt(tags, anchors, d, np.ones_like(d), np.array([[10.0, 0.0, 0.0]]),
+                        np.eye(3)[None])
+    return time.perf_counter() - start
