@@ -565,7 +565,9 @@ def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis=None, loss='linear
     """
     if loss not in LOSS_CODES:
         raise ValueError(f"loss: must be 'linear', 'huber' or 'cauchy', got {loss!r}")
-    f64 = (lambda a: np.ascontiguousarray(a, dtype=np.float64))
+    # Writable, aligned, C-ordered float64 everywhere: numba types a read-only array (e.g. a
+    # Layout's tags) differently, and each new type costs a full compile.
+    f64 = (lambda a: np.require(a, np.float64, ['C', 'A', 'W']))
     tags, anchors, d, sw, pos, rot = (f64(a) for a in (tags, anchors, d, sw, pos, rot))
     k = len(pos)
     use_basis = basis is not None
