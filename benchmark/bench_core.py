@@ -15,6 +15,10 @@ the same warm start, one Pose3 with RangeFactorWithTransform3D per range (tag of
 body-to-sensor transform, anchors held fixed), Levenberg-Marquardt with GTSAM's defaults.
 Without the wheel that section is skipped with a note.
 
+With numba installed, the compiled LM prototype (uwb_relpose.lm_kernel) is measured too: alone
+vs the numpy LM on the same batches, its JIT compile in a fresh process on an empty and on a
+warm cache, and a projection of the solver with it monkeypatched in for _levenberg_marquardt.
+
     python benchmark/bench_core.py            # default run (about 2-4 minutes)
     python benchmark/bench_core.py --quick    # small sizes, a smoke test
 """
