@@ -15,9 +15,11 @@ the same warm start, one Pose3 with RangeFactorWithTransform3D per range (tag of
 body-to-sensor transform, anchors held fixed), Levenberg-Marquardt with GTSAM's defaults.
 Without the wheel that section is skipped with a note.
 
-With numba installed, the compiled LM prototype (uwb_relpose.lm_kernel) is measured too: alone
-vs the numpy LM on the same batches, its JIT compile in a fresh process on an empty and on a
-warm cache, and a projection of the solver with it monkeypatched in for _levenberg_marquardt.
+The solver's LM is the compiled kernel (uwb_relpose.lm_kernel, numba): it is measured alone
+too (one problem, a batch serial and parallel), and its start-up in fresh processes: JIT
+compile on an empty cache, load from a warm cache, and a read-only install (the package on a
+read-only mount with no writable home, where the kernel falls back to a private temporary
+cache; needs `unshare`, i.e. root, else skipped with a note).
 
     python benchmark/bench_core.py            # default run (about 2-4 minutes)
     python benchmark/bench_core.py --quick    # small sizes, a smoke test
@@ -39,8 +41,8 @@ import scipy
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from uwb_relpose import (Layout, crlb_covariance, estimate_pose, estimate_pose_batch, geometry,
-                         predict_ranges, ranges_and_jacobian, solver)
+from uwb_relpose import (crlb_covariance, estimate_pose, estimate_pose_batch, geometry, Layout,
+                         lm_kernel, predict_ranges, ranges_and_jacobian, solver)
 from uwb_relpose.sim import Motion, MotionConfig, RangeSimulator
 from uwb_relpose.tracker import Tracker
 
@@ -49,11 +51,6 @@ try:                      # optional baseline: pip install gtsam (not a package 
 except ImportError as exc:
     gtsam = None
     GTSAM_MISSING = str(exc)
-try:                      # the compiled LM prototype (needs numba)
-    from uwb_relpose import lm_kernel
-except ImportError as exc:
-    lm_kernel = None
-    KERNEL_MISSING = str(exc)
 
 SIGMA = 0.05
 DISTANCE = 10.0
@@ -338,69 +335,78 @@ args = (lay.tags, lay.anchors, np.full((1, 3, 4), 10.0), np.full((1, 3, 4), 20.0
         np.array([[10.0, 0.0, 0.0]]), np.eye(3)[None])
 lm_kernel.levenberg_marquardt(*args, parallel=False)
 t2 = time.perf_counter()
-lm_kernel.levenberg_marquardt(*args, parallel=True)
+if sys.argv[1] == 'parallel':
+    lm_kernel.levenberg_marquardt(*args, parallel=True)
 print(t1 - t0, t2 - t1, time.perf_counter() - t2)
 """
 
 
-def kernel_startup(cache_dir):
+def kernel_startup(cache_dir, parallel=True):
     """Return (import s, first serial call s, first parallel call s) in a fresh process."""
     env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
-    out = subprocess.run([sys.executable, '-c', KERNEL_STARTUP], capture_output=True,
+    out = subprocess.run([sys.executable, '-c', KERNEL_STARTUP,
+                          'parallel' if parallel else 'serial'], capture_output=True,
                          text=True, check=True, env=env)
     return tuple(float(v) for v in out.stdout.split())
 
 
-def swapped_in(fn):
-    """Run fn() with solver._levenberg_marquardt replaced by the kernel (a projection only)."""
-    def kernel_lm(tags, anchors, d, sw, pos, rot, free=solver.FREE_6DOF, loss='linear',
-                  loss_scale=1.345, prior=None, max_iterations=solver.MAX_ITERATIONS):
-        basis = None if len(free) == 6 else lm_kernel.free_basis(free, len(pos))
-        return lm_kernel.levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis, loss,
-                                             loss_scale, prior, max_iterations)
+def readonly_startup():
+    """Return ((import, first call) s cold, the same warm) from a read-only copy, or a reason.
 
-    numpy_lm = solver._levenberg_marquardt
-    solver._levenberg_marquardt = kernel_lm
-    try:
-        return fn()
-    finally:
-        solver._levenberg_marquardt = numpy_lm
+    The package is copied to a temporary directory that a private mount namespace remounts
+    read-only, HOME points into it (no writable ~/.cache) and NUMBA_CACHE_DIR is unset: numba
+    then finds no cache location and the kernel falls back to a private directory under
+    TMPDIR (a fresh one, so the first run compiles and the second loads).
+    """
+    import shutil
+    import tempfile
+    src = os.path.dirname(os.path.abspath(lm_kernel.__file__))
+    with tempfile.TemporaryDirectory() as top:
+        ro = os.path.join(top, 'ro')
+        shutil.copytree(src, os.path.join(ro, 'uwb_relpose'),
+                        ignore=shutil.ignore_patterns('__pycache__'))
+        tmp = os.path.join(top, 'tmp')
+        os.makedirs(tmp)
+        env = {k: v for k, v in os.environ.items() if k != 'NUMBA_CACHE_DIR'}
+        env.update(HOME=os.path.join(ro, 'home'), TMPDIR=tmp, XDG_CACHE_HOME='',
+                   PYTHONPATH=ro + os.pathsep + env.get('PYTHONPATH', ''))
+        script = ('mount --bind "$0" "$0" && mount -o remount,bind,ro "$0" && cd / && '
+                  'exec "$1" -c "$2" serial')
+        runs = []
+        for _ in range(2):
+            out = subprocess.run(['unshare', '-m', 'sh', '-c', script, ro, sys.executable,
+                                  KERNEL_STARTUP], capture_output=True, text=True, env=env)
+            if out.returncode != 0:
+                return f'skipped: {(out.stderr.strip().splitlines() or ["unshare failed"])[-1]}'
+            runs.append(tuple(float(v) for v in out.stdout.split()[:2]))
+        cached = os.listdir(tmp)
+    if not cached:
+        return 'no private cache was made (the fallback did not run)'
+    return runs
 
 
-def kernel_figures(layout, prob, sizes, seed):
-    """Measure the kernel alone vs the numpy LM, its start-up, and the pipeline with it."""
+def kernel_figures(layout, prob, sizes):
+    """Measure the kernel alone (one problem, a batch) and its start-up in fresh processes."""
     import tempfile
     out = {}
     with tempfile.TemporaryDirectory() as cache:
         out['cold'] = kernel_startup(cache)
         out['warm_cache'] = kernel_startup(cache)
+    out['readonly'] = readonly_startup()
     d, (wp, wr) = prob['d'], prob['warm']
     sw = np.full(d.shape, 1.0 / SIGMA)
     args = (layout.tags, layout.anchors)
     n1 = sizes['single']
-    one = (lambda lm, i: lm(*args, d[i:i + 1], sw[i:i + 1], wp[i:i + 1], wr[i:i + 1]))
-    lm_kernel.levenberg_marquardt(*args, d[:1], sw[:1], wp[:1], wr[:1])        # load
     lm_kernel.levenberg_marquardt(*args, d[:100], sw[:100], wp[:100], wr[:100], parallel=True)
-    out['k1_numpy'] = time_singles(lambda i: one(solver._levenberg_marquardt, i), n1)
-    out['k1_kernel'] = time_singles(lambda i: one(lm_kernel.levenberg_marquardt, i), n1)
+    out['k1_kernel'] = time_singles(lambda i: lm_kernel.levenberg_marquardt(
+        *args, d[i:i + 1], sw[i:i + 1], wp[i:i + 1], wr[i:i + 1]), n1)
     k = len(d)
     out['k'] = k
-    out['kb_numpy'] = time_once(lambda: solver._levenberg_marquardt(*args, d, sw, wp, wr))[0]
     out['kb_serial'] = min(time_once(lambda: lm_kernel.levenberg_marquardt(
         *args, d, sw, wp, wr, parallel=False))[0] for _ in range(3))
     out['kb_parallel'] = min(time_once(lambda: lm_kernel.levenberg_marquardt(
         *args, d, sw, wp, wr, parallel=True))[0] for _ in range(3))
     out['threads'] = numba_threads()
-    # The pipeline with the kernel swapped in: what integration alone would give.
-    out['pipe_single_warm'] = swapped_in(lambda: time_singles(
-        lambda i: estimate_pose(layout, d[i], SIGMA, initial=(wp[i], wr[i])), n1))
-    out['pipe_batch_warm'] = swapped_in(lambda: time_once(
-        lambda: estimate_pose_batch(layout, d, SIGMA, initial=(wp, wr)))[0]) / k
-    out['pipe_batch_cold'] = swapped_in(lambda: time_once(
-        lambda: estimate_pose_batch(layout, d, SIGMA))[0]) / k
-    out['pipe_hexagon'] = swapped_in(lambda: hexagon_rate(sizes['hexagon'], seed))
-    out['pipe_profile'] = swapped_in(lambda: profiles(layout, prob, sizes['profile'],
-                                                      sizes['top']))
     return out
 
 
@@ -414,39 +420,31 @@ def numba_threads():
     return f'{numba.get_num_threads()} threads, {layer} layer'
 
 
-def report_kernel(kf, gtsam_ms, sizes):
+def report_kernel(kf, single_warm):
     """Print the kernel section."""
     def us(s):
         return f'{1e6 * s:9.1f} us'
 
-    print('=== LM kernel (uwb_relpose.lm_kernel, numba) vs the numpy LM, paper layout, warm '
+    print('=== LM kernel alone (uwb_relpose.lm_kernel, numba), paper layout, warm '
           '0.3 m/0.1 rad, set (b) ===')
-    print(f'  K = 1, median of {sizes["single"]}:   numpy {us(kf["k1_numpy"])}   kernel '
-          f'{us(kf["k1_kernel"])}   speed-up {kf["k1_numpy"] / kf["k1_kernel"]:6.1f}x')
+    print(f'  K = 1:  {us(kf["k1_kernel"])} of the warm single estimate_pose\'s '
+          f'{us(single_warm)} ({100 * kf["k1_kernel"] / single_warm:.0f}%; the rest is the '
+          'pipeline around it)')
     k = kf['k']
-    print(f'  K = {k:,} batch:      numpy {k / kf["kb_numpy"]:10,.0f} solves/s   kernel serial '
-          f'{k / kf["kb_serial"]:10,.0f}/s ({kf["kb_numpy"] / kf["kb_serial"]:5.1f}x)   '
-          f'parallel {k / kf["kb_parallel"]:10,.0f}/s ({kf["threads"]})')
+    print(f'  K = {k:,} batch: serial {k / kf["kb_serial"]:10,.0f} solves/s   parallel '
+          f'{k / kf["kb_parallel"]:10,.0f}/s ({kf["threads"]})')
     c, w = kf['cold'], kf['warm_cache']
     print(f'  fresh process, empty NUMBA_CACHE_DIR: import {c[0]:.2f} s, JIT compile + first '
-          f'call serial {c[1]:.2f} s, parallel {c[2]:.2f} s')
+          f'call serial {c[1]:.2f} s, parallel (opt-in) {c[2]:.2f} s')
     print(f'  fresh process, warm cache:            import {w[0]:.2f} s, first call serial '
           f'{w[1]:.2f} s, parallel {w[2]:.2f} s')
-    print('  projection: solver with the kernel swapped in for _levenberg_marquardt '
-          '(monkeypatched here; not the shipped path):')
-    gt = f'   ours / GTSAM {kf["pipe_single_warm"] / gtsam_ms:5.2f}x' if gtsam_ms else ''
-    print(f'    warm single estimate_pose  {1e3 * kf["pipe_single_warm"]:8.3f} ms{gt}')
-    print(f'    batched warm      {1 / kf["pipe_batch_warm"]:10,.0f} solves/s   (target >= '
-          '100,000)')
-    print(f'    batched uninformed{1 / kf["pipe_batch_cold"]:10,.0f} solves/s   (target >= '
-          '20,000)')
-    print(f'    hexagon Tracker   {kf["pipe_hexagon"]["rate"]:10,.1f} epochs/s   (target >= '
-          f'1,000), published {100 * kf["pipe_hexagon"]["published"]:.1f}%')
-    for title, lines in (('warm single estimate_pose', kf['pipe_profile'][0]),
-                         ('hexagon Tracker epoch', kf['pipe_profile'][1])):
-        print(f'  profile with the kernel: {title}, {sizes["profile"]} calls:')
-        for line in lines:
-            print('    ' + line)
+    ro = kf['readonly']
+    if isinstance(ro, str):
+        print(f'  read-only install: {ro}')
+    else:
+        print(f'  read-only install, no writable home (private TMPDIR cache): first process '
+              f'import {ro[0][0]:.2f} s + compile {ro[0][1]:.2f} s; next process import '
+              f'{ro[1][0]:.2f} s + first call {ro[1][1]:.2f} s')
     print()
 
 
@@ -477,9 +475,10 @@ def restart_best(layout, d, pos, restarts, rng):
     k = len(d)
     start_pos = pos[:, None] + rng.uniform(-3.0, 3.0, (k, restarts, 3))
     start_rot = Rotation.random(k * restarts, random_state=rng.integers(2 ** 31)).as_matrix()
-    out = solver._levenberg_marquardt(layout.tags, layout.anchors, np.repeat(d, restarts, 0),
-                                      np.full((k * restarts,) + d.shape[1:], 1.0 / SIGMA),
-                                      start_pos.reshape(-1, 3), start_rot)
+    out = lm_kernel.levenberg_marquardt(layout.tags, layout.anchors,
+                                        np.repeat(d, restarts, 0),
+                                        np.full((k * restarts,) + d.shape[1:], 1.0 / SIGMA),
+                                        start_pos.reshape(-1, 3), start_rot)
     return out[2].reshape(k, restarts).min(axis=1)
 
 
@@ -618,18 +617,13 @@ def report(results, extra, sizes, elapsed):
         for line in lines:
             print('  ' + line)
         print()
-    if extra.get('kernel') is not None:
-        g = results[-1].get('gtsam')
-        report_kernel(extra['kernel'], g['gtsam'] if g else None, sizes)
-    else:
-        print(f'LM kernel section skipped: {KERNEL_MISSING} (pip install numba)')
-        print()
-    figures_table(results, hexa, extra['startup'], extra.get('kernel'))
+    report_kernel(extra['kernel'], results[-1]['single_warm'])
+    figures_table(results, hexa, extra['startup'], extra['kernel'])
     print(f'total benchmark time {elapsed:.1f} s')
 
 
-def figures_table(results, hexa, start, kf=None):
-    """Print each target beside its measured value (and the kernel projection, if measured)."""
+def figures_table(results, hexa, start, kf):
+    """Print each target beside its measured value."""
     rows = []
     for r in results:
         tag = r['name'][:3]
@@ -649,24 +643,9 @@ def figures_table(results, hexa, start, kf=None):
     rows.append(('hexagon Tracker epochs/s', '>= 1,000', f'{hexa["rate"]:,.1f}{gt}'))
     rows.append(('start-up: import + first solve', '<= 3 s (node)',
                  f'{start[0] + start[1]:.2f} s (process {start[2]:.2f} s)'))
-    if kf is not None:
-        g = results[-1].get('gtsam')
-        ratio = f'{kf["pipe_single_warm"] / g["gtsam"]:.2f}x ' if g else ''
-        rows += [
-            ('(b) kernel swapped in: warm single / GTSAM', '<= 0.5x',
-             f'{ratio}({1e3 * kf["pipe_single_warm"]:.3f} ms)'),
-            ('(b) kernel swapped in: batched warm/s', '>= 100,000',
-             f'{1 / kf["pipe_batch_warm"]:,.0f}'),
-            ('(b) kernel swapped in: batched uninformed/s', '>= 20,000',
-             f'{1 / kf["pipe_batch_cold"]:,.0f}'),
-            ('kernel swapped in: hexagon Tracker epochs/s', '>= 1,000',
-             f'{kf["pipe_hexagon"]["rate"]:,.1f}'),
-            ('kernel alone: batched warm/s (serial)', '>= 100,000',
-             f'{kf["k"] / kf["kb_serial"]:,.0f}'),
-            ('kernel start-up, warm cache (import + call)', '<= 3 s (node)',
-             f'{kf["warm_cache"][0] + kf["warm_cache"][1]:.2f} s (cold cache: '
-             f'{sum(kf["cold"]):.1f} s)'),
-        ]
+    rows.append(('LM kernel start-up, warm cache (import + call)', '<= 3 s (node)',
+                 f'{kf["warm_cache"][0] + kf["warm_cache"][1]:.2f} s (cold cache: '
+                 f'{kf["cold"][0] + kf["cold"][1]:.1f} s)'))
     width = max(len(r[0]) for r in rows)
     print('=== figures vs targets ===')
     print(f'  {"figure":{width}s}  {"target":14s}  measured')
@@ -715,8 +694,7 @@ def main(argv=None):
     extra = {'hexagon': hexagon_rate(sizes['hexagon'], args.seed),
              'startup': startup(),
              'profile': profiles(layout, prob, sizes['profile'], sizes['top']),
-             'kernel': (None if lm_kernel is None else
-                        kernel_figures(layout, prob, sizes, args.seed))}
+             'kernel': kernel_figures(layout, prob, sizes)}
     report(results, extra, sizes, time.perf_counter() - start)
     return 0
 

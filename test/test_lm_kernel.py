@@ -1,4 +1,4 @@
-"""The compiled LM kernel reproduces solver._levenberg_marquardt problem for problem."""
+"""The compiled LM kernel reproduces the numpy reference LM problem for problem."""
 
 import os
 import zlib
@@ -6,12 +6,10 @@ import zlib
 import numpy as np
 import pytest
 
-from uwb_relpose import geometry, Layout, solver
+from uwb_relpose import geometry, Layout, lm_kernel, solver
 from uwb_relpose.model import predict_ranges
 
-pytest.importorskip('numba', reason='numba is not installed: the compiled LM kernel needs it '
-                    '(pip install numba, or apt install python3-numba)')
-from uwb_relpose import lm_kernel  # noqa: E402
+import lm_reference  # noqa: I100 (the tests' own module, after the package's)
 
 # Both implementations run the same iteration in float64; they differ only in the order of
 # additions (BLAS vs scalar loops), ~1e-15 relative per step. 1e-9 leaves six orders of
@@ -134,10 +132,9 @@ def test_kernel_matches_numpy_lm(layout_name, dof, loss, with_priors):
     seed = zlib.crc32(f'{layout_name} {dof} {loss} {with_priors}'.encode())
     d, sw, pos0, rot0, pos, rot = problems(layout, k, seed, dof, missing=0.1, outliers=0.05)
     pri = priors_for(k, pos, rot, seed + 1) if with_priors else None
-    free = solver.FREE_6DOF if dof == 6 else solver.FREE_4DOF
-    ref = solver._levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0, free,
-                                      loss, 1.345, pri)
-    basis = None if dof == 6 else lm_kernel.free_basis(free, k)
+    basis = None if dof == 6 else lm_kernel.free_basis(solver.FREE_4DOF, k)
+    ref = lm_reference.levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0, basis,
+                                           loss, 1.345, pri)
     for parallel in (False, True):
         ours = lm_kernel.levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0,
                                              basis, loss, 1.345, pri, parallel=parallel)
@@ -156,7 +153,7 @@ def test_kernel_matches_numpy_lm_one_problem_at_a_time_with_cauchy_and_a_short_c
         for i in range(len(d)):
             sl = slice(i, i + 1)
             args = (layout.tags, layout.anchors, d[sl], sw[sl], pos0[sl], rot0[sl])
-            ref = solver._levenberg_marquardt(*args, solver.FREE_6DOF, 'cauchy', 2.0, None, cap)
+            ref = lm_reference.levenberg_marquardt(*args, None, 'cauchy', 2.0, None, cap)
             ours = lm_kernel.levenberg_marquardt(*args, None, 'cauchy', 2.0, None, cap)
             n_off += assert_same(ours, ref, f'problem {i} cap {cap}', sw[sl], check_share=False)
     assert n_off <= 0.25 * 2 * len(d)
@@ -175,7 +172,7 @@ def test_uninformed_starts_far_from_the_solution_agree():
         sl = slice(i, i + 1)
         args = (layout.tags, layout.anchors, d[sl], sw[sl], pos0[sl], rot0[sl])
         n_off += assert_same(lm_kernel.levenberg_marquardt(*args),
-                             solver._levenberg_marquardt(*args), f'problem {i}', sw[sl],
+                             lm_reference.levenberg_marquardt(*args), f'problem {i}', sw[sl],
                              check_share=False)
     assert n_off <= 0.25 * 40
 
@@ -218,8 +215,8 @@ def test_yaw_basis_about_a_tilted_up_axis_finds_the_rotated_4dof_solution():
     layout = LAYOUTS['paper']
     k = 30
     d, sw, pos0, rot0, _, _ = problems(layout, k, 21, dof=4)
-    ref = solver._levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0,
-                                      solver.FREE_4DOF)
+    ref = lm_reference.levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0,
+                                           lm_kernel.free_basis(solver.FREE_4DOF, k))
     turn = geometry.so3_exp(np.array([0.4, -0.3, 0.2]))
     ours = lm_kernel.levenberg_marquardt(
         layout.tags, layout.anchors @ turn.T, d, sw, pos0 @ turn.T, turn @ rot0,
@@ -235,10 +232,44 @@ def test_yaw_basis_about_z_is_the_free_index_basis():
                           lm_kernel.free_basis(solver.FREE_4DOF, 3))
 
 
-def test_constants_are_the_solvers():
-    for name in ('STEP_TOL', 'FTOL', 'GTOL', 'MAX_ITERATIONS', 'LAMBDA_INIT', 'LAMBDA_MAX',
-                 'STATUS_CONVERGED', 'STATUS_MAX_ITER', 'STATUS_STALLED'):
-        assert getattr(lm_kernel, name) == getattr(solver, name), name
+@pytest.mark.parametrize('loss', ['linear', 'huber'])
+def test_a_non_finite_cost_ends_stalled_never_converged(loss):
+    # A range of 1e200 squares to inf, a NaN range makes the cost NaN: every step test is
+    # meaningless then, and the kernel may not call that a solution. (The reference's numpy
+    # linear algebra raises on such input, so only the kernel is run.)
+    layout = LAYOUTS['paper']
+    d, sw, pos0, rot0, _, _ = problems(layout, 3, 2)
+    d[1, 0, 0] = 1e200
+    d[2, 1, 1] = np.nan
+    out = lm_kernel.levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0,
+                                        loss=loss)
+    assert out[4][0] == lm_kernel.STATUS_CONVERGED
+    assert list(out[4][1:]) == [lm_kernel.STATUS_STALLED] * 2
+
+
+def test_robust_newton_steps_use_the_curvature_weight():
+    # Huber outliers on the linear part add no curvature in Newton mode: a kernel that kept
+    # rho' there (the IRLS weight) takes different Newton steps than the reference. Far starts
+    # force rejected steps, hence Newton mode, in most problems.
+    layout = LAYOUTS['hexagon']
+    rng = np.random.default_rng(31)
+    d, sw, _, _, pos, _ = problems(layout, 30, 32, outliers=0.2)
+    pos0 = pos + rng.uniform(-2.0, 2.0, pos.shape)
+    rot0 = geometry.so3_exp(rng.normal(size=(30, 3)))
+    # Runs of 40-100 Newton steps through Huber's kinks amplify rounding: a few paths part
+    # after many steps (~1e-8 m, or one iteration more), so this test asks that most problems
+    # agree to TOL and every one ends with the same status at the same cost (1e-6 relative);
+    # rho' in place of the curvature weight changes the steps of nearly every problem.
+    same = 0
+    for i in range(30):
+        sl = slice(i, i + 1)
+        args = (layout.tags, layout.anchors, d[sl], sw[sl], pos0[sl], rot0[sl], None, 'huber')
+        ours = lm_kernel.levenberg_marquardt(*args)
+        ref = lm_reference.levenberg_marquardt(*args)
+        assert ours[4][0] == ref[4][0], f'problem {i}: status {ours[4][0]} vs {ref[4][0]}'
+        assert abs(ours[2][0] - ref[2][0]) <= 1e-6 * ref[2][0], f'problem {i}: cost'
+        same += all(np.allclose(a, b, rtol=TOL, atol=TOL) for a, b in zip(ours, ref))
+    assert same >= 24, f'only {same} of 30 problems agree to {TOL:g}'
 
 
 def test_bad_arguments_are_refused_with_a_reason():

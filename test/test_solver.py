@@ -5,8 +5,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from uwb_relpose import (Layout, LayoutError, crlb_covariance, crlb_covariance_4dof,
-                         estimate_pose, estimate_pose_batch, geometry, multilaterate,
-                         predict_ranges, solver)
+                         estimate_pose, estimate_pose_batch, geometry, lm_kernel,
+                         multilaterate, predict_ranges)
 
 SIGMA = 0.05
 # Noise-free ranges have an exact zero-cost solution; Gauss-Newton converges quadratically on a
@@ -173,7 +173,7 @@ def test_uninformed_start_reaches_the_best_of_50_random_restarts(paper_layout):
     rng = np.random.default_rng(23)
     start_pos = pos[:, None] + rng.uniform(-3.0, 3.0, (k, restarts, 3))
     start_rot = Rotation.random(k * restarts, random_state=24).as_matrix()
-    out = solver._levenberg_marquardt(
+    out = lm_kernel.levenberg_marquardt(
         paper_layout.tags, paper_layout.anchors, np.repeat(d, restarts, 0),
         np.full((k * restarts,) + d.shape[1:], 1.0 / SIGMA), start_pos.reshape(-1, 3),
         start_rot)

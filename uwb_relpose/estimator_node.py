@@ -19,7 +19,7 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Imu, Range
 from visualization_msgs.msg import MarkerArray
 
-from uwb_relpose import markers
+from uwb_relpose import lm_kernel, markers
 from uwb_relpose import node_common as nc
 from uwb_relpose.crlb import AXIS_NAMES
 from uwb_relpose.fleet import Robot
@@ -218,6 +218,9 @@ class EstimatorNode(Node):
             self.tracks.append(RobotTrack(robot, tracker, pub))
         self.add_on_set_parameters_callback(nc.reject_changes)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        # Ready the compiled LM before the first range arrives (a cold compile inside the first
+        # epoch would hold the callbacks for seconds).
+        self.kernel_ready_s = lm_kernel.warm_up()
         self.sub = self.create_subscription(Range, 'uwb/ranges', self._on_range,
                                             nc.ranges_qos(self.fleet))
         self.create_subscription(Imu, 'host/imu', self._on_host_imu, qos_profile_sensor_data)
@@ -247,7 +250,8 @@ class EstimatorNode(Node):
         first = self.fleet.robots[0].layout
         self.get_logger().info(
             f'{robots}{first.m} tags x {first.n} anchors, {config.dof}-DOF, '
-            f'epoch mode {p["epoch_mode"]}, loss {config.loss}')
+            f'epoch mode {p["epoch_mode"]}, loss {config.loss}; LM kernel ready in '
+            f'{self.kernel_ready_s:.2f} s')
 
     # The first robot's state (the only robot of the single-robot layout).
     @property

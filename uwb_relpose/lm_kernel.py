@@ -1,11 +1,11 @@
 """Compiled Levenberg-Marquardt kernel (numba): eq. 2-9 for K problems, one problem per loop.
 
-A drop-in for `solver._levenberg_marquardt` with the same inputs and outputs, except that the
-free directions are a `basis` (None for 6-DOF, or (K, 6, p) columns spanning each problem's free
-directions) instead of an index tuple. The 6x6 normal equations are accumulated range by range
-in closed form (no per-pair temporaries), so the cost is the arithmetic, not the interpreter.
-Each problem runs the numpy version's iteration exactly: the same loss, priors, damping, Newton
-fallback after a rejected step, stopping rules and constants; only the rounding differs.
+The solver's only LM. The free directions are a `basis` (None for 6-DOF, or (K, 6, p) columns
+spanning each problem's free directions). The 6x6 normal equations are accumulated range by
+range in closed form (no per-pair temporaries), so the cost is the arithmetic, not the
+interpreter. test/lm_reference.py states the same iteration with numpy array operations (the
+same loss weights, priors, damping, Newton fallback after a rejected step, stopping rules and
+constants) and test_lm_kernel checks that the two agree problem for problem.
 """
 
 import math
@@ -18,8 +18,14 @@ import numba
 from numba import njit, prange
 import numpy as np
 
-# The solver's constants (solver.py takes them from here once it calls this kernel; the tests
-# check that both agree until then). numba freezes module globals at compile time.
+# The LM's constants and status codes, in one place (the solver re-exports them). numba
+# freezes module globals at compile time, so a change here needs a fresh compile (the cache
+# notices the source changed).
+# Convergence: stop when the step is below STEP_TOL standard deviations (Mahalanobis length
+# in the metric of the information matrix, so one test serves metres and radians at any
+# distance), the accepted step lowers the cost by less than FTOL relative, or the gradient of
+# the normalised cost is below GTOL. A ten-thousandth of a sigma is far below any noise that
+# matters (it changes the error variance by ~1e-8 relative).
 STEP_TOL = 1e-4
 FTOL = 1e-12
 GTOL = 1e-10
@@ -29,8 +35,13 @@ LAMBDA_MAX = 1e12
 STATUS_CONVERGED = 0
 STATUS_MAX_ITER = 1
 STATUS_STALLED = 2
+STATUS_TEXT = {STATUS_CONVERGED: 'converged', STATUS_MAX_ITER: 'iteration cap reached',
+               STATUS_STALLED: 'stalled (damping overflow or a non-finite cost)'}
 
-LOSS_CODES = {'linear': 0, 'huber': 1, 'cauchy': 2}
+LOSS_LINEAR = 0
+LOSS_HUBER = 1
+LOSS_CAUCHY = 2
+LOSS_CODES = {'linear': LOSS_LINEAR, 'huber': LOSS_HUBER, 'cauchy': LOSS_CAUCHY}
 
 
 # ----------------------------------------------------------------------------- compile cache
@@ -135,11 +146,14 @@ def _log(m, out):
 
 # ----------------------------------------------------------------------------- model
 @_jit()
-def _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr):
-    """Fill q = C p_i, ranges f, Jacobian, normalised residuals r and loss weights wr.
+def _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr, wc):
+    """Fill q = C p_i, ranges f, Jacobian, normalised residuals r and the loss weights.
 
-    Returns the range part of the cost, sum rho(r^2). Jacobian rows are [u, q x u], the left
-    (host-frame) rotation perturbation of model.ranges_and_jacobian.
+    Returns the range part of the cost, sum rho(s) over s = r^2. wr = rho'(s) scales the
+    gradient (and the Gauss-Newton normal matrix: IRLS); wc = max(rho'(s) + 2 s rho''(s), 0)
+    is rho's curvature along r, which scales J^T J in Newton steps (an outlier on Huber's
+    linear part pulls with a bounded force but adds no curvature). Jacobian rows are
+    [u, q x u], the left (host-frame) rotation perturbation of model.ranges_and_jacobian.
     """
     m, n = dk.shape
     c2 = scale * scale
@@ -165,19 +179,24 @@ def _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr):
             rij = (dk[i, j] - fij) * swk[i, j]
             r[i, j] = rij
             r2 = rij * rij
-            if loss == 0:
+            if loss == LOSS_LINEAR:
                 wr[i, j] = 1.0
+                wc[i, j] = 1.0
                 cost += r2
-            elif loss == 1:
+            elif loss == LOSS_HUBER:
                 if r2 > c2:
                     ra = math.sqrt(r2)
                     wr[i, j] = scale / max(ra, 1e-300)
+                    wc[i, j] = 0.0
                     cost += 2.0 * scale * ra - c2
                 else:
                     wr[i, j] = 1.0
+                    wc[i, j] = 1.0
                     cost += r2
             else:
-                wr[i, j] = 1.0 / (1.0 + r2 / c2)
+                qc = 1.0 / (1.0 + r2 / c2)
+                wr[i, j] = qc
+                wc[i, j] = max(qc * qc * (1.0 - r2 / c2), 0.0)
                 cost += c2 * math.log1p(r2 / c2)
     return cost
 
@@ -230,7 +249,7 @@ def _prior_terms(t, c, has_pose, t0, c0, info, has_grav, up_g, up_b, gw, ph, pg,
 
 @_jit()
 def _curvature(q, f, jac, r, swk, wr, out, sq):
-    """Write sum_ij w_ij r_ij Hess(f_ij) (6, 6) into out (solver._residual_curvature).
+    """Write sum_ij w_ij r_ij Hess(f_ij) (6, 6) into out (solver._residual_curvature, per problem).
 
     Hess f = A^T (I - u u^T) A / f + [0, 0; 0, (u q^T + q u^T)/2 - (u.q) I] with
     A = [I, -[q]x]; the weighted residual is r sw wr (r already carries one sw). sq (3, 3) is
@@ -373,19 +392,21 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
     kp = kk if has_pose else kk - kk
     kg = kk if has_grav else kk - kk
     has_prior = has_pose or has_grav
+    robust = loss != LOSS_LINEAR
     # State (current) and trial buffers, swapped on acceptance, then scratch.
     ws_mn, ws_jac, ws_q, ws66, ws6, ws33 = ws
-    f, r, wr, f_new, r_new, wr_new = ws_mn[0], ws_mn[1], ws_mn[2], ws_mn[3], ws_mn[4], ws_mn[5]
+    f, r, wr, wc = ws_mn[0], ws_mn[1], ws_mn[2], ws_mn[3]
+    f_new, r_new, wr_new, wc_new = ws_mn[4], ws_mn[5], ws_mn[6], ws_mn[7]
     jac, jac_new, q, q_new = ws_jac[0], ws_jac[1], ws_q[0], ws_q[1]
     ph, ph_new, h, h_use = ws66[0], ws66[1], ws66[2], ws66[3]
-    damped, red, curv, tmp66 = ws66[4], ws66[5], ws66[6], ws66[7]
+    damped, red, curv, tmp66, h_curv = ws66[4], ws66[5], ws66[6], ws66[7], ws66[8]
     pg, pg_new, g, jb, step = ws6[0], ws6[1], ws6[2], ws6[3], ws6[4]
     full, diag, rhs, e6, t, t_new = ws6[5], ws6[6], ws6[7], ws6[8], ws6[9], ws6[10]
     c, c_new, rel, jr, sq = ws33[0], ws33[1], ws33[2], ws33[3], ws33[4]
     t[:3] = pos[kk]
     c[:, :] = rot[kk]
 
-    cost = _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr)
+    cost = _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr, wc)
     if has_prior:
         cost += _prior_terms(t, c, has_pose, pt0[kp], pc0[kp], pinfo[kp], has_grav, up_g[kg],
                              up_b[kg], gw[kg], ph, pg, rel, e6, jr)
@@ -398,6 +419,11 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
         # Normal equations J^T W J and J^T W r, one range at a time.
         h[:, :] = 0.0
         g[:] = 0.0
+        # Newton's normal matrix takes each residual's curvature weight (see _evaluate); with
+        # the linear loss that weight is 1 and it is h itself.
+        own_curv = newton and robust
+        if own_curv:
+            h_curv[:, :] = 0.0
         for i in range(m):
             for j in range(n):
                 s = swk[i, j]
@@ -419,14 +445,24 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
                     g[a] += ja * rij
                     for b in range(a + 1):
                         h[a, b] += ja * jb[b]
+                if own_curv:
+                    w = wc[i, j]
+                    for a in range(p):
+                        ja = jb[a] * w
+                        for b in range(a + 1):
+                            h_curv[a, b] += ja * jb[b]
         for a in range(p):
             for b in range(a):
                 h[b, a] = h[a, b]
+                if own_curv:
+                    h_curv[b, a] = h_curv[a, b]
         if has_prior:
             _reduce(ph, bas, use_basis, p, red, tmp66)
             for a in range(p):
                 for b in range(p):
                     h[a, b] += red[a, b]
+                    if own_curv:
+                        h_curv[a, b] += red[a, b]
             if use_basis:
                 for a in range(p):
                     acc = 0.0
@@ -445,7 +481,7 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
             _reduce(curv, bas, use_basis, p, red, tmp66)
             for a in range(p):
                 for b in range(p):
-                    red[a, b] = h[a, b] - red[a, b]
+                    red[a, b] = (h_curv[a, b] if own_curv else h[a, b]) - red[a, b]
             if _cholesky_ok(red, p, tmp66):
                 h_use[:p, :p] = red[:p, :p]
         damped[:p, :p] = h_use[:p, :p]
@@ -465,7 +501,7 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
             t_new[a] = t[a] + full[a]
         _exp_left(full[3:], c, c_new)
         cost_new = _evaluate(tags, anchors, dk, swk, t_new, c_new, loss, scale, q_new, f_new,
-                             jac_new, r_new, wr_new)
+                             jac_new, r_new, wr_new, wc_new)
         if has_prior:
             cost_new += _prior_terms(t_new, c_new, has_pose, pt0[kp], pc0[kp], pinfo[kp],
                                      has_grav, up_g[kg], up_b[kg], gw[kg], ph_new, pg_new, rel,
@@ -495,6 +531,7 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
             jac[:, :, :] = jac_new
             r[:, :] = r_new
             wr[:, :] = wr_new
+            wc[:, :] = wc_new
             if has_prior:
                 ph[:, :] = ph_new
                 pg[:] = pg_new
@@ -508,6 +545,10 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
             break
     if iters == 0:
         status = STATUS_MAX_ITER
+    if not math.isfinite(cost):
+        # A NaN or infinite fit (ranges that overflow, a start at infinity) is no solution,
+        # whatever the step tests said.
+        status = STATUS_STALLED
     out_pos[kk] = t[:3]
     out_rot[kk] = c
     out_cost[kk] = cost
@@ -520,8 +561,8 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
 @_jit()
 def _workspace(m, n):
     """Return the buffers of one running problem (see _solve_one for their roles)."""
-    return (np.zeros((6, m, n)), np.zeros((2, m, n, 6)), np.zeros((2, m, 3)),
-            np.zeros((8, 6, 6)), np.zeros((11, 6)), np.zeros((5, 3, 3)))
+    return (np.zeros((8, m, n)), np.zeros((2, m, n, 6)), np.zeros((2, m, 3)),
+            np.zeros((9, 6, 6)), np.zeros((11, 6)), np.zeros((5, 3, 3)))
 
 
 @_jit()
@@ -553,7 +594,7 @@ def _lm_parallel(chunks, tags, anchors, d, sw, pos, rot, basis, use_basis, loss,
 def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis=None, loss='linear',
                         loss_scale=1.345, prior=None, max_iterations=MAX_ITERATIONS,
                         parallel=False):
-    """Solve K problems of eq. 2-9 at once; the arrays of solver._levenberg_marquardt.
+    """Solve K problems of eq. 2-9 at once (the solver's LM; one problem per loop).
 
     d: (K, m, n) ranges with 0 where missing; sw: (K, m, n) 1/sigma, 0 where missing.
     pos (K, 3), rot (K, 3, 3): starts. basis: None (6-DOF) or (K, 6, p) free directions in

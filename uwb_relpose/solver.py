@@ -1,8 +1,8 @@
 """NLLS pose solver (eq. 2-9): batched Levenberg-Marquardt on SE(3) with a global start.
 
-Every public call goes through one batched LM (`_levenberg_marquardt`): a single solve is a
-batch of one, and the uninformed start is a batch of hypotheses per epoch, so there is one
-implementation of the iteration and its convergence tests.
+Every public call goes through one LM, the compiled kernel `lm_kernel.levenberg_marquardt`: a
+single solve is a batch of one, and the uninformed start is a batch of hypotheses per epoch, so
+there is one implementation of the iteration and its convergence tests.
 """
 
 from dataclasses import dataclass, field
@@ -14,28 +14,21 @@ from uwb_relpose import geometry
 from uwb_relpose.crlb import (AXIS_NAMES, UNOBSERVABLE_RCOND, UnobservableError,
                               describe_direction, sigma_grid)
 from uwb_relpose.layout import Layout
+from uwb_relpose.lm_kernel import (FTOL, GTOL, LAMBDA_INIT, LAMBDA_MAX,  # noqa: F401
+                                   levenberg_marquardt, MAX_ITERATIONS, STATUS_CONVERGED,
+                                   STATUS_MAX_ITER, STATUS_STALLED, STATUS_TEXT as _LM_TEXT,
+                                   STEP_TOL)
 from uwb_relpose.model import predict_ranges, ranges_and_jacobian
 
 FREE_6DOF = (0, 1, 2, 3, 4, 5)
 FREE_4DOF = (0, 1, 2, 5)        # x, y, z, yaw: roll and pitch held at the given tilt
 
-# Convergence: stop when the step is below STEP_TOL standard deviations (Mahalanobis length
-# in the metric of the information matrix, so one test serves metres and radians at any
-# distance), the accepted step lowers the cost by less than FTOL relative, or the gradient of
-# the normalised cost is below GTOL. A ten-thousandth of a sigma is far below
-# any noise that matters (it changes the error variance by ~1e-8 relative).
-STEP_TOL = 1e-4
-FTOL = 1e-12
-GTOL = 1e-10
-MAX_ITERATIONS = 100
 # Alternative start hypotheses get this many iterations before only the competitive ones are
 # finished. A start that ends on the global minimum is often still far above it after a few
 # iterations, so a short screen drops it: at the paper's setup (8,000 epochs each, 3x4 layout,
 # d = 10 m, sigma = 5 cm) 6 iterations missed the best of 50 random restarts in 0.18% of level
 # and 0.08% of randomly oriented epochs, 25 in 0.01% of each (same as finishing every start).
 SCREEN_ITERATIONS = 25
-LAMBDA_INIT = 1e-3
-LAMBDA_MAX = 1e12
 # Two minima closer than this in chi-square are not told apart by the data: a likelihood ratio
 # below e^(4/2) ~ 7 is weak evidence, so such a pair is reported as an ambiguity.
 AMBIGUITY_CHI2 = 4.0
@@ -45,12 +38,6 @@ AMBIGUITY_CHI2 = 4.0
 MIRROR_CHI2 = 9.0
 
 _EYE3 = np.eye(3)
-
-STATUS_CONVERGED = 0
-STATUS_MAX_ITER = 1
-STATUS_STALLED = 2
-STATUS_TEXT = {STATUS_CONVERGED: 'converged', STATUS_MAX_ITER: 'iteration cap reached',
-               STATUS_STALLED: 'stalled (damping overflow)'}
 
 
 @dataclass
@@ -312,151 +299,6 @@ def _residual_curvature(tags, rot, f, jac, wres):
     return out
 
 
-def _levenberg_marquardt(tags: np.ndarray, anchors: np.ndarray, d: np.ndarray, sw: np.ndarray,
-                         pos: np.ndarray, rot: np.ndarray, basis: Optional[np.ndarray] = None,
-                         loss: str = 'linear', loss_scale: float = 1.345,
-                         prior: Optional['Priors'] = None,
-                         max_iterations: int = MAX_ITERATIONS):
-    """Solve K problems of eq. 2-9 at once.
-
-    d: (K, m, n) ranges with 0 where missing; sw: (K, m, n) 1/sigma, 0 where missing.
-    pos (K, 3), rot (K, 3, 3): starts. basis: None (6-DOF) or (K, 6, p) columns spanning the
-    free directions of each problem in the (t, left dtheta) chart (4-DOF: x, y, z and the yaw
-    about the host's up axis). prior: None or a Priors with leading K. Returns pos, rot, cost,
-    iterations, status, the range Jacobian (K, m, n, 6) and the normalised residuals (K, m, n)
-    at the solution, each with leading K. Problems leave the working set as soon as they stop,
-    so the arrays shrink as the batch converges.
-    """
-    k_all = len(pos)
-    all_free = basis is None
-    p = 6 if all_free else basis.shape[-1]
-    bk = basis
-    robust = loss != 'linear'
-    pos = pos.copy()
-    rot = rot.copy()
-    out_cost = np.empty(k_all)
-    out_iter = np.zeros(k_all, int)
-    out_status = np.full(k_all, STATUS_MAX_ITER)
-    out_jac = np.empty(d.shape + (6,))
-    out_res = np.empty(d.shape)
-
-    def evaluate(dk, swk, t, c, pk):
-        f, jac = ranges_and_jacobian(tags, anchors, t, c)
-        r = (dk - f) * swk
-        r2 = r * r
-        if robust:
-            rho, wr = _loss(r2, loss, loss_scale)
-        else:
-            rho, wr = r2, None
-        cost = rho.reshape(len(t), -1).sum(-1)
-        e = None
-        if pk is not None:
-            pcost, ph, pg = pk.terms(t, c)
-            cost = cost + pcost
-            e = (ph, pg)
-        return cost, r, wr, jac, e, f
-
-    act = np.arange(k_all)
-    dk, swk, pk = d, sw, prior
-    sw3 = swk[..., None]
-    t, c = pos, rot
-    cost, r, wr, jac, e, f = evaluate(dk, swk, t, c, pk)
-    lam = np.full(k_all, LAMBDA_INIT)
-    newton = np.zeros(k_all, bool)
-    eye = np.eye(p)
-    for it in range(1, max_iterations + 1):
-        nk = len(act)
-        jf = jac if all_free else np.einsum('kmna,kap->kmnp', jac, bk)
-        jn = (jf * sw3).reshape(nk, -1, p)
-        # Gauss-Newton weights the normal matrix by rho' (IRLS), robust far from a minimum.
-        jg = np.swapaxes(jn if wr is None else jn * wr[..., 0].reshape(nk, -1, 1), 1, 2)
-        h = jg @ jn
-        g = (jg @ r.reshape(nk, -1, 1))[..., 0]
-        if pk is not None:
-            h = h + (e[0] if all_free else _reduce(e[0], bk))
-            g = g + (e[1] if all_free else np.einsum('kap,ka->kp', bk, e[1]))
-        diag = np.maximum(np.einsum('kii->ki', h), 1e-12)
-        h_use = h
-        nm = np.flatnonzero(newton)
-        if nm.size:
-            # Newton where its Hessian is positive definite, Gauss-Newton elsewhere (far from
-            # a minimum). One batched Cholesky answers the common all-definite case.
-            wres = (r * swk if wr is None else r * swk * wr[..., 0])[nm]
-            curv = _residual_curvature(tags, c[nm], f[nm], jac[nm], wres)
-            hn = h[nm]
-            if wr is not None:
-                # Newton's Hessian takes each residual's true curvature along r (see _loss).
-                jnn = jn[nm]
-                hn = np.swapaxes(jnn * wr[nm][..., 1].reshape(nm.size, -1, 1), 1, 2) @ jnn
-                if pk is not None:
-                    hn = hn + (e[0][nm] if all_free else _reduce(e[0][nm], bk[nm]))
-            hn = hn - (curv if all_free else _reduce(curv, bk[nm]))
-            try:
-                np.linalg.cholesky(hn)
-                pd = np.ones(nm.size, bool)
-            except np.linalg.LinAlgError:
-                pd = np.linalg.eigvalsh(hn)[:, 0] > 1e-9 * diag[nm].max(-1)
-            h_use = h.copy()
-            h_use[nm[pd]] = hn[pd]
-        damped = h_use + (lam[:, None] * diag)[..., None] * eye
-        step = np.linalg.solve(damped, g[..., None])[..., 0]
-        full = step if all_free else np.einsum('kap,kp->ka', bk, step)
-        t_new = t + full[:, :3]
-        c_new = geometry.so3_exp(full[:, 3:]) @ c
-        cost_new, r_new, wr_new, jac_new, e_new, f_new = evaluate(dk, swk, t_new, c_new, pk)
-        accept = cost_new <= cost
-        # A rejected Gauss-Newton step means its quadratic model is poor here (the curved
-        # valley of a weakly observed rotation): that problem continues with Newton steps.
-        newton |= ~accept
-        # Stopping tests on the step just tried.
-        conv = ((np.einsum('ki,kij,kj->k', step, h, step) <= STEP_TOL * STEP_TOL)
-                | (accept & (cost - cost_new <= FTOL * cost))
-                | (np.abs(g).max(-1) <= GTOL))
-        lam = np.where(accept, np.maximum(lam * 0.1, 1e-15), lam * 10.0)
-        if accept.all():
-            t, c, cost, r, wr, jac, e, f = (t_new, c_new, cost_new, r_new, wr_new, jac_new,
-                                            e_new, f_new)
-        else:
-            a1, a2, a3 = accept[:, None], accept[:, None, None], accept[:, None, None, None]
-            t = np.where(a1, t_new, t)
-            c = np.where(a2, c_new, c)
-            cost = np.where(accept, cost_new, cost)
-            r = np.where(a2, r_new, r)
-            f = np.where(a2, f_new, f)
-            jac = np.where(a3, jac_new, jac)
-            if wr is not None:
-                wr = np.where(a3, wr_new, wr)
-            if e is not None:
-                e = (np.where(a2, e_new[0], e[0]), np.where(a1, e_new[1], e[1]))
-        stalled = lam > LAMBDA_MAX
-        done = conv | stalled
-        if it == max_iterations:
-            done[:] = True
-        if done.any():
-            ids = act[done]
-            pos[ids], rot[ids], out_cost[ids], out_iter[ids] = t[done], c[done], cost[done], it
-            out_jac[ids] = jac[done]
-            out_res[ids] = r[done]
-            out_status[ids] = np.where(conv[done] & np.isfinite(cost[done]), STATUS_CONVERGED,
-                                       np.where(stalled[done] | ~np.isfinite(cost[done]),
-                                                STATUS_STALLED, STATUS_MAX_ITER))
-            keep = ~done
-            if not keep.any():
-                break
-            act = act[keep]
-            t, c, cost, r, jac, lam = t[keep], c[keep], cost[keep], r[keep], jac[keep], lam[keep]
-            f, newton = f[keep], newton[keep]
-            dk, swk, sw3 = dk[keep], swk[keep], sw3[keep]
-            if bk is not None:
-                bk = bk[keep]
-            if wr is not None:
-                wr = wr[keep]
-            if pk is not None:
-                pk = pk.select(keep)
-                e = (e[0][keep], e[1][keep])
-    return pos, rot, out_cost, out_iter, out_status, out_jac, out_res
-
-
 # ----------------------------------------------------------------------------- starts
 def multilaterate(anchors: np.ndarray, d: np.ndarray, w: np.ndarray):
     """Return per-tag positions in FG from ranges to the anchors (section III.C, eq. 2-8 start).
@@ -583,7 +425,7 @@ def _level_rotations(up: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- public API
 HALF_SPACES = ('auto', 'above', 'below')
 STATUS_HALF_SPACE = 3
-STATUS_TEXT[STATUS_HALF_SPACE] = 'no converged solution on the half_space side'
+STATUS_TEXT = {**_LM_TEXT, STATUS_HALF_SPACE: 'no converged solution on the half_space side'}
 
 
 def estimate_pose_batch(layout: Layout, ranges, sigma=0.05, initial=None, dof: int = 6,
@@ -757,8 +599,8 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     def run(t0, c0, idx, cap=max_iterations):
         pk = None if priors is None else priors.select(idx)
         bk = None if basis is None else basis[idx]
-        return _levenberg_marquardt(layout.tags, layout.anchors, d0[idx], sw[idx], t0, c0, bk,
-                                    loss, loss_scale, pk, min(cap, max_iterations))
+        return levenberg_marquardt(layout.tags, layout.anchors, d0[idx], sw[idx], t0, c0, bk,
+                                   loss, loss_scale, pk, min(cap, max_iterations))
 
     ar = np.arange(k)
     warm = initial is not None
@@ -851,8 +693,8 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
                     np.zeros((k, 1), int), np.full((k, 1), STATUS_CONVERGED), jm[:, None],
                     ((d0 - fm) * sw)[:, None]]
         else:
-            more = _levenberg_marquardt(layout.tags, layout.anchors, d0, sw, tm, cm, held, loss,
-                                        loss_scale, priors, max_iterations)
+            more = levenberg_marquardt(layout.tags, layout.anchors, d0, sw, tm, cm, held, loss,
+                                       loss_scale, priors, max_iterations)
             more = [a[:, None] for a in more]
         sols = [np.concatenate([a, b], 1) for a, b in
                 zip([pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s], more)]

@@ -1,0 +1,167 @@
+"""Reference Levenberg-Marquardt in numpy: what the compiled kernel (lm_kernel) must reproduce.
+
+The solver used this batched numpy iteration before the kernel replaced it; it stays here, in
+the tests only, as an independent statement of the same algorithm (the same loss weights,
+priors, damping, Newton fallback after a rejected step, stopping rules and constants), written
+with whole-array operations instead of per-range loops, so the two share no arithmetic.
+"""
+
+from typing import Optional
+
+import numpy as np
+
+from uwb_relpose import geometry
+from uwb_relpose.lm_kernel import (FTOL, GTOL, LAMBDA_INIT, LAMBDA_MAX, MAX_ITERATIONS,
+                                   STATUS_CONVERGED, STATUS_MAX_ITER, STATUS_STALLED, STEP_TOL)
+from uwb_relpose.model import ranges_and_jacobian
+from uwb_relpose.solver import _loss, _residual_curvature, Priors
+
+
+def _reduce(h: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """Return B^T H B (K, p, p): a (K, 6, 6) matrix restricted to the free directions."""
+    return np.swapaxes(basis, 1, 2) @ h @ basis
+
+
+def levenberg_marquardt(tags: np.ndarray, anchors: np.ndarray, d: np.ndarray, sw: np.ndarray,
+                        pos: np.ndarray, rot: np.ndarray, basis: Optional[np.ndarray] = None,
+                        loss: str = 'linear', loss_scale: float = 1.345,
+                        prior: Optional['Priors'] = None,
+                        max_iterations: int = MAX_ITERATIONS):
+    """Solve K problems of eq. 2-9 at once.
+
+    d: (K, m, n) ranges with 0 where missing; sw: (K, m, n) 1/sigma, 0 where missing.
+    pos (K, 3), rot (K, 3, 3): starts. basis: None (6-DOF) or (K, 6, p) columns spanning the
+    free directions of each problem in the (t, left dtheta) chart (4-DOF: x, y, z and the yaw
+    about the host's up axis). prior: None or a Priors with leading K. Returns pos, rot, cost,
+    iterations, status, the range Jacobian (K, m, n, 6) and the normalised residuals (K, m, n)
+    at the solution, each with leading K. Problems leave the working set as soon as they stop,
+    so the arrays shrink as the batch converges.
+    """
+    k_all = len(pos)
+    all_free = basis is None
+    p = 6 if all_free else basis.shape[-1]
+    bk = basis
+    robust = loss != 'linear'
+    pos = pos.copy()
+    rot = rot.copy()
+    out_cost = np.empty(k_all)
+    out_iter = np.zeros(k_all, int)
+    out_status = np.full(k_all, STATUS_MAX_ITER)
+    out_jac = np.empty(d.shape + (6,))
+    out_res = np.empty(d.shape)
+
+    def evaluate(dk, swk, t, c, pk):
+        f, jac = ranges_and_jacobian(tags, anchors, t, c)
+        r = (dk - f) * swk
+        r2 = r * r
+        if robust:
+            rho, wr = _loss(r2, loss, loss_scale)
+        else:
+            rho, wr = r2, None
+        cost = rho.reshape(len(t), -1).sum(-1)
+        e = None
+        if pk is not None:
+            pcost, ph, pg = pk.terms(t, c)
+            cost = cost + pcost
+            e = (ph, pg)
+        return cost, r, wr, jac, e, f
+
+    act = np.arange(k_all)
+    dk, swk, pk = d, sw, prior
+    sw3 = swk[..., None]
+    t, c = pos, rot
+    cost, r, wr, jac, e, f = evaluate(dk, swk, t, c, pk)
+    lam = np.full(k_all, LAMBDA_INIT)
+    newton = np.zeros(k_all, bool)
+    eye = np.eye(p)
+    for it in range(1, max_iterations + 1):
+        nk = len(act)
+        jf = jac if all_free else np.einsum('kmna,kap->kmnp', jac, bk)
+        jn = (jf * sw3).reshape(nk, -1, p)
+        # Gauss-Newton weights the normal matrix by rho' (IRLS), robust far from a minimum.
+        jg = np.swapaxes(jn if wr is None else jn * wr[..., 0].reshape(nk, -1, 1), 1, 2)
+        h = jg @ jn
+        g = (jg @ r.reshape(nk, -1, 1))[..., 0]
+        if pk is not None:
+            h = h + (e[0] if all_free else _reduce(e[0], bk))
+            g = g + (e[1] if all_free else np.einsum('kap,ka->kp', bk, e[1]))
+        diag = np.maximum(np.einsum('kii->ki', h), 1e-12)
+        h_use = h
+        nm = np.flatnonzero(newton)
+        if nm.size:
+            # Newton where its Hessian is positive definite, Gauss-Newton elsewhere (far from
+            # a minimum). One batched Cholesky answers the common all-definite case.
+            wres = (r * swk if wr is None else r * swk * wr[..., 0])[nm]
+            curv = _residual_curvature(tags, c[nm], f[nm], jac[nm], wres)
+            hn = h[nm]
+            if wr is not None:
+                # Newton's Hessian takes each residual's true curvature along r (see _loss).
+                jnn = jn[nm]
+                hn = np.swapaxes(jnn * wr[nm][..., 1].reshape(nm.size, -1, 1), 1, 2) @ jnn
+                if pk is not None:
+                    hn = hn + (e[0][nm] if all_free else _reduce(e[0][nm], bk[nm]))
+            hn = hn - (curv if all_free else _reduce(curv, bk[nm]))
+            try:
+                np.linalg.cholesky(hn)
+                pd = np.ones(nm.size, bool)
+            except np.linalg.LinAlgError:
+                pd = np.linalg.eigvalsh(hn)[:, 0] > 1e-9 * diag[nm].max(-1)
+            h_use = h.copy()
+            h_use[nm[pd]] = hn[pd]
+        damped = h_use + (lam[:, None] * diag)[..., None] * eye
+        step = np.linalg.solve(damped, g[..., None])[..., 0]
+        full = step if all_free else np.einsum('kap,kp->ka', bk, step)
+        t_new = t + full[:, :3]
+        c_new = geometry.so3_exp(full[:, 3:]) @ c
+        cost_new, r_new, wr_new, jac_new, e_new, f_new = evaluate(dk, swk, t_new, c_new, pk)
+        accept = cost_new <= cost
+        # A rejected Gauss-Newton step means its quadratic model is poor here (the curved
+        # valley of a weakly observed rotation): that problem continues with Newton steps.
+        newton |= ~accept
+        # Stopping tests on the step just tried.
+        conv = ((np.einsum('ki,kij,kj->k', step, h, step) <= STEP_TOL * STEP_TOL)
+                | (accept & (cost - cost_new <= FTOL * cost))
+                | (np.abs(g).max(-1) <= GTOL))
+        lam = np.where(accept, np.maximum(lam * 0.1, 1e-15), lam * 10.0)
+        if accept.all():
+            t, c, cost, r, wr, jac, e, f = (t_new, c_new, cost_new, r_new, wr_new, jac_new,
+                                            e_new, f_new)
+        else:
+            a1, a2, a3 = accept[:, None], accept[:, None, None], accept[:, None, None, None]
+            t = np.where(a1, t_new, t)
+            c = np.where(a2, c_new, c)
+            cost = np.where(accept, cost_new, cost)
+            r = np.where(a2, r_new, r)
+            f = np.where(a2, f_new, f)
+            jac = np.where(a3, jac_new, jac)
+            if wr is not None:
+                wr = np.where(a3, wr_new, wr)
+            if e is not None:
+                e = (np.where(a2, e_new[0], e[0]), np.where(a1, e_new[1], e[1]))
+        stalled = lam > LAMBDA_MAX
+        done = conv | stalled
+        if it == max_iterations:
+            done[:] = True
+        if done.any():
+            ids = act[done]
+            pos[ids], rot[ids], out_cost[ids], out_iter[ids] = t[done], c[done], cost[done], it
+            out_jac[ids] = jac[done]
+            out_res[ids] = r[done]
+            out_status[ids] = np.where(conv[done] & np.isfinite(cost[done]), STATUS_CONVERGED,
+                                       np.where(stalled[done] | ~np.isfinite(cost[done]),
+                                                STATUS_STALLED, STATUS_MAX_ITER))
+            keep = ~done
+            if not keep.any():
+                break
+            act = act[keep]
+            t, c, cost, r, jac, lam = t[keep], c[keep], cost[keep], r[keep], jac[keep], lam[keep]
+            f, newton = f[keep], newton[keep]
+            dk, swk, sw3 = dk[keep], swk[keep], sw3[keep]
+            if bk is not None:
+                bk = bk[keep]
+            if wr is not None:
+                wr = wr[keep]
+            if pk is not None:
+                pk = pk.select(keep)
+                e = (e[0][keep], e[1][keep])
+    return pos, rot, out_cost, out_iter, out_status, out_jac, out_res
