@@ -14,7 +14,32 @@ from uwb_relpose import geometry
 from uwb_relpose.lm_kernel import (FTOL, GTOL, LAMBDA_INIT, LAMBDA_MAX, MAX_ITERATIONS,
                                    STATUS_CONVERGED, STATUS_MAX_ITER, STATUS_STALLED, STEP_TOL)
 from uwb_relpose.model import ranges_and_jacobian
-from uwb_relpose.solver import _loss, _residual_curvature, Priors
+from uwb_relpose.solver import _residual_curvature, Priors
+
+
+def _loss(r2: np.ndarray, loss: str, scale: float):
+    """Return (rho(s), weights (..., 2)) for normalised squared residuals s = r^2.
+
+    rho(s) = s for 'linear'. The weights are rho'(s), which scales the gradient, and
+    max(rho'(s) + 2 s rho''(s), 0), the curvature of rho along r that scales J^T J: an outlier
+    on Huber's linear part pulls with a bounded force but adds no curvature. Gauss-Newton
+    steps weight the normal matrix by rho' (iteratively reweighted least squares: robust far
+    from a minimum, but a majoriser that can crawl along a weakly observed valley for hundreds
+    of iterations); Newton steps, taken once a step was rejected, use the true curvature.
+    """
+    if loss == 'linear':
+        return r2, np.ones(r2.shape + (2,))
+    c2 = scale * scale
+    if loss == 'huber':
+        big = r2 > c2
+        r = np.sqrt(r2)
+        grad = np.where(big, scale / np.maximum(r, 1e-300), 1.0)
+        return np.where(big, 2.0 * scale * r - c2, r2), np.stack([grad, 1.0 * ~big], -1)
+    if loss == 'cauchy':
+        q = 1.0 / (1.0 + r2 / c2)
+        return c2 * np.log1p(r2 / c2), np.stack([q, np.maximum(q * q * (1.0 - r2 / c2), 0.0)],
+                                                -1)
+    raise ValueError(f"loss: must be 'linear', 'huber' or 'cauchy', got {loss!r}")
 
 
 def _reduce(h: np.ndarray, basis: np.ndarray) -> np.ndarray:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from uwb_relpose import geometry, Layout, lm_kernel, solver
-from uwb_relpose.model import predict_ranges
+from uwb_relpose.model import predict_ranges, ranges_and_jacobian
 
 import lm_reference  # noqa: I100 (the tests' own module, after the package's)
 
@@ -180,7 +180,7 @@ def test_uninformed_starts_far_from_the_solution_agree():
 def test_residual_curvature_matches_the_numpy_one():
     layout = LAYOUTS['hexagon']
     d, sw, pos0, rot0, _, _ = problems(layout, 5, 3, missing=0.2)
-    f, jac = solver.ranges_and_jacobian(layout.tags, layout.anchors, pos0, rot0)
+    f, jac = ranges_and_jacobian(layout.tags, layout.anchors, pos0, rot0)
     r = (d - f) * sw
     wr = np.random.default_rng(0).uniform(0.2, 1.0, d.shape)
     ref = solver._residual_curvature(layout.tags, rot0, f, jac, r * sw * wr)

@@ -18,7 +18,6 @@ from uwb_relpose.lm_kernel import (FTOL, GTOL, LAMBDA_INIT, LAMBDA_MAX,  # noqa:
                                    levenberg_marquardt, MAX_ITERATIONS, STATUS_CONVERGED,
                                    STATUS_MAX_ITER, STATUS_STALLED, STATUS_TEXT as _LM_TEXT,
                                    STEP_TOL)
-from uwb_relpose.model import predict_ranges, ranges_and_jacobian
 
 FREE_6DOF = (0, 1, 2, 3, 4, 5)
 FREE_4DOF = (0, 1, 2, 5)        # x, y, z, yaw: roll and pitch held at the given tilt
@@ -145,32 +144,6 @@ def _check_tilt(tilt, k: int) -> np.ndarray:
         raise ValueError('tilt: must be a finite rotation (3, 3) (or (K, 3, 3)) giving the known '
                          'roll and pitch of FB in FG')
     return np.broadcast_to(geometry.orthonormalize(rot), (k, 3, 3))
-
-
-# ----------------------------------------------------------------------------- robust loss
-def _loss(r2: np.ndarray, loss: str, scale: float):
-    """Return (rho(s), weights (..., 2)) for normalised squared residuals s = r^2.
-
-    rho(s) = s for 'linear'. The weights are rho'(s), which scales the gradient, and
-    max(rho'(s) + 2 s rho''(s), 0), the curvature of rho along r that scales J^T J: an outlier
-    on Huber's linear part pulls with a bounded force but adds no curvature. Gauss-Newton
-    steps weight the normal matrix by rho' (iteratively reweighted least squares: robust far
-    from a minimum, but a majoriser that can crawl along a weakly observed valley for hundreds
-    of iterations); Newton steps, taken once a step was rejected, use the true curvature.
-    """
-    if loss == 'linear':
-        return r2, np.ones(r2.shape + (2,))
-    c2 = scale * scale
-    if loss == 'huber':
-        big = r2 > c2
-        r = np.sqrt(r2)
-        grad = np.where(big, scale / np.maximum(r, 1e-300), 1.0)
-        return np.where(big, 2.0 * scale * r - c2, r2), np.stack([grad, 1.0 * ~big], -1)
-    if loss == 'cauchy':
-        q = 1.0 / (1.0 + r2 / c2)
-        return c2 * np.log1p(r2 / c2), np.stack([q, np.maximum(q * q * (1.0 - r2 / c2), 0.0)],
-                                                -1)
-    raise ValueError(f"loss: must be 'linear', 'huber' or 'cauchy', got {loss!r}")
 
 
 # ----------------------------------------------------------------------------- priors (MAP)
@@ -686,16 +659,16 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
                               geometry.so3_log(cm @ np.swapaxes(rot_s[ar, best], 1, 2))], -1)
         apart = np.einsum('ki,kij,kj->k', off, info_b, off) > AMBIGUITY_CHI2
         held = _height_held_basis(layout, k) if basis is None else None
-        if held is None:         # 4-DOF: the image as it is
-            fm, jm = ranges_and_jacobian(layout.tags, layout.anchors, tm, cm)
-            more = [tm[:, None], cm[:, None],
-                    _cost(layout, d0, sw, tm, cm, loss, loss_scale, priors)[:, None],
-                    np.zeros((k, 1), int), np.full((k, 1), STATUS_CONVERGED), jm[:, None],
-                    ((d0 - fm) * sw)[:, None]]
+        if held is None:
+            # 4-DOF: the image as it is. No iterations: the kernel evaluates the cost, Jacobian
+            # and residuals there.
+            more = list(levenberg_marquardt(layout.tags, layout.anchors, d0, sw, tm, cm, basis,
+                                            loss, loss_scale, priors, 0))
+            more[4] = np.full(k, STATUS_CONVERGED)
         else:
             more = levenberg_marquardt(layout.tags, layout.anchors, d0, sw, tm, cm, held, loss,
                                        loss_scale, priors, max_iterations)
-            more = [a[:, None] for a in more]
+        more = [a[:, None] for a in more]
         sols = [np.concatenate([a, b], 1) for a, b in
                 zip([pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s], more)]
         pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s = sols
@@ -808,17 +781,6 @@ def _check_up(up, k: int) -> np.ndarray:
     if np.any(n < 1e-9):
         raise ValueError('up: must be a non-zero vector (the host gravity direction, up)')
     return u / n[:, None]
-
-
-def _cost(layout, d, sw, t, c, loss, loss_scale, priors) -> np.ndarray:
-    """Return the (MAP) cost of eq. 2-9 at poses (t, c) without iterating."""
-    f = predict_ranges(layout.tags, layout.anchors, t, c)
-    r = (d - f) * sw
-    rho = _loss(r * r, loss, loss_scale)[0]
-    cost = rho.reshape(len(t), -1).sum(-1)
-    if priors is not None:
-        cost = cost + priors.terms(t, c)[0]
-    return cost
 
 
 def _height_held_basis(layout: Layout, k: int) -> np.ndarray:
