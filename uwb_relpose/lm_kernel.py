@@ -38,6 +38,10 @@ STATUS_STALLED = 2
 STATUS_TEXT = {STATUS_CONVERGED: 'converged', STATUS_MAX_ITER: 'iteration cap reached',
                STATUS_STALLED: 'stalled (damping overflow or a non-finite cost)'}
 
+# The state's directions in the (t, left dtheta) chart, wire order.
+FREE_6DOF = (0, 1, 2, 3, 4, 5)
+FREE_4DOF = (0, 1, 2, 5)        # x, y, z, yaw: roll and pitch held at the given tilt
+
 LOSS_LINEAR = 0
 LOSS_HUBER = 1
 LOSS_CAUCHY = 2

@@ -1,0 +1,226 @@
+"""The ambiguity / twin policy: which other minima are twins, which were ruled out, and how.
+
+Coplanar anchors give every pose a mirror twin about their plane; flat tags over them make it
+exact (identical ranges). Here: the masks that tell a twin from the best minimum and from its
+own copies, the height-held re-solve of an exact twin (what the priors hold against it is the
+evidence), the decision per epoch (ruled out by a prior, the data, the half-space or
+continuity, or left open), and the mixture covariance that covers an open twin.
+"""
+
+import numpy as np
+
+from uwb_relpose import geometry
+from uwb_relpose.layout import Layout
+from uwb_relpose.lm_kernel import levenberg_marquardt, STATUS_CONVERGED
+from uwb_relpose.starts import _mirror_pose
+
+
+# Two minima closer than this in chi-square are not told apart by the data: a likelihood ratio
+# below e^(4/2) ~ 7 is weak evidence, so such a pair is reported as an ambiguity.
+AMBIGUITY_CHI2 = 4.0
+
+
+# A mirror twin is not called ruled out before its cost is this much higher (likelihood ratio
+# e^(9/2) ~ 90): once ruled out, continuity carries that choice on, so weak evidence (a
+# slight tilt against gravity) must not make it. Up to it the twin stays in the mixture.
+MIRROR_CHI2 = 9.0
+
+
+# Anchors thinner than this fraction of their spread count as near-coplanar for half_space:
+# their mirror twin is then a separate minimum close in cost, which the choice of side rules
+# out; for anchors that span 3-D there is no twin and the "plane" is arbitrary.
+NEAR_COPLANAR_RATIO = 0.1
+
+
+def anchors_nearly_coplanar(layout: Layout) -> bool:
+    """Return True if the anchors' thickness is at most NEAR_COPLANAR_RATIO of their spread."""
+    cache = layout._index
+    if 'near_coplanar' not in cache:
+        thick, _, cen = geometry.planar_thickness(layout.anchors)
+        spread = float(np.max(np.linalg.norm(layout.anchors - cen, axis=-1)))
+        cache['near_coplanar'] = layout.checked_coplanar() or thick <= NEAR_COPLANAR_RATIO * \
+            2.0 * spread
+    return cache['near_coplanar']
+
+
+def layout_twin_exact(layout: Layout) -> bool:
+    """Return True if every pose has a mirror twin with identical ranges (flat tags and anchors).
+
+    Coplanar anchors reflect the tags about their plane; the reflection of a flat tag set is
+    the same set turned (a rigid motion), so the twin is exact and no data can tell it apart.
+    """
+    return bool(layout.checked_coplanar() and layout.tags_coplanar())
+
+
+def _height_held_basis(layout: Layout, k: int) -> np.ndarray:
+    """Return (K, 6, 5): every direction but translation across the anchors' plane."""
+    normal, _ = layout.anchor_plane()
+    e1 = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
+    b = np.zeros((6, 5))
+    b[:3, 0], b[:3, 1] = e1, e2
+    b[3:, 2:] = np.eye(3)
+    return np.broadcast_to(b, (k, 6, 5)).copy()
+
+
+def _half_space_mask(layout, pos_s, half_space):
+    """Return (K, S) True where a solution lies on the wanted side of the anchors' plane."""
+    if half_space == 'auto':
+        return np.ones(pos_s.shape[:2], bool)
+    normal, centroid = layout.anchor_plane()
+    normal = normal if normal[2] >= 0.0 else -normal      # "above" is towards +z of FG
+    side = (pos_s - centroid) @ normal
+    return side >= 0.0 if half_space == 'above' else side <= 0.0
+
+
+def _twins(pos_s, rot_s, cost_s, best, jac_s, sw, strict=None):
+    """Return ((K, S) minima distinct from the best, (K, S) within AMBIGUITY_CHI2 of it).
+
+    Distinct means farther than 5 sigma of the best's CRLB in position or rotation (the
+    loosest direction's sigma, capped at 1 m and 0.5 rad). strict: None, or the anchors'
+    plane (normal, point) of coplanar anchors: a minimum on its other side is a mirror twin,
+    distinct if it is a different minimum at all.
+    """
+    k, s = cost_s.shape
+    if s == 1:
+        return np.zeros((k, s), bool), np.zeros((k, s), bool)
+    ar = np.arange(k)
+    dpos = np.linalg.norm(pos_s - pos_s[ar, best][:, None], axis=-1)
+    drot = geometry.rotation_error(rot_s[ar, best][:, None], rot_s)
+    jn = (jac_s[ar, best] * sw[..., None]).reshape(k, -1, 6)
+    info = np.swapaxes(jn, 1, 2) @ jn
+    with np.errstate(all='ignore'):
+        vals = np.linalg.eigvalsh(info)
+    # The loosest direction bounds both blocks: a conservative sigma for "distinct".
+    sig = 1.0 / np.sqrt(np.maximum(vals[:, 0], 1e-300))
+    lim_p = np.broadcast_to(np.minimum(5.0 * sig, 1.0)[:, None], (k, s)).copy()
+    lim_r = np.broadcast_to(np.minimum(5.0 * sig, 0.5)[:, None], (k, s)).copy()
+    if strict is not None:
+        # A minimum on the other side of the anchors' plane is the mirror twin: a separate
+        # pose however near, which the published covariance must cover or a prior rule out.
+        normal, centroid = strict
+        side = np.sign((pos_s - centroid) @ normal)
+        other = side != side[ar, best][:, None]
+        lim_p[other] = lim_r[other] = 1e-4
+    distinct = (dpos > lim_p + 1e-6) | (drot > lim_r + 1e-6)
+    band = np.full((k, s), AMBIGUITY_CHI2)
+    if strict is not None:
+        band[other] = MIRROR_CHI2
+    close = (cost_s - cost_s[ar, best][:, None]) <= band
+    return distinct, close
+
+
+def _distinct(pos, rot, idx):
+    """Return idx without hypotheses that converged to the same minimum as an earlier one."""
+    keep = []
+    for j in idx:
+        if all(np.linalg.norm(pos[j] - pos[i]) > 1e-4 or
+               geometry.rotation_error(rot[i], rot[j]) > 1e-4 for i in keep):
+            keep.append(j)
+    return np.array(keep, int)
+
+
+def _mixture_covariance(pos, rot, cost, best, twins, cov, twin_covs):
+    """Return the covariance about the best minimum of the mixture of it and its twins.
+
+    Weights are the likelihood ratios exp(-cost/2). The error of the returned pose is the
+    chosen twin's own error plus its offset from the best (position offset, left rotation
+    offset), so sum_i w_i (P_i + off_i off_i^T): it covers every twin the data cannot tell
+    apart about the pose that is published, not about the mixture's mean.
+    """
+    idx = np.concatenate([[best], twins])
+    w = np.exp(-0.5 * (cost[idx] - cost[best]))
+    w = w / w.sum()
+    off = np.concatenate([pos[idx] - pos[best], geometry.so3_log(rot[idx] @ rot[best].T)], -1)
+    covs = np.concatenate([cov[None], twin_covs], 0)
+    return np.einsum('k,kij->ij', w, covs) + np.einsum('k,ki,kj->ij', w, off, off)
+
+
+def exact_twin(layout: Layout, pos_b, rot_b, jac_b, d0, sw, free, tilt, level, basis, loss,
+               loss_scale, priors, max_iterations):
+    """Return (the exact twin's LM outputs, each (K, 1, ...), apart (K,)) for the best minima.
+
+    Flat tags over flat anchors: the best's mirror image fits the ranges exactly as well. The
+    twin is that image re-solved with its height across the plane held, every other direction
+    free: what the priors still hold against it then is the evidence (a rotation that gravity
+    dislikes is free to turn; an altitude prior is not satisfied on the wrong side whatever
+    the rest does). A free re-solve could drift back across a flat valley and pass for
+    evidence that is not there. apart: the image is farther from the best than the ambiguity
+    band in the data's own metric.
+    """
+    k = len(pos_b)
+    tm, cm = _mirror_pose(layout, pos_b, rot_b, free, tilt, level)
+    # Apart in the data's own metric: the quadratic cost of the step to the mirror image
+    # (off^T I off) beyond the ambiguity band. A mirror image within the best's own
+    # uncertainty (the twins merged near the anchors' plane) raises no twin question.
+    jn = (jac_b * sw[..., None]).reshape(k, -1, 6)
+    info_b = np.swapaxes(jn, 1, 2) @ jn
+    if priors is not None:
+        info_b = info_b + priors.information(rot_b)
+    off = np.concatenate([tm - pos_b, geometry.so3_log(cm @ np.swapaxes(rot_b, 1, 2))], -1)
+    apart = np.einsum('ki,kij,kj->k', off, info_b, off) > AMBIGUITY_CHI2
+    held = _height_held_basis(layout, k) if basis is None else None
+    if held is None:
+        # 4-DOF: the image as it is. No iterations: the kernel evaluates the cost, Jacobian
+        # and residuals there.
+        more = list(levenberg_marquardt(layout.tags, layout.anchors, d0, sw, tm, cm, basis,
+                                        loss, loss_scale, priors, 0))
+        more[4] = np.full(k, STATUS_CONVERGED)
+    else:
+        more = levenberg_marquardt(layout.tags, layout.anchors, d0, sw, tm, cm, held, loss,
+                                   loss_scale, priors, max_iterations)
+    return [a[:, None] for a in more], apart
+
+
+def decide(layout: Layout, pos_s, rot_s, cost_s, conv_s, jac_s, sw, best, allowed, apart,
+           has_priors: bool, carry):
+    """Return (best (K,), open twins (K, S) of the best, resolution text per epoch).
+
+    The solutions (K, S, ...) of every hypothesis; with an exact twin (apart not None, from
+    exact_twin) its column is the last. allowed: (K, S) on the half_space side. carry: None
+    (uninformed) or (K,) whether the warm start's twin was ruled out before (continuity).
+    """
+    k = len(best)
+    ar = np.arange(k)
+    mirror_always = layout.checked_coplanar()
+    exact = apart is not None
+    twin, close = _twins(pos_s, rot_s, cost_s, best, jac_s, sw,
+                         strict=layout.anchor_plane() if mirror_always else None)
+    twin &= conv_s
+    cand = twin & close
+    resolution = [''] * k
+    if mirror_always:
+        # The mirror twin of flat anchors was solved. Flat tags too: the twin is exact, so only
+        # a twin minimum that the priors made clearly worse is evidence (one that merged with
+        # the best, near the anchors' plane, tells nothing). 3-D tags: a twin that fits clearly
+        # worse, or fell back onto the best, is ruled out by the priors or by the data.
+        if exact:
+            # The last column is the height-held twin: ruled out where it fits clearly worse.
+            ruled = apart & has_priors & conv_s[:, -1] & ~close[:, -1]
+        else:
+            ruled = np.ones(k, bool)
+        # Other minima on the same side (a weakly held tilt) are ambiguities of their own, not
+        # the mirror twin's: only a candidate across the plane keeps the twin open.
+        normal, centroid = layout.anchor_plane()
+        side = np.sign((pos_s - centroid) @ normal)
+        across = cand & (side != side[ar, best][:, None])
+        if exact:
+            # Ruled out by the re-solved twin: its image (which may sit in the band) goes too.
+            cand &= ~(across & ruled[:, None])
+            across &= ~ruled[:, None]
+        for kk in np.flatnonzero(ruled & ~across.any(1)):
+            resolution[kk] = 'prior' if has_priors else 'data'
+    excluded = (cand & ~allowed).any(1)
+    for kk in np.flatnonzero(excluded):
+        resolution[kk] = 'half_space'
+    cand &= allowed
+    if carry is not None:
+        # Continuity: once a twin was ruled out, one that fits no better than the tracked
+        # solution does not replace it. Only the caller knows whether the track was resolved.
+        keep = carry & cand.any(1) & (cand[:, 0] | (best == 0)) & conv_s[:, 0] & allowed[:, 0]
+        best = np.where(keep, 0, best)
+        for kk in np.flatnonzero(keep):
+            resolution[kk] = 'continuity'
+        cand[keep] = False
+    return best, cand, resolution
