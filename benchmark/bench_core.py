@@ -368,7 +368,9 @@ def readonly_startup():
         tmp = os.path.join(top, 'tmp')
         os.makedirs(tmp)
         env = {k: v for k, v in os.environ.items() if k != 'NUMBA_CACHE_DIR'}
-        env.update(HOME=os.path.join(ro, 'home'), TMPDIR=tmp, XDG_CACHE_HOME='',
+        # (An empty XDG_CACHE_HOME would make numba cache in ./numba: point it into ro.)
+        env.update(HOME=os.path.join(ro, 'home'), TMPDIR=tmp,
+                   XDG_CACHE_HOME=os.path.join(ro, 'cache'),
                    PYTHONPATH=ro + os.pathsep + env.get('PYTHONPATH', ''))
         script = ('mount --bind "$0" "$0" && mount -o remount,bind,ro "$0" && cd / && '
                   'exec "$1" -c "$2" serial')

@@ -105,6 +105,7 @@ def run(args, install: Path, fleet: bool) -> dict:
     names = [f'robot{k + 1}' for k in range(args.robots)]
     layouts = {name: make(f'r{k + 1}') for k, name in enumerate(names)}
     tmp = Path(tempfile.mkdtemp(prefix='bench_est_'))
+    t_start = time.perf_counter()
     procs = start_estimators(install, layouts, fleet, tmp, args.profile)
     one_topic = fleet and args.robots > 1
     # One robot in "fleet" mode is the classic single-robot node, namespaced like the rest.
@@ -118,9 +119,12 @@ def run(args, install: Path, fleet: bool) -> dict:
         pubs = {name: node.create_publisher(Range, f'{name}/uwb/ranges', qos)
                 for name in names}
     sent_at, latencies, received = {}, [], {name: 0 for name in names}
+    first_pose = []
 
     def on_pose(name, msg):
         t = time.perf_counter()
+        if not first_pose:
+            first_pose.append(t - t_start)
         key = (name, nc.to_nanoseconds(msg.header.stamp))
         if key in sent_at:
             latencies.append(t - sent_at.pop(key))
@@ -153,6 +157,7 @@ def run(args, install: Path, fleet: bool) -> dict:
             ex.spin_once(timeout_sec=0.05)
         if not all(p.get_subscription_count() > 0 for p in pubs.values()):
             raise RuntimeError('the estimator(s) did not subscribe within 20 s')
+        t_ready = time.perf_counter() - t_start
         period = 1.0 / args.rate
         n_epochs = int(args.seconds * args.rate)
         warm = int(args.rate)                          # 1 s of warm-up is not measured
@@ -204,7 +209,8 @@ def run(args, install: Path, fleet: bool) -> dict:
                                                           for lay in layouts.values()),
                    'ranges_accepted': accepted, 'skipped': skipped,
                    'latency_ms': np.array(latencies) * 1e3, 'in_node_p99': in_node,
-                   'processes': len(procs)}
+                   'processes': len(procs), 'ready_s': t_ready,
+                   'first_pose_s': first_pose[0] if first_pose else float('nan')}
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
@@ -235,6 +241,9 @@ def report(label: str, f: dict, args) -> None:
               'published, /diagnostics; worst node)')
     print(f'  estimator CPU  : {100.0 * f["cpu"] / f["wall"]:.1f} % of one core (all '
           'estimator processes)')
+    print(f'  start-up       : subscribed {f["ready_s"]:.2f} s, first pose '
+          f'{f["first_pose_s"]:.2f} s after the process was started (target: first pose '
+          'within 3 s on a warm cache)')
 
 
 def main() -> int:

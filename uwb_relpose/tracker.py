@@ -6,6 +6,7 @@ Tracker from CSV files, so a recorded session gives the same poses offline as li
 
 from collections import Counter, deque
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Optional
 
 import numpy as np
@@ -18,6 +19,12 @@ from uwb_relpose.solver import (HALF_SPACES, PoseResult, anchors_nearly_coplanar
                                estimate_pose)
 
 LOSSES = ('linear', 'huber', 'cauchy')
+
+
+@lru_cache(maxsize=None)
+def _chi2_median(dof: int) -> float:
+    """Return the chi-square median for dof degrees of freedom (cached: scipy's costs ~0.1 ms)."""
+    return float(chi2.median(dof))
 
 
 @dataclass
@@ -346,7 +353,7 @@ class Tracker:
         bias = float(np.sum((self.bias_sigma / stated)[used] ** 2)) * free / max(int(
             used.sum()), 1)
         self._scale_samples.append(max(float(np.nansum(z * z)) - bias, 0.0)
-                                   / chi2.median(free))
+                                   / _chi2_median(int(free)))
         if len(self._scale_samples) < min(10, window):
             return
         ratio = float(np.sqrt(np.median(self._scale_samples)))
