@@ -36,9 +36,10 @@ _uwb_find_python() {
 _uwb_setup() {
   if [ "${ROS_DISTRO:-}" = jazzy ] && python3 -c 'import rclpy' 2>/dev/null; then
     echo "uwb_relpose setup: using the sourced ROS 2 Jazzy ($(command -v python3))"
-    python3 -c 'import numpy, scipy, yaml, pytest' 2>/dev/null || _uwb_fail \
-      "numpy/scipy/PyYAML/pytest missing: sudo apt install python3-numpy python3-scipy" \
-      "python3-yaml python3-pytest (or rosdep install --from-paths . -y)" || return 1
+    python3 -c 'import numpy, scipy, yaml, pytest, numba' 2>/dev/null || _uwb_fail \
+      "numpy/scipy/PyYAML/pytest/numba missing: sudo apt install python3-numpy python3-scipy" \
+      "python3-yaml python3-pytest python3-numba (or rosdep install --from-paths . -y)" \
+      || return 1
     command -v colcon >/dev/null 2>&1 || _uwb_fail \
       "colcon missing: sudo apt install python3-colcon-common-extensions" || return 1
     return 0
