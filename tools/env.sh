@@ -36,9 +36,10 @@ _uwb_find_python() {
 _uwb_setup() {
   if [ "${ROS_DISTRO:-}" = jazzy ] && python3 -c 'import rclpy' 2>/dev/null; then
     echo "uwb_relpose setup: using the sourced ROS 2 Jazzy ($(command -v python3))"
-    python3 -c 'import numpy, scipy, yaml, pytest' 2>/dev/null || _uwb_fail \
-      "numpy/scipy/PyYAML/pytest missing: sudo apt install python3-numpy python3-scipy" \
-      "python3-yaml python3-pytest (or rosdep install --from-paths . -y)" || return 1
+    python3 -c 'import numpy, scipy, yaml, pytest, numba' 2>/dev/null || _uwb_fail \
+      "numpy/scipy/PyYAML/pytest/numba missing: sudo apt install python3-numpy python3-scipy" \
+      "python3-yaml python3-pytest python3-numba (or rosdep install --from-paths . -y)" \
+      || return 1
     command -v colcon >/dev/null 2>&1 || _uwb_fail \
       "colcon missing: sudo apt install python3-colcon-common-extensions" || return 1
     return 0
@@ -77,6 +78,12 @@ case "$-" in *u*) _uwb_nounset=1; set +u;; *) _uwb_nounset=0;; esac  # ROS setup
 if _uwb_setup && _uwb_build; then
   # shellcheck disable=SC1091
   . "$_uwb_root/install/setup.bash"
+  # Compile the LM kernel of the installed package once, now, into its cache (the nodes load
+  # it from there; a cold compile takes 10-30 s). Skipped with the build.
+  [ "${UWB_RELPOSE_SKIP_BUILD:-0}" = 1 ] || (cd / && python3 -c \
+    'from uwb_relpose import lm_kernel; lm_kernel.warm_up()') \
+    || _uwb_fail "warning: the LM kernel did not compile (python3 -c 'from uwb_relpose" \
+    "import lm_kernel; lm_kernel.warm_up()' shows why)"
   export UWB_RELPOSE_ENV_OK=1
 else
   export UWB_RELPOSE_ENV_OK=0
