@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Benchmark the core solver: speed vs scipy and GTSAM, global-optimum rate, efficiency.
+"""
+Benchmark the core solver: speed vs scipy and GTSAM, global-optimum rate, efficiency.
 
 Problems (one set, measured in one run): the paper's layout (3 tags x 4 anchors, regular,
 2.5 m edges), tracked robot at 10 m horizontal distance, random azimuth, altitude in
@@ -35,6 +36,7 @@ import pstats
 import subprocess
 import sys
 import time
+from typing import List, Optional
 
 import numpy as np
 import scipy
@@ -151,7 +153,8 @@ def check_scipy_jacobian(layout, rng):
 
 # ----------------------------------------------------------------------------- GTSAM baseline
 class GtsamProblem:
-    """Eq. 2-9 as a GTSAM factor graph: one Pose3 (FB in FG), anchors fixed, one range factor each.
+    """
+    Eq. 2-9 as a GTSAM factor graph: one Pose3 (FB in FG), anchors fixed, one range factor each.
 
     RangeFactorWithTransform3D(pose, anchor, d_ij, sigma, body_T_sensor = tag i's offset)
     measures |pose * p_i - a_j|; the anchors are Point3 variables held by NonlinearEquality, so
@@ -351,7 +354,8 @@ def kernel_startup(cache_dir, parallel=True):
 
 
 def readonly_startup():
-    """Return ((import, first call) s cold, the same warm) from a read-only copy, or a reason.
+    """
+    Return ((import, first call) s cold, the same warm) from a read-only copy, or a reason.
 
     The package is copied to a temporary directory that a private mount namespace remounts
     read-only, HOME points into it (no writable ~/.cache) and NUMBA_CACHE_DIR is unset: numba
@@ -468,7 +472,8 @@ def time_once(fn):
 
 
 def restart_best(layout, d, pos, restarts, rng):
-    """Return the lowest cost of `restarts` LM runs per epoch from random starts (one batch).
+    """
+    Return the lowest cost of `restarts` LM runs per epoch from random starts (one batch).
 
     Starts: rotations uniform on SO(3), positions within +/-3 m of the truth `pos` per axis
     (as in test_solver). The lowest cost, converged or not, is attained by some pose, so it
@@ -655,7 +660,7 @@ def figures_table(results, hexa, start, kf):
         print(f'  {name:{width}s}  {target:14s}  {value}')
 
 
-def main(argv=None):
+def main(argv: Optional[List[str]] = None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--quick', action='store_true', help='small sizes (smoke test)')
     parser.add_argument('--seed', type=int, default=1, help='random seed (default 1)')

@@ -1,4 +1,5 @@
-"""Reference Levenberg-Marquardt in numpy: what the compiled kernel (lm_kernel) must reproduce.
+"""
+Reference Levenberg-Marquardt in numpy: what the compiled kernel (lm_kernel) must reproduce.
 
 The solver used this batched numpy iteration before the kernel replaced it; it stays here, in
 the tests only, as an independent statement of the same algorithm (the same loss weights,
@@ -18,7 +19,8 @@ from uwb_relpose.solver import _residual_curvature, Priors
 
 
 def _loss(r2: np.ndarray, loss: str, scale: float):
-    """Return (rho(s), weights (..., 2)) for normalised squared residuals s = r^2.
+    """
+    Return (rho(s), weights (..., 2)) for normalised squared residuals s = r^2.
 
     rho(s) = s for 'linear'. The weights are rho'(s), which scales the gradient, and
     max(rho'(s) + 2 s rho''(s), 0), the curvature of rho along r that scales J^T J: an outlier
@@ -52,7 +54,8 @@ def levenberg_marquardt(tags: np.ndarray, anchors: np.ndarray, d: np.ndarray, sw
                         loss: str = 'linear', loss_scale: float = 1.345,
                         prior: Optional['Priors'] = None,
                         max_iterations: int = MAX_ITERATIONS):
-    """Solve K problems of eq. 2-9 at once.
+    """
+    Solve K problems of eq. 2-9 at once.
 
     d: (K, m, n) ranges with 0 where missing; sw: (K, m, n) 1/sigma, 0 where missing.
     pos (K, 3), rot (K, 3, 3): starts. basis: None (6-DOF) or (K, 6, p) columns spanning the

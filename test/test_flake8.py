@@ -9,10 +9,6 @@ from ament_flake8.main import main_with_errors
 from lint_scope import NOT_SOURCE, python_sources, REPO
 import pytest
 
-# TODO(lead): remove once linted
-NOT_YET_LINTED = ['./uwb_relpose/solver.py', './uwb_relpose/tracker.py',
-                  './benchmark/bench_core.py']
-
 
 def single_process_config(tmp_path: Path) -> Path:
     """Return a copy of ament_flake8's configuration that checks in this process (jobs = 1)."""
@@ -35,10 +31,10 @@ def test_flake8(monkeypatch, capsys, tmp_path):
     # reads exclusions that contain a slash as relative to it.
     monkeypatch.chdir(REPO)
     rc, errors = main_with_errors(argv=['--config', str(config), '.', '--exclude',
-                                        *[f'./{d}' for d in NOT_SOURCE], *NOT_YET_LINTED])
+                                        *[f'./{d}' for d in NOT_SOURCE]])
     checked = {os.path.normpath(line[2:]) for line in capsys.readouterr().out.splitlines()
                if line.startswith('* ')}
     assert rc == 0, \
         'Found %d code style errors / warnings:\n' % len(errors) + '\n'.join(errors)
     # A linter that looked at the wrong files would pass without having checked anything.
-    assert checked == python_sources(NOT_YET_LINTED)
+    assert checked == python_sources()

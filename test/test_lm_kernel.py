@@ -31,7 +31,8 @@ LAYOUTS = {'paper': Layout.regular(2.5, 2.5), 'hexagon': hexagon_layout()}
 
 
 def problems(layout, k, seed, dof=6, missing=0.0, outliers=0.0):
-    """Return K warm-start problems at 3-12 m: d, sw, starts 0.3 m / 0.1 rad off, truth.
+    """
+    Return K warm-start problems at 3-12 m: d, sw, starts 0.3 m / 0.1 rad off, truth.
 
     missing: share of pairs dropped (weight 0, range 0, as _solve passes them); outliers: share
     of ranges made 1-3 m too long (so a robust loss has work to do).
@@ -71,7 +72,8 @@ def priors_for(k, pos, rot, seed):
 
 
 def last_step_rounding(ours, ref, sw, info_prior=None):
-    """Return (K,) True where two results differ by no more than one final, sub-STEP_TOL step.
+    """
+    Return (K,) True where two results differ by no more than one final, sub-STEP_TOL step.
 
     Both stop once a step is shorter than STEP_TOL sigma. A final step that changes the cost
     by less than its rounding (~1e-13 of ~1e3) is accepted by one implementation and rejected
@@ -90,7 +92,8 @@ def last_step_rounding(ours, ref, sw, info_prior=None):
 
 
 def assert_same(ours, ref, what, sw, info_prior=None, check_share=True):
-    """Assert every output array of the kernel matches the numpy LM's; return the exceptions.
+    """
+    Assert every output array of the kernel matches the numpy LM's; return the exceptions.
 
     Iterations and status must agree everywhere; the arrays to TOL, except (1) in problems
     whose only difference is the accept decision on a final step below the stopping

@@ -6,19 +6,15 @@ from ament_pep257.main import main
 from lint_scope import NOT_SOURCE, python_sources, REPO
 import pytest
 
-# TODO(lead): remove once linted
-NOT_YET_LINTED = ['uwb_relpose/solver.py', 'uwb_relpose/tracker.py',
-                  'benchmark/bench_core.py']
-
 
 @pytest.mark.linter
 @pytest.mark.pep257
 def test_pep257(monkeypatch, capsys):
     monkeypatch.chdir(REPO)  # the exclusions are relative to the working directory
-    rc = main(argv=['.', '--exclude', *NOT_SOURCE, *NOT_YET_LINTED])
+    rc = main(argv=['.', '--exclude', *NOT_SOURCE])
     out, err = capsys.readouterr()
     checked = {os.path.normpath(line.split(' ', 1)[1]) for line in out.splitlines()
                if line.startswith('checking ')}
     assert rc == 0, 'Found code style errors / warnings:\n' + err
     # A linter that looked at the wrong files would pass without having checked anything.
-    assert checked == python_sources(NOT_YET_LINTED)
+    assert checked == python_sources()

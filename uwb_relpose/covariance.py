@@ -22,7 +22,8 @@ def _reduce(h: np.ndarray, basis: np.ndarray) -> np.ndarray:
 
 
 def _residual_curvature(tags, rot, f, jac, wres):
-    """Return sum_ij w_ij r_ij Hess(f_ij) (K, 6, 6) in the (t, left dtheta) chart.
+    """
+    Return sum_ij w_ij r_ij Hess(f_ij) (K, 6, 6) in the (t, left dtheta) chart.
 
     With v = t + exp(dtheta) q_i - a_j, A_i = dv/d(t, dtheta) = [I, -[q_i]x] and u = v/|v|:
     Hess f = A^T (I - u u^T) A / f + [0, 0; 0, (u q^T + q u^T)/2 - (u.q) I]. Adding this
@@ -58,9 +59,12 @@ def _residual_curvature(tags, rot, f, jac, wres):
 WEAK_ROTATION_VARIANCE = 1.0
 
 
-def _pose_covariance(jac, sw, basis, info_prior=None, bias_sd=None, tilt_sd=None,
-                     unobs_var=None, pose=None, curvature=None):
-    """Return (pure CRLB (K, 6, 6), published covariance (K, 6, 6), direction texts per K).
+def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
+                     bias_sd: Optional[np.ndarray] = None, tilt_sd: Optional[float] = None,
+                     unobs_var: Optional[float] = None, pose: Optional[tuple] = None,
+                     curvature: Optional[np.ndarray] = None):
+    """
+    Return (pure CRLB (K, 6, 6), published covariance (K, 6, 6), direction texts per K).
 
     The CRLB is (B^T (J^T W J + prior) B)^-1 mapped back by B (the 4-DOF basis, or I): a
     pseudo-inverse over the observable directions, NaN-free. The published covariance adds:
@@ -160,7 +164,8 @@ ORBIT_MAX_TURN = np.pi / 2
 
 def _orbit_covariance(cov: np.ndarray, pos: np.ndarray, rot: np.ndarray,
                       center: np.ndarray) -> np.ndarray:
-    """Return the second moment about the estimate of an error Gaussian in the orbit chart.
+    """
+    Return the second moment about the estimate of an error Gaussian in the orbit chart.
 
     Ranges between two small arrays fix the distance and the robots' relative bearings well,
     not where on the circle about the host the tracked robot sits: the likelihood's valley is

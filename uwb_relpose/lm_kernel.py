@@ -1,4 +1,5 @@
-"""Compiled Levenberg-Marquardt kernel (numba): eq. 2-9 for K problems, one problem per loop.
+"""
+Compiled Levenberg-Marquardt kernel (numba): eq. 2-9 for K problems, one problem per loop.
 
 The solver's only LM. The free directions are a `basis` (None for 6-DOF, or (K, 6, p) columns
 spanning each problem's free directions). The 6x6 normal equations are accumulated range by
@@ -12,6 +13,7 @@ import math
 import os
 import stat
 import tempfile
+from typing import Optional
 import warnings
 
 import numba
@@ -64,7 +66,8 @@ def _private_cache_dir():
 
 
 def _jit(**options):
-    """Return njit(cache=True, ...), keeping the cache where numba finds no place for it.
+    """
+    Return njit(cache=True, ...), keeping the cache where numba finds no place for it.
 
     numba caches beside the source when that directory is writable, else in the user's cache
     directory (~/.cache/numba); with neither (a read-only install run by a user without a
@@ -151,7 +154,8 @@ def _log(m, out):
 # ----------------------------------------------------------------------------- model
 @_jit()
 def _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr, wc):
-    """Fill q = C p_i, ranges f, Jacobian, normalised residuals r and the loss weights.
+    """
+    Fill q = C p_i, ranges f, Jacobian, normalised residuals r and the loss weights.
 
     Returns the range part of the cost, sum rho(s) over s = r^2. wr = rho'(s) scales the
     gradient (and the Gauss-Newton normal matrix: IRLS); wc = max(rho'(s) + 2 s rho''(s), 0)
@@ -207,7 +211,8 @@ def _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr, wc):
 
 @_jit()
 def _prior_terms(t, c, has_pose, t0, c0, info, has_grav, up_g, up_b, gw, ph, pg, rel, e, jr):
-    """Fill the prior information ph (6, 6) and descent vector pg (6,); return its cost.
+    """
+    Fill the prior information ph (6, 6) and descent vector pg (6,); return its cost.
 
     Priors.terms for one problem: pose prior on [t - t0, log(C C0^T)] and the gravity residual
     (C u_B - u_G) / sigma with Jacobian -[C u_B]x / sigma (left perturbation). rel (3, 3),
@@ -253,7 +258,8 @@ def _prior_terms(t, c, has_pose, t0, c0, info, has_grav, up_g, up_b, gw, ph, pg,
 
 @_jit()
 def _curvature(q, f, jac, r, swk, wr, out, sq):
-    """Write sum_ij w_ij r_ij Hess(f_ij) (6, 6) into out (solver._residual_curvature, per problem).
+    """
+    Write sum_ij w_ij r_ij Hess(f_ij) (6, 6) into out (solver._residual_curvature, per problem).
 
     Hess f = A^T (I - u u^T) A / f + [0, 0; 0, (u q^T + q u^T)/2 - (u.q) I] with
     A = [I, -[q]x]; the weighted residual is r sw wr (r already carries one sw). sq (3, 3) is
@@ -313,7 +319,8 @@ def _curvature(q, f, jac, r, swk, wr, out, sq):
 # ----------------------------------------------------------------------------- linear algebra
 @_jit()
 def _cholesky_ok(a, p, low):
-    """Return True if the leading p x p block of a is positive definite (Cholesky succeeds).
+    """
+    Return True if the leading p x p block of a is positive definite (Cholesky succeeds).
 
     low (6, 6) is scratch for the factor.
     """
@@ -334,7 +341,8 @@ def _cholesky_ok(a, p, low):
 
 @_jit()
 def _solve_linear(m, v, p, x):
-    """Solve m[:p, :p] x = v[:p] by Gaussian elimination with partial pivoting (as LAPACK).
+    """
+    Solve m[:p, :p] x = v[:p] by Gaussian elimination with partial pivoting (as LAPACK).
 
     m and v are overwritten (the caller's scratch).
     """
@@ -384,7 +392,8 @@ def _reduce(full, bas, use_basis, p, out, tmp):
 def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale, has_pose,
                pt0, pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations, out_pos, out_rot,
                out_cost, out_iter, out_status, out_jac, out_res, ws):
-    """Run LM for problem kk and write its outputs (the per-problem body of the numpy LM).
+    """
+    Run LM for problem kk and write its outputs (the per-problem body of the numpy LM).
 
     ws: the workspace of _workspace, reused from problem to problem (no allocation here).
     """
@@ -595,10 +604,11 @@ def _lm_parallel(chunks, tags, anchors, d, sw, pos, rot, basis, use_basis, loss,
 
 
 # ----------------------------------------------------------------------------- Python entry
-def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis=None, loss='linear',
-                        loss_scale=1.345, prior=None, max_iterations=MAX_ITERATIONS,
-                        parallel=False):
-    """Solve K problems of eq. 2-9 at once (the solver's LM; one problem per loop).
+def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis: Optional[np.ndarray] = None,
+                        loss='linear', loss_scale=1.345, prior: Optional[tuple] = None,
+                        max_iterations=MAX_ITERATIONS, parallel=False):
+    """
+    Solve K problems of eq. 2-9 at once (the solver's LM; one problem per loop).
 
     d: (K, m, n) ranges with 0 where missing; sw: (K, m, n) 1/sigma, 0 where missing.
     pos (K, 3), rot (K, 3, 3): starts. basis: None (6-DOF) or (K, 6, p) free directions in
@@ -662,7 +672,8 @@ def yaw_basis(up) -> np.ndarray:
 
 
 def warm_up() -> float:
-    """Compile (or load from the cache) the serial kernel; return the seconds it took.
+    """
+    Compile (or load from the cache) the serial kernel; return the seconds it took.
 
     Every call of levenberg_marquardt uses one signature (absent basis and priors are passed
     as dummy arrays of the same types), so one tiny solve readies it for all of them: run it

@@ -2,6 +2,8 @@
 
 from dataclasses import dataclass
 
+from typing import Optional
+
 import numpy as np
 
 from uwb_relpose import geometry
@@ -9,7 +11,8 @@ from uwb_relpose import geometry
 
 @dataclass
 class Priors:
-    """Prior information added to the range likelihood (MAP), arrays with leading K.
+    """
+    Prior information added to the range likelihood (MAP), arrays with leading K.
 
     pose: (mean position (K, 3), mean rotation (K, 3, 3), information (K, 6, 6)) on the error
     [t - t0, log(C C0^T)] (wire ordering, left rotation error). gravity: (up in FG (K, 3), up
@@ -26,7 +29,7 @@ class Priors:
         return Priors(pick(self.pose), pick(self.gravity))
 
     def information(self, rot: np.ndarray) -> np.ndarray:
-        """Return the prior information (K, 6, 6) at rotations rot (for the posterior bound)."""
+        """Return the prior's information matrices, (K, 6, 6), at the given rotations."""
         return self.terms(np.zeros((len(rot), 3)), rot, cost_only=False, at_mean=True)[1]
 
     def terms(self, t, c, cost_only=False, at_mean=False):
@@ -54,7 +57,7 @@ class Priors:
         return cost, h, g
 
 
-def make_priors(k: int, prior=None, gravity=None):
+def make_priors(k: int, prior: Optional[tuple] = None, gravity: Optional[tuple] = None):
     """Return Priors for K epochs from the public prior / gravity arguments (or None)."""
     if prior is None and gravity is None:
         return None

@@ -1,4 +1,5 @@
-"""NLLS pose solver (eq. 2-9): the public API and the orchestration of one solve.
+"""
+NLLS pose solver (eq. 2-9): the public API and the orchestration of one solve.
 
 Every public call goes through one LM, the compiled kernel `lm_kernel.levenberg_marquardt`: a
 single solve is a batch of one, and the uninformed start is a batch of hypotheses per epoch, so
@@ -66,7 +67,7 @@ class PoseResult:
 
     @property
     def quaternion(self) -> np.ndarray:
-        """Return the rotation as a unit quaternion (x, y, z, w), w >= 0."""
+        """Return the rotation as a unit quaternion in (x, y, z, w) order, w >= 0."""
         return geometry.rotation_to_quaternion(self.rotation)
 
     @property
@@ -155,13 +156,15 @@ STATUS_HALF_SPACE = 3
 STATUS_TEXT = {**_LM_TEXT, STATUS_HALF_SPACE: 'no converged solution on the half_space side'}
 
 
-def estimate_pose_batch(layout: Layout, ranges, sigma=0.05, initial=None, dof: int = 6,
-                        tilt=None, loss: str = 'linear', loss_scale: float = 1.345,
-                        prior=None, gravity=None, half_space: str = 'auto',
+def estimate_pose_batch(layout: Layout, ranges, sigma=0.05, initial: Optional[tuple] = None,
+                        dof: int = 6, tilt: Optional[np.ndarray] = None, loss: str = 'linear',
+                        loss_scale: float = 1.345, prior: Optional[tuple] = None,
+                        gravity: Optional[tuple] = None, half_space: str = 'auto',
                         max_iterations: int = MAX_ITERATIONS, *, link_bias_sigma=0.0,
                         carry_resolution=False, unobservable_variance: Optional[float] = None,
-                        up=None, tilt_sigma=0.0) -> BatchResult:
-    """Solve K epochs at once (vectorised); same answers as K calls of estimate_pose.
+                        up: Optional[np.ndarray] = None, tilt_sigma=0.0) -> BatchResult:
+    """
+    Solve K epochs at once (vectorised); same answers as K calls of estimate_pose.
 
     ranges: (K, m, n) metres, NaN where a pair is missing; sigma: scalar, (m, n) or (K, m, n);
     initial, prior, gravity, tilt, up, link_bias_sigma, carry_resolution: as in estimate_pose,
@@ -175,13 +178,15 @@ def estimate_pose_batch(layout: Layout, ranges, sigma=0.05, initial=None, dof: i
                        sol['iters'], sol['cost'], sol['ambiguous'], sol['crlb'])
 
 
-def estimate_pose(layout: Layout, ranges, sigma=0.05, initial=None, dof: int = 6, tilt=None,
-                  loss: str = 'linear', loss_scale: float = 1.345, prior=None, gravity=None,
-                  half_space: str = 'auto', max_iterations: int = MAX_ITERATIONS, *,
-                  link_bias_sigma=0.0, carry_resolution: bool = False,
-                  unobservable_variance: Optional[float] = None, up=None,
-                  tilt_sigma: float = 0.0) -> PoseResult:
-    """Return the NLLS pose (eq. 2-9) of FB in FG from one epoch of ranges, with its covariance.
+def estimate_pose(layout: Layout, ranges, sigma=0.05, initial: Optional[tuple] = None,
+                  dof: int = 6, tilt: Optional[np.ndarray] = None, loss: str = 'linear',
+                  loss_scale: float = 1.345, prior: Optional[tuple] = None,
+                  gravity: Optional[tuple] = None, half_space: str = 'auto',
+                  max_iterations: int = MAX_ITERATIONS, *, link_bias_sigma=0.0,
+                  carry_resolution: bool = False, unobservable_variance: Optional[float] = None,
+                  up: Optional[np.ndarray] = None, tilt_sigma: float = 0.0) -> PoseResult:
+    """
+    Return the NLLS pose (eq. 2-9) of FB in FG from one epoch of ranges, with its covariance.
 
     ranges: (m, n) metres, NaN where missing. sigma: scalar or (m, n) metres. initial: None
     (uninformed: closed-form multilateration starts and their mirror twins, best minimum kept)
@@ -243,7 +248,8 @@ def _check_bias(link_bias_sigma, shape) -> Optional[np.ndarray]:
 
 def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity, half_space,
            max_iterations, detail=False, link_bias_sigma=0.0, carry_resolution=False,
-           unobservable_variance=None, up=None, tilt_sigma=0.0):
+           unobservable_variance: Optional[float] = None, up: Optional[np.ndarray] = None,
+           tilt_sigma=0.0):
     if dof not in (4, 6):
         raise ValueError(f'dof: must be 6 or 4 (x, y, z, yaw), got {dof!r}')
     if loss not in ('linear', 'huber', 'cauchy'):
@@ -467,7 +473,8 @@ def _best_cost(sols) -> np.ndarray:
 
 
 def _screen_hypotheses(run, idx, t0, c0, reference):
-    """Run hypotheses for SCREEN_ITERATIONS, then finish those that can still compete.
+    """
+    Run hypotheses for SCREEN_ITERATIONS, then finish those that can still compete.
 
     A hypothesis still running after the screen continues only if its cost is already within
     AMBIGUITY_CHI2 of the reference (the stage-1 minimum). This is a heuristic: a start that
@@ -488,7 +495,8 @@ def _screen_hypotheses(run, idx, t0, c0, reference):
 
 
 def _fit_plausible(cost, used, p, z=3.72):
-    """Return True where a chi-square fit cost is below its upper z-quantile (Wilson-Hilferty).
+    """
+    Return True where a chi-square fit cost is below its upper z-quantile (Wilson-Hilferty).
 
     The default z is the 1e-4 point: a warm start that tracked the pose fits like the noise;
     one that lost it (a jump, a restart, a wrong minimum) costs far more, and only then is it

@@ -1,4 +1,5 @@
-"""Start hypotheses of the uninformed solve: multilateration, alignment, turned and mirrored.
+"""
+Start hypotheses of the uninformed solve: multilateration, alignment, turned and mirrored.
 
 Closed forms only (no iteration): per-tag multilateration and its mirror about the anchors'
 flattest direction, Kabsch (6-DOF) or yaw-only (4-DOF) alignment of the tags to those points,
@@ -16,7 +17,8 @@ from uwb_relpose.lm_kernel import FREE_6DOF
 
 
 def multilaterate(anchors: np.ndarray, d: np.ndarray, w: np.ndarray):
-    """Return per-tag positions in FG from ranges to the anchors (section III.C, eq. 2-8 start).
+    """
+    Return per-tag positions in FG from ranges to the anchors (section III.C, eq. 2-8 start).
 
     d, w: (K, m, n) ranges and weights (0 where missing). Linear closed form on
     |y|^2 - 2 b_j.y + |b_j|^2 = d_j^2 about the weighted anchor centroid. Returns
@@ -52,7 +54,8 @@ def multilaterate(anchors: np.ndarray, d: np.ndarray, w: np.ndarray):
 
 
 def _tag_plane_turn(layout: Layout) -> np.ndarray:
-    """Return the half-turn about an in-plane axis through the tag centroid (tags turned over).
+    """
+    Return the half-turn about an in-plane axis through the tag centroid (tags turned over).
 
     The axis is taken from the tag farthest from the centroid's normal line, so a tag that sits
     on the centroid (a cross with its centre tag listed first) cannot make it vanish.
@@ -68,7 +71,8 @@ def _tag_plane_turn(layout: Layout) -> np.ndarray:
 
 def _kabsch_starts(layout: Layout, d: np.ndarray, w: np.ndarray, free, tilt: np.ndarray,
                    level: Optional[np.ndarray] = None):
-    """Return start hypotheses (K, S, 3), (K, S, 3, 3) from multilateration + alignment.
+    """
+    Return start hypotheses (K, S, 3), (K, S, 3, 3) from multilateration + alignment.
 
     Order: the multilateration start, its mirror twin about the anchors' flattest direction,
     then both again with the tag plane turned over (6-DOF) or the yaw turned by pi (4-DOF).
@@ -109,7 +113,7 @@ def _yaw_rotation(yaw: np.ndarray, level: Optional[np.ndarray]) -> np.ndarray:
     return np.swapaxes(level, -1, -2) @ rz @ level
 
 
-def _yaw_align(tags, host, w, tilt, level=None):
+def _yaw_align(tags, host, w, tilt, level: Optional[np.ndarray] = None):
     """Return (t, C = R_up(yaw) tilt) aligning tags to host points about the host's up axis."""
     if level is not None:
         # Work in a host frame turned so that its up axis is +z; turn the answer back.
@@ -137,7 +141,7 @@ def _level_rotations(up: np.ndarray) -> np.ndarray:
     return np.stack([geometry.align_vectors(u, z) for u in up])
 
 
-def _project_yaw(rot, tilt, level=None):
+def _project_yaw(rot, tilt, level: Optional[np.ndarray] = None):
     """Return R_up(yaw) tilt with the yaw (about the host's up axis) closest to rot's."""
     rel = rot @ np.swapaxes(tilt, -1, -2)
     if level is not None:
@@ -153,7 +157,7 @@ def mirror_pose(layout: Layout, position: np.ndarray, rotation: np.ndarray):
     return _mirror_pose(layout, position, rotation, FREE_6DOF, None)
 
 
-def _mirror_pose(layout, t, c, free, tilt, level=None):
+def _mirror_pose(layout, t, c, free, tilt, level: Optional[np.ndarray] = None):
     """Return the pose whose tags are the mirror images of (t, c)'s about the anchor plane."""
     normal, centroid = layout.anchor_plane()
     host = t[:, None, :] + np.einsum('kab,mb->kma', c, layout.tags)

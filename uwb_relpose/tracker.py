@@ -1,4 +1,5 @@
-"""Epoch-by-epoch pose tracking: the estimator node's logic without ROS (pure).
+"""
+Epoch-by-epoch pose tracking: the estimator node's logic without ROS (pure).
 
 The estimator node feeds a Tracker from its subscriptions; the offline evaluator feeds the same
 Tracker from CSV files, so a recorded session gives the same poses offline as live.
@@ -7,16 +8,17 @@ Tracker from CSV files, so a recorded session gives the same poses offline as li
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 from scipy.stats import chi2
 
 from uwb_relpose import geometry
+from uwb_relpose.calibration import LinkCalibration
 from uwb_relpose.epoch import Epoch, RangeBuffer
 from uwb_relpose.layout import Layout
-from uwb_relpose.solver import (HALF_SPACES, PoseResult, anchors_nearly_coplanar,
-                               estimate_pose)
+from uwb_relpose.solver import (anchors_nearly_coplanar, estimate_pose, HALF_SPACES,
+                                PoseResult)
 
 LOSSES = ('linear', 'huber', 'cauchy')
 
@@ -126,7 +128,8 @@ class SolveRequest:
 class Tracker:
     """Range intake, epoch assembly, warm-started solving and the publish decision."""
 
-    def __init__(self, layout: Layout, config: TrackerConfig = None, calibration=None):
+    def __init__(self, layout: Layout, config: Optional[TrackerConfig] = None,
+                 calibration: Optional[LinkCalibration] = None):
         self.layout = layout
         self.config = config or TrackerConfig()
         self.config.validate()
@@ -161,8 +164,10 @@ class Tracker:
         self.twin_unresolved_since = None  # ns stamp since when it is not (None: resolved)
         self._lowpass = {}         # robot -> low-passed linear_acceleration (add_imu)
 
-    def add_imu(self, robot: str, stamp: int, orientation_xyzw=None, acceleration=None):
-        """Store a robot's up direction from an Imu; return None or a reason.
+    def add_imu(self, robot: str, stamp: int, orientation_xyzw: Optional[Sequence[float]] = None,
+                acceleration: Optional[Sequence[float]] = None):
+        """
+        Store a robot's up direction from an Imu; return None or a reason.
 
         orientation_xyzw: the Imu's orientation when it has one (orientation_covariance[0] >= 0
         on the wire); else acceleration, the specific force, low-passed with gain imu_lowpass
@@ -246,7 +251,8 @@ class Tracker:
 
     def add_range_all_pairs(self, frame_id: str, value: float, variance: float,
                             min_range: float, max_range: float, stamp: int, now: int):
-        """Add a range under the all_pairs epoch policy; return (reason, solved outputs).
+        """
+        Add a range under the all_pairs epoch policy; return (reason, solved outputs).
 
         An epoch is solved as soon as every pair has a new range, or, when a pair is measured
         again before that (a message was lost), just before the new cycle's first range, so
@@ -265,13 +271,15 @@ class Tracker:
         """Return True when every pair has a new range (the all_pairs epoch trigger)."""
         return self.buffer.complete()
 
-    def _skip(self, stamp: int, why: str, res=None, epoch=None) -> TrackOutput:
+    def _skip(self, stamp: int, why: str, res: Optional[PoseResult] = None,
+              epoch: Optional[Epoch] = None) -> TrackOutput:
         self.skips[why] += 1
         self.last_skip = why
         return TrackOutput(stamp, res, False, why, epoch)
 
-    def solve(self, now: int = None, fresh_only: bool = False) -> TrackOutput:
-        """Solve the current epoch (ranges younger than max_range_age vs now or the newest).
+    def solve(self, now: Optional[int] = None, fresh_only: bool = False) -> TrackOutput:
+        """
+        Solve the current epoch (ranges younger than max_range_age vs now or the newest).
 
         fresh_only: only this cycle's ranges (an epoch cut short by a lost message), so the
         pose is not a blend of two cycles.
@@ -285,8 +293,9 @@ class Tracker:
             result = None
         return self.finish(request, result)
 
-    def prepare(self, now: int = None, fresh_only: bool = False):
-        """Take the current epoch and return its SolveRequest, or a TrackOutput saying why not.
+    def prepare(self, now: Optional[int] = None, fresh_only: bool = False):
+        """
+        Take the current epoch and return its SolveRequest, or a TrackOutput saying why not.
 
         The request holds estimate_pose's arguments, so a caller may solve many trackers'
         requests together (uwb_relpose.batch) and hand each result back to finish().
@@ -309,10 +318,11 @@ class Tracker:
         if self.sigma_scale != 1.0:
             epoch.sigma = epoch.sigma * self.sigma_scale
         prior, gravity = self._priors_for(epoch.stamp)
-        kw = dict(dof=c.dof, loss=c.loss, loss_scale=c.loss_scale, prior=prior,
-                  gravity=gravity, half_space=c.half_space, link_bias_sigma=self.bias_sigma,
-                  unobservable_variance=c.unobservable_variance if c.publish_unobservable
-                  else None)
+        kw = {'dof': c.dof, 'loss': c.loss, 'loss_scale': c.loss_scale, 'prior': prior,
+              'gravity': gravity, 'half_space': c.half_space,
+              'link_bias_sigma': self.bias_sigma,
+              'unobservable_variance': c.unobservable_variance if c.publish_unobservable
+              else None}
         if c.dof == 4:
             # 4-DOF takes roll and pitch as known: from the gravity directions when fresh
             # (the rotation taking the tracked robot's up onto the host's, the yaw turning
@@ -327,7 +337,8 @@ class Tracker:
                             initial is not None and self.twin_resolved)
 
     def finish(self, request: 'SolveRequest', result: Optional[PoseResult]) -> TrackOutput:
-        """Gate the request's result, decide whether to publish it and update the track.
+        """
+        Gate the request's result, decide whether to publish it and update the track.
 
         result: estimate_pose's answer to request.arguments, or None if it refused them.
         """
@@ -401,7 +412,8 @@ class Tracker:
         self.sigma_scale = ratio if ratio > self.config.adaptive_sigma_threshold else 1.0
 
     def _gate(self, epoch: Epoch, res: PoseResult, kw: dict, need: int) -> PoseResult:
-        """Drop ranges whose residual exceeds gate_sigma and re-solve from the estimate.
+        """
+        Drop ranges whose residual exceeds gate_sigma and re-solve from the estimate.
 
         The robust loss already bounds an outlier's pull; removing it as well makes the fit
         and its CRLB those of the clean ranges. Dropped ranges are counted per link.

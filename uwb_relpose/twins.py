@@ -1,4 +1,5 @@
-"""The ambiguity / twin policy: which other minima are twins, which were ruled out, and how.
+"""
+The ambiguity / twin policy: which other minima are twins, which were ruled out, and how.
 
 Coplanar anchors give every pose a mirror twin about their plane; flat tags over them make it
 exact (identical ranges). Here: the masks that tell a twin from the best minimum and from its
@@ -6,6 +7,8 @@ own copies, the height-held re-solve of an exact twin (what the priors hold agai
 evidence), the decision per epoch (ruled out by a prior, the data, the half-space or
 continuity, or left open), and the mixture covariance that covers an open twin.
 """
+
+from typing import Optional
 
 import numpy as np
 
@@ -44,7 +47,8 @@ def anchors_nearly_coplanar(layout: Layout) -> bool:
 
 
 def layout_twin_exact(layout: Layout) -> bool:
-    """Return True if every pose has a mirror twin with identical ranges (flat tags and anchors).
+    """
+    Return True if every pose has a mirror twin with identical ranges (flat tags and anchors).
 
     Coplanar anchors reflect the tags about their plane; the reflection of a flat tag set is
     the same set turned (a rigid motion), so the twin is exact and no data can tell it apart.
@@ -74,8 +78,9 @@ def _half_space_mask(layout, pos_s, half_space):
     return side >= 0.0 if half_space == 'above' else side <= 0.0
 
 
-def _twins(pos_s, rot_s, cost_s, best, jac_s, sw, strict=None):
-    """Return ((K, S) minima distinct from the best, (K, S) within AMBIGUITY_CHI2 of it).
+def _twins(pos_s, rot_s, cost_s, best, jac_s, sw, strict: Optional[tuple] = None):
+    """
+    Return ((K, S) minima distinct from the best, (K, S) within AMBIGUITY_CHI2 of it).
 
     Distinct means farther than 5 sigma of the best's CRLB in position or rotation (the
     loosest direction's sigma, capped at 1 m and 0.5 rad). strict: None, or the anchors'
@@ -122,7 +127,8 @@ def _distinct(pos, rot, idx):
 
 
 def _mixture_covariance(pos, rot, cost, best, twins, cov, twin_covs):
-    """Return the covariance about the best minimum of the mixture of it and its twins.
+    """
+    Return the covariance about the best minimum of the mixture of it and its twins.
 
     Weights are the likelihood ratios exp(-cost/2). The error of the returned pose is the
     chosen twin's own error plus its offset from the best (position offset, left rotation
@@ -139,7 +145,8 @@ def _mixture_covariance(pos, rot, cost, best, twins, cov, twin_covs):
 
 def exact_twin(layout: Layout, pos_b, rot_b, jac_b, d0, sw, free, tilt, level, basis, loss,
                loss_scale, priors, max_iterations):
-    """Return (the exact twin's LM outputs, each (K, 1, ...), apart (K,)) for the best minima.
+    """
+    Return (the exact twin's LM outputs, each (K, 1, ...), apart (K,)) for the best minima.
 
     Flat tags over flat anchors: the best's mirror image fits the ranges exactly as well. The
     twin is that image re-solved with its height across the plane held, every other direction
@@ -175,7 +182,8 @@ def exact_twin(layout: Layout, pos_b, rot_b, jac_b, d0, sw, free, tilt, level, b
 
 def decide(layout: Layout, pos_s, rot_s, cost_s, conv_s, jac_s, sw, best, allowed, apart,
            has_priors: bool, carry):
-    """Return (best (K,), open twins (K, S) of the best, resolution text per epoch).
+    """
+    Return (best (K,), open twins (K, S) of the best, resolution text per epoch).
 
     The solutions (K, S, ...) of every hypothesis; with an exact twin (apart not None, from
     exact_twin) its column is the last. allowed: (K, S) on the half_space side. carry: None
