@@ -71,6 +71,15 @@ def paper_layout() -> Layout:
     return Layout.regular(2.5, 2.5)
 
 
+@pytest.fixture
+def ros():
+    """Yield a private ROS session (its own context and executor), closed after the test."""
+    from ros_helpers import RosSession      # sets the safe env first; skips without rclpy
+    session = RosSession()
+    yield session
+    session.close()
+
+
 def pytest_sessionfinish(session, exitstatus) -> None:
     """Fail a UWB_RELPOSE_REQUIRE_ROS=1 run (CI) in which no ROS session was ever opened."""
     if os.environ.get('UWB_RELPOSE_REQUIRE_ROS', '') != '1' or exitstatus != 0:

@@ -46,14 +46,6 @@ def imu_message(robot, orientation, acceleration, stamp):
     return msg
 
 
-@pytest.fixture
-def ros():
-    from ros_helpers import RosSession      # sets the safe env first; skips without rclpy
-    session = RosSession()
-    yield session
-    session.close()
-
-
 def test_the_node_and_the_offline_path_give_the_same_up_vectors(ros):
     from rclpy.parameter import Parameter
     from uwb_relpose.estimator_node import EstimatorNode

@@ -6,7 +6,7 @@ import importlib.util
 import numpy as np
 import pytest
 
-from ros_helpers import RosSession
+import ros_helpers  # noqa: F401 (first: the network-safe env, and a skip without rclpy)
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: I100
 from geometry_msgs.msg import PoseWithCovarianceStamped
@@ -37,13 +37,6 @@ def fleet_params(**extra):
         p[f'{r}.tag_positions'] = [float(v) for v in PAPER.tags.ravel()]
     p.update(extra)
     return [Parameter(k, value=v) for k, v in p.items()]
-
-
-@pytest.fixture
-def ros():
-    session = RosSession()
-    yield session
-    session.close()
 
 
 class Feeder:

@@ -2,9 +2,8 @@
 
 from conftest import reference_crlb, reference_jacobian, reference_ranges, rodrigues
 import numpy as np
-import pytest
 
-from ros_helpers import RosSession
+import ros_helpers  # noqa: F401 (first: the network-safe env, and a skip without rclpy)
 
 from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: I100
 from rclpy.node import Node
@@ -25,13 +24,6 @@ TRUE_ROT = rodrigues([0.1, -0.2, 0.8])
 SIGMA = np.full((3, 4), 0.05)
 SIGMA[1] = 0.08
 LINK_BIAS = 0.1     # m, the unmodelled per-link bias std asked for (link_bias_sigma)
-
-
-@pytest.fixture
-def ros():
-    session = RosSession()
-    yield session
-    session.close()
 
 
 def reference_covariance(pos, rot, bias_sigma: float) -> np.ndarray:

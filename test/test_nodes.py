@@ -5,7 +5,7 @@ from typing import Optional
 import numpy as np
 import pytest
 
-from ros_helpers import RosSession
+import ros_helpers  # noqa: F401 (first: the network-safe env, and a skip without rclpy)
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: I100
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
@@ -25,13 +25,6 @@ TRUE_ROT = geometry.so3_exp(np.array([0.1, -0.2, 0.8]))
 
 def layout_params(layout=LAYOUT):
     return [Parameter(k, value=v) for k, v in layout.to_parameters().items()]
-
-
-@pytest.fixture
-def ros():
-    session = RosSession()
-    yield session
-    session.close()
 
 
 class Feeder:

@@ -436,12 +436,6 @@ def test_writers_round_trip_exact_stamps_and_values(tmp_path):
 
 
 # ----------------------------------------------------------------------------- replay node
-@pytest.fixture
-def ros():
-    from ros_helpers import RosSession      # sets the safe env first; skips without rclpy
-    session = RosSession()
-    yield session
-    session.close()
 
 
 def make_replay(ros, **params):
