@@ -11,7 +11,7 @@ estimator:
     max_range_age: 0.5       # s, older ranges are stale
     max_future: 1.0          # s, ranges stamped further ahead of the clock are rejected
     warm_start_timeout: 1.0  # s, older last poses are not used as a start
-    dof: 6                   # 6, or 4 for x, y, z, yaw with level robots
+    dof: 6                   # 6, or 4: x, y, z, yaw; roll/pitch from gravity, else level
     loss: huber              # huber (default: NLOS-robust) | cauchy | linear (Gaussian ML)
     loss_scale: 1.345        # robust loss scale in sigmas
     gate_sigma: 4.0          # drop ranges with |residual| > 4 sigma and re-solve

@@ -199,8 +199,9 @@ def test_a_tracker_listed_twice_is_refused():
 def fleet():
     """Return test_multi_robot's three-robot node helpers and a private ROS session."""
     # Imported here so the core tests above run where rclpy is missing (ros_helpers skips).
+    from ros_helpers import RosSession
     import test_multi_robot as mr
-    session = mr.RosSession()
+    session = RosSession()
     yield mr, session
     session.close()
 

@@ -59,7 +59,7 @@ class Evaluation:
     stamp_ns: np.ndarray        # (K,) int64
     position: np.ndarray        # (K, 3)
     rotation: np.ndarray        # (K, 3, 3)
-    covariance: np.ndarray      # (K, 6, 6) CRLB at the estimate
+    covariance: np.ndarray      # (K, 6, 6) the published covariance (crlb: the pure bound)
     ambiguous: np.ndarray       # (K,) bool
     tracker: Tracker
     solves: int                 # epochs handed to the solver or skipped (TrackOutputs)
@@ -92,7 +92,7 @@ class Scores:
     err_pos: np.ndarray         # (K,) metres, |t_hat - t|
     err_rot: np.ndarray         # (K,) radians, |log(C^T C_hat)| (eq. 4-2)
     nees: np.ndarray            # (K,) normalised estimation error squared
-    dof: np.ndarray             # (K,) degrees of freedom of each NEES (6, or 4 in 4-DOF mode)
+    dof: np.ndarray             # (K,) degrees of freedom of each NEES (axes with a variance)
     wrong_twin: Optional[np.ndarray] = None   # (K,) on the truth's mirror twin (flat anchors)
 
 
@@ -261,7 +261,7 @@ def score(evaluation: Evaluation, truth: TruthRecording) -> Scores:
     Return the errors and NEES of each pose against the truth interpolated at its stamp.
 
     NEES uses the error [t_hat - t, log(C_hat C^T)] (the left rotation error of doc/design.md) and
-    the published covariance over the estimated axes (zero variance: not estimated, 4-DOF).
+    the published covariance over the axes that have a variance (all six from the tracker).
     """
     pos, rot, valid = interpolate_truth(evaluation.stamp_ns, truth)
     k = len(evaluation)

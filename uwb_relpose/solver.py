@@ -15,23 +15,17 @@ from typing import Optional
 import numpy as np
 
 from uwb_relpose import geometry, twins
-from uwb_relpose.covariance import (_orbit_covariance, _pose_covariance,  # noqa: F401
-                                    _reduce, _residual_curvature, ORBIT_MAX_TURN,
-                                    WEAK_ROTATION_VARIANCE)
+from uwb_relpose.covariance import _pose_covariance, _residual_curvature  # noqa: F401
 from uwb_relpose.crlb import sigma_grid
 from uwb_relpose.layout import Layout
-from uwb_relpose.lm_kernel import (FREE_4DOF, FREE_6DOF, FTOL, GTOL,  # noqa: F401
-                                   LAMBDA_INIT, LAMBDA_MAX, levenberg_marquardt, MAX_ITERATIONS,
-                                   STATUS_CONVERGED, STATUS_MAX_ITER, STATUS_STALLED,
+from uwb_relpose.lm_kernel import (FREE_4DOF, FREE_6DOF, levenberg_marquardt,  # noqa: F401
+                                   MAX_ITERATIONS, STATUS_CONVERGED, STATUS_MAX_ITER,
                                    STATUS_TEXT as _LM_TEXT, STEP_TOL)
 from uwb_relpose.priors import make_priors, Priors  # noqa: F401
 from uwb_relpose.starts import (_kabsch_starts, _level_rotations, _mirror_pose,  # noqa: F401
-                                _project_yaw, _tag_plane_turn, _yaw_align, _yaw_rotation,
-                                mirror_pose, multilaterate)
-from uwb_relpose.twins import (_distinct, _half_space_mask, _height_held_basis,  # noqa: F401
-                               _mixture_covariance, _twins, AMBIGUITY_CHI2,
-                               anchors_nearly_coplanar, layout_twin_exact, MIRROR_CHI2,
-                               NEAR_COPLANAR_RATIO)
+                                _project_yaw, mirror_pose, multilaterate)
+from uwb_relpose.twins import (_distinct, _half_space_mask, _mixture_covariance,  # noqa: F401
+                               AMBIGUITY_CHI2, anchors_nearly_coplanar, layout_twin_exact)
 
 # Alternative start hypotheses get this many iterations before only the competitive ones are
 # finished. A start that ends on the global minimum is often still far above it after a few
@@ -268,6 +262,12 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
                          f'None, got {unobservable_variance!r}')
     if not (np.isfinite(tilt_sigma) and tilt_sigma >= 0.0):
         raise ValueError(f'tilt_sigma: must be a std in radians >= 0, got {tilt_sigma!r}')
+    if dof == 6 and (tilt is not None or tilt_sigma != 0.0):
+        raise ValueError('tilt/tilt_sigma: the held roll and pitch are only used in 4-DOF mode '
+                         '(dof=4); in 6-DOF give gravity instead')
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) \
+            or max_iterations < 1:
+        raise ValueError(f'max_iterations: must be a whole number >= 1, got {max_iterations!r}')
     layout.checked(dof)
     k = len(d)
     valid = np.isfinite(d)
@@ -460,10 +460,15 @@ def _check_up(up, k: int) -> np.ndarray:
     return u / n[:, None]
 
 
-def _run_hypotheses(run, idx, t0, c0, cap=MAX_ITERATIONS):
-    """Run LM from S hypotheses for each epoch in idx; return arrays shaped (len(idx), S, ...)."""
+def _run_hypotheses(run, idx, t0, c0, cap: Optional[int] = None):
+    """
+    Run LM from S hypotheses for each epoch in idx; return arrays shaped (len(idx), S, ...).
+
+    cap: an iteration cap below the call's max_iterations (None: max_iterations itself).
+    """
     s = t0.shape[1]
-    out = run(t0.reshape(-1, 3), c0.reshape(-1, 3, 3), np.repeat(idx, s), cap)
+    args = (t0.reshape(-1, 3), c0.reshape(-1, 3, 3), np.repeat(idx, s))
+    out = run(*args) if cap is None else run(*args, cap)
     return [a.reshape((len(idx), s) + a.shape[1:]) for a in out]
 
 

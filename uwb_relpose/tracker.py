@@ -210,13 +210,18 @@ class Tracker:
         cov = np.asarray(covariance, float).reshape(6, 6)
         pos = np.asarray(position, float)
         rot = np.asarray(rotation, float)
+        with np.errstate(over='ignore', invalid='ignore'):
+            sym = 0.5 * (cov + cov.T)
         if not (np.all(np.isfinite(cov)) and np.all(np.isfinite(pos))
                 and np.all(np.isfinite(rot))):
             reason = 'prior_nan'
-        elif np.linalg.eigvalsh(0.5 * (cov + cov.T)).min() <= 0.0:
+        elif not np.all(np.isfinite(sym)) or np.abs(sym).max() > 1e30:
+            # Beyond 1e30 the eigen-solver overflows; 1e9 already means "unknown".
+            reason = 'prior_bad_covariance'
+        elif np.linalg.eigvalsh(sym).min() <= 0.0:
             reason = 'prior_not_positive_definite'
         else:
-            self.prior = (int(stamp), pos, rot, 0.5 * (cov + cov.T))
+            self.prior = (int(stamp), pos, rot, sym)
             return None
         self.rejected_inputs[reason] += 1
         return reason
@@ -315,6 +320,9 @@ class Tracker:
             initial = (self.last[1], self.last[2])
         else:
             self.stats['uninformed_starts'] += 1
+            # A lost track (a gap, a restarted clock) knows nothing of its twin any more.
+            self.twin_resolved = False
+            self.twin_unresolved_since = None
         if self.sigma_scale != 1.0:
             epoch.sigma = epoch.sigma * self.sigma_scale
         prior, gravity = self._priors_for(epoch.stamp)
@@ -347,7 +355,7 @@ class Tracker:
         if result is None:
             return self._skip(epoch.stamp, 'solver_input_error', epoch=epoch)
         try:
-            res = self._gate(epoch, result, request.kw, request.need)
+            res = self._gate(epoch, result, request.kw, request.need, request.carry_resolution)
         except ValueError:                    # defensive: the buffer only passes valid data
             return self._skip(epoch.stamp, 'solver_input_error', epoch=epoch)
         self.stats['solves'] += 1
@@ -411,7 +419,8 @@ class Tracker:
         ratio = float(np.sqrt(np.median(self._scale_samples)))
         self.sigma_scale = ratio if ratio > self.config.adaptive_sigma_threshold else 1.0
 
-    def _gate(self, epoch: Epoch, res: PoseResult, kw: dict, need: int) -> PoseResult:
+    def _gate(self, epoch: Epoch, res: PoseResult, kw: dict, need: int,
+              carry: bool) -> PoseResult:
         """
         Drop ranges whose residual exceeds gate_sigma and re-solve from the estimate.
 
@@ -427,8 +436,9 @@ class Tracker:
         ranges = np.where(bad, np.nan, epoch.ranges)
         # Warm from the estimate: if the outliers had pulled it into a wrong basin, the clean
         # fit fails the chi-square test and estimate_pose retries from every hypothesis.
+        # The track's own resolution state carries over, not the first fit's: a twin that fit
+        # worse only because of the dropped ranges is judged again on the clean ones.
         again = estimate_pose(self.layout, ranges, epoch.sigma,
-                              initial=(res.position, res.rotation),
-                              carry_resolution=res.resolution != '', **kw)
+                              initial=(res.position, res.rotation), carry_resolution=carry, **kw)
         self.stats['gated_resolves'] += 1
         return again

@@ -160,7 +160,8 @@ def exact_twin(layout: Layout, pos_b, rot_b, jac_b, d0, sw, free, tilt, level, b
     tm, cm = _mirror_pose(layout, pos_b, rot_b, free, tilt, level)
     # Apart in the data's own metric: the quadratic cost of the step to the mirror image
     # (off^T I off) beyond the ambiguity band. A mirror image within the best's own
-    # uncertainty (the twins merged near the anchors' plane) raises no twin question.
+    # uncertainty (the twins merged near the anchors' plane) cannot be ruled out: it stays a
+    # candidate, whose small offset hardly widens the mixture.
     jn = (jac_b * sw[..., None]).reshape(k, -1, 6)
     info_b = np.swapaxes(jn, 1, 2) @ jn
     if priors is not None:
