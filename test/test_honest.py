@@ -191,3 +191,18 @@ def test_half_space_never_returns_the_wrong_side_as_converged():
     assert not res.converged or res.position[2] >= 0.0
     if not res.converged:
         assert res.status == 'no converged solution on the half_space side'
+
+
+def test_inputs_that_would_be_silently_ignored_or_crash_are_refused():
+    layout = Layout.regular(2.5, 2.5)
+    d = predict_ranges(layout.tags, layout.anchors, np.array([8.0, 0, 1]), np.eye(3))
+    with pytest.raises(ValueError, match='^tilt/tilt_sigma'):
+        estimate_pose(layout, d, 0.05, tilt=np.eye(3))            # 6-DOF takes no held tilt
+    with pytest.raises(ValueError, match='^max_iterations'):
+        estimate_pose(layout, d, 0.05, max_iterations=-5)
+    # A finite prior covariance whose symmetrisation overflows is a counted rejection (the
+    # eigen-solver would raise inside the node's callback).
+    tr = Tracker(layout)
+    assert tr.add_prior(np.zeros(3), np.eye(3), np.full((6, 6), 1e308), 1) == \
+        'prior_bad_covariance'
+    assert tr.rejected_inputs['prior_bad_covariance'] == 1
