@@ -305,7 +305,9 @@ def test_calibration_recovers_injected_biases_and_round_trips(tmp_path, capsys, 
         if source == 'pose' else read_truth_csv(truth)
     raw = evaluate.statistics(ev_raw, evaluate.score(ev_raw, tr))
     fixed = evaluate.statistics(ev_cal, evaluate.score(ev_cal, tr))
-    assert fixed['nees_mean'] < 8.0
+    # The mean of N chi-square(6) draws has a standard error of sqrt(12 / N) (0.245 for the
+    # ~200 epochs here): a band of 4 of them about 6. Measured 6.49 (static) and 6.38 (helix).
+    assert abs(fixed['nees_mean'] - 6.0) < 4.0 * np.sqrt(12.0 / fixed['scored'])
     assert fixed['pos_rmse'] < 0.6 * raw['pos_rmse']
     assert fixed['crlb_pos_rms'] < 0.6 * raw['crlb_pos_rms']
 
