@@ -118,7 +118,9 @@ def test_solve_trackers_gives_what_separate_tracker_solves_give():
         assert np.allclose(list(s._scale_samples), list(b._scale_samples), atol=TOL), r
 
 
-def test_robots_that_share_a_geometry_share_one_solver_call(monkeypatch):
+@pytest.fixture
+def solve_sizes(monkeypatch):
+    """Return the list of batch sizes that every batched _solve call appends to."""
     sizes = []
     solve = batch._solve
 
@@ -127,6 +129,11 @@ def test_robots_that_share_a_geometry_share_one_solver_call(monkeypatch):
         return solve(layout, d, *args)
 
     monkeypatch.setattr(batch, '_solve', counting)
+    return sizes
+
+
+def test_robots_that_share_a_geometry_share_one_solver_call(solve_sizes):
+    sizes = solve_sizes
     run(lambda trs, now: solve_trackers([(trs[r], now) for r in ROBOTS]))
     # Tick 1 pairs r1 and r2; tick 2 r1 and r2 (r3 starts uninformed); tick 3 r1 and r3
     # (r2 has a prior); tick 4 all three. Single-epoch groups go through estimate_pose.
@@ -224,16 +231,9 @@ def test_timer_mode_publishes_every_robots_pose(fleet):
         assert geometry.rotation_error(mr.POSES[r][1], rot) < 1e-4, r
 
 
-def test_one_timer_tick_solves_the_three_robots_in_one_batch(fleet, monkeypatch):
+def test_one_timer_tick_solves_the_three_robots_in_one_batch(fleet, solve_sizes):
     mr, ros = fleet
-    sizes = []
-    solve = batch._solve
-
-    def counting(layout, d, *args):
-        sizes.append(len(d))
-        return solve(layout, d, *args)
-
-    monkeypatch.setattr(batch, '_solve', counting)
+    sizes = solve_sizes
     # Ranges stay fresh for a minute, and the tick is called here (its timer stopped), so
     # the test does not depend on when the timer fires on a loaded machine.
     est, feeder = mr.start(ros, epoch_mode='timer', rate=1.0, max_range_age=60.0)
