@@ -15,7 +15,7 @@ from uwb_relpose import geometry
 from uwb_relpose.lm_kernel import (FTOL, GTOL, LAMBDA_INIT, LAMBDA_MAX, MAX_ITERATIONS,
                                    STATUS_CONVERGED, STATUS_MAX_ITER, STATUS_STALLED, STEP_TOL)
 from uwb_relpose.model import ranges_and_jacobian
-from uwb_relpose.solver import _residual_curvature, Priors
+from uwb_relpose.solver import Priors
 
 
 def _loss(r2: np.ndarray, loss: str, scale: float):
@@ -47,6 +47,38 @@ def _loss(r2: np.ndarray, loss: str, scale: float):
 def _reduce(h: np.ndarray, basis: np.ndarray) -> np.ndarray:
     """Return B^T H B (K, p, p): a (K, 6, 6) matrix restricted to the free directions."""
     return np.swapaxes(basis, 1, 2) @ h @ basis
+
+
+def _residual_curvature(tags, rot, f, jac, wres):
+    """
+    Return sum_ij w_ij r_ij Hess(f_ij) (K, 6, 6) in the (t, left dtheta) chart.
+
+    With v = t + exp(dtheta) q_i - a_j, A_i = dv/d(t, dtheta) = [I, -[q_i]x] and u = v/|v|:
+    Hess f = A^T (I - u u^T) A / f + [0, 0; 0, (u q^T + q u^T)/2 - (u.q) I]. Adding this
+    curvature to J^T W J gives Newton's Hessian, which converges quadratically where the
+    Gauss-Newton model is poor: the weakly observed rotation at long range (paper Remark 3).
+    The package computes it in the kernel (lm_kernel._curvature); this numpy form is the
+    reference the kernel is tested against.
+    """
+    k = len(rot)
+    q = np.swapaxes(rot @ tags.T, -1, -2)                          # (K, m, 3)
+    u = jac[..., :3]
+    c = wres / np.maximum(f, 1e-12)                                 # (K, m, n)
+    csum = c.sum(-1)                                                # (K, m)
+    qx = geometry.skew(q)                                           # (K, m, 3, 3)
+    ata = np.zeros(q.shape[:2] + (6, 6))
+    ata[..., :3, :3] = np.eye(3)
+    ata[..., :3, 3:] = -qx
+    ata[..., 3:, :3] = qx
+    ata[..., 3:, 3:] = -(qx @ qx)
+    out = np.einsum('km,kmab->kab', csum, ata)
+    jr = jac.reshape(k, -1, 6)
+    out -= np.swapaxes(jr * c.reshape(k, -1, 1), 1, 2) @ jr
+    s = np.einsum('kmn,kmna->kma', wres, u)                         # (K, m, 3)
+    sq = np.einsum('kma,kmb->kab', s, q)
+    out[:, 3:, 3:] += 0.5 * (sq + np.swapaxes(sq, 1, 2)) - np.einsum('kma,kma->k', s, q)[
+        :, None, None] * np.eye(3)
+    return out
 
 
 def levenberg_marquardt(tags: np.ndarray, anchors: np.ndarray, d: np.ndarray, sw: np.ndarray,

@@ -186,7 +186,7 @@ def test_residual_curvature_matches_the_numpy_one():
     f, jac = ranges_and_jacobian(layout.tags, layout.anchors, pos0, rot0)
     r = (d - f) * sw
     wr = np.random.default_rng(0).uniform(0.2, 1.0, d.shape)
-    ref = solver._residual_curvature(layout.tags, rot0, f, jac, r * sw * wr)
+    ref = lm_reference._residual_curvature(layout.tags, rot0, f, jac, r * sw * wr)
     out, sq = np.empty((6, 6)), np.empty((3, 3))
     for k in range(5):
         q = rot0[k] @ layout.tags.T
@@ -194,6 +194,10 @@ def test_residual_curvature_matches_the_numpy_one():
                              sq)
         err = np.abs(out - ref[k]).max() / np.abs(ref[k]).max()
         assert err < 1e-12, f'curvature off by {err:.2e} (relative)'
+    # The batched entry point the covariance uses: the same sum, unit robust weights.
+    ref1 = lm_reference._residual_curvature(layout.tags, rot0, f, jac, r * sw)
+    out1 = lm_kernel.residual_curvature(layout.tags, rot0, f, jac, r, sw)
+    assert np.abs(out1 - ref1).max() <= 1e-12 * np.abs(ref1).max()
 
 
 def test_rotation_helpers_match_geometry():

@@ -21,38 +21,6 @@ def _reduce(h: np.ndarray, basis: np.ndarray) -> np.ndarray:
     return np.swapaxes(basis, 1, 2) @ h @ basis
 
 
-def _residual_curvature(tags, rot, f, jac, wres):
-    """
-    Return sum_ij w_ij r_ij Hess(f_ij) (K, 6, 6) in the (t, left dtheta) chart.
-
-    With v = t + exp(dtheta) q_i - a_j, A_i = dv/d(t, dtheta) = [I, -[q_i]x] and u = v/|v|:
-    Hess f = A^T (I - u u^T) A / f + [0, 0; 0, (u q^T + q u^T)/2 - (u.q) I]. Adding this
-    curvature to J^T W J gives Newton's Hessian, which converges quadratically where the
-    Gauss-Newton model is poor: the weakly observed rotation at long range (paper Remark 3).
-    Here it feeds the observed-information term of the covariance, once per epoch; the LM's
-    Newton steps use the kernel's per-problem form of the same sum (lm_kernel._curvature).
-    """
-    k = len(rot)
-    q = np.swapaxes(rot @ tags.T, -1, -2)                          # (K, m, 3)
-    u = jac[..., :3]
-    c = wres / np.maximum(f, 1e-12)                                 # (K, m, n)
-    csum = c.sum(-1)                                                # (K, m)
-    qx = geometry.skew(q)                                           # (K, m, 3, 3)
-    ata = np.zeros(q.shape[:2] + (6, 6))
-    ata[..., :3, :3] = np.eye(3)
-    ata[..., :3, 3:] = -qx
-    ata[..., 3:, :3] = qx
-    ata[..., 3:, 3:] = -(qx @ qx)
-    out = np.einsum('km,kmab->kab', csum, ata)
-    jr = jac.reshape(k, -1, 6)
-    out -= np.swapaxes(jr * c.reshape(k, -1, 1), 1, 2) @ jr
-    s = np.einsum('kmn,kmna->kma', wres, u)                         # (K, m, 3)
-    sq = np.einsum('kma,kmb->kab', s, q)
-    out[:, 3:, 3:] += 0.5 * (sq + np.swapaxes(sq, 1, 2)) - np.einsum('kma,kma->k', s, q)[
-        :, None, None] * np.eye(3)
-    return out
-
-
 # A rotation direction whose variance exceeds this (rad^2, a std of one radian) is not
 # determined by the data in any useful sense: on SO(3) the local Gaussian model of the CRLB
 # means nothing there, and its tails would make the published covariance overconfident.

@@ -259,7 +259,7 @@ def _prior_terms(t, c, has_pose, t0, c0, info, has_grav, up_g, up_b, gw, ph, pg,
 @_jit()
 def _curvature(q, f, jac, r, swk, wr, out, sq):
     """
-    Write sum_ij w_ij r_ij Hess(f_ij) (6, 6) into out (solver._residual_curvature, per problem).
+    Write sum_ij w_ij r_ij Hess(f_ij) (6, 6) into out, for one problem.
 
     Hess f = A^T (I - u u^T) A / f + [0, 0; 0, (u q^T + q u^T)/2 - (u.q) I] with
     A = [I, -[q]x]; the weighted residual is r sw wr (r already carries one sw). sq (3, 3) is
@@ -314,6 +314,28 @@ def _curvature(q, f, jac, r, swk, wr, out, sq):
         for b in range(3):
             out[3 + a, 3 + b] += 0.5 * (sq[a, b] + sq[b, a])
         out[3 + a, 3 + a] -= sdotq
+
+
+@_jit()
+def _curvature_batch(q, f, jac, r, sw, wr, out):
+    """Write _curvature of every problem k into out[k] (K, 6, 6)."""
+    sq = np.empty((3, 3))
+    for k in range(q.shape[0]):
+        _curvature(q[k], f[k], jac[k], r[k], sw[k], wr[k], out[k], sq)
+
+
+def residual_curvature(tags: np.ndarray, rot: np.ndarray, f: np.ndarray, jac: np.ndarray,
+                       r: np.ndarray, sw: np.ndarray) -> np.ndarray:
+    """
+    Return sum_ij r_ij sw_ij Hess(f_ij) (K, 6, 6) at K poses (the LM's own Newton term).
+
+    r: normalised residuals (K, m, n) (d - f) sw; sw: 1/sigma, 0 where a range is missing.
+    """
+    q = np.ascontiguousarray(np.swapaxes(rot @ np.asarray(tags, float).T, -1, -2))
+    out = np.empty((len(rot), 6, 6))
+    arrays = [np.array(a, float, order='C') for a in (f, jac, r, sw)]
+    _curvature_batch(q, *arrays, np.ones(arrays[0].shape), out)
+    return out
 
 
 # ----------------------------------------------------------------------------- linear algebra
@@ -684,6 +706,7 @@ def warm_up() -> float:
     tags = np.eye(3)
     anchors = np.vstack([np.zeros(3), np.eye(3)]) * 2.0
     d = np.linalg.norm(tags[:, None] + [10.0, 0.0, 0.0] - anchors, axis=-1)[None]
-    levenberg_marquardt(tags, anchors, d, np.ones_like(d), np.array([[10.0, 0.0, 0.0]]),
-                        np.eye(3)[None])
+    pos, rot = np.array([[10.0, 0.0, 0.0]]), np.eye(3)[None]
+    out = levenberg_marquardt(tags, anchors, d, np.ones_like(d), pos, rot)
+    residual_curvature(tags, rot, d, out[5], out[6], np.ones_like(d))
     return time.perf_counter() - start

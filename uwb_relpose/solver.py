@@ -15,12 +15,12 @@ from typing import Optional
 import numpy as np
 
 from uwb_relpose import geometry, twins
-from uwb_relpose.covariance import _pose_covariance, _residual_curvature  # noqa: F401
+from uwb_relpose.covariance import _pose_covariance
 from uwb_relpose.crlb import sigma_grid
 from uwb_relpose.layout import Layout
 from uwb_relpose.lm_kernel import (FREE_4DOF, FREE_6DOF, levenberg_marquardt,  # noqa: F401
-                                   MAX_ITERATIONS, STATUS_CONVERGED, STATUS_MAX_ITER,
-                                   STATUS_TEXT as _LM_TEXT, STEP_TOL)
+                                   MAX_ITERATIONS, residual_curvature, STATUS_CONVERGED,
+                                   STATUS_MAX_ITER, STATUS_TEXT as _LM_TEXT, STEP_TOL)
 from uwb_relpose.priors import make_priors, Priors  # noqa: F401
 from uwb_relpose.starts import (_kabsch_starts, _level_rotations, _mirror_pose,  # noqa: F401
                                 _project_yaw, mirror_pose, multilaterate)
@@ -406,7 +406,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         r_b = res_s[ar, best]
         with np.errstate(divide='ignore', invalid='ignore'):
             f_b = np.where(sw > 0.0, d0 - r_b / np.where(sw > 0.0, sw, 1.0), 1.0)
-        curv = _residual_curvature(layout.tags, rot, f_b, jac_s[ar, best], r_b * sw)
+        curv = residual_curvature(layout.tags, rot, f_b, jac_s[ar, best], r_b, sw)
     crlb, cov, unobs = _pose_covariance(jac_s[ar, best], sw, basis, info_prior,
                                         pose=orbit(pos, rot), curvature=curv, **cov_args)
     amb = cand.any(1)
