@@ -44,10 +44,10 @@ def install(tmp_path_factory):
               'config/sim_ranges_consistency.yaml', 'config/uwb_relpose.rviz',
               'launch/multi_robot_launch.py'):
         assert (prefix / 'uwb_relpose/share/uwb_relpose' / f).exists(), f
-    # As tools/env.sh does after a build: compile the fresh install's LM kernel into its cache
-    # once (10-30 s cold), so that no node here compiles it while a test waits for it.
+    # As tools/env.sh does after a build: compile the fresh install's kernels into their caches
+    # once (20-60 s cold), so that no node here compiles them while a test waits.
     warm = subprocess.run(['bash', '-c', f'source {prefix}/setup.bash && cd / && exec python3 '
-                           '-c "from uwb_relpose import lm_kernel; lm_kernel.warm_up()"'],
+                           '-c "from uwb_relpose import solver; solver.warm_up()"'],
                           capture_output=True, text=True, timeout=300)
     assert warm.returncode == 0, warm.stderr
     return prefix

@@ -78,12 +78,12 @@ case "$-" in *u*) _uwb_nounset=1; set +u;; *) _uwb_nounset=0;; esac  # ROS setup
 if _uwb_setup && _uwb_build; then
   # shellcheck disable=SC1091
   . "$_uwb_root/install/setup.bash"
-  # Compile the LM kernel of the installed package once, now, into its cache (the nodes load
-  # it from there; a cold compile takes 10-30 s). Skipped with the build.
+  # Compile the kernels of the installed package once, now, into their caches (the nodes load
+  # them from there; a cold compile takes 20-60 s). Skipped with the build.
   [ "${UWB_RELPOSE_SKIP_BUILD:-0}" = 1 ] || (cd / && python3 -c \
-    'from uwb_relpose import lm_kernel; lm_kernel.warm_up()') \
-    || _uwb_fail "warning: the LM kernel did not compile (python3 -c 'from uwb_relpose" \
-    "import lm_kernel; lm_kernel.warm_up()' shows why)"
+    'from uwb_relpose import solver; solver.warm_up()') \
+    || _uwb_fail "warning: the compiled kernels did not compile (python3 -c 'from uwb_relpose" \
+    "import solver; solver.warm_up()' shows why)"
   export UWB_RELPOSE_ENV_OK=1
 else
   export UWB_RELPOSE_ENV_OK=0

@@ -1,25 +1,44 @@
 """
 The published covariance: the CRLB at the estimate and what makes it honest.
 
-The pure bound (range + prior information)^-1 over the observable directions, plus the consider
-terms of link biases and a held tilt, the observed-information excess, the bound averaged over
-the estimate's sigma points, the bend of the likelihood's valley (orbit chart) and declared
-variances for unobservable directions.
+The pure bound (range + prior information)^-1 over the observable directions, plus:
+
+- the consider term of constant link biases b ~ N(0, diag(bias_sd^2)): the estimate moves by
+  A b with A = B H^-1 B^T J^T W, so + A Sigma_b A^T;
+- in 4-DOF, the error of the roll/pitch taken as known (std tilt_sd about two axes
+  perpendicular to the yaw axis): its own variance and what it drags into the estimated
+  directions, G Sigma_t G^T with G = B_t - B H^-1 B^T I B_t;
+- the observed-information excess (6-DOF): with the residuals' curvature
+  sum_ij r_ij Hess(f_ij) at the estimate, where the observed information
+  (J^T W J - curvature + prior) is positive definite and its inverse exceeds the CRLB, the
+  excess is added (Efron and Hinkley: the observed information measures the estimate's own
+  spread better where the expected one, at a noisy estimate, is off);
+- the averaged bound (6-DOF): the bound is taken at the estimate, which is itself off by
+  about one sigma; at 10 m the bound's axes there turn with the rotation error, and the one
+  point is optimistic along the axis it happens to favour (mean NEES ~8 on the paper
+  layout). Averaged over the 12 unscented sigma points of the covariance (rotations clipped
+  at a radian), the bound is not: what the average exceeds the CRLB by is added;
+- the orbit chart (6-DOF): ranges between two small arrays fix the distance and the robots'
+  relative bearings well, not where on the circle about the host the tracked robot sits. The
+  likelihood's valley is an arc (a banana), the tracked robot turning with its bearing, and a
+  Cartesian covariance of that arc's width says nothing of its bend, so an error along it
+  looks like tens of sigma radially. In the chart xi = (s, a1, a2, psi) with
+  t = c + exp(a) (t_hat - c) (1 + s/rho) and C = exp(a) exp(psi) C_hat (a about the two axes
+  across the line of sight; at most a quarter turn) the valley is straight: the covariance is
+  mapped into that chart, its unscented sigma points are mapped back exactly, and what their
+  second moment about the estimate exceeds the covariance by is added;
+- declared variances for unobservable directions and for rotations weaker than a radian.
+
+The arithmetic is the compiled kernel uwb_relpose.covariance_kernel; this module adds the
+texts that name unobservable directions and the declared variances.
 """
 
 from typing import Optional
 
 import numpy as np
 
-from uwb_relpose import geometry
-from uwb_relpose.crlb import AXIS_NAMES, describe_direction, UNOBSERVABLE_RCOND, UnobservableError
-from uwb_relpose.model import ranges_and_jacobian
-
-
-def _reduce(h: np.ndarray, basis: np.ndarray) -> np.ndarray:
-    """Return B^T H B (K, p, p): a (K, 6, 6) matrix restricted to the free directions."""
-    return np.swapaxes(basis, 1, 2) @ h @ basis
-
+from uwb_relpose.covariance_kernel import pose_covariance
+from uwb_relpose.crlb import AXIS_NAMES, describe_direction, UnobservableError
 
 # A rotation direction whose variance exceeds this (rad^2, a std of one radian) is not
 # determined by the data in any useful sense: on SO(3) the local Gaussian model of the CRLB
@@ -30,194 +49,50 @@ WEAK_ROTATION_VARIANCE = 1.0
 def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
                      bias_sd: Optional[np.ndarray] = None, tilt_sd: Optional[float] = None,
                      unobs_var: Optional[float] = None, pose: Optional[tuple] = None,
-                     curvature: Optional[np.ndarray] = None):
+                     curvature: Optional[tuple] = None):
     """
     Return (pure CRLB (K, 6, 6), published covariance (K, 6, 6), direction texts per K).
 
-    The CRLB is (B^T (J^T W J + prior) B)^-1 mapped back by B (the 4-DOF basis, or I): a
-    pseudo-inverse over the observable directions, NaN-free. The published covariance adds:
-    - the consider term of constant link biases b ~ N(0, diag(bias_sd^2)): the estimate moves
-      by A b with A = B H^-1 B^T J^T W, so + A Sigma_b A^T;
-    - in 4-DOF, the error of the roll/pitch taken as known (std tilt_sd about two axes
-      perpendicular to the yaw axis): its own variance and what it drags into the estimated
-      directions, G Sigma_t G^T with G = B_t - B H^-1 B^T I B_t;
-    - curvature (6-DOF): sum_ij r_ij Hess(f_ij) at the estimate. Where the observed
-      information (J^T W J - curvature + prior) is positive definite and its inverse exceeds
-      the CRLB, the excess is added (Efron and Hinkley: the observed information measures
-      the estimate's own spread better where the expected one, at a noisy estimate, is off);
-    - pose = (positions, rotations, host array centre, tags, anchors): the bound averaged
-      over the estimate's own uncertainty (see _averaged_bound) and the bend of the
-      likelihood's valley (see _orbit_covariance), for the observable epochs;
-    - with unobs_var, that variance along each unobservable direction and along rotation
-      directions weaker than WEAK_ROTATION_VARIANCE (the observable part keeps its value).
-    Without unobs_var the covariance of an epoch with an unobservable direction is NaN.
+    jac (K, m, n, 6) and sw (K, m, n) at the estimates; basis None (6-DOF) or the 4-DOF
+    basis (K, 6, 4); info_prior (K, 6, 6); bias_sd (K, m, n) link-bias stds; tilt_sd the held
+    tilt's std (4-DOF); curvature (tags, normalised residuals, ranges with 0 where missing,
+    rotations) for the observed information; pose (positions, rotations, host array centre,
+    tags, anchors) for the averaged bound and the orbit chart (the module's text says what
+    each term is). The CRLB is (B^T (J^T W J + prior) B)^-1 mapped back by B: a
+    pseudo-inverse over the observable directions. With unobs_var, that variance is declared
+    along each unobservable direction and along rotations weaker than WEAK_ROTATION_VARIANCE
+    (the observable part keeps its value); without it the covariance of an epoch with an
+    unobservable direction is NaN.
     """
-    k = len(jac)
-    jn = (jac * sw[..., None]).reshape(k, -1, 6)
-    info = np.swapaxes(jn, 1, 2) @ jn
-    if info_prior is not None:
-        info = info + info_prior
-    b = np.broadcast_to(np.eye(6), (k, 6, 6)) if basis is None else basis
-    p = b.shape[-1]
-    red = _reduce(info, b)
-    vals, vecs = np.linalg.eigh(red)
-    finite = np.all(np.isfinite(vals), -1)
-    vals = np.where(finite[:, None], vals, 0.0)
-    vecs = np.where(finite[:, None, None], vecs, np.eye(p))
-    bad = ~(vals > UNOBSERVABLE_RCOND * np.maximum(vals[:, -1:], 0.0)) | ~finite[:, None]
-    inv = np.where(bad, 0.0, 1.0 / np.where(bad, 1.0, vals))
-    red_inv = (vecs * inv[:, None, :]) @ np.swapaxes(vecs, 1, 2)
-    gain = b @ red_inv @ np.swapaxes(b, 1, 2)                      # B H^-1 B^T, (K, 6, 6)
-    crlb = gain.copy()
-    cov = gain.copy()
-    if bias_sd is not None:
-        jb = (jac * (sw * sw * bias_sd)[..., None]).reshape(k, -1, 6)   # J^T W diag(sb), T
-        sens = gain @ np.swapaxes(jb, 1, 2)                             # (K, 6, N)
-        cov += sens @ np.swapaxes(sens, 1, 2)
-    if tilt_sd is not None and basis is not None:
-        up = basis[:, 3:, 3]
-        e1 = np.cross(up, np.where(np.abs(up[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
-        e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
-        e2 = np.cross(up, e1)
-        bt = np.zeros((k, 6, 2))
-        bt[:, 3:, 0], bt[:, 3:, 1] = e1, e2
-        g = bt - gain @ info @ bt
-        cov += tilt_sd ** 2 * (g @ np.swapaxes(g, 1, 2))
-    if curvature is not None and basis is None:
-        h_obs = info - curvature
-        with np.errstate(all='ignore'):
-            ev = np.linalg.eigvalsh(h_obs)
-        pd = np.all(np.isfinite(ev), -1) & (ev[:, 0] > UNOBSERVABLE_RCOND * ev[:, -1]) & \
-            ~bad.any(-1)
-        if pd.any():
-            extra = np.linalg.inv(h_obs[pd]) - gain[pd]
-            dv, dvec = np.linalg.eigh(0.5 * (extra + np.swapaxes(extra, 1, 2)))
-            cov[pd] += (dvec * np.maximum(dv, 0.0)[:, None, :]) @ np.swapaxes(dvec, 1, 2)
-    if pose is not None:
-        ok = ~bad.any(-1)
-        if ok.any():
-            cov[ok] = _averaged_bound(cov[ok], gain[ok], sw[ok], info_prior if info_prior is
-                                      None else info_prior[ok], pose[0][ok], pose[1][ok],
-                                      pose[3], pose[4])
-            cov[ok] = _orbit_covariance(cov[ok], pose[0][ok], pose[1][ok], pose[2])
+    crlb, cov, bad, vecs, rvals, rvecs = pose_covariance(jac, sw, basis, info_prior, bias_sd,
+                                                         tilt_sd, curvature, pose)
+    k = len(cov)
     texts = [[] for _ in range(k)]
-    names = AXIS_NAMES
-    for kk in np.flatnonzero(bad.any(-1)):
-        dirs = (b[kk] @ vecs[kk][:, bad[kk]]).T
-        texts[kk] = [str(UnobservableError(dirs, names))]
+    some_bad = bad.any(-1)
+    if not some_bad.any() and (unobs_var is None or not np.any(rvals > WEAK_ROTATION_VARIANCE)):
+        return crlb, cov, texts
+    p = 6 if basis is None else basis.shape[-1]
+    b = None if basis is None else np.asarray(basis)
+    for kk in np.flatnonzero(some_bad):
+        red_dirs = vecs[kk, :p, :p][:, bad[kk, :p]]
+        dirs = (red_dirs if b is None else b[kk] @ red_dirs).T
+        texts[kk] = [str(UnobservableError(dirs, AXIS_NAMES))]
         if unobs_var is not None:
             cov[kk] += unobs_var * (dirs.T @ dirs)
-    if unobs_var is not None:
-        rvals, rvecs = np.linalg.eigh(cov[:, 3:, 3:])
-        weak = rvals > WEAK_ROTATION_VARIANCE
-        for kk in np.flatnonzero(weak.any(-1)):
-            for j in np.flatnonzero(weak[kk]):
-                if rvals[kk, j] >= 0.5 * unobs_var:
-                    continue                        # already declared unobservable
-                v = np.zeros(6)
-                v[3:] = rvecs[kk, :, j]
-                cov[kk] += (unobs_var - rvals[kk, j]) * np.outer(v, v)
-                texts[kk].append(f'pose: weak rotation {describe_direction(v, names)} (CRLB '
-                                 f'std {np.sqrt(rvals[kk, j]):.2f} rad): declared unobservable')
-    else:
-        nan = bad.any(-1)
-        cov[nan] = np.nan
-        crlb[nan] = np.nan
-    return crlb, 0.5 * (cov + np.swapaxes(cov, 1, 2)), texts
-
-
-# The orbit chart's sigma points turn about the host by at most this much (rad).
-ORBIT_MAX_TURN = np.pi / 2
-
-
-def _orbit_covariance(cov: np.ndarray, pos: np.ndarray, rot: np.ndarray,
-                      center: np.ndarray) -> np.ndarray:
-    """
-    Return the second moment about the estimate of an error Gaussian in the orbit chart.
-
-    Ranges between two small arrays fix the distance and the robots' relative bearings well,
-    not where on the circle about the host the tracked robot sits: the likelihood's valley is
-    an arc (a banana), the tracked robot turning with its bearing. A Cartesian covariance of
-    that arc's width says nothing of its bend, so an error along it looks like tens of sigma
-    radially. In the chart xi = (s, a1, a2, psi) with t = c + exp(a) (t_hat - c) (1 + s/rho)
-    and C = exp(a) exp(psi) C_hat (a about the two axes across the line of sight) the valley
-    is straight: the linear covariance is mapped into that chart, its unscented sigma points
-    are mapped back exactly, and what their second moment about the estimate adds to cov is
-    added (nothing where the bend is negligible).
-    """
-    k = len(cov)
-    v = pos - center
-    rho = np.maximum(np.linalg.norm(v, axis=-1), 1e-9)
-    u = v / rho[:, None]
-    e1 = np.cross(u, np.where(np.abs(u[:, 2:]) < 0.9, [[0.0, 0, 1]], [[1.0, 0, 0]]))
-    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
-    e2 = np.cross(u, e1)
-    perp = np.stack([e1, e2], -1)                                       # (K, 3, 2)
-    # d(pose) = M d(xi) at xi = 0 (left rotation error, wire order).
-    m = np.zeros((k, 6, 6))
-    m[:, :3, 0] = u
-    m[:, :3, 1:3] = -geometry.skew(v) @ perp
-    m[:, 3:, 1:3] = perp
-    m[:, 3:, 3:] = np.eye(3)
-    minv = np.linalg.inv(m)
-    p_xi = minv @ cov @ np.swapaxes(minv, 1, 2)
-    p_xi = 0.5 * (p_xi + np.swapaxes(p_xi, 1, 2))
-    vals, vecs = np.linalg.eigh(p_xi)
-    use = np.all(vals > -1e-12 * np.abs(vals).max(-1, keepdims=True), -1)
-    if not use.any():
-        return cov
-    n = 6
-    root = vecs[use] * np.sqrt(np.maximum(vals[use], 0.0) * n)[:, None, :]
-    pts = np.concatenate([np.swapaxes(root, 1, 2), -np.swapaxes(root, 1, 2)], 1)  # (K, 12, 6)
-    s_, a, psi = pts[..., 0], pts[..., 1:3], pts[..., 3:]
-    # A bearing the data hardly hold (two flat arrays near equal heights) reaches at most a
-    # quarter turn: the arc's end, where the tracked robot would sit straight above the host.
-    norm_a = np.linalg.norm(a, axis=-1, keepdims=True)
-    a = a * np.minimum(1.0, ORBIT_MAX_TURN / np.maximum(norm_a, 1e-300))
-    turn_vec = np.einsum('kab,ksb->ksa', perp[use], a)
-    turn = geometry.so3_exp(turn_vec)                                   # (K, 12, 3, 3)
-    vu, rhou = v[use], rho[use]
-    scaled = vu[:, None, :] * (1.0 + s_ / rhou[:, None])[..., None]
-    t_pts = np.einsum('ksab,ksb->ksa', turn, scaled) - vu[:, None, :]     # t - t_hat
-    r_pts = turn @ geometry.so3_exp(psi)                                # C C_hat^T
-    err = np.concatenate([t_pts, geometry.so3_log(r_pts)], -1)          # (K, 12, 6)
-    moment = np.einsum('ksi,ksj->kij', err, err) / (2 * n)
-    # Only what the bend adds is taken (the positive part of moment - cov): the sigma points'
-    # small losses elsewhere would otherwise claim better than the bound.
-    dv, dvec = np.linalg.eigh(moment - cov[use])
-    out = cov.copy()
-    out[use] += (dvec * np.maximum(dv, 0.0)[:, None, :]) @ np.swapaxes(dvec, 1, 2)
-    return out
-
-
-def _averaged_bound(cov: np.ndarray, crlb: np.ndarray, sw: np.ndarray,
-                    info_prior: Optional[np.ndarray], pos: np.ndarray, rot: np.ndarray,
-                    tags: np.ndarray, anchors: np.ndarray) -> np.ndarray:
-    """
-    Return cov plus what the CRLB averaged over the estimate's uncertainty exceeds it by.
-
-    The bound is taken at the estimate, which is itself off by about one sigma: at 10 m the
-    bound's axes there turn with the rotation error, and the one point is optimistic along the
-    axis it happens to favour (mean NEES ~8 on the paper layout). Averaged over the 12
-    unscented sigma points of cov (rotations clipped at a radian), the bound is not.
-    """
-    k = len(cov)
-    vals, vecs = np.linalg.eigh(cov)
-    root = vecs * np.sqrt(np.maximum(vals, 0.0) * 6.0)[:, None, :]
-    pts = np.concatenate([np.swapaxes(root, 1, 2), -np.swapaxes(root, 1, 2)], 1)  # (K, 12, 6)
-    pts[..., 3:] = np.clip(pts[..., 3:], -1.0, 1.0)
-    t_p = (pos[:, None] + pts[..., :3]).reshape(-1, 3)
-    r_p = (geometry.so3_exp(pts[..., 3:]) @ rot[:, None]).reshape(-1, 3, 3)
-    _, jac = ranges_and_jacobian(tags, anchors, t_p, r_p)
-    jn = (jac * np.repeat(sw, 12, 0)[..., None]).reshape(k * 12, -1, 6)
-    info = np.swapaxes(jn, 1, 2) @ jn
-    if info_prior is not None:
-        info = info + np.repeat(info_prior, 12, 0)
-    iv, ivec = np.linalg.eigh(info)
-    good = (iv[:, 0] > UNOBSERVABLE_RCOND * iv[:, -1]).reshape(k, 12).all(-1)
-    inv = (ivec / np.where(iv > 0.0, iv, 1.0)[:, None, :]) @ np.swapaxes(ivec, 1, 2)
-    mean = inv.reshape(k, 12, 6, 6).mean(1)
-    extra = mean - crlb
-    dv, dvec = np.linalg.eigh(0.5 * (extra + np.swapaxes(extra, 1, 2)))
-    add = (dvec * np.maximum(dv, 0.0)[:, None, :]) @ np.swapaxes(dvec, 1, 2)
-    return np.where(good[:, None, None], cov + add, cov)
+            cov[kk] = 0.5 * (cov[kk] + cov[kk].T)
+            rvals[kk], rvecs[kk] = np.linalg.eigh(cov[kk, 3:, 3:])
+    if unobs_var is None:
+        cov[some_bad] = np.nan
+        crlb[some_bad] = np.nan
+        return crlb, cov, texts
+    weak = rvals > WEAK_ROTATION_VARIANCE
+    for kk in np.flatnonzero(weak.any(-1)):
+        for j in np.flatnonzero(weak[kk]):
+            if rvals[kk, j] >= 0.5 * unobs_var:
+                continue                        # already declared unobservable
+            v = np.zeros(6)
+            v[3:] = rvecs[kk, :, j]
+            cov[kk] += (unobs_var - rvals[kk, j]) * np.outer(v, v)
+            texts[kk].append(f'pose: weak rotation {describe_direction(v, AXIS_NAMES)} (CRLB '
+                             f'std {np.sqrt(rvals[kk, j]):.2f} rad): declared unobservable')
+    return crlb, cov, texts

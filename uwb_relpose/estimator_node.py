@@ -24,7 +24,7 @@ from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Imu, Range
 
-from uwb_relpose import lm_kernel, markers
+from uwb_relpose import markers, solver
 from uwb_relpose import node_common as nc
 from uwb_relpose.batch import solve_trackers
 from uwb_relpose.crlb import AXIS_NAMES
@@ -244,7 +244,7 @@ class EstimatorNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         # Ready the compiled LM before the first range arrives (a cold compile inside the first
         # epoch would hold the callbacks for seconds).
-        self.kernel_ready_s = lm_kernel.warm_up()
+        self.kernel_ready_s = solver.warm_up()
         self.sub = self.create_subscription(Range, 'uwb/ranges', self._on_range,
                                             nc.ranges_qos(self.fleet))
         self.create_subscription(Imu, 'host/imu', self._on_host_imu, qos_profile_sensor_data)

@@ -14,12 +14,12 @@ from typing import Optional
 
 import numpy as np
 
-from uwb_relpose import geometry, twins
+from uwb_relpose import covariance_kernel, geometry, lm_kernel, twins
 from uwb_relpose.covariance import _pose_covariance
 from uwb_relpose.crlb import sigma_grid
 from uwb_relpose.layout import Layout
 from uwb_relpose.lm_kernel import (FREE_4DOF, FREE_6DOF, levenberg_marquardt,  # noqa: F401
-                                   MAX_ITERATIONS, residual_curvature, STATUS_CONVERGED,
+                                   MAX_ITERATIONS, STATUS_CONVERGED,
                                    STATUS_MAX_ITER, STATUS_TEXT as _LM_TEXT, STEP_TOL)
 from uwb_relpose.priors import make_priors, Priors  # noqa: F401
 from uwb_relpose.starts import (_kabsch_starts, _level_rotations, _mirror_pose,  # noqa: F401
@@ -399,14 +399,9 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     # chart (in 4-DOF the pose stays on the given tilt).
     orbit = (lambda p_, r_: (p_, r_, center, layout.tags, layout.anchors)) if dof == 6 \
         else (lambda p_, r_: None)
-    curv = None
-    if dof == 6:
-        # The residuals' own curvature at the estimate (the observed information's difference
-        # from the expected one), for the covariance below.
-        r_b = res_s[ar, best]
-        with np.errstate(divide='ignore', invalid='ignore'):
-            f_b = np.where(sw > 0.0, d0 - r_b / np.where(sw > 0.0, sw, 1.0), 1.0)
-        curv = residual_curvature(layout.tags, rot, f_b, jac_s[ar, best], r_b, sw)
+    # The residuals' own curvature at the estimate (the observed information's difference from
+    # the expected one), for the covariance below (6-DOF).
+    curv = (layout.tags, res_s[ar, best], d0, rot) if dof == 6 else None
     crlb, cov, unobs = _pose_covariance(jac_s[ar, best], sw, basis, info_prior,
                                         pose=orbit(pos, rot), curvature=curv, **cov_args)
     amb = cand.any(1)
@@ -444,6 +439,16 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     return {'pos': pos, 'rot': rot, 'cost': cost, 'iters': iters, 'status': status,
             'ambiguous': amb, 'cov': cov, 'crlb': crlb, 'alts': alts, 'unobs': unobs,
             'used': used, 'res': res, 'resolution': resolution}
+
+
+def warm_up() -> float:
+    """
+    Compile (or load from their caches) the compiled kernels; return the seconds it took.
+
+    Run at start-up (the estimator does) or after installing, not inside the first epoch: a
+    cold compile takes tens of seconds, a warm cache well under one.
+    """
+    return lm_kernel.warm_up() + covariance_kernel.warm_up()
 
 
 def _check_up(up, k: int) -> np.ndarray:

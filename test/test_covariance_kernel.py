@@ -1,0 +1,146 @@
+"""The compiled covariance kernel reproduces the numpy reference covariance epoch for epoch."""
+
+import zlib
+
+import numpy as np
+import pytest
+
+from uwb_relpose import geometry, Layout, lm_kernel, solver
+from uwb_relpose.covariance import _pose_covariance
+from uwb_relpose.model import ranges_and_jacobian
+
+import covariance_reference  # noqa: I100 (the tests' own modules, after the package's)
+import lm_reference
+from test_lm_kernel import LAYOUTS, priors_for, problems
+
+# The two differ in how they invert (Cholesky factors vs eigen-decompositions) and in the
+# order of their sums: float64 rounding (~1e-16) amplified by the information matrices'
+# condition numbers (up to ~1e8 for small arrays at 10 m) gives ~1e-8 of each entry's scale.
+# Entries are compared in units of sqrt(c_ii c_jj) (the correlation scale), so metres and
+# radians weigh alike; 1e-6 leaves two orders for that while a wrong or missing term moves
+# the covariance by far more (each term adds percent to tens of percent at these ranges).
+TOL = 1e-6
+
+
+def assert_cov_close(ours, ref, what):
+    """Assert two (K, 6, 6) covariances agree to TOL in correlation units (NaN alike)."""
+    assert ours.shape == ref.shape, f'{what}: shapes {ours.shape} vs {ref.shape}'
+    nan_o, nan_r = np.isnan(ours), np.isnan(ref)
+    assert np.array_equal(nan_o, nan_r), f'{what}: NaN in different places'
+    d = np.sqrt(np.abs(np.diagonal(ref, 0, 1, 2)))
+    scale = np.maximum(d[:, :, None] * d[:, None, :], 1e-300)
+    err = np.where(nan_r, 0.0, np.abs(ours - ref) / scale)
+    worst = np.unravel_index(np.argmax(err), err.shape)
+    assert err.max() <= TOL, f'{what}: epoch {worst[0]} entry {worst[1:]} off by ' \
+        f'{err.max():.2e} of its scale'
+
+
+def solved(layout, k, seed, dof, priors=None, loss='linear'):
+    """Return LM solutions (pos, rot, jac, res) of K warm problems, and d, sw, basis."""
+    d, sw, pos0, rot0, pos, rot = problems(layout, k, seed, dof, missing=0.1)
+    basis = None if dof == 6 else lm_kernel.free_basis(solver.FREE_4DOF, k)
+    out = lm_kernel.levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0, basis,
+                                        loss, 1.345, priors)
+    return out[0], out[1], out[5], out[6], d, sw, basis
+
+
+def reference_curvature(tags, rot, jac, res, d, sw):
+    """Return the residual curvature (K, 6, 6) by the numpy reference."""
+    with np.errstate(divide='ignore', invalid='ignore'):
+        f = np.where(sw > 0.0, d - res / np.where(sw > 0.0, sw, 1.0), 1.0)
+    return lm_reference._residual_curvature(tags, rot, f, jac, res * sw)
+
+
+@pytest.mark.parametrize('layout_name', ['paper', 'hexagon'])
+@pytest.mark.parametrize('dof', [6, 4])
+@pytest.mark.parametrize('with_priors', [False, True])
+@pytest.mark.parametrize('with_bias', [False, True])
+def test_kernel_matches_reference(layout_name, dof, with_priors, with_bias):
+    layout = LAYOUTS[layout_name]
+    k = 40
+    seed = zlib.crc32(f'cov {layout_name} {dof} {with_priors} {with_bias}'.encode())
+    d, sw, pos0, rot0, pos_t, rot_t = problems(layout, k, seed, dof, missing=0.1)
+    pri = priors_for(k, pos_t, rot_t, seed + 1) if with_priors else None
+    pos, rot, jac, res, d, sw, basis = solved(layout, k, seed, dof, pri)
+    info_prior = None if pri is None else pri.information(rot)
+    bias = np.random.default_rng(seed).uniform(0.0, 0.2, d.shape) if with_bias else None
+    tilt_sd = 0.02 if dof == 4 else None
+    center = layout.anchors.mean(0)
+    pose = (pos, rot, center, layout.tags, layout.anchors) if dof == 6 else None
+    curv = (layout.tags, res, d, rot) if dof == 6 else None
+    ours = _pose_covariance(jac, sw, basis, info_prior, bias, tilt_sd, pose=pose,
+                            curvature=curv)
+    ref = covariance_reference.pose_covariance(
+        jac, sw, basis, info_prior, bias, tilt_sd, pose=pose,
+        curvature=None if dof == 4 else reference_curvature(layout.tags, rot, jac, res, d, sw))
+    assert_cov_close(ours[0], ref[0], 'crlb')
+    assert_cov_close(ours[1], ref[1], 'covariance')
+    # The same epochs are unobservable (flat arrays at equal heights: a null space of several
+    # directions, whose basis each eigen-solver picks its own way; the spans are compared in
+    # test_unobservable_directions_match).
+    assert [len(t) for t in ours[2]] == [len(t) for t in ref[2]]
+    # The terms beyond the CRLB are not idle here: what they add is far above the tolerance
+    # in most epochs, so the comparison resolves them.
+    assert np.nanmedian(added(ours[1], ours[0])) > 100 * TOL
+
+
+def added(cov, crlb):
+    """Return per epoch the largest entry of cov - crlb in correlation units of cov."""
+    d = np.sqrt(np.abs(np.diagonal(cov, 0, 1, 2)))
+    return (np.abs(cov - crlb) / (d[:, :, None] * d[:, None, :])).reshape(len(cov), -1).max(-1)
+
+
+def test_each_6dof_term_matches_alone():
+    """The observed information, averaged bound and orbit chart each agree on their own."""
+    layout = LAYOUTS['paper']
+    k = 40
+    pos, rot, jac, res, d, sw, _ = solved(layout, k, 5, 6)
+    center = layout.anchors.mean(0)
+    pose = (pos, rot, center, layout.tags, layout.anchors)
+    curv = reference_curvature(layout.tags, rot, jac, res, d, sw)
+    for name, kw_ours, kw_ref in (
+            ('observed information', {'curvature': (layout.tags, res, d, rot)},
+             {'curvature': curv}),
+            ('averaged bound + orbit', {'pose': pose}, {'pose': pose})):
+        ours = _pose_covariance(jac, sw, None, **kw_ours)
+        ref = covariance_reference.pose_covariance(jac, sw, None, **kw_ref)
+        assert_cov_close(ours[1], ref[1], name)
+        assert np.nanmedian(added(ours[1], ours[0])) > 100 * TOL, f'{name}: added nothing'
+
+
+def collinear_case(k, seed):
+    """Return jac, sw of K epochs whose tags lie on one line (a rotation unobservable)."""
+    rng = np.random.default_rng(seed)
+    tags = np.array([[-0.5, 0.0, 0.0], [0.0, 0.0, 0.0], [0.7, 0.0, 0.0]])
+    anchors = Layout.regular(2.5, 2.5).anchors
+    pos = rng.normal(size=(k, 3)) * 3.0 + [8.0, 0.0, 0.0]
+    rot = geometry.so3_exp(rng.normal(size=(k, 3)))
+    _, jac = ranges_and_jacobian(tags, anchors, pos, rot)
+    return jac, np.full(jac.shape[:-1], 20.0)
+
+
+@pytest.mark.parametrize('unobs_var', [None, 1e6])
+def test_unobservable_directions_match(unobs_var):
+    jac, sw = collinear_case(12, 3)
+    ours = _pose_covariance(jac, sw, None, unobs_var=unobs_var)
+    ref = covariance_reference.pose_covariance(jac, sw, None, unobs_var=unobs_var)
+    assert all(t and 'unobservable' in t[0] for t in ours[2])
+    assert ours[2] == ref[2]
+    assert_cov_close(ours[0], ref[0], 'crlb')
+    assert_cov_close(ours[1], ref[1], 'covariance')
+
+
+def test_weak_rotation_is_declared_as_the_reference_does():
+    # 10 cm arrays at 60 m: the rotation about the line of sight is far weaker than a radian.
+    tags = np.array([[0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, 0.0, 0.1], [0.0, 0.0, 0.0]])
+    anchors = tags.copy()
+    rng = np.random.default_rng(9)
+    pos = rng.normal(size=(10, 3)) + [60.0, 0.0, 0.0]
+    rot = geometry.so3_exp(rng.normal(size=(10, 3)))
+    _, jac = ranges_and_jacobian(tags, anchors, pos, rot)
+    sw = np.full(jac.shape[:-1], 20.0)
+    ours = _pose_covariance(jac, sw, None, unobs_var=1e6)
+    ref = covariance_reference.pose_covariance(jac, sw, None, unobs_var=1e6)
+    assert any('weak rotation' in ' '.join(t) for t in ours[2])
+    assert ours[2] == ref[2]
+    assert_cov_close(ours[1], ref[1], 'covariance')

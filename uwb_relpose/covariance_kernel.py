@@ -1,0 +1,574 @@
+"""
+Compiled covariance kernel (numba): the published covariance of K estimates, one per loop.
+
+The arithmetic of uwb_relpose.covariance (which documents what each term means and why it is
+there): the CRLB over the observable directions, the link-bias and tilt consider terms, the
+observed-information excess, the bound averaged over the estimate's sigma points and the
+orbit chart's bend. One epoch is a few dozen 6x6 products, inverses and symmetric
+eigen-decompositions; as numpy array calls each costs its interpreter overhead, here it costs
+its arithmetic. test/covariance_reference.py states the same steps with numpy array
+operations and test_covariance_kernel checks that the two agree epoch for epoch.
+
+Inverses of information matrices go through a Cholesky factor, with the eigenvalue test of
+the reference (smallest eigenvalue above UNOBSERVABLE_RCOND times the largest) decided by a
+bound first: lambda_min >= 1 / tr(H^-1) and lambda_max <= tr(H), so when
+1 / (tr(H) tr(H^-1)) exceeds the threshold the test passes without an eigen-decomposition;
+otherwise the eigenvalues decide, as in the reference.
+"""
+
+import math
+from typing import Optional
+
+import numpy as np
+
+from uwb_relpose.crlb import UNOBSERVABLE_RCOND
+from uwb_relpose.lm_kernel import _curvature, _exp_left, _jit, _log
+
+# The orbit chart's sigma points turn about the host by at most this much (rad).
+ORBIT_MAX_TURN = math.pi / 2
+# Sigma points of the averaged bound turn by at most this much about each axis (rad).
+AVERAGED_MAX_TURN = 1.0
+
+
+# ----------------------------------------------------------------------------- 6x6 algebra
+@_jit()
+def _spd_inverse(a, p, low, out):
+    """
+    Invert the leading p x p block of a symmetric a into out via Cholesky; return status.
+
+    0: positive definite and well conditioned by the trace bound (see the module's text);
+    1: positive definite, the bound inconclusive (the caller asks the eigenvalues);
+    2: not positive definite (out is undefined).
+    """
+    for j in range(p):
+        s = a[j, j]
+        for k in range(j):
+            s -= low[j, k] * low[j, k]
+        if not s > 0.0:
+            return 2
+        low[j, j] = math.sqrt(s)
+        for i in range(j + 1, p):
+            s = a[i, j]
+            for k in range(j):
+                s -= low[i, k] * low[j, k]
+            low[i, j] = s / low[j, j]
+    # out = L^-T L^-1: first L^-1 into the strict upper part of low's transpose, via out.
+    for j in range(p):
+        out[j, j] = 1.0 / low[j, j]
+        for i in range(j + 1, p):
+            s = 0.0
+            for k in range(j, i):
+                s -= low[i, k] * out[k, j]
+            out[i, j] = s / low[i, i]
+    # out[i, j] (i >= j) now holds L^-1; form (L^-1)^T L^-1 in place, row by row from the top.
+    for i in range(p):
+        for j in range(i, p):
+            s = 0.0
+            for k in range(j, p):
+                s += out[k, i] * out[k, j]
+            low[i, j] = s
+    trace_a = 0.0
+    trace_inv = 0.0
+    for i in range(p):
+        trace_a += a[i, i]
+        for j in range(i, p):
+            out[i, j] = low[i, j]
+            out[j, i] = low[i, j]
+        trace_inv += out[i, i]
+    if trace_inv * trace_a * UNOBSERVABLE_RCOND < 1.0:
+        return 0
+    return 1
+
+
+@_jit()
+def _well_conditioned(a, p):
+    """Return True where the eigenvalues of a[:p, :p] pass the reference's rcond test."""
+    vals = np.linalg.eigvalsh(np.ascontiguousarray(a[:p, :p]))
+    return bool(vals[0] > UNOBSERVABLE_RCOND * vals[p - 1])
+
+
+@_jit()
+def _information_inverse(a, p, low, out):
+    """Return True (and a[:p, :p]^-1 in out) where a passes the rcond test, else False."""
+    status = _spd_inverse(a, p, low, out)
+    if status == 2:
+        return False
+    return status == 0 or _well_conditioned(a, p)
+
+
+@_jit()
+def _finite(a):
+    """Return True if every entry of the 2-D array a is finite."""
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            if not math.isfinite(a[i, j]):
+                return False
+    return True
+
+
+@_jit()
+def _add_positive_part(cov, extra):
+    """Add the positive part of the symmetric part of extra (6, 6) to cov; extra is scratch."""
+    for i in range(6):
+        for j in range(i + 1, 6):
+            s = 0.5 * (extra[i, j] + extra[j, i])
+            extra[i, j] = s
+            extra[j, i] = s
+    if not _finite(extra):
+        return
+    vals, vecs = np.linalg.eigh(extra)
+    for k in range(6):
+        if vals[k] > 0.0:
+            for i in range(6):
+                vi = vals[k] * vecs[i, k]
+                for j in range(6):
+                    cov[i, j] += vi * vecs[j, k]
+
+
+@_jit()
+def _sandwich(a, m, out, tmp):
+    """Write a m a^T into out (6x6 each); tmp is scratch."""
+    for i in range(6):
+        for j in range(6):
+            s = 0.0
+            for k in range(6):
+                s += a[i, k] * m[k, j]
+            tmp[i, j] = s
+    for i in range(6):
+        for j in range(6):
+            s = 0.0
+            for k in range(6):
+                s += tmp[i, k] * a[j, k]
+            out[i, j] = s
+
+
+@_jit()
+def _inverse_general(a, out, tmp):
+    """Invert a (6, 6) by Gauss-Jordan with partial pivoting into out; tmp is scratch."""
+    for i in range(6):
+        for j in range(6):
+            tmp[i, j] = a[i, j]
+            out[i, j] = 1.0 if i == j else 0.0
+    for col in range(6):
+        piv = col
+        for i in range(col + 1, 6):
+            if abs(tmp[i, col]) > abs(tmp[piv, col]):
+                piv = i
+        if piv != col:
+            for k in range(6):
+                tmp[col, k], tmp[piv, k] = tmp[piv, k], tmp[col, k]
+                out[col, k], out[piv, k] = out[piv, k], out[col, k]
+        inv = 1.0 / tmp[col, col]
+        for k in range(6):
+            tmp[col, k] *= inv
+            out[col, k] *= inv
+        for i in range(6):
+            if i != col:
+                fac = tmp[i, col]
+                if fac != 0.0:
+                    for k in range(6):
+                        tmp[i, k] -= fac * tmp[col, k]
+                        out[i, k] -= fac * out[col, k]
+
+
+# ----------------------------------------------------------------------------- the model
+@_jit()
+def _range_information(tags, anchors, swk, t, c, out):
+    """Write sum_ij sw_ij^2 g_ij g_ij^T (g = [u, q x u], q = C p_i) into out (6, 6)."""
+    m, n = swk.shape
+    out[:, :] = 0.0
+    g = np.empty(6)
+    for i in range(m):
+        q0 = c[0, 0] * tags[i, 0] + c[0, 1] * tags[i, 1] + c[0, 2] * tags[i, 2]
+        q1 = c[1, 0] * tags[i, 0] + c[1, 1] * tags[i, 1] + c[1, 2] * tags[i, 2]
+        q2 = c[2, 0] * tags[i, 0] + c[2, 1] * tags[i, 1] + c[2, 2] * tags[i, 2]
+        for j in range(n):
+            w = swk[i, j]
+            if w == 0.0:
+                continue
+            d0 = t[0] + q0 - anchors[j, 0]
+            d1 = t[1] + q1 - anchors[j, 1]
+            d2 = t[2] + q2 - anchors[j, 2]
+            inv = max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), 1e-12)
+            u0, u1, u2 = d0 / inv, d1 / inv, d2 / inv
+            g[0], g[1], g[2] = u0 * w, u1 * w, u2 * w
+            g[3] = (q1 * u2 - q2 * u1) * w
+            g[4] = (q2 * u0 - q0 * u2) * w
+            g[5] = (q0 * u1 - q1 * u0) * w
+            for a in range(6):
+                for b in range(a, 6):
+                    out[a, b] += g[a] * g[b]
+    for a in range(6):
+        for b in range(a + 1, 6):
+            out[b, a] = out[a, b]
+
+
+@_jit()
+def _sigma_point(vals, vecs, s, pt):
+    """Write the unscented sigma point s (0..11) of a (6, 6) eigen-decomposition into pt."""
+    j = s % 6
+    scale = math.sqrt(max(vals[j], 0.0) * 6.0)
+    if s >= 6:
+        scale = -scale
+    for i in range(6):
+        pt[i] = scale * vecs[i, j]
+
+
+@_jit()
+def _averaged_bound(cov, gain, tags, anchors, swk, pos, rot, has_prior, prior, ws6, ws3):
+    """Add to cov what the bound averaged over its 12 sigma points exceeds gain (the CRLB) by."""
+    if not _finite(cov):
+        return
+    vals, vecs = np.linalg.eigh(cov)
+    info, low, inv, mean = ws6[0], ws6[1], ws6[2], ws6[3]
+    pt = np.empty(6)
+    tp = np.empty(3)
+    rp = ws3[0]
+    mean[:, :] = 0.0
+    for s in range(12):
+        _sigma_point(vals, vecs, s, pt)
+        for a in range(3):
+            pt[3 + a] = min(max(pt[3 + a], -AVERAGED_MAX_TURN), AVERAGED_MAX_TURN)
+            tp[a] = pos[a] + pt[a]
+        _exp_left(pt[3:], rot, rp)
+        _range_information(tags, anchors, swk, tp, rp, info)
+        if has_prior:
+            for a in range(6):
+                for b in range(6):
+                    info[a, b] += prior[a, b]
+        if not _information_inverse(info, 6, low, inv):
+            return
+        for a in range(6):
+            for b in range(6):
+                mean[a, b] += inv[a, b] / 12.0
+    for a in range(6):
+        for b in range(6):
+            mean[a, b] -= gain[a, b]
+    _add_positive_part(cov, mean)
+
+
+@_jit()
+def _orbit(cov, pos, rot, center, ws6, ws3):
+    """Add to cov what the orbit chart's sigma points' second moment exceeds it by."""
+    m, minv, p_xi, moment, tmp = ws6[0], ws6[1], ws6[2], ws6[3], ws6[4]
+    v = np.empty(3)
+    for a in range(3):
+        v[a] = pos[a] - center[a]
+    rho = max(math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]), 1e-9)
+    u = v / rho
+    # e1 = u x (z if |u_z| < 0.9 else x), normalised; e2 = u x e1.
+    if abs(u[2]) < 0.9:
+        e1 = np.array([u[1], -u[0], 0.0])
+    else:
+        e1 = np.array([0.0, u[2], -u[1]])
+    e1 /= math.sqrt(e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2])
+    e2 = np.array([u[1] * e1[2] - u[2] * e1[1], u[2] * e1[0] - u[0] * e1[2],
+                   u[0] * e1[1] - u[1] * e1[0]])
+    m[:, :] = 0.0
+    for a in range(3):
+        m[a, 0] = u[a]
+        m[3 + a, 1] = e1[a]
+        m[3 + a, 2] = e2[a]
+        m[3 + a, 3 + a] = 1.0
+    # -[v]x e = e x v
+    m[0, 1], m[1, 1], m[2, 1] = (e1[1] * v[2] - e1[2] * v[1], e1[2] * v[0] - e1[0] * v[2],
+                                 e1[0] * v[1] - e1[1] * v[0])
+    m[0, 2], m[1, 2], m[2, 2] = (e2[1] * v[2] - e2[2] * v[1], e2[2] * v[0] - e2[0] * v[2],
+                                 e2[0] * v[1] - e2[1] * v[0])
+    _inverse_general(m, minv, tmp)
+    _sandwich(minv, cov, p_xi, tmp)
+    for i in range(6):
+        for j in range(i + 1, 6):
+            s = 0.5 * (p_xi[i, j] + p_xi[j, i])
+            p_xi[i, j] = s
+            p_xi[j, i] = s
+    if not _finite(p_xi):
+        return
+    vals, vecs = np.linalg.eigh(p_xi)
+    big = 0.0
+    for k in range(6):
+        big = max(big, abs(vals[k]))
+    for k in range(6):
+        if not vals[k] > -1e-12 * big:
+            return
+    pt = np.empty(6)
+    turn_vec = np.empty(3)
+    err = np.empty(6)
+    turn, psi_rot, rel = ws3[0], ws3[1], ws3[2]
+    eye = ws3[3]
+    eye[:, :] = 0.0
+    for a in range(3):
+        eye[a, a] = 1.0
+    moment[:, :] = 0.0
+    for s in range(12):
+        _sigma_point(vals, vecs, s, pt)
+        a1, a2 = pt[1], pt[2]
+        norm_a = math.sqrt(a1 * a1 + a2 * a2)
+        shrink = min(1.0, ORBIT_MAX_TURN / max(norm_a, 1e-300))
+        a1 *= shrink
+        a2 *= shrink
+        for a in range(3):
+            turn_vec[a] = e1[a] * a1 + e2[a] * a2
+        _exp_left(turn_vec, eye, turn)
+        grow = 1.0 + pt[0] / rho
+        for a in range(3):
+            err[a] = (turn[a, 0] * v[0] + turn[a, 1] * v[1] + turn[a, 2] * v[2]) * grow - v[a]
+        _exp_left(pt[3:], eye, psi_rot)
+        for a in range(3):
+            for b in range(3):
+                rel[a, b] = (turn[a, 0] * psi_rot[0, b] + turn[a, 1] * psi_rot[1, b]
+                             + turn[a, 2] * psi_rot[2, b])
+        _log(rel, err[3:])
+        for a in range(6):
+            for b in range(6):
+                moment[a, b] += err[a] * err[b] / 12.0
+    for a in range(6):
+        for b in range(6):
+            moment[a, b] -= cov[a, b]
+    _add_positive_part(cov, moment)
+
+
+# ----------------------------------------------------------------------------- one epoch
+@_jit()
+def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt, tilt_sd,
+           has_curv, tags, res, d0, has_pose, pos, rot, center, anchors, out_crlb, out_cov,
+           out_bad, out_vecs, out_rvals, out_rvecs, ws6, ws3):
+    """Write epoch kk's CRLB, published covariance and observability into the outputs."""
+    m, n = sw.shape[1], sw.shape[2]
+    p = basis.shape[2] if use_basis else 6
+    info, red, low, red_inv, gain, tmp = ws6[0], ws6[1], ws6[2], ws6[3], ws6[4], ws6[5]
+    cov = out_cov[kk]
+    # Information J^T W J (+ prior) and its reduction B^T H B to the free directions.
+    info[:, :] = 0.0
+    for i in range(m):
+        for j in range(n):
+            w = sw[kk, i, j]
+            if w == 0.0:
+                continue
+            for a in range(6):
+                ga = jac[kk, i, j, a] * w
+                for b in range(6):
+                    info[a, b] += ga * jac[kk, i, j, b] * w
+    if has_prior:
+        for a in range(6):
+            for b in range(6):
+                info[a, b] += prior[kk, a, b]
+    if use_basis:
+        for a in range(6):
+            for c in range(p):
+                s = 0.0
+                for b in range(6):
+                    s += info[a, b] * basis[kk, b, c]
+                tmp[a, c] = s
+        for i in range(p):
+            for c in range(p):
+                s = 0.0
+                for a in range(6):
+                    s += basis[kk, a, i] * tmp[a, c]
+                red[i, c] = s
+    else:
+        red[:, :] = info
+    observable = False
+    for i in range(6):
+        out_bad[kk, i] = False
+    if _finite(red[:p, :p]):
+        observable = _information_inverse(red, p, low, red_inv)
+    if not observable:
+        # The pseudo-inverse over the directions the eigenvalues hold (the reference's route).
+        for i in range(6):
+            for j in range(6):
+                out_vecs[kk, i, j] = 1.0 if i == j else 0.0
+        red_inv[:, :] = 0.0
+        if _finite(red[:p, :p]):
+            vals, vecs = np.linalg.eigh(np.ascontiguousarray(red[:p, :p]))
+            top = max(vals[p - 1], 0.0)
+            for c in range(p):
+                out_bad[kk, c] = not vals[c] > UNOBSERVABLE_RCOND * top
+                for i in range(p):
+                    out_vecs[kk, i, c] = vecs[i, c]
+                if not out_bad[kk, c]:
+                    for i in range(p):
+                        for j in range(p):
+                            red_inv[i, j] += vecs[i, c] * vecs[j, c] / vals[c]
+        else:
+            for c in range(p):
+                out_bad[kk, c] = True
+        observable = True
+        for c in range(p):
+            observable = observable and not out_bad[kk, c]
+    # gain = B red_inv B^T (6, 6).
+    if use_basis:
+        for a in range(6):
+            for c in range(p):
+                s = 0.0
+                for i in range(p):
+                    s += basis[kk, a, i] * red_inv[i, c]
+                tmp[a, c] = s
+        for a in range(6):
+            for b in range(6):
+                s = 0.0
+                for c in range(p):
+                    s += tmp[a, c] * basis[kk, b, c]
+                gain[a, b] = s
+    else:
+        gain[:, :] = red_inv[:6, :6]
+    out_crlb[kk] = gain
+    cov[:, :] = gain
+    if has_bias:
+        # + A Sigma_b A^T with A = gain J^T W: gain (sum_ij (sw^2 sb)^2 g g^T) gain.
+        sb = ws6[6]
+        sb[:, :] = 0.0
+        for i in range(m):
+            for j in range(n):
+                w = sw[kk, i, j] * sw[kk, i, j] * bias[kk, i, j]
+                if w == 0.0:
+                    continue
+                for a in range(6):
+                    ga = jac[kk, i, j, a] * w
+                    for b in range(6):
+                        sb[a, b] += ga * jac[kk, i, j, b] * w
+        _sandwich(gain, sb, red, tmp)
+        for a in range(6):
+            for b in range(6):
+                cov[a, b] += red[a, b]
+    if has_tilt and use_basis:
+        # G = B_t - gain info B_t for two rotation directions across the yaw axis.
+        up0, up1, up2 = basis[kk, 3, 3], basis[kk, 4, 3], basis[kk, 5, 3]
+        if abs(up0) < 0.9:
+            e1 = np.array([0.0, up2, -up1])
+        else:
+            e1 = np.array([-up2, 0.0, up0])
+        e1 /= math.sqrt(e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2])
+        e2 = np.array([up1 * e1[2] - up2 * e1[1], up2 * e1[0] - up0 * e1[2],
+                       up0 * e1[1] - up1 * e1[0]])
+        for a in range(6):
+            for c in range(6):
+                s = 0.0
+                for b in range(6):
+                    s += gain[a, b] * info[b, c]
+                tmp[a, c] = s
+        g = np.empty((6, 2))
+        for a in range(6):
+            g[a, 0] = -(tmp[a, 3] * e1[0] + tmp[a, 4] * e1[1] + tmp[a, 5] * e1[2])
+            g[a, 1] = -(tmp[a, 3] * e2[0] + tmp[a, 4] * e2[1] + tmp[a, 5] * e2[2])
+        for a in range(3):
+            g[3 + a, 0] += e1[a]
+            g[3 + a, 1] += e2[a]
+        t2 = tilt_sd * tilt_sd
+        for a in range(6):
+            for b in range(6):
+                cov[a, b] += t2 * (g[a, 0] * g[b, 0] + g[a, 1] * g[b, 1])
+    if observable and has_curv and not use_basis:
+        # The observed information's excess: where H - curvature is positive definite, what
+        # its inverse exceeds the CRLB by.
+        q = np.empty((m, 3))
+        f = np.empty((m, n))
+        for i in range(m):
+            for a in range(3):
+                q[i, a] = rot[kk, a, 0] * tags[i, 0] + rot[kk, a, 1] * tags[i, 1] + \
+                    rot[kk, a, 2] * tags[i, 2]
+            for j in range(n):
+                w = sw[kk, i, j]
+                f[i, j] = d0[kk, i, j] - res[kk, i, j] / w if w > 0.0 else 1.0
+        curv = ws6[6]
+        _curvature(q, f, jac[kk], res[kk], sw[kk], np.ones((m, n)), curv, ws3[0])
+        for a in range(6):
+            for b in range(6):
+                tmp[a, b] = info[a, b] - curv[a, b]
+        if _finite(tmp) and _information_inverse(tmp, 6, low, red):
+            for a in range(6):
+                for b in range(6):
+                    red[a, b] -= gain[a, b]
+            _add_positive_part(cov, red)
+    if observable and has_pose:
+        _averaged_bound(cov, gain, tags, anchors, sw[kk], pos[kk], rot[kk], has_prior,
+                        prior[kk if has_prior else 0], ws6[7:], ws3)
+        _orbit(cov, pos[kk], rot[kk], center, ws6[7:], ws3)
+    for i in range(6):
+        for j in range(i + 1, 6):
+            s = 0.5 * (cov[i, j] + cov[j, i])
+            cov[i, j] = s
+            cov[j, i] = s
+    if _finite(cov[3:, 3:]):
+        rvals, rvecs = np.linalg.eigh(np.ascontiguousarray(cov[3:, 3:]))
+        out_rvals[kk] = rvals
+        out_rvecs[kk] = rvecs
+    else:
+        out_rvals[kk] = np.nan
+        out_rvecs[kk] = np.nan
+
+
+@_jit()
+def _epochs(jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt, tilt_sd,
+            has_curv, tags, res, d0, has_pose, pos, rot, center, anchors, out_crlb, out_cov,
+            out_bad, out_vecs, out_rvals, out_rvecs):
+    """Run _epoch for every epoch with one workspace."""
+    ws6 = np.zeros((13, 6, 6))
+    ws3 = np.zeros((4, 3, 3))
+    for kk in range(len(sw)):
+        _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt,
+               tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center, anchors, out_crlb,
+               out_cov, out_bad, out_vecs, out_rvals, out_rvecs, ws6, ws3)
+
+
+def _f64(a):
+    return np.require(a, np.float64, ['C', 'A', 'W'])
+
+
+def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
+                    info_prior: Optional[np.ndarray] = None,
+                    bias_sd: Optional[np.ndarray] = None, tilt_sd: Optional[float] = None,
+                    curvature: Optional[tuple] = None, pose: Optional[tuple] = None):
+    """
+    Return (crlb, cov, bad, vecs, rot_vals, rot_vecs) for K epochs (see covariance).
+
+    jac (K, m, n, 6), sw (K, m, n); basis None (6-DOF) or (K, 6, p); info_prior (K, 6, 6);
+    bias_sd (K, m, n); tilt_sd (4-DOF); curvature: (tags, residuals (K, m, n) normalised,
+    ranges (K, m, n) with 0 where missing, rotations (K, 3, 3)) for the observed information
+    (6-DOF); pose: (positions, rotations, host centre, tags, anchors) for the averaged bound
+    and the orbit chart. bad (K, 6): the reduced directions without information (columns of
+    vecs (K, p, p), the reduced information's eigenvectors; both only filled where an epoch
+    has a bad direction). rot_vals, rot_vecs: eigen-decomposition of the rotation block.
+    """
+    jac, sw = _f64(jac), _f64(sw)
+    k = len(sw)
+    dummy3, dummy6 = np.zeros((1, 3, 3)), np.zeros((1, 6, 6))
+    use_basis = basis is not None
+    has_curv = curvature is not None and not use_basis
+    has_pose = pose is not None
+    tags = _f64(curvature[0] if has_curv else pose[3] if has_pose else np.zeros((1, 3)))
+    res, d0, rot = (_f64(a) for a in curvature[1:]) if has_curv else (sw, sw, dummy3)
+    if has_pose:
+        pos, rot, center, anchors = _f64(pose[0]), _f64(pose[1]), _f64(pose[2]), _f64(pose[4])
+    else:
+        pos, center, anchors = np.zeros((1, 3)), np.zeros(3), np.zeros((1, 3))
+    out = (np.empty((k, 6, 6)), np.empty((k, 6, 6)), np.zeros((k, 6), np.bool_),
+           np.empty((k, 6, 6)), np.empty((k, 3)), np.empty((k, 3, 3)))
+    _epochs(jac, sw, _f64(basis) if use_basis else dummy6, use_basis, info_prior is not None,
+            dummy6 if info_prior is None else _f64(info_prior), bias_sd is not None,
+            sw if bias_sd is None else _f64(bias_sd), tilt_sd is not None,
+            0.0 if tilt_sd is None else float(tilt_sd), has_curv, tags, res, d0, has_pose,
+            pos, rot, center, anchors, *out)
+    return out
+
+
+def warm_up() -> float:
+    """
+    Compile (or load from the cache) the kernel; return the seconds it took.
+
+    Every call passes the same argument types (absent terms as dummy arrays and False flags),
+    so one small call readies it for all of them.
+    """
+    import time
+    start = time.perf_counter()
+    tags = np.eye(3)
+    anchors = np.vstack([np.zeros(3), np.eye(3)]) * 2.0
+    pos, rot = np.array([[10.0, 0.0, 0.0]]), np.eye(3)[None]
+    q = tags[:, None] + pos[0] - anchors
+    dist = np.linalg.norm(q, axis=-1)
+    jac = np.concatenate([q / dist[..., None], np.cross(tags[:, None], q / dist[..., None])],
+                         -1)[None]
+    sw = np.ones((1, 3, 4))
+    pose_covariance(jac, sw, None, np.eye(6)[None], sw, None, (tags, 0.0 * sw, dist[None], rot),
+                    (pos, rot, anchors.mean(0), tags, anchors))
+    return time.perf_counter() - start
