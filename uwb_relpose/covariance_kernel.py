@@ -22,7 +22,7 @@ from typing import Optional
 import numpy as np
 
 from uwb_relpose.crlb import UNOBSERVABLE_RCOND
-from uwb_relpose.lm_kernel import _curvature, _exp_left, _jit, _log
+from uwb_relpose.lm_kernel import _curvature, _exp_left, _jit, _log, kernel_array as _f64
 
 # The orbit chart's sigma points turn about the host by at most this much (rad).
 ORBIT_MAX_TURN = math.pi / 2
@@ -509,10 +509,6 @@ def _epochs(jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_til
         _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt,
                tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center, anchors, out_crlb,
                out_cov, out_bad, out_vecs, out_rvals, out_rvecs, ws6, ws3)
-
-
-def _f64(a):
-    return np.require(a, np.float64, ['C', 'A', 'W'])
 
 
 def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,

@@ -137,10 +137,26 @@ class Layout:
         tol = self.flat_tolerance if tol is None else tol
         return self.m < 3 or geometry.linear_thickness(self.tags) <= tol
 
+    def kernel_arrays(self):
+        """
+        Return (tags, anchors, anchor centroid) as writable copies for the compiled kernels.
+
+        The layout's own arrays are read-only (the layout is immutable); numba types those
+        differently. Made once per layout; the kernels only read them.
+        """
+        cache = self._index
+        if 'kernel' not in cache:
+            cache['kernel'] = (self.tags.copy(), self.anchors.copy(), self.anchors.mean(0))
+        return cache['kernel']
+
     def anchor_plane(self):
-        """Return (normal, point) of the anchors' best-fit plane."""
-        _, normal, centroid = geometry.planar_thickness(self.anchors)
-        return normal, centroid
+        """Return (normal, point) of the anchors' best-fit plane (computed once per layout)."""
+        cache = self._index
+        if 'anchor_plane' not in cache:
+            _, normal, centroid = geometry.planar_thickness(self.anchors)
+            normal.flags.writeable = centroid.flags.writeable = False
+            cache['anchor_plane'] = (normal, centroid)
+        return cache['anchor_plane']
 
     def checked(self, dof: int = 6) -> list:
         """Return check(dof), computed once per layout (the layout is immutable)."""

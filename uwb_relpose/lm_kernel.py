@@ -626,6 +626,27 @@ def _lm_parallel(chunks, tags, anchors, d, sw, pos, rot, basis, use_basis, loss,
 
 
 # ----------------------------------------------------------------------------- Python entry
+# Stand-ins for absent arguments (the kernels never write to them): one argument type for
+# every call, so one compiled signature.
+_NO_BASIS = np.zeros((1, 6, 6))
+_NO_POSE = (np.zeros((1, 3)), np.zeros((1, 3, 3)), np.zeros((1, 6, 6)))
+_NO_GRAVITY = (np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1))
+
+
+def kernel_array(a) -> np.ndarray:
+    """
+    Return a as a writable, aligned, C-ordered float64 array (itself when it is one already).
+
+    numba types a read-only array (e.g. a Layout's tags) differently from a writable one, and
+    each new type costs a full compile: every kernel argument goes through here.
+    """
+    if type(a) is np.ndarray and a.dtype == np.float64:
+        flags = a.flags
+        if flags.c_contiguous and flags.writeable and flags.aligned:
+            return a
+    return np.require(a, np.float64, ['C', 'A', 'W'])
+
+
 def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis: Optional[np.ndarray] = None,
                         loss='linear', loss_scale=1.345, prior: Optional[tuple] = None,
                         max_iterations=MAX_ITERATIONS, parallel=False):
@@ -642,30 +663,23 @@ def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis: Optional[np.ndarr
     """
     if loss not in LOSS_CODES:
         raise ValueError(f"loss: must be 'linear', 'huber' or 'cauchy', got {loss!r}")
-    # Writable, aligned, C-ordered float64 everywhere: numba types a read-only array (e.g. a
-    # Layout's tags) differently, and each new type costs a full compile.
-    f64 = (lambda a: np.require(a, np.float64, ['C', 'A', 'W']))
+    f64 = kernel_array
     tags, anchors, d, sw, pos, rot = (f64(a) for a in (tags, anchors, d, sw, pos, rot))
     k = len(pos)
     use_basis = basis is not None
-    basis = f64(basis) if use_basis else np.zeros((1, 6, 6))
+    basis = f64(basis) if use_basis else _NO_BASIS
     if use_basis and (basis.ndim != 3 or basis.shape[0] != k or basis.shape[1] != 6
                       or not 1 <= basis.shape[2] <= 6):
         raise ValueError(f'basis: must be None or (K={k}, 6, p) with 1 <= p <= 6, got '
                          f'{basis.shape}')
     pose = None if prior is None else prior.pose
     grav = None if prior is None else prior.gravity
-    if pose is None:
-        pt0, pc0, pinfo = np.zeros((1, 3)), np.zeros((1, 3, 3)), np.zeros((1, 6, 6))
-    else:
-        pt0, pc0, pinfo = (f64(a) for a in pose)
-    if grav is None:
-        up_g, up_b, gw = np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1)
-    else:
-        up_g, up_b, gw = (f64(a) for a in grav)
+    pt0, pc0, pinfo = _NO_POSE if pose is None else (f64(a) for a in pose)
+    up_g, up_b, gw = _NO_GRAVITY if grav is None else (f64(a) for a in grav)
     out_pos, out_rot = np.empty((k, 3)), np.empty((k, 3, 3))
     out_cost, out_iter = np.empty(k), np.zeros(k, np.int64)
-    out_status = np.full(k, STATUS_MAX_ITER, np.int64)
+    out_status = np.empty(k, np.int64)
+    out_status[:] = STATUS_MAX_ITER
     out_jac, out_res = np.empty(d.shape + (6,)), np.empty(d.shape)
     args = (tags, anchors, d, sw, pos, rot, basis, use_basis, LOSS_CODES[loss],
             float(loss_scale), pose is not None, pt0, pc0, pinfo, grav is not None, up_g, up_b,

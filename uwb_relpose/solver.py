@@ -108,7 +108,7 @@ def _check_ranges(layout: Layout, ranges, batched: bool) -> np.ndarray:
         shape = '(K, %d, %d)' % want if batched else '%r' % (want,)
         raise ValueError(f'ranges: must have shape {shape} (tags x anchors, NaN for a missing '
                          f'pair), got {d.shape}')
-    if np.any(np.isinf(d)) or np.any(d[np.isfinite(d)] < 0.0):
+    if not ((d >= 0.0) & (d < np.inf) | np.isnan(d)).all():
         raise ValueError('ranges: contains negative or infinite values; ranges are metres >= 0 '
                          '(use NaN for a missing pair)')
     return d
@@ -117,26 +117,29 @@ def _check_ranges(layout: Layout, ranges, batched: bool) -> np.ndarray:
 def _check_initial(initial, k: int):
     try:
         pos, rot = initial
-        pos = np.broadcast_to(np.asarray(pos, float), (k, 3)).copy()
-        rot = np.broadcast_to(np.asarray(rot, float), (k, 3, 3)).copy()
+        pos = np.array(pos, float)
+        rot = np.array(rot, float)
+        if pos.shape != (k, 3) or rot.shape != (k, 3, 3):
+            pos = np.broadcast_to(pos, (k, 3)).copy()
+            rot = np.broadcast_to(rot, (k, 3, 3)).copy()
     except (TypeError, ValueError):
         raise ValueError('initial: must be None or (position (3,), rotation (3, 3)) (batched: '
                          '(K, 3), (K, 3, 3))') from None
-    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(rot))):
+    if not (np.isfinite(pos).all() and np.isfinite(rot).all()):
         raise ValueError('initial: contains NaN or infinite values')
-    if np.any(np.abs(np.linalg.det(rot)) < 0.5):
+    det = np.linalg.det(rot)
+    if np.any(np.abs(det) < 0.5):
         raise ValueError('initial: the rotation is not a rotation matrix (determinant far from '
                          '1); pass a proper 3x3 rotation')
     # A warm start that drifted from SO(3) (e.g. a quaternion off the wire) is projected back.
-    if np.abs(rot @ np.swapaxes(rot, -1, -2) - np.eye(3)).max() > 1e-9 or np.any(
-            np.linalg.det(rot) < 0.0):
+    if np.any(det < 0.0) or np.abs(rot @ np.swapaxes(rot, -1, -2) - _EYE3).max() > 1e-9:
         rot = geometry.orthonormalize(rot)
     return pos, rot
 
 
 def _check_tilt(tilt, k: int) -> np.ndarray:
     if tilt is None:
-        return np.broadcast_to(_EYE3, (k, 3, 3))
+        return np.repeat(_EYE3[None], k, 0)
     rot = np.asarray(tilt, float)
     if rot.shape not in ((3, 3), (k, 3, 3)) or not np.all(np.isfinite(rot)):
         raise ValueError('tilt: must be a finite rotation (3, 3) (or (K, 3, 3)) giving the known '
@@ -229,6 +232,8 @@ def _check_bias(link_bias_sigma, shape) -> Optional[np.ndarray]:
     if isinstance(link_bias_sigma, (str, bytes)) or link_bias_sigma is None:
         raise ValueError(f'link_bias_sigma: must be a number of metres >= 0 or an (m, n) '
                          f'array, got {link_bias_sigma!r}')
+    if isinstance(link_bias_sigma, (int, float)) and link_bias_sigma == 0.0:
+        return None                                     # the default: no consider term
     b = np.asarray(link_bias_sigma, float)
     try:
         b = np.broadcast_to(b, shape)
@@ -279,7 +284,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     if sigma is None or isinstance(sigma, (str, bytes)):
         raise ValueError(f'sigma: must be a positive number of metres or an (m, n) array, got '
                          f'{sigma!r}')
-    if np.ndim(sigma) == 0:
+    if isinstance(sigma, (int, float)) or np.ndim(sigma) == 0:
         sigma = float(sigma)
         if not np.isfinite(sigma) or sigma <= 0.0:
             raise ValueError(f'sigma: must be a positive finite number of metres, got {sigma!r}')
@@ -287,7 +292,8 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     else:
         sw = np.where(valid, 1.0 / sigma_grid(sigma, d.shape), 0.0)
     bias_sd = _check_bias(link_bias_sigma, d.shape)
-    carry = np.broadcast_to(np.asarray(carry_resolution, bool), (k,))
+    carry = np.full(k, carry_resolution, bool) if isinstance(carry_resolution, bool) else \
+        np.broadcast_to(np.asarray(carry_resolution, bool), (k,))
     d0 = np.where(valid, d, 0.0)
     free = FREE_6DOF if dof == 6 else FREE_4DOF
     tilt_k = _check_tilt(tilt, k)
@@ -302,12 +308,15 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         raise ValueError('up: the yaw axis is only used in 4-DOF mode (dof=4)')
     priors = make_priors(k, prior, gravity)
     mirror_always = layout.checked_coplanar()
+    tags, anchors, center = layout.kernel_arrays()
 
     def run(t0, c0, idx, cap=max_iterations):
         pk = None if priors is None else priors.select(idx)
         bk = None if basis is None else basis[idx]
-        return levenberg_marquardt(layout.tags, layout.anchors, d0[idx], sw[idx], t0, c0, bk,
-                                   loss, loss_scale, pk, min(cap, max_iterations))
+        every = len(idx) == k and (k == 1 or np.array_equal(idx, ar))
+        return levenberg_marquardt(tags, anchors, d0 if every else d0[idx],
+                                   sw if every else sw[idx], t0, c0, bk, loss, loss_scale, pk,
+                                   min(cap, max_iterations))
 
     ar = np.arange(k)
     warm = initial is not None
@@ -345,11 +354,12 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         sols[3][rest, -s:] = 0
         sols[4][rest, -s:] = STATUS_MAX_ITER
     pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s = sols
-    cost_s = np.where(np.isfinite(cost_s), cost_s, np.inf)     # a NaN fit never ranks first
+    cost_s[np.isnan(cost_s)] = np.inf                          # a NaN fit never ranks first
     conv_s = stat_s == STATUS_CONVERGED
     # The allowed side of the anchor plane first, then converged solutions, then the cost.
     allowed = _half_space_mask(layout, pos_s, half_space)
-    best = np.lexsort((cost_s, ~conv_s, ~allowed), axis=-1)[:, 0]
+    best = np.zeros(k, int) if cost_s.shape[1] == 1 else \
+        np.lexsort((cost_s, ~conv_s, ~allowed), axis=-1)[:, 0]
     if mirror_always:
         # On the anchors' plane the ranges' gradient across it vanishes by symmetry, so a start
         # there (a multilateration whose sphere missed, a track through equal heights) can stop
@@ -388,21 +398,26 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     best, cand, resolution = twins.decide(layout, pos_s, rot_s, cost_s, conv_s, jac_s, sw, best,
                                           allowed, apart, priors is not None,
                                           carry if warm else None)
-    pos, rot, cost = pos_s[ar, best], rot_s[ar, best], cost_s[ar, best]
-    iters, status = it_s.sum(1), stat_s[ar, best].copy()
-    status[~allowed[ar, best]] = STATUS_HALF_SPACE
+    if cost_s.shape[1] == 1:
+        def pick(a):
+            return a[:, 0]
+    else:
+        def pick(a):
+            return a[ar, best]
+    pos, rot, cost = pick(pos_s), pick(rot_s), pick(cost_s)
+    iters, status = it_s.sum(1), pick(stat_s).copy()
+    status[~pick(allowed)] = STATUS_HALF_SPACE
     cov_args = {'bias_sd': bias_sd, 'tilt_sd': None if dof == 6 else tilt_sigma,
                 'unobs_var': unobservable_variance}
     info_prior = None if priors is None else priors.information(rot)
-    center = layout.anchors.mean(0)
     # The orbit chart turns the tracked robot about axes across the line of sight: a 6-DOF
     # chart (in 4-DOF the pose stays on the given tilt).
-    orbit = (lambda p_, r_: (p_, r_, center, layout.tags, layout.anchors)) if dof == 6 \
+    orbit = (lambda p_, r_: (p_, r_, center, tags, anchors)) if dof == 6 \
         else (lambda p_, r_: None)
     # The residuals' own curvature at the estimate (the observed information's difference from
     # the expected one), for the covariance below (6-DOF).
-    curv = (layout.tags, res_s[ar, best], d0, rot) if dof == 6 else None
-    crlb, cov, unobs = _pose_covariance(jac_s[ar, best], sw, basis, info_prior,
+    curv = (tags, pick(res_s), d0, rot) if dof == 6 else None
+    crlb, cov, unobs = _pose_covariance(pick(jac_s), sw, basis, info_prior,
                                         pose=orbit(pos, rot), curvature=curv, **cov_args)
     amb = cand.any(1)
     alts = [[] for _ in range(k)]
@@ -434,8 +449,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
             at += len(tw)
     res = None
     if detail:
-        with np.errstate(divide='ignore', invalid='ignore'):
-            res = np.where(valid, res_s[ar, best] / sw, np.nan)
+        res = np.divide(pick(res_s), sw, out=np.full(sw.shape, np.nan), where=valid)
     return {'pos': pos, 'rot': rot, 'cost': cost, 'iters': iters, 'status': status,
             'ambiguous': amb, 'cov': cov, 'crlb': crlb, 'alts': alts, 'unobs': unobs,
             'used': used, 'res': res, 'resolution': resolution}

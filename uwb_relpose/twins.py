@@ -53,7 +53,10 @@ def layout_twin_exact(layout: Layout) -> bool:
     Coplanar anchors reflect the tags about their plane; the reflection of a flat tag set is
     the same set turned (a rigid motion), so the twin is exact and no data can tell it apart.
     """
-    return bool(layout.checked_coplanar() and layout.tags_coplanar())
+    cache = layout._index
+    if 'twin_exact' not in cache:
+        cache['twin_exact'] = bool(layout.checked_coplanar() and layout.tags_coplanar())
+    return cache['twin_exact']
 
 
 def _height_held_basis(layout: Layout, k: int) -> np.ndarray:
@@ -191,8 +194,10 @@ def decide(layout: Layout, pos_s, rot_s, cost_s, conv_s, jac_s, sw, best, allowe
     (uninformed) or (K,) whether the warm start's twin was ruled out before (continuity).
     """
     k = len(best)
-    ar = np.arange(k)
     mirror_always = layout.checked_coplanar()
+    if cost_s.shape[1] == 1 and not mirror_always:
+        return best, np.zeros((k, 1), bool), [''] * k          # one minimum: nothing to decide
+    ar = np.arange(k)
     exact = apart is not None
     twin, close = _twins(pos_s, rot_s, cost_s, best, jac_s, sw,
                          strict=layout.anchor_plane() if mirror_always else None)
