@@ -5,7 +5,7 @@ import zlib
 import numpy as np
 import pytest
 
-from uwb_relpose import geometry, Layout, lm_kernel, solver
+from uwb_relpose import covariance_kernel, geometry, Layout, lm_kernel, solver
 from uwb_relpose.covariance import _pose_covariance
 from uwb_relpose.model import ranges_and_jacobian
 
@@ -144,3 +144,30 @@ def test_weak_rotation_is_declared_as_the_reference_does():
     assert any('weak rotation' in ' '.join(t) for t in ours[2])
     assert ours[2] == ref[2]
     assert_cov_close(ours[1], ref[1], 'covariance')
+
+
+def test_symmetric_eigen_solver_matches_lapack():
+    """The kernel's tridiagonal QL eigen-solver against numpy's LAPACK on hard cases."""
+    rng = np.random.default_rng(4)
+    for t in range(3000):
+        n = 6 if t % 3 else int(rng.integers(1, 7))
+        kind = t % 4
+        if kind == 0:                                   # indefinite
+            a = rng.standard_normal((n, n))
+            a = a + a.T
+        elif kind == 1:                                 # 14 decades of spread, both signs
+            q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+            a = q @ np.diag(10 ** rng.uniform(-10, 4, n) * rng.choice([-1, 1], n)) @ q.T
+        elif kind == 2:                                 # information matrices, m vs rad
+            x = rng.standard_normal((12, n))
+            x[:, :n // 2] *= 1e3
+            a = x.T @ x
+        else:                                           # (nearly) diagonal
+            a = np.diag(rng.standard_normal(n))
+            a[0, -1] = a[-1, 0] = 1e-20
+        vals, vecs = covariance_kernel._eigh(a, n)
+        scale = np.abs(np.linalg.eigvalsh(a)).max()
+        # Backward-stable solvers: errors of a few float64 eps of the largest eigenvalue.
+        assert np.abs(vals - np.linalg.eigvalsh(a)).max() <= 1e-13 * scale, t
+        assert np.abs(vecs @ np.diag(vals) @ vecs.T - a).max() <= 1e-13 * scale, t
+        assert np.abs(vecs.T @ vecs - np.eye(n)).max() <= 1e-13, t

@@ -37,13 +37,8 @@ from typing import Optional
 
 import numpy as np
 
-from uwb_relpose.covariance_kernel import pose_covariance
+from uwb_relpose.covariance_kernel import pose_covariance, WEAK_ROTATION_VARIANCE
 from uwb_relpose.crlb import AXIS_NAMES, describe_direction, UnobservableError
-
-# A rotation direction whose variance exceeds this (rad^2, a std of one radian) is not
-# determined by the data in any useful sense: on SO(3) the local Gaussian model of the CRLB
-# means nothing there, and its tails would make the published covariance overconfident.
-WEAK_ROTATION_VARIANCE = 1.0
 
 
 def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
@@ -64,12 +59,12 @@ def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
     (the observable part keeps its value); without it the covariance of an epoch with an
     unobservable direction is NaN.
     """
-    crlb, cov, bad, vecs, rvals, rvecs = pose_covariance(jac, sw, basis, info_prior, bias_sd,
-                                                         tilt_sd, curvature, pose)
+    crlb, cov, bad, vecs, weak = pose_covariance(jac, sw, basis, info_prior, bias_sd, tilt_sd,
+                                                 curvature, pose)
     k = len(cov)
     texts = [[] for _ in range(k)]
     some_bad = bad.any(-1)
-    if not some_bad.any() and (unobs_var is None or not np.any(rvals > WEAK_ROTATION_VARIANCE)):
+    if not some_bad.any() and (unobs_var is None or not weak.any()):
         return crlb, cov, texts
     p = 6 if basis is None else basis.shape[-1]
     b = None if basis is None else np.asarray(basis)
@@ -80,19 +75,19 @@ def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
         if unobs_var is not None:
             cov[kk] += unobs_var * (dirs.T @ dirs)
             cov[kk] = 0.5 * (cov[kk] + cov[kk].T)
-            rvals[kk], rvecs[kk] = np.linalg.eigh(cov[kk, 3:, 3:])
+            weak[kk] = True
     if unobs_var is None:
         cov[some_bad] = np.nan
         crlb[some_bad] = np.nan
         return crlb, cov, texts
-    weak = rvals > WEAK_ROTATION_VARIANCE
-    for kk in np.flatnonzero(weak.any(-1)):
-        for j in np.flatnonzero(weak[kk]):
-            if rvals[kk, j] >= 0.5 * unobs_var:
+    for kk in np.flatnonzero(weak):
+        rvals, rvecs = np.linalg.eigh(cov[kk, 3:, 3:])
+        for j in np.flatnonzero(rvals > WEAK_ROTATION_VARIANCE):
+            if rvals[j] >= 0.5 * unobs_var:
                 continue                        # already declared unobservable
             v = np.zeros(6)
-            v[3:] = rvecs[kk, :, j]
-            cov[kk] += (unobs_var - rvals[kk, j]) * np.outer(v, v)
+            v[3:] = rvecs[:, j]
+            cov[kk] += (unobs_var - rvals[j]) * np.outer(v, v)
             texts[kk].append(f'pose: weak rotation {describe_direction(v, AXIS_NAMES)} (CRLB '
-                             f'std {np.sqrt(rvals[kk, j]):.2f} rad): declared unobservable')
+                             f'std {np.sqrt(rvals[j]):.2f} rad): declared unobservable')
     return crlb, cov, texts

@@ -26,6 +26,10 @@ from uwb_relpose.lm_kernel import _curvature, _exp_left, _jit, _log, kernel_arra
 
 # The orbit chart's sigma points turn about the host by at most this much (rad).
 ORBIT_MAX_TURN = math.pi / 2
+# A rotation direction whose variance exceeds this (rad^2, a std of one radian) is not
+# determined by the data in any useful sense: on SO(3) the local Gaussian model of the CRLB
+# means nothing there, and its tails would make the published covariance overconfident.
+WEAK_ROTATION_VARIANCE = 1.0
 # Sigma points of the averaged bound turn by at most this much about each axis (rad).
 AVERAGED_MAX_TURN = 1.0
 
@@ -81,9 +85,169 @@ def _spd_inverse(a, p, low, out):
 
 
 @_jit()
+def _eigh(a, n):
+    """
+    Return (eigenvalues ascending (n,), eigenvectors (n, n) as columns) of a symmetric a[:n, :n].
+
+    Householder reduction to tridiagonal form, then the implicit QL iteration with Wilkinson
+    shifts (the tred2/tql2 pair of EISPACK): about twice as fast as LAPACK's driver for these
+    6x6 matrices, where the driver's set-up (copies, workspace queries) is most of the cost.
+    a must be finite.
+    """
+    d = np.empty(n)
+    e = np.empty(n)
+    v = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            v[i, j] = a[i, j]
+    for j in range(n):
+        d[j] = v[n - 1, j]
+    for i in range(n - 1, 0, -1):
+        scale = 0.0
+        h = 0.0
+        for k in range(i):
+            scale += abs(d[k])
+        if scale == 0.0:
+            e[i] = d[i - 1]
+            for j in range(i):
+                d[j] = v[i - 1, j]
+                v[i, j] = 0.0
+                v[j, i] = 0.0
+        else:
+            for k in range(i):
+                d[k] /= scale
+                h += d[k] * d[k]
+            f = d[i - 1]
+            g = math.sqrt(h)
+            if f > 0:
+                g = -g
+            e[i] = scale * g
+            h = h - f * g
+            d[i - 1] = f - g
+            for j in range(i):
+                e[j] = 0.0
+            for j in range(i):
+                f = d[j]
+                v[j, i] = f
+                g = e[j] + v[j, j] * f
+                for k in range(j + 1, i):
+                    g += v[k, j] * d[k]
+                    e[k] += v[k, j] * f
+                e[j] = g
+            f = 0.0
+            for j in range(i):
+                e[j] /= h
+                f += e[j] * d[j]
+            hh = f / (h + h)
+            for j in range(i):
+                e[j] -= hh * d[j]
+            for j in range(i):
+                f = d[j]
+                g = e[j]
+                for k in range(j, i):
+                    v[k, j] -= (f * e[k] + g * d[k])
+                d[j] = v[i - 1, j]
+                v[i, j] = 0.0
+        d[i] = h
+    for i in range(n - 1):
+        v[n - 1, i] = v[i, i]
+        v[i, i] = 1.0
+        h = d[i + 1]
+        if h != 0.0:
+            for k in range(i + 1):
+                d[k] = v[k, i + 1] / h
+            for j in range(i + 1):
+                g = 0.0
+                for k in range(i + 1):
+                    g += v[k, i + 1] * v[k, j]
+                for k in range(i + 1):
+                    v[k, j] -= g * d[k]
+        for k in range(i + 1):
+            v[k, i + 1] = 0.0
+    for j in range(n):
+        d[j] = v[n - 1, j]
+        v[n - 1, j] = 0.0
+    v[n - 1, n - 1] = 1.0
+    e[0] = 0.0
+    # tql2
+    for i in range(1, n):
+        e[i - 1] = e[i]
+    e[n - 1] = 0.0
+    f = 0.0
+    tst1 = 0.0
+    eps = 2.0 ** -52
+    for l in range(n):
+        tst1 = max(tst1, abs(d[l]) + abs(e[l]))
+        m = l
+        while m < n - 1:
+            if abs(e[m]) <= eps * tst1:
+                break
+            m += 1
+        if m > l:
+            for it in range(100):
+                g = d[l]
+                p = (d[l + 1] - g) / (2.0 * e[l])
+                r = math.hypot(p, 1.0)
+                if p < 0:
+                    r = -r
+                d[l] = e[l] / (p + r)
+                d[l + 1] = e[l] * (p + r)
+                dl1 = d[l + 1]
+                h = g - d[l]
+                for i in range(l + 2, n):
+                    d[i] -= h
+                f += h
+                p = d[m]
+                c = 1.0
+                c2 = c
+                c3 = c
+                el1 = e[l + 1]
+                s = 0.0
+                s2 = 0.0
+                for i in range(m - 1, l - 1, -1):
+                    c3 = c2
+                    c2 = c
+                    s2 = s
+                    g = c * e[i]
+                    h = c * p
+                    r = math.hypot(p, e[i])
+                    e[i + 1] = s * r
+                    s = e[i] / r
+                    c = p / r
+                    p = c * d[i] - s * g
+                    d[i + 1] = h + s * (c * g + s * d[i])
+                    for k in range(n):
+                        h = v[k, i + 1]
+                        v[k, i + 1] = s * v[k, i] + c * h
+                        v[k, i] = c * v[k, i] - s * h
+                p = -s * s2 * c3 * el1 * e[l] / dl1
+                e[l] = s * p
+                d[l] = c * p
+                if not abs(e[l]) > eps * tst1:
+                    break
+        d[l] = d[l] + f
+        e[l] = 0.0
+    for i in range(n - 1):
+        k = i
+        p = d[i]
+        for j in range(i + 1, n):
+            if d[j] < p:
+                k = j
+                p = d[j]
+        if k != i:
+            d[k] = d[i]
+            d[i] = p
+            for j in range(n):
+                t = v[j, i]
+                v[j, i] = v[j, k]
+                v[j, k] = t
+    return d, v
+
+
+@_jit()
 def _well_conditioned(a, p):
     """Return True where the eigenvalues of a[:p, :p] pass the reference's rcond test."""
-    vals = np.linalg.eigvalsh(np.ascontiguousarray(a[:p, :p]))
+    vals, _ = _eigh(a, p)
     return bool(vals[0] > UNOBSERVABLE_RCOND * vals[p - 1])
 
 
@@ -116,7 +280,7 @@ def _add_positive_part(cov, extra):
             extra[j, i] = s
     if not _finite(extra):
         return
-    vals, vecs = np.linalg.eigh(extra)
+    vals, vecs = _eigh(extra, 6)
     for k in range(6):
         if vals[k] > 0.0:
             for i in range(6):
@@ -219,7 +383,7 @@ def _averaged_bound(cov, gain, tags, anchors, swk, pos, rot, has_prior, prior, w
     """Add to cov what the bound averaged over its 12 sigma points exceeds gain (the CRLB) by."""
     if not _finite(cov):
         return
-    vals, vecs = np.linalg.eigh(cov)
+    vals, vecs = _eigh(cov, 6)
     info, low, inv, mean = ws6[0], ws6[1], ws6[2], ws6[3]
     pt = np.empty(6)
     tp = np.empty(3)
@@ -284,7 +448,7 @@ def _orbit(cov, pos, rot, center, ws6, ws3):
             p_xi[j, i] = s
     if not _finite(p_xi):
         return
-    vals, vecs = np.linalg.eigh(p_xi)
+    vals, vecs = _eigh(p_xi, 6)
     big = 0.0
     for k in range(6):
         big = max(big, abs(vals[k]))
@@ -332,7 +496,7 @@ def _orbit(cov, pos, rot, center, ws6, ws3):
 @_jit()
 def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt, tilt_sd,
            has_curv, tags, res, d0, has_pose, pos, rot, center, anchors, out_crlb, out_cov,
-           out_bad, out_vecs, out_rvals, out_rvecs, ws6, ws3):
+           out_bad, out_vecs, out_weak, ws6, ws3):
     """Write epoch kk's CRLB, published covariance and observability into the outputs."""
     m, n = sw.shape[1], sw.shape[2]
     p = basis.shape[2] if use_basis else 6
@@ -380,7 +544,7 @@ def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_
                 out_vecs[kk, i, j] = 1.0 if i == j else 0.0
         red_inv[:, :] = 0.0
         if _finite(red[:p, :p]):
-            vals, vecs = np.linalg.eigh(np.ascontiguousarray(red[:p, :p]))
+            vals, vecs = _eigh(red, p)
             top = max(vals[p - 1], 0.0)
             for c in range(p):
                 out_bad[kk, c] = not vals[c] > UNOBSERVABLE_RCOND * top
@@ -489,26 +653,22 @@ def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_
             s = 0.5 * (cov[i, j] + cov[j, i])
             cov[i, j] = s
             cov[j, i] = s
-    if _finite(cov[3:, 3:]):
-        rvals, rvecs = np.linalg.eigh(np.ascontiguousarray(cov[3:, 3:]))
-        out_rvals[kk] = rvals
-        out_rvecs[kk] = rvecs
-    else:
-        out_rvals[kk] = np.nan
-        out_rvecs[kk] = np.nan
+    # A rotation variance above WEAK_ROTATION_VARIANCE needs the block's trace above it (the
+    # caller looks at the eigenvalues of those epochs only); NaN counts as weak.
+    out_weak[kk] = not cov[3, 3] + cov[4, 4] + cov[5, 5] <= WEAK_ROTATION_VARIANCE
 
 
 @_jit()
 def _epochs(jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt, tilt_sd,
             has_curv, tags, res, d0, has_pose, pos, rot, center, anchors, out_crlb, out_cov,
-            out_bad, out_vecs, out_rvals, out_rvecs):
+            out_bad, out_vecs, out_weak):
     """Run _epoch for every epoch with one workspace."""
     ws6 = np.zeros((13, 6, 6))
     ws3 = np.zeros((4, 3, 3))
     for kk in range(len(sw)):
         _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt,
                tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center, anchors, out_crlb,
-               out_cov, out_bad, out_vecs, out_rvals, out_rvecs, ws6, ws3)
+               out_cov, out_bad, out_vecs, out_weak, ws6, ws3)
 
 
 def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
@@ -516,7 +676,7 @@ def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
                     bias_sd: Optional[np.ndarray] = None, tilt_sd: Optional[float] = None,
                     curvature: Optional[tuple] = None, pose: Optional[tuple] = None):
     """
-    Return (crlb, cov, bad, vecs, rot_vals, rot_vecs) for K epochs (see covariance).
+    Return (crlb, cov, bad, vecs, weak) for K epochs (see covariance).
 
     jac (K, m, n, 6), sw (K, m, n); basis None (6-DOF) or (K, 6, p); info_prior (K, 6, 6);
     bias_sd (K, m, n); tilt_sd (4-DOF); curvature: (tags, residuals (K, m, n) normalised,
@@ -524,7 +684,8 @@ def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
     (6-DOF); pose: (positions, rotations, host centre, tags, anchors) for the averaged bound
     and the orbit chart. bad (K, 6): the reduced directions without information (columns of
     vecs (K, p, p), the reduced information's eigenvectors; both only filled where an epoch
-    has a bad direction). rot_vals, rot_vecs: eigen-decomposition of the rotation block.
+    has a bad direction). weak (K,): the rotation block's trace exceeds WEAK_ROTATION_VARIANCE
+    (or is NaN), so a rotation may be weaker than that.
     """
     jac, sw = _f64(jac), _f64(sw)
     k = len(sw)
@@ -539,7 +700,7 @@ def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
     else:
         pos, center, anchors = np.zeros((1, 3)), np.zeros(3), np.zeros((1, 3))
     out = (np.empty((k, 6, 6)), np.empty((k, 6, 6)), np.zeros((k, 6), np.bool_),
-           np.empty((k, 6, 6)), np.empty((k, 3)), np.empty((k, 3, 3)))
+           np.empty((k, 6, 6)), np.zeros(k, np.bool_))
     _epochs(jac, sw, _f64(basis) if use_basis else dummy6, use_basis, info_prior is not None,
             dummy6 if info_prior is None else _f64(info_prior), bias_sd is not None,
             sw if bias_sd is None else _f64(bias_sd), tilt_sd is not None,
