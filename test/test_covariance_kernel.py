@@ -171,3 +171,19 @@ def test_symmetric_eigen_solver_matches_lapack():
         assert np.abs(vals - np.linalg.eigvalsh(a)).max() <= 1e-13 * scale, t
         assert np.abs(vecs @ np.diag(vals) @ vecs.T - a).max() <= 1e-13 * scale, t
         assert np.abs(vecs.T @ vecs - np.eye(n)).max() <= 1e-13, t
+
+
+def test_parallel_kernel_gives_the_serial_answers():
+    """Threads split the epochs, not the arithmetic: the answers are bit for bit the same."""
+    layout = LAYOUTS['paper']
+    k = 100
+    pos, rot, jac, res, d, sw, _ = solved(layout, k, 12, 6)
+    pose = (pos, rot, layout.anchors.mean(0), layout.tags, layout.anchors)
+    curv = (layout.tags, res, d, rot)
+    serial = covariance_kernel.pose_covariance(jac, sw, None, None, None, None, curv, pose,
+                                               parallel=False)
+    threaded = covariance_kernel.pose_covariance(jac, sw, None, None, None, None, curv, pose,
+                                                 parallel=True)
+    for a, b in zip(serial[:2], threaded[:2]):
+        assert np.array_equal(a, b)
+    assert serial[-1] == threaded[-1]

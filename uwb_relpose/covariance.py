@@ -59,13 +59,13 @@ def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
     (the observable part keeps its value); without it the covariance of an epoch with an
     unobservable direction is NaN.
     """
-    crlb, cov, bad, vecs, weak = pose_covariance(jac, sw, basis, info_prior, bias_sd, tilt_sd,
-                                                 curvature, pose)
+    crlb, cov, bad, vecs, weak, flagged = pose_covariance(jac, sw, basis, info_prior, bias_sd,
+                                                          tilt_sd, curvature, pose)
     k = len(cov)
     texts = [[] for _ in range(k)]
-    some_bad = bad.any(-1)
-    if not some_bad.any() and (unobs_var is None or not weak.any()):
+    if not flagged:
         return crlb, cov, texts
+    some_bad = bad.any(-1)
     p = 6 if basis is None else basis.shape[-1]
     b = None if basis is None else np.asarray(basis)
     for kk in np.flatnonzero(some_bad):

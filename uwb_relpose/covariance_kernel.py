@@ -19,10 +19,13 @@ otherwise the eigenvalues decide, as in the reference.
 import math
 from typing import Optional
 
+import numba
+from numba import prange
 import numpy as np
 
 from uwb_relpose.crlb import UNOBSERVABLE_RCOND
-from uwb_relpose.lm_kernel import _curvature, _exp_left, _jit, _log, kernel_array as _f64
+from uwb_relpose.lm_kernel import (_curvature, _exp_left, _jit, _log, kernel_array as _f64,
+                                   use_parallel)
 
 # The orbit chart's sigma points turn about the host by at most this much (rad).
 ORBIT_MAX_TURN = math.pi / 2
@@ -659,24 +662,46 @@ def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_
 
 
 @_jit()
-def _epochs(jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt, tilt_sd,
-            has_curv, tags, res, d0, has_pose, pos, rot, center, anchors, out_crlb, out_cov,
-            out_bad, out_vecs, out_weak):
-    """Run _epoch for every epoch with one workspace."""
+def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt,
+                 tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center, anchors,
+                 out_crlb, out_cov, out_bad, out_vecs, out_weak):
+    """Run _epoch for epochs lo..hi-1 with one workspace; return how many need a second look."""
     ws6 = np.zeros((13, 6, 6))
     ws3 = np.zeros((4, 3, 3))
-    for kk in range(len(sw)):
+    flagged = 0
+    for kk in range(lo, hi):
         _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt,
                tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center, anchors, out_crlb,
                out_cov, out_bad, out_vecs, out_weak, ws6, ws3)
+        bad = out_weak[kk]
+        for i in range(6):
+            bad = bad or out_bad[kk, i]
+        flagged += 1 if bad else 0
+    return flagged
+
+
+@_jit(parallel=True)
+def _epochs_parallel(chunks, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias,
+                     has_tilt, tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center,
+                     anchors, out_crlb, out_cov, out_bad, out_vecs, out_weak):
+    """Run _epoch_range over `chunks` contiguous blocks, one block per thread at a time."""
+    k = len(sw)
+    flagged = 0
+    for b in prange(chunks):
+        flagged += _epoch_range(b * k // chunks, (b + 1) * k // chunks, jac, sw, basis,
+                                use_basis, has_prior, prior, has_bias, bias, has_tilt, tilt_sd,
+                                has_curv, tags, res, d0, has_pose, pos, rot, center, anchors,
+                                out_crlb, out_cov, out_bad, out_vecs, out_weak)
+    return flagged
 
 
 def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
                     info_prior: Optional[np.ndarray] = None,
                     bias_sd: Optional[np.ndarray] = None, tilt_sd: Optional[float] = None,
-                    curvature: Optional[tuple] = None, pose: Optional[tuple] = None):
+                    curvature: Optional[tuple] = None, pose: Optional[tuple] = None,
+                    parallel: Optional[bool] = None):
     """
-    Return (crlb, cov, bad, vecs, weak) for K epochs (see covariance).
+    Return (crlb, cov, bad, vecs, weak, flagged) for K epochs (see covariance).
 
     jac (K, m, n, 6), sw (K, m, n); basis None (6-DOF) or (K, 6, p); info_prior (K, 6, 6);
     bias_sd (K, m, n); tilt_sd (4-DOF); curvature: (tags, residuals (K, m, n) normalised,
@@ -685,7 +710,8 @@ def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
     and the orbit chart. bad (K, 6): the reduced directions without information (columns of
     vecs (K, p, p), the reduced information's eigenvectors; both only filled where an epoch
     has a bad direction). weak (K,): the rotation block's trace exceeds WEAK_ROTATION_VARIANCE
-    (or is NaN), so a rotation may be weaker than that.
+    (or is NaN), so a rotation may be weaker than that. flagged: how many epochs have either.
+    parallel: as in lm_kernel.levenberg_marquardt.
     """
     jac, sw = _f64(jac), _f64(sw)
     k = len(sw)
@@ -701,12 +727,16 @@ def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
         pos, center, anchors = np.zeros((1, 3)), np.zeros(3), np.zeros((1, 3))
     out = (np.empty((k, 6, 6)), np.empty((k, 6, 6)), np.zeros((k, 6), np.bool_),
            np.empty((k, 6, 6)), np.zeros(k, np.bool_))
-    _epochs(jac, sw, _f64(basis) if use_basis else dummy6, use_basis, info_prior is not None,
+    args = (jac, sw, _f64(basis) if use_basis else dummy6, use_basis, info_prior is not None,
             dummy6 if info_prior is None else _f64(info_prior), bias_sd is not None,
             sw if bias_sd is None else _f64(bias_sd), tilt_sd is not None,
             0.0 if tilt_sd is None else float(tilt_sd), has_curv, tags, res, d0, has_pose,
-            pos, rot, center, anchors, *out)
-    return out
+            pos, rot, center, anchors) + out
+    if use_parallel(k, parallel):
+        flagged = _epochs_parallel(4 * numba.get_num_threads(), *args)
+    else:
+        flagged = _epoch_range(0, k, *args)
+    return out + (flagged,)
 
 
 def warm_up() -> float:

@@ -151,6 +151,34 @@ def _log(m, out):
     out[0], out[1], out[2] = scale * x, scale * y, scale * z
 
 
+@_jit()
+def _rotation_checks(rot):
+    """Return (smallest |det|, smallest det, largest |R R^T - I| entry) over K matrices."""
+    min_abs, min_det, dev = np.inf, np.inf, 0.0
+    for k in range(rot.shape[0]):
+        r = rot[k]
+        det = (r[0, 0] * (r[1, 1] * r[2, 2] - r[1, 2] * r[2, 1])
+               - r[0, 1] * (r[1, 0] * r[2, 2] - r[1, 2] * r[2, 0])
+               + r[0, 2] * (r[1, 0] * r[2, 1] - r[1, 1] * r[2, 0]))
+        min_abs = min(min_abs, abs(det))
+        min_det = min(min_det, det)
+        for a in range(3):
+            for b in range(3):
+                g = r[a, 0] * r[b, 0] + r[a, 1] * r[b, 1] + r[a, 2] * r[b, 2]
+                dev = max(dev, abs(g - (1.0 if a == b else 0.0)))
+    return min_abs, min_det, dev
+
+
+def rotation_checks(rot: np.ndarray):
+    """
+    Return (smallest |det|, smallest det, largest deviation of R R^T from I) of (K, 3, 3).
+
+    One compiled pass instead of a dozen array calls: the solver checks every warm start and
+    held tilt with it. rot must be finite.
+    """
+    return _rotation_checks(kernel_array(rot))
+
+
 # ----------------------------------------------------------------------------- model
 @_jit()
 def _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr, wc):
@@ -647,9 +675,21 @@ def kernel_array(a) -> np.ndarray:
     return np.require(a, np.float64, ['C', 'A', 'W'])
 
 
+# Batches of at least this many problems are spread over numba's threads by default: below
+# it the threads' start-up costs more than they save.
+PARALLEL_MIN_PROBLEMS = 64
+
+
+def use_parallel(k: int, parallel: Optional[bool]) -> bool:
+    """Return whether a batch of k problems runs on numba's threads (None: by its size)."""
+    if parallel is None:
+        parallel = k >= PARALLEL_MIN_PROBLEMS
+    return bool(parallel) and numba.get_num_threads() > 1
+
+
 def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis: Optional[np.ndarray] = None,
                         loss='linear', loss_scale=1.345, prior: Optional[tuple] = None,
-                        max_iterations=MAX_ITERATIONS, parallel=False):
+                        max_iterations=MAX_ITERATIONS, parallel: Optional[bool] = None):
     """
     Solve K problems of eq. 2-9 at once (the solver's LM; one problem per loop).
 
@@ -657,8 +697,9 @@ def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis: Optional[np.ndarr
     pos (K, 3), rot (K, 3, 3): starts. basis: None (6-DOF) or (K, 6, p) free directions in
     (t, left dtheta). prior: None or an object with `pose` (t0 (K, 3), C0 (K, 3, 3), info
     (K, 6, 6)) and `gravity` (up_G (K, 3), up_B (K, 3), 1/sigma (K,)) tuples, each None if
-    absent (solver.Priors). parallel: spread the problems over numba's threads (opt-in: its
-    first use compiles a second kernel, and on 2 shared cores it gained nothing). Returns pos,
+    absent (solver.Priors). parallel: spread the problems over numba's threads (True, False,
+    or None: for batches of PARALLEL_MIN_PROBLEMS or more; the first parallel call in a fresh
+    cache compiles a second kernel, and NUMBA_NUM_THREADS caps the threads). Returns pos,
     rot, cost, iterations, status, the Jacobian (K, m, n, 6) and the normalised residuals.
     """
     if loss not in LOSS_CODES:
@@ -685,7 +726,7 @@ def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis: Optional[np.ndarr
             float(loss_scale), pose is not None, pt0, pc0, pinfo, grav is not None, up_g, up_b,
             gw, int(max_iterations), out_pos, out_rot, out_cost, out_iter, out_status, out_jac,
             out_res)
-    if parallel and numba.get_num_threads() > 1:
+    if use_parallel(k, parallel):
         _lm_parallel(4 * numba.get_num_threads(), *args)
     else:
         _lm_range(0, k, *args)

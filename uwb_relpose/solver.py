@@ -19,7 +19,7 @@ from uwb_relpose.covariance import _pose_covariance
 from uwb_relpose.crlb import sigma_grid
 from uwb_relpose.layout import Layout
 from uwb_relpose.lm_kernel import (FREE_4DOF, FREE_6DOF, levenberg_marquardt,  # noqa: F401
-                                   MAX_ITERATIONS, STATUS_CONVERGED,
+                                   MAX_ITERATIONS, rotation_checks, STATUS_CONVERGED,
                                    STATUS_MAX_ITER, STATUS_TEXT as _LM_TEXT, STEP_TOL)
 from uwb_relpose.priors import make_priors, Priors  # noqa: F401
 from uwb_relpose.starts import (_kabsch_starts, _level_rotations, _mirror_pose,  # noqa: F401
@@ -119,7 +119,9 @@ def _check_initial(initial, k: int):
         pos, rot = initial
         pos = np.array(pos, float)
         rot = np.array(rot, float)
-        if pos.shape != (k, 3) or rot.shape != (k, 3, 3):
+        if pos.shape == (3,) and rot.shape == (3, 3) and k == 1:
+            pos, rot = pos[None], rot[None]
+        elif pos.shape != (k, 3) or rot.shape != (k, 3, 3):
             pos = np.broadcast_to(pos, (k, 3)).copy()
             rot = np.broadcast_to(rot, (k, 3, 3)).copy()
     except (TypeError, ValueError):
@@ -127,12 +129,12 @@ def _check_initial(initial, k: int):
                          '(K, 3), (K, 3, 3))') from None
     if not (np.isfinite(pos).all() and np.isfinite(rot).all()):
         raise ValueError('initial: contains NaN or infinite values')
-    det = np.linalg.det(rot)
-    if np.any(np.abs(det) < 0.5):
+    min_abs_det, min_det, deviation = rotation_checks(rot)
+    if min_abs_det < 0.5:
         raise ValueError('initial: the rotation is not a rotation matrix (determinant far from '
                          '1); pass a proper 3x3 rotation')
     # A warm start that drifted from SO(3) (e.g. a quaternion off the wire) is projected back.
-    if np.any(det < 0.0) or np.abs(rot @ np.swapaxes(rot, -1, -2) - _EYE3).max() > 1e-9:
+    if min_det < 0.0 or deviation > 1e-9:
         rot = geometry.orthonormalize(rot)
     return pos, rot
 
@@ -337,7 +339,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
             tm, cm = _mirror_pose(layout, t0[:, 0], c0[:, 0], free, tilt_k, level)
             t0, c0 = np.concatenate([t0, tm[:, None]], 1), np.concatenate([c0, cm[:, None]], 1)
         sols = _run_hypotheses(run, ar, t0, c0)
-        retry = np.flatnonzero(~_fit_plausible(_best_cost(sols), used, len(free)))
+        retry = _lost(sols, used, len(free))
         if retry.size:
             t_more, c_more = _kabsch_starts(layout, d0[retry], sw[retry] ** 2, free,
                                             tilt_k[retry], None if level is None else
@@ -529,3 +531,12 @@ def _fit_plausible(cost, used, p, z=3.72):
     dof = np.maximum(used - p, 1)
     a = 2.0 / (9.0 * dof)
     return cost <= dof * (1.0 - a + z * np.sqrt(a)) ** 3
+
+
+def _lost(sols, used, p) -> np.ndarray:
+    """Return the epochs whose best converged fit is implausible (see _fit_plausible)."""
+    if len(used) == 1 and sols[2].shape[1] == 1:        # one epoch, one start: scalar maths
+        lost = sols[4][0, 0] != STATUS_CONVERGED or not \
+            _fit_plausible(float(sols[2][0, 0]), int(used[0]), p)
+        return np.flatnonzero([lost])
+    return np.flatnonzero(~_fit_plausible(_best_cost(sols), used, p))
