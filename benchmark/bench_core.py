@@ -509,9 +509,16 @@ def run_set(layout, name, prob, sizes, rng):
     out['single_cold'] = time_singles(lambda i: estimate_pose(layout, d[i], SIGMA), n1)
     out['single_warm'] = time_singles(
         lambda i: estimate_pose(layout, d[i], SIGMA, initial=(warm[0][i], warm[1][i])), n1)
-    # Batched, all K at once.
-    t_cold, cold = time_once(lambda: estimate_pose_batch(layout, d, SIGMA))
-    t_warm, warm_res = time_once(lambda: estimate_pose_batch(layout, d, SIGMA, initial=warm))
+    # Batched, all K at once. Batches this large run on numba's threads: a first batch of the
+    # threshold's size loads (or, in a fresh cache, compiles) those kernels before the clock.
+    n_par = lm_kernel.PARALLEL_MIN_PROBLEMS
+    estimate_pose_batch(layout, d[:n_par], SIGMA)
+    estimate_pose_batch(layout, d[:n_par], SIGMA, initial=(warm[0][:n_par], warm[1][:n_par]))
+    t_cold, cold = min((time_once(lambda: estimate_pose_batch(layout, d, SIGMA))
+                        for _ in range(2)), key=lambda r: r[0])
+    t_warm, warm_res = min((time_once(lambda: estimate_pose_batch(layout, d, SIGMA,
+                                                                  initial=warm))
+                            for _ in range(2)), key=lambda r: r[0])
     out['batch_cold'] = t_cold / k_batch
     out['batch_warm'] = t_warm / k_batch
     # scipy baseline from the same starts: the solver's first uninformed hypothesis, or the

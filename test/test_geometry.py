@@ -5,6 +5,7 @@ from itertools import combinations
 from conftest import rodrigues
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from uwb_relpose import geometry
 
@@ -315,3 +316,20 @@ def test_quaternions_match_the_axis_angle_closed_form_with_their_signs():
         # The log returns the equivalent vector of angle <= pi: a n, or (2 pi - a)(-n).
         back = a * n if a <= np.pi else (a - 2 * np.pi) * n
         assert np.allclose(geometry.so3_log(rot), back, atol=1e-10)
+
+
+def test_compiled_so3_maps_follow_scipy():
+    """The compiled exp/log take scipy's quaternion route: the same numbers to rounding."""
+    rng = np.random.default_rng(21)
+    phi = rng.normal(size=(2000, 3)) * rng.choice([1e-9, 1e-4, 0.1, 1.0, 3.0], (2000, 1))
+    phi[:10] = 0.0
+    # Angles right at pi, where the log's axis sign is decided.
+    axis = rng.normal(size=(10, 3))
+    phi[10:20] = np.pi * axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    rot = Rotation.from_rotvec(phi).as_matrix()
+    assert np.abs(geometry.so3_exp(phi) - rot).max() <= 1e-15 * 8
+    ours, ref = geometry.so3_log(rot), Rotation.from_matrix(rot).as_rotvec()
+    # Away from pi the vectors agree; at pi, phi and -phi are the same rotation.
+    ok = np.minimum(np.abs(ours - ref).max(-1), np.abs(ours + ref).max(-1))
+    assert ok.max() <= 1e-12
+    assert geometry.so3_log(rot[:5].reshape(5, 1, 3, 3)).shape == (5, 1, 3)

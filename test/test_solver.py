@@ -444,3 +444,21 @@ def test_multilateration_with_coplanar_anchors_returns_the_point_and_its_mirror(
     w = np.ones_like(d)
     w[:, 1, 2:] = 0.0
     assert not multilaterate(lay.anchors, d, w)[2][:, 1].any()
+
+
+def test_flat_tag_mirror_in_closed_form_is_the_fit_of_the_mirrored_tags():
+    """Flat tags over flat anchors: the closed-form mirror pose is Kabsch's fit of the images."""
+    ang = np.arange(6) * np.pi / 3
+    hexa = np.stack([0.32 * np.cos(ang), 0.32 * np.sin(ang), 0.1 + 0 * ang], -1)
+    layout = Layout([f't{i}' for i in range(6)], hexa, [f'a{i}' for i in range(5)],
+                    np.array([[0, 0, 0.2], [1, 0, 0.2], [0, 1, 0.2], [1, 1, 0.2], [2, 1, 0.2]]))
+    pos, rot = _poses(40, 8)
+    from uwb_relpose.starts import _mirror_pose
+    t_m, c_m = _mirror_pose(layout, pos, rot, lm_kernel.FREE_6DOF, None)
+    normal, centroid = layout.anchor_plane()
+    host = pos[:, None] + np.einsum('kab,mb->kma', rot, layout.tags)
+    images = host - 2.0 * ((host - centroid) @ normal)[..., None] * normal
+    t_k, c_k = geometry.kabsch(layout.tags, images, np.ones(images.shape[:2]))
+    # Both are exact for a rigid image: they agree to rounding (~1e-15 m at 10 m).
+    assert np.abs(t_m - t_k).max() <= 1e-12 and np.abs(c_m - c_k).max() <= 1e-12
+    assert np.allclose(np.linalg.det(c_m), 1.0)

@@ -149,6 +149,22 @@ class Layout:
             cache['kernel'] = (self.tags.copy(), self.anchors.copy(), self.anchors.mean(0))
         return cache['kernel']
 
+    def checked_tags_coplanar(self) -> bool:
+        """Return tags_coplanar() with the default tolerance, computed once per layout."""
+        cache = self._index
+        if 'tags_coplanar' not in cache:
+            cache['tags_coplanar'] = self.tags_coplanar()
+        return cache['tags_coplanar']
+
+    def tag_plane(self):
+        """Return (normal, point) of the tags' best-fit plane (computed once per layout)."""
+        cache = self._index
+        if 'tag_plane' not in cache:
+            _, normal, centroid = geometry.planar_thickness(self.tags)
+            normal.flags.writeable = centroid.flags.writeable = False
+            cache['tag_plane'] = (normal, centroid)
+        return cache['tag_plane']
+
     def anchor_plane(self):
         """Return (normal, point) of the anchors' best-fit plane (computed once per layout)."""
         cache = self._index

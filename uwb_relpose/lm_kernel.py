@@ -34,6 +34,9 @@ GTOL = 1e-10
 MAX_ITERATIONS = 100
 LAMBDA_INIT = 1e-3
 LAMBDA_MAX = 1e12
+# Gauss-Newton steps for at most this many iterations, Newton's (where its Hessian is
+# positive definite) after them.
+NEWTON_AFTER = 4
 STATUS_CONVERGED = 0
 STATUS_MAX_ITER = 1
 STATUS_STALLED = 2
@@ -149,6 +152,37 @@ def _log(m, out):
     else:
         scale = angle / math.sin(0.5 * angle)
     out[0], out[1], out[2] = scale * x, scale * y, scale * z
+
+
+@_jit()
+def _exp_batch(phi, out):
+    """Write exp([phi_k]x) into out[k] for (N, 3) rotation vectors."""
+    eye = np.eye(3)
+    for k in range(phi.shape[0]):
+        _exp_left(phi[k], eye, out[k])
+
+
+@_jit()
+def _log_batch(rot, out):
+    """Write the rotation vector of rot[k] into out[k] for (N, 3, 3) matrices."""
+    for k in range(rot.shape[0]):
+        _log(rot[k], out[k])
+
+
+def so3_exp(phi) -> np.ndarray:
+    """Return exp([phi]x) (..., 3, 3) for rotation vectors (..., 3), compiled (scipy's route)."""
+    phi = np.asarray(phi, dtype=float)
+    out = np.empty(phi.shape[:-1] + (3, 3))
+    _exp_batch(kernel_array(phi.reshape(-1, 3)), out.reshape(-1, 3, 3))
+    return out
+
+
+def so3_log(rot) -> np.ndarray:
+    """Return rotation vectors (..., 3), |phi| <= pi, of matrices (..., 3, 3), compiled."""
+    rot = np.asarray(rot, dtype=float)
+    out = np.empty(rot.shape[:-2] + (3,))
+    _log_batch(kernel_array(rot.reshape(-1, 3, 3)), out.reshape(-1, 3))
+    return out
 
 
 @_jit()
@@ -570,9 +604,11 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
                                      has_grav, up_g[kg], up_b[kg], gw[kg], ph_new, pg_new, rel,
                                      e6, jr)
         accept = cost_new <= cost
-        if not accept:
+        if not accept or it >= NEWTON_AFTER:
             # A rejected Gauss-Newton step: its quadratic model is poor here (the curved
             # valley of a weakly observed rotation), so this problem continues with Newton.
+            # So does one still running after NEWTON_AFTER steps: Gauss-Newton converges
+            # only linearly where the residuals' curvature is large against J^T W J.
             newton = True
         shs = 0.0
         gmax = 0.0

@@ -160,6 +160,17 @@ def mirror_pose(layout: Layout, position: np.ndarray, rotation: np.ndarray):
 def _mirror_pose(layout, t, c, free, tilt, level: Optional[np.ndarray] = None):
     """Return the pose whose tags are the mirror images of (t, c)'s about the anchor plane."""
     normal, centroid = layout.anchor_plane()
+    if len(free) == 6 and layout.checked_tags_coplanar():
+        # Flat tags: the mirror image is a rigid motion of the tag set, in closed form. With
+        # R = I - 2 n n^T (the anchor plane's reflection) and S = I - 2 m m^T (the tag
+        # plane's, body frame, through the tags' centroid p): C' = R C S (proper again) and
+        # t' = R t + R C (p - S p) + 2 (centroid . n) n.
+        m, p = layout.tag_plane()
+        refl = np.eye(3) - 2.0 * np.outer(normal, normal)
+        flip = np.eye(3) - 2.0 * np.outer(m, m)
+        rc = refl @ c
+        t_m = t @ refl.T + rc @ (p - flip @ p) + 2.0 * float(centroid @ normal) * normal
+        return t_m, rc @ flip
     host = t[:, None, :] + np.einsum('kab,mb->kma', c, layout.tags)
     off = (host - centroid) @ normal
     mirrored = host - 2.0 * off[..., None] * normal

@@ -53,22 +53,22 @@ def layout_twin_exact(layout: Layout) -> bool:
     Coplanar anchors reflect the tags about their plane; the reflection of a flat tag set is
     the same set turned (a rigid motion), so the twin is exact and no data can tell it apart.
     """
-    cache = layout._index
-    if 'twin_exact' not in cache:
-        cache['twin_exact'] = bool(layout.checked_coplanar() and layout.tags_coplanar())
-    return cache['twin_exact']
+    return bool(layout.checked_coplanar() and layout.checked_tags_coplanar())
 
 
 def _height_held_basis(layout: Layout, k: int) -> np.ndarray:
     """Return (K, 6, 5): every direction but translation across the anchors' plane."""
-    normal, _ = layout.anchor_plane()
-    e1 = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(normal, e1)
-    b = np.zeros((6, 5))
-    b[:3, 0], b[:3, 1] = e1, e2
-    b[3:, 2:] = np.eye(3)
-    return np.broadcast_to(b, (k, 6, 5)).copy()
+    cache = layout._index
+    if 'height_held' not in cache:
+        normal, _ = layout.anchor_plane()
+        e1 = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(normal, e1)
+        b = np.zeros((6, 5))
+        b[:3, 0], b[:3, 1] = e1, e2
+        b[3:, 2:] = np.eye(3)
+        cache['height_held'] = b
+    return np.repeat(cache['height_held'][None], k, 0)
 
 
 def _half_space_mask(layout, pos_s, half_space):
