@@ -13,9 +13,34 @@ import numpy as np
 
 from uwb_relpose import geometry
 from uwb_relpose.lm_kernel import (FTOL, GTOL, LAMBDA_INIT, LAMBDA_MAX, MAX_ITERATIONS,
-                                   STATUS_CONVERGED, STATUS_MAX_ITER, STATUS_STALLED, STEP_TOL)
+                                   NEWTON_AFTER, ORBIT_MAX_STEP, STATUS_CONVERGED,
+                                   STATUS_MAX_ITER, STATUS_STALLED, STEP_TOL)
 from uwb_relpose.model import ranges_and_jacobian
 from uwb_relpose.solver import Priors
+
+
+def _retract(t, c, full, center, straight):
+    """
+    Return the poses reached by steps full = (dt, dtheta) (K, 6) from (t, c).
+
+    6-DOF: along the orbit about the host array's centre (distance change, turn about the
+    centre, the rest of the rotation), straight where the turn exceeds ORBIT_MAX_STEP; 4-DOF
+    straight (t + dt, exp(dtheta) C). The kernel's _retract, in whole-array form.
+    """
+    t_s, c_s = t + full[:, :3], geometry.so3_exp(full[:, 3:]) @ c
+    if straight:
+        return t_s, c_s
+    v = t - center
+    rho2 = np.sum(v * v, -1)
+    with np.errstate(divide='ignore', invalid='ignore'):
+        turn = np.cross(v, full[:, :3]) / rho2[:, None]
+        grow = 1.0 + np.sum(v * full[:, :3], -1) / rho2
+    orbit = (rho2 > 0.0) & (np.linalg.norm(turn, axis=-1) <= ORBIT_MAX_STEP)
+    turn = np.where(orbit[:, None], turn, 0.0)
+    ra = geometry.so3_exp(turn)
+    t_o = center + np.where(orbit, grow, 1.0)[:, None] * np.einsum('kab,kb->ka', ra, v)
+    c_o = ra @ geometry.so3_exp(full[:, 3:] - turn) @ c
+    return np.where(orbit[:, None], t_o, t_s), np.where(orbit[:, None, None], c_o, c_s)
 
 
 def _loss(r2: np.ndarray, loss: str, scale: float):
@@ -171,13 +196,13 @@ def levenberg_marquardt(tags: np.ndarray, anchors: np.ndarray, d: np.ndarray, sw
         damped = h_use + (lam[:, None] * diag)[..., None] * eye
         step = np.linalg.solve(damped, g[..., None])[..., 0]
         full = step if all_free else np.einsum('kap,kp->ka', bk, step)
-        t_new = t + full[:, :3]
-        c_new = geometry.so3_exp(full[:, 3:]) @ c
+        t_new, c_new = _retract(t, c, full, anchors.mean(0), not all_free)
         cost_new, r_new, wr_new, jac_new, e_new, f_new = evaluate(dk, swk, t_new, c_new, pk)
         accept = cost_new <= cost
         # A rejected Gauss-Newton step means its quadratic model is poor here (the curved
-        # valley of a weakly observed rotation): that problem continues with Newton steps.
-        newton |= ~accept
+        # valley of a weakly observed rotation): that problem continues with Newton steps, as
+        # does one still running after NEWTON_AFTER steps.
+        newton |= ~accept | (it >= NEWTON_AFTER)
         # Stopping tests on the step just tried.
         conv = ((np.einsum('ki,kij,kj->k', step, h, step) <= STEP_TOL * STEP_TOL)
                 | (accept & (cost - cost_new <= FTOL * cost))

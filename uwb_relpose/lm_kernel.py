@@ -34,9 +34,12 @@ GTOL = 1e-10
 MAX_ITERATIONS = 100
 LAMBDA_INIT = 1e-3
 LAMBDA_MAX = 1e12
-# Gauss-Newton steps for at most this many iterations, Newton's (where its Hessian is
-# positive definite) after them.
-NEWTON_AFTER = 4
+# Gauss-Newton steps for at most this many iterations; Newton's after them (where its
+# Hessian is positive definite), as after a rejected step.
+NEWTON_AFTER = 5
+# A step whose turn about the host array's centre exceeds this (rad) is taken straight (see
+# _retract): near the centre the turn of a small displacement is no longer small.
+ORBIT_MAX_STEP = 0.5
 STATUS_CONVERGED = 0
 STATUS_MAX_ITER = 1
 STATUS_STALLED = 2
@@ -471,6 +474,48 @@ def _reduce(full, bas, use_basis, p, out, tmp):
             out[i, k] = s
 
 
+@_jit()
+def _retract(t, c, full, center, straight, t_new, c_new, turn, ra, tmp):
+    """
+    Write the pose reached by the step full = (dt, dtheta) from (t, c) into (t_new, c_new).
+
+    6-DOF steps move along the orbit about the host array's centre: the step is split into a
+    change of distance s = u.dt, a turn a = v x dt / |v|^2 about the centre (v = t - centre;
+    a x v is the across part of dt) and the rest of the rotation psi = dtheta - a, then
+    t_new = centre + exp(a) v (1 + s/|v|) and C_new = exp(a) exp(psi) C. To first order this
+    is the straight step t + dt, exp(dtheta) C; beyond it, it follows the valley of two small
+    arrays' ranges, which is an arc about the host (the tracked robot turning with its
+    bearing) that straight steps cut across and then crawl back along. Straight steps in
+    4-DOF (straight=True: the tilt is held, the turn would change it) and where the turn
+    would exceed ORBIT_MAX_STEP (near the centre). turn (3,), ra, tmp (3, 3) are scratch.
+    """
+    v0, v1, v2 = t[0] - center[0], t[1] - center[1], t[2] - center[2]
+    rho2 = v0 * v0 + v1 * v1 + v2 * v2
+    if not straight and rho2 > 0.0:
+        turn[0] = (v1 * full[2] - v2 * full[1]) / rho2
+        turn[1] = (v2 * full[0] - v0 * full[2]) / rho2
+        turn[2] = (v0 * full[1] - v1 * full[0]) / rho2
+        size = math.sqrt(turn[0] * turn[0] + turn[1] * turn[1] + turn[2] * turn[2])
+        if size <= ORBIT_MAX_STEP:
+            grow = 1.0 + (v0 * full[0] + v1 * full[1] + v2 * full[2]) / rho2
+            for a in range(3):
+                for b in range(3):
+                    tmp[a, b] = 1.0 if a == b else 0.0
+            _exp_left(turn[:3], tmp, ra)
+            for a in range(3):
+                t_new[a] = center[a] + grow * (ra[a, 0] * v0 + ra[a, 1] * v1 + ra[a, 2] * v2)
+                turn[a] = full[3 + a] - turn[a]
+            _exp_left(turn[:3], c, tmp)
+            for a in range(3):
+                for b in range(3):
+                    c_new[a, b] = ra[a, 0] * tmp[0, b] + ra[a, 1] * tmp[1, b] + \
+                        ra[a, 2] * tmp[2, b]
+            return
+    for a in range(3):
+        t_new[a] = t[a] + full[a]
+    _exp_left(full[3:], c, c_new)
+
+
 # ----------------------------------------------------------------------------- one problem
 @_jit()
 def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale, has_pose,
@@ -502,6 +547,10 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
     c, c_new, rel, jr, sq = ws33[0], ws33[1], ws33[2], ws33[3], ws33[4]
     t[:3] = pos[kk]
     c[:, :] = rot[kk]
+    center = np.zeros(3)
+    for j in range(n):
+        for a in range(3):
+            center[a] += anchors[j, a] / n
 
     cost = _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr, wc)
     if has_prior:
@@ -594,9 +643,7 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
                 full[a] = acc
         else:
             full[:] = step
-        for a in range(3):
-            t_new[a] = t[a] + full[a]
-        _exp_left(full[3:], c, c_new)
+        _retract(t, c, full, center, use_basis, t_new, c_new, e6, rel, jr)
         cost_new = _evaluate(tags, anchors, dk, swk, t_new, c_new, loss, scale, q_new, f_new,
                              jac_new, r_new, wr_new, wc_new)
         if has_prior:
@@ -608,7 +655,8 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
             # A rejected Gauss-Newton step: its quadratic model is poor here (the curved
             # valley of a weakly observed rotation), so this problem continues with Newton.
             # So does one still running after NEWTON_AFTER steps: Gauss-Newton converges
-            # only linearly where the residuals' curvature is large against J^T W J.
+            # only linearly where the residuals' curvature is large against J^T W J, and
+            # crawls along such a valley without a step ever being rejected.
             newton = True
         shs = 0.0
         gmax = 0.0

@@ -442,10 +442,13 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
                 alts[kk] = [{'position': pos_s[kk, j], 'rotation': rot_s[kk, j],
                              'cost': float(cost_s[kk, j])} for j in tw]
             covs = tw_cov[at:at + len(tw)]
-            # A twin without a finite covariance of its own (unobservable there) borrows the
-            # best's: its offset still enters, which is what keeps the bound honest.
-            covs = np.where(np.isfinite(covs).all((-1, -2))[:, None, None], covs, cov[kk])
             if np.all(np.isfinite(cov[kk])):
+                # A twin without a finite covariance of its own (unobservable there), or one
+                # merged with the best (twins.merged), borrows the best's: its offset still
+                # enters, which is what keeps the bound honest.
+                own = np.isfinite(covs).all((-1, -2)) & ~twins.merged(
+                    cov[kk], twins.twin_offsets(pos_s[kk], rot_s[kk], best[kk], tw))
+                covs = np.where(own[:, None, None], covs, cov[kk])
                 cov[kk] = _mixture_covariance(pos_s[kk], rot_s[kk], cost_s[kk], best[kk], tw,
                                               cov[kk], covs)
             at += len(tw)

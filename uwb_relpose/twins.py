@@ -129,6 +129,26 @@ def _distinct(pos, rot, idx):
     return np.array(keep, int)
 
 
+def twin_offsets(pos, rot, best, idx) -> np.ndarray:
+    """Return the offsets (len(idx), 6) of hypotheses idx from the best: position, left rotation."""
+    return np.concatenate([pos[idx] - pos[best], geometry.so3_log(rot[idx] @ rot[best].T)], -1)
+
+
+def merged(cov, off) -> np.ndarray:
+    """
+    Return True per offset (S, 6) inside the best's own 1-sigma ellipsoid of cov (6, 6).
+
+    Such a twin is the same minimum as far as the data can tell (twins merging near the
+    anchors' plane): the local curvature a few millimetres along a flat valley says nothing
+    the best's covariance does not, so in the mixture it takes the best's covariance (its
+    offset still enters).
+    """
+    try:
+        return np.einsum('si,si->s', off, np.linalg.solve(cov, off.T).T) <= 1.0
+    except np.linalg.LinAlgError:
+        return np.zeros(len(off), bool)
+
+
 def _mixture_covariance(pos, rot, cost, best, twins, cov, twin_covs):
     """
     Return the covariance about the best minimum of the mixture of it and its twins.
@@ -141,7 +161,7 @@ def _mixture_covariance(pos, rot, cost, best, twins, cov, twin_covs):
     idx = np.concatenate([[best], twins])
     w = np.exp(-0.5 * (cost[idx] - cost[best]))
     w = w / w.sum()
-    off = np.concatenate([pos[idx] - pos[best], geometry.so3_log(rot[idx] @ rot[best].T)], -1)
+    off = twin_offsets(pos, rot, best, idx)
     covs = np.concatenate([cov[None], twin_covs], 0)
     return np.einsum('k,kij->ij', w, covs) + np.einsum('k,ki,kj->ij', w, off, off)
 
