@@ -26,9 +26,9 @@ def _reduce(h: np.ndarray, basis: np.ndarray) -> np.ndarray:
 
 
 def pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
-                     bias_sd: Optional[np.ndarray] = None, tilt_sd: Optional[float] = None,
-                     unobs_var: Optional[float] = None, pose: Optional[tuple] = None,
-                     curvature: Optional[np.ndarray] = None):
+                    bias_sd: Optional[np.ndarray] = None, tilt_sd: Optional[float] = None,
+                    unobs_var: Optional[float] = None, pose: Optional[tuple] = None,
+                    curvature: Optional[np.ndarray] = None):
     """
     Return (pure CRLB (K, 6, 6), published covariance (K, 6, 6), direction texts per K).
 
@@ -95,8 +95,8 @@ def pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
         ok = ~bad.any(-1)
         if ok.any():
             cov[ok] = averaged_bound(cov[ok], gain[ok], sw[ok], info_prior if info_prior is
-                                      None else info_prior[ok], pose[0][ok], pose[1][ok],
-                                      pose[3], pose[4])
+                                     None else info_prior[ok], pose[0][ok], pose[1][ok],
+                                     pose[3], pose[4])
             cov[ok] = orbit_covariance(cov[ok], pose[0][ok], pose[1][ok], pose[2])
     texts = [[] for _ in range(k)]
     names = AXIS_NAMES
@@ -125,7 +125,7 @@ def pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
 
 
 def orbit_covariance(cov: np.ndarray, pos: np.ndarray, rot: np.ndarray,
-                      center: np.ndarray) -> np.ndarray:
+                     center: np.ndarray) -> np.ndarray:
     """
     Return the second moment about the estimate of an error Gaussian in the orbit chart.
 
@@ -185,8 +185,8 @@ def orbit_covariance(cov: np.ndarray, pos: np.ndarray, rot: np.ndarray,
 
 
 def averaged_bound(cov: np.ndarray, crlb: np.ndarray, sw: np.ndarray,
-                    info_prior: Optional[np.ndarray], pos: np.ndarray, rot: np.ndarray,
-                    tags: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+                   info_prior: Optional[np.ndarray], pos: np.ndarray, rot: np.ndarray,
+                   tags: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     """
     Return cov plus what the CRLB averaged over the estimate's uncertainty exceeds it by.
 

@@ -17,6 +17,9 @@ from uwb_relpose.recording import (gravity_as_imu, PriorRecording, RangeRecordin
 ROOT = Path(__file__).resolve().parents[1]
 LAYOUT_FILE = ROOT / 'config/layout.yaml'
 S = 1_000_000_000
+# The largest final step the LM may or may not take (STEP_TOL = 1e-4 sigma; sigma of these
+# fits is centimetres): fits whose inputs differ by rounding agree to this, in m and rad.
+FINAL_STEP = 1e-5
 
 pytest.importorskip('rosbags', reason='rosbag2 support needs pip install rosbags '
                     '(tools/requirements-venv.txt installs it)')
@@ -69,7 +72,11 @@ def test_a_simulated_bag_gives_the_figures_of_its_csv_twin_in_evaluate_and_calib
     assert code == 0, err
     assert '2400 ranges and 200 gravity rows' in bag_out and 'NEES' in bag_out
     assert summary_figures(bag_out) == summary_figures(csv_out)
-    assert (tmp / 'bag_epochs.csv').read_text() == (tmp / 'csv_epochs.csv').read_text()
+    # The gravity of the two differs by rounding (see the next test): the epoch files agree
+    # to the final sub-STEP_TOL step that rounding can decide.
+    a, b = (np.genfromtxt(tmp / f, delimiter=',', skip_header=1)
+            for f in ('bag_epochs.csv', 'csv_epochs.csv'))
+    assert a.shape == b.shape and np.allclose(a, b, rtol=0, atol=FINAL_STEP, equal_nan=True)
 
     code, bag_cal, err = run_cli(capsys, calibrate, '--layout', LAYOUT_FILE, '--bag',
                                  tmp / 'bag', '--out', tmp / 'bag_cal.yaml')
@@ -103,8 +110,9 @@ def test_bag_poses_are_bit_identical_to_the_csv_twin_through_the_library(sim_ses
     assert len(from_bag) == 200 and from_bag.tracker.last_priors == 'gravity'
     assert np.array_equal(from_bag.stamp_ns, from_csv.stamp_ns)
     # The gravity CSV holds unit directions, the bag 9.80665 * that direction: the low-pass
-    # of the two differs by rounding (~1e-16), which moves the fit by far less than 1e-9.
-    assert np.allclose(from_bag.position, from_csv.position, rtol=0, atol=1e-9)
+    # of the two differs by rounding (~1e-16). That can decide whether a final step below the
+    # LM's STEP_TOL is taken, so the fits agree to such a step (FINAL_STEP), not to the bit.
+    assert np.allclose(from_bag.position, from_csv.position, rtol=0, atol=FINAL_STEP)
     # Without gravity both give the estimator the very same bits.
     a = evaluate.run_tracker(layout, session.ranges)
     b = evaluate.run_tracker(layout, read_ranges_csv(csv / 'ranges.csv'))

@@ -179,35 +179,35 @@ def _eigh(a, n):
     f = 0.0
     tst1 = 0.0
     eps = 2.0 ** -52
-    for l in range(n):
-        tst1 = max(tst1, abs(d[l]) + abs(e[l]))
-        m = l
+    for lo in range(n):
+        tst1 = max(tst1, abs(d[lo]) + abs(e[lo]))
+        m = lo
         while m < n - 1:
             if abs(e[m]) <= eps * tst1:
                 break
             m += 1
-        if m > l:
+        if m > lo:
             for it in range(100):
-                g = d[l]
-                p = (d[l + 1] - g) / (2.0 * e[l])
+                g = d[lo]
+                p = (d[lo + 1] - g) / (2.0 * e[lo])
                 r = math.hypot(p, 1.0)
                 if p < 0:
                     r = -r
-                d[l] = e[l] / (p + r)
-                d[l + 1] = e[l] * (p + r)
-                dl1 = d[l + 1]
-                h = g - d[l]
-                for i in range(l + 2, n):
+                d[lo] = e[lo] / (p + r)
+                d[lo + 1] = e[lo] * (p + r)
+                dl1 = d[lo + 1]
+                h = g - d[lo]
+                for i in range(lo + 2, n):
                     d[i] -= h
                 f += h
                 p = d[m]
                 c = 1.0
                 c2 = c
                 c3 = c
-                el1 = e[l + 1]
+                el1 = e[lo + 1]
                 s = 0.0
                 s2 = 0.0
-                for i in range(m - 1, l - 1, -1):
+                for i in range(m - 1, lo - 1, -1):
                     c3 = c2
                     c2 = c
                     s2 = s
@@ -223,13 +223,13 @@ def _eigh(a, n):
                         h = v[k, i + 1]
                         v[k, i + 1] = s * v[k, i] + c * h
                         v[k, i] = c * v[k, i] - s * h
-                p = -s * s2 * c3 * el1 * e[l] / dl1
-                e[l] = s * p
-                d[l] = c * p
-                if not abs(e[l]) > eps * tst1:
+                p = -s * s2 * c3 * el1 * e[lo] / dl1
+                e[lo] = s * p
+                d[lo] = c * p
+                if not abs(e[lo]) > eps * tst1:
                     break
-        d[l] = d[l] + f
-        e[l] = 0.0
+        d[lo] = d[lo] + f
+        e[lo] = 0.0
     for i in range(n - 1):
         k = i
         p = d[i]

@@ -322,11 +322,16 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
 
     ar = np.arange(k)
     warm = initial is not None
+    # Flat tags over flat anchors in 6-DOF: the mirror twin of a solution fits exactly as
+    # well (identical ranges), so stage 1 solves one start and takes the twin as the mirror
+    # image of its solution instead of solving it again.
+    copy_twin = mirror_always and dof == 6 and layout_twin_exact(layout)
     if not warm:
         # Stage 1: the multilateration start and, with coplanar anchors, its mirror twin.
         t0, c0 = _kabsch_starts(layout, d0, sw ** 2, free, tilt_k, level)
         first = 2 if mirror_always else 1
-        sols = _run_hypotheses(run, ar, t0[:, :first], c0[:, :first])
+        solved = 1 if copy_twin else first
+        sols = _run_hypotheses(run, ar, t0[:, :solved], c0[:, :solved])
         retry, t_more, c_more = ar, t0[:, first:], c0[:, first:]
     else:
         # Stage 1: the warm start (and, with coplanar anchors, its exact mirror twin, so the
@@ -335,10 +340,13 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         t0, c0 = _check_initial(initial, k)
         c0 = _project_yaw(c0, tilt_k, level) if dof == 4 else c0
         t0, c0 = t0[:, None], c0[:, None]
-        if mirror_always:
+        if mirror_always and not copy_twin:
             tm, cm = _mirror_pose(layout, t0[:, 0], c0[:, 0], free, tilt_k, level)
             t0, c0 = np.concatenate([t0, tm[:, None]], 1), np.concatenate([c0, cm[:, None]], 1)
         sols = _run_hypotheses(run, ar, t0, c0)
+    if copy_twin:
+        sols = _with_mirror_image(run, layout, sols, ar)
+    if warm:
         retry = _lost(sols, used, len(free))
         if retry.size:
             t_more, c_more = _kabsch_starts(layout, d0[retry], sw[retry] ** 2, free,
@@ -494,6 +502,21 @@ def _run_hypotheses(run, idx, t0, c0, cap: Optional[int] = None):
     args = (t0.reshape(-1, 3), c0.reshape(-1, 3, 3), np.repeat(idx, s))
     out = run(*args) if cap is None else run(*args, cap)
     return [a.reshape((len(idx), s) + a.shape[1:]) for a in out]
+
+
+def _with_mirror_image(run, layout, sols, idx):
+    """
+    Return one-hypothesis solutions (K, 1, ...) with the exact mirror image as a second.
+
+    The image of each solution about the anchors' plane (flat tags: a rigid motion, see
+    starts._mirror_pose) fits the ranges exactly as well; a zero-iteration run evaluates its
+    Jacobian and residuals there. It keeps the solution's status, and no iterations of its own.
+    """
+    tm, cm = _mirror_pose(layout, sols[0][:, 0], sols[1][:, 0], FREE_6DOF, None)
+    image = list(_run_hypotheses(run, idx, tm[:, None], cm[:, None], 0))
+    image[3] = np.zeros_like(sols[3])
+    image[4] = sols[4].copy()
+    return [np.concatenate([a, b], 1) for a, b in zip(sols, image)]
 
 
 def _best_cost(sols) -> np.ndarray:

@@ -130,7 +130,7 @@ def _distinct(pos, rot, idx):
 
 
 def twin_offsets(pos, rot, best, idx) -> np.ndarray:
-    """Return the offsets (len(idx), 6) of hypotheses idx from the best: position, left rotation."""
+    """Return the offsets (len(idx), 6) of hypotheses idx from the best (position, rotation)."""
     return np.concatenate([pos[idx] - pos[best], geometry.so3_log(rot[idx] @ rot[best].T)], -1)
 
 
