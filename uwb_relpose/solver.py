@@ -322,10 +322,11 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
 
     ar = np.arange(k)
     warm = initial is not None
-    # Flat tags over flat anchors in 6-DOF: the mirror twin of a solution fits exactly as
-    # well (identical ranges), so stage 1 solves one start and takes the twin as the mirror
-    # image of its solution instead of solving it again.
-    copy_twin = mirror_always and dof == 6 and layout_twin_exact(layout)
+    # Flat tags over flat anchors in 6-DOF without priors: the mirror twin of a solution fits
+    # exactly as well (identical ranges), so stage 1 solves one start and takes the twin as
+    # the mirror image of its solution instead of solving it again. A prior (gravity, an
+    # altitude) breaks the symmetry: then the twin is solved, and where it goes is evidence.
+    copy_twin = mirror_always and dof == 6 and priors is None and layout_twin_exact(layout)
     if not warm:
         # Stage 1: the multilateration start and, with coplanar anchors, its mirror twin.
         t0, c0 = _kabsch_starts(layout, d0, sw ** 2, free, tilt_k, level)
@@ -376,7 +377,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         # on that saddle. A start lifted off the plane descends to the minima on either side.
         normal, centroid = layout.anchor_plane()
         height = (pos_s[ar, best] - centroid) @ normal
-        flat = np.flatnonzero(np.abs(height) < 1e-3)
+        flat = np.flatnonzero(np.abs(height) < twins.ON_PLANE)
         if flat.size:
             lift = np.maximum(0.05 * np.linalg.norm(pos_s[flat, best[flat]] - centroid, axis=-1),
                               0.05)
@@ -450,13 +451,10 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
                 alts[kk] = [{'position': pos_s[kk, j], 'rotation': rot_s[kk, j],
                              'cost': float(cost_s[kk, j])} for j in tw]
             covs = tw_cov[at:at + len(tw)]
+            # A twin without a finite covariance of its own (unobservable there) borrows the
+            # best's: its offset still enters, which is what keeps the bound honest.
+            covs = np.where(np.isfinite(covs).all((-1, -2))[:, None, None], covs, cov[kk])
             if np.all(np.isfinite(cov[kk])):
-                # A twin without a finite covariance of its own (unobservable there), or one
-                # merged with the best (twins.merged), borrows the best's: its offset still
-                # enters, which is what keeps the bound honest.
-                own = np.isfinite(covs).all((-1, -2)) & ~twins.merged(
-                    cov[kk], twins.twin_offsets(pos_s[kk], rot_s[kk], best[kk], tw))
-                covs = np.where(own[:, None, None], covs, cov[kk])
                 cov[kk] = _mixture_covariance(pos_s[kk], rot_s[kk], cost_s[kk], best[kk], tw,
                                               cov[kk], covs)
             at += len(tw)

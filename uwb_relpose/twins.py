@@ -29,6 +29,11 @@ AMBIGUITY_CHI2 = 4.0
 MIRROR_CHI2 = 9.0
 
 
+# A minimum within this many metres of the anchors' plane sits on it (the solver lifts a
+# start off the plane when its best lands this close, see solver._solve).
+ON_PLANE = 1e-3
+
+
 # Anchors thinner than this fraction of their spread count as near-coplanar for half_space:
 # their mirror twin is then a separate minimum close in cost, which the choice of side rules
 # out; for anchors that span 3-D there is no twin and the "plane" is arbitrary.
@@ -107,9 +112,13 @@ def _twins(pos_s, rot_s, cost_s, best, jac_s, sw, strict: Optional[tuple] = None
     if strict is not None:
         # A minimum on the other side of the anchors' plane is the mirror twin: a separate
         # pose however near, which the published covariance must cover or a prior rule out.
+        # A minimum on the plane itself (within ON_PLANE) is its own mirror image: its
+        # neighbours are told apart by the ordinary test.
         normal, centroid = strict
-        side = np.sign((pos_s - centroid) @ normal)
-        other = side != side[ar, best][:, None]
+        height = (pos_s - centroid) @ normal
+        side = np.sign(np.where(np.abs(height) < ON_PLANE, 0.0, height))
+        side_best = side[ar, best][:, None]
+        other = (side != side_best) & (side != 0.0) & (side_best != 0.0)
         lim_p[other] = lim_r[other] = 1e-4
     distinct = (dpos > lim_p + 1e-6) | (drot > lim_r + 1e-6)
     band = np.full((k, s), AMBIGUITY_CHI2)
@@ -132,21 +141,6 @@ def _distinct(pos, rot, idx):
 def twin_offsets(pos, rot, best, idx) -> np.ndarray:
     """Return the offsets (len(idx), 6) of hypotheses idx from the best (position, rotation)."""
     return np.concatenate([pos[idx] - pos[best], geometry.so3_log(rot[idx] @ rot[best].T)], -1)
-
-
-def merged(cov, off) -> np.ndarray:
-    """
-    Return True per offset (S, 6) inside the best's own 1-sigma ellipsoid of cov (6, 6).
-
-    Such a twin is the same minimum as far as the data can tell (twins merging near the
-    anchors' plane): the local curvature a few millimetres along a flat valley says nothing
-    the best's covariance does not, so in the mixture it takes the best's covariance (its
-    offset still enters).
-    """
-    try:
-        return np.einsum('si,si->s', off, np.linalg.solve(cov, off.T).T) <= 1.0
-    except np.linalg.LinAlgError:
-        return np.zeros(len(off), bool)
 
 
 def _mixture_covariance(pos, rot, cost, best, twins, cov, twin_covs):
