@@ -16,11 +16,12 @@ the same warm start, one Pose3 with RangeFactorWithTransform3D per range (tag of
 body-to-sensor transform, anchors held fixed), Levenberg-Marquardt with GTSAM's defaults.
 Without the wheel that section is skipped with a note.
 
-The solver's LM is the compiled kernel (uwb_relpose.lm_kernel, numba): it is measured alone
-too (one problem, a batch serial and parallel), and its start-up in fresh processes: JIT
-compile on an empty cache, load from a warm cache, and a read-only install (the package on a
-read-only mount with no writable home, where the kernel falls back to a private temporary
-cache; needs `unshare`, i.e. root, else skipped with a note).
+The solver's arithmetic runs in two compiled kernels (numba: uwb_relpose.lm_kernel and
+covariance_kernel). The LM is measured alone too (one problem, a batch serial and parallel),
+and both kernels' start-up in fresh processes: JIT compile on an empty cache, load from a warm
+cache, and a read-only install (the package on a read-only mount with no writable home, where
+the kernels fall back to a private temporary cache; needs `unshare`, i.e. root, else skipped
+with a note).
 
     python benchmark/bench_core.py            # default run (about 2-4 minutes)
     python benchmark/bench_core.py --quick    # small sizes, a smoke test
@@ -331,21 +332,26 @@ KERNEL_STARTUP = """
 import sys, time
 t0 = time.perf_counter()
 import numpy as np
-from uwb_relpose import Layout, lm_kernel
+from uwb_relpose import estimate_pose_batch, Layout, solver
 t1 = time.perf_counter()
-lay = Layout.regular(2.5, 2.5)
-args = (lay.tags, lay.anchors, np.full((1, 3, 4), 10.0), np.full((1, 3, 4), 20.0),
-        np.array([[10.0, 0.0, 0.0]]), np.eye(3)[None])
-lm_kernel.levenberg_marquardt(*args, parallel=False)
+solver.warm_up()
 t2 = time.perf_counter()
 if sys.argv[1] == 'parallel':
-    lm_kernel.levenberg_marquardt(*args, parallel=True)
+    lay = Layout.regular(2.5, 2.5)
+    d = np.linalg.norm(lay.tags[:, None] + [10.0, 0.0, 0.0] - lay.anchors, axis=-1)
+    estimate_pose_batch(lay, np.repeat(d[None], 64, 0), 0.05,
+                        initial=(np.array([10.0, 0.0, 0.0]), np.eye(3)))
 print(t1 - t0, t2 - t1, time.perf_counter() - t2)
 """
 
 
 def kernel_startup(cache_dir, parallel=True):
-    """Return (import s, first serial call s, first parallel call s) in a fresh process."""
+    """
+    Return (import s, both kernels' serial warm-up s, their first parallel batch s).
+
+    Fresh process; the serial warm-up is solver.warm_up (what the estimator runs at start),
+    the parallel one a batch of 64 epochs (both kernels' threaded versions).
+    """
     env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
     out = subprocess.run([sys.executable, '-c', KERNEL_STARTUP,
                           'parallel' if parallel else 'serial'], capture_output=True,
@@ -431,7 +437,7 @@ def report_kernel(kf, single_warm):
     def us(s):
         return f'{1e6 * s:9.1f} us'
 
-    print('=== LM kernel alone (uwb_relpose.lm_kernel, numba), paper layout, warm '
+    print('=== compiled kernels (numba): the LM alone, paper layout, warm '
           '0.3 m/0.1 rad, set (b) ===')
     print(f'  K = 1:  {us(kf["k1_kernel"])} of the warm single estimate_pose\'s '
           f'{us(single_warm)} ({100 * kf["k1_kernel"] / single_warm:.0f}%; the rest is the '
@@ -440,9 +446,11 @@ def report_kernel(kf, single_warm):
     print(f'  K = {k:,} batch: serial {k / kf["kb_serial"]:10,.0f} solves/s   parallel '
           f'{k / kf["kb_parallel"]:10,.0f}/s ({kf["threads"]})')
     c, w = kf['cold'], kf['warm_cache']
-    print(f'  fresh process, empty NUMBA_CACHE_DIR: import {c[0]:.2f} s, JIT compile + first '
-          f'call serial {c[1]:.2f} s, parallel (opt-in) {c[2]:.2f} s')
-    print(f'  fresh process, warm cache:            import {w[0]:.2f} s, first call serial '
+    print('  start-up of both compiled kernels (LM and covariance; solver.warm_up, then a first '
+          'batch of 64 on the threads):')
+    print(f'  fresh process, empty NUMBA_CACHE_DIR: import {c[0]:.2f} s, JIT compile serial '
+          f'{c[1]:.2f} s, parallel (batches >= 64) {c[2]:.2f} s')
+    print(f'  fresh process, warm cache:            import {w[0]:.2f} s, load serial '
           f'{w[1]:.2f} s, parallel {w[2]:.2f} s')
     ro = kf['readonly']
     if isinstance(ro, str):
@@ -657,7 +665,7 @@ def figures_table(results, hexa, start, kf):
     rows.append(('hexagon Tracker epochs/s', '>= 1,000', f'{hexa["rate"]:,.1f}{gt}'))
     rows.append(('start-up: import + first solve', '<= 3 s (node)',
                  f'{start[0] + start[1]:.2f} s (process {start[2]:.2f} s)'))
-    rows.append(('LM kernel start-up, warm cache (import + call)', '<= 3 s (node)',
+    rows.append(('kernels start-up, warm cache (import + warm-up)', '<= 3 s (node)',
                  f'{kf["warm_cache"][0] + kf["warm_cache"][1]:.2f} s (cold cache: '
                  f'{kf["cold"][0] + kf["cold"][1]:.1f} s)'))
     width = max(len(r[0]) for r in rows)

@@ -10,6 +10,7 @@ and puts the answer together.
 """
 
 from dataclasses import dataclass, field
+import math
 from typing import Optional
 
 import numpy as np
@@ -35,6 +36,8 @@ from uwb_relpose.twins import (_distinct, _half_space_mask, _mixture_covariance,
 SCREEN_ITERATIONS = 25
 
 _EYE3 = np.eye(3)
+_NONE, _FIRST = np.zeros(0, int), np.zeros(1, int)     # epoch index lists (read only)
+_NONE.flags.writeable = _FIRST.flags.writeable = False
 
 
 @dataclass
@@ -280,7 +283,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     valid = np.isfinite(d)
     used = valid.reshape(k, -1).sum(-1)
     need = 6 if dof == 6 else 4
-    if np.any(used < need):
+    if used.min() < need:
         raise ValueError(f'ranges: {int(used.min())} usable ranges in an epoch, at least {need} '
                          f'are needed for {dof}-DOF; wait for more pairs')
     if sigma is None or isinstance(sigma, (str, bytes)):
@@ -298,7 +301,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         np.broadcast_to(np.asarray(carry_resolution, bool), (k,))
     d0 = np.where(valid, d, 0.0)
     free = FREE_6DOF if dof == 6 else FREE_4DOF
-    tilt_k = _check_tilt(tilt, k)
+    tilt_k = _check_tilt(tilt, k) if dof == 4 else None      # 6-DOF: no tilt is held
     basis = level = None
     if dof == 4:
         u = _check_up(up, k)
@@ -351,7 +354,8 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         retry = _lost(sols, used, len(free))
         if retry.size:
             t_more, c_more = _kabsch_starts(layout, d0[retry], sw[retry] ** 2, free,
-                                            tilt_k[retry], None if level is None else
+                                            None if tilt_k is None else tilt_k[retry],
+                                            None if level is None else
                                             level[retry])
     # Stage 2: the other hypotheses, screened (see SCREEN_ITERATIONS).
     if retry.size and t_more.shape[1]:
@@ -544,7 +548,11 @@ def _screen_hypotheses(run, idx, t0, c0, reference):
     return sols
 
 
-def _fit_plausible(cost, used, p, z=3.72):
+# The upper standard-normal point of the warm fit's plausibility test (1e-4, see _fit_plausible).
+PLAUSIBLE_Z = 3.72
+
+
+def _fit_plausible(cost, used, p, z=PLAUSIBLE_Z):
     """
     Return True where a chi-square fit cost is below its upper z-quantile (Wilson-Hilferty).
 
@@ -560,7 +568,9 @@ def _fit_plausible(cost, used, p, z=3.72):
 def _lost(sols, used, p) -> np.ndarray:
     """Return the epochs whose best converged fit is implausible (see _fit_plausible)."""
     if len(used) == 1 and sols[2].shape[1] == 1:        # one epoch, one start: scalar maths
-        lost = sols[4][0, 0] != STATUS_CONVERGED or not \
-            _fit_plausible(float(sols[2][0, 0]), int(used[0]), p)
-        return np.flatnonzero([lost])
+        dof = max(int(used[0]) - p, 1)
+        a = 2.0 / (9.0 * dof)
+        fits = sols[4][0, 0] == STATUS_CONVERGED and \
+            float(sols[2][0, 0]) <= dof * (1.0 - a + PLAUSIBLE_Z * math.sqrt(a)) ** 3
+        return _NONE if fits else _FIRST
     return np.flatnonzero(~_fit_plausible(_best_cost(sols), used, p))
