@@ -128,9 +128,16 @@ def run(args, install: Path, fleet: bool) -> dict:
         t = time.perf_counter()
         if not first_pose:
             first_pose.append(t - t_start)
-        key = (name, nc.to_nanoseconds(msg.header.stamp))
-        if key in sent_at:
-            latencies.append(t - sent_at.pop(key))
+        # The pose is stamped with its ranges' mean time. An epoch that lost a range at the
+        # start straddles two bursts ever after (the ranges of one burst, the rest of the
+        # next: all_pairs completes it when every pair is new), so its stamp lies between
+        # them: the burst that completed it is the first one sent at or after that stamp.
+        stamp = nc.to_nanoseconds(msg.header.stamp)
+        sent = [st for (n, st) in sent_at if n == name and st >= stamp]
+        if sent:
+            latencies.append(t - sent_at[(name, min(sent))])
+            for key in [k for k in sent_at if k[0] == name and k[1] <= min(sent)]:
+                del sent_at[key]
         received[name] += 1
 
     for name in names:

@@ -274,7 +274,7 @@ class EstimatorNode(Node):
         first = self.fleet.robots[0].layout
         self.get_logger().info(
             f'{robots}{first.m} tags x {first.n} anchors, {config.dof}-DOF, '
-            f'epoch mode {p["epoch_mode"]}, loss {config.loss}; LM kernel ready in '
+            f'epoch mode {p["epoch_mode"]}, loss {config.loss}; compiled kernels ready in '
             f'{self.kernel_ready_s:.2f} s')
 
     # The first robot's state (the only robot of the single-robot layout).

@@ -213,8 +213,17 @@ def decide(layout: Layout, pos_s, rot_s, cost_s, conv_s, jac_s, sw, best, allowe
         return best, np.zeros((k, 1), bool), [''] * k          # one minimum: nothing to decide
     ar = np.arange(k)
     exact = apart is not None
-    twin, close = _twins(pos_s, rot_s, cost_s, best, jac_s, sw,
-                         strict=layout.anchor_plane() if mirror_always else None)
+    # Only epochs with a converged minimum besides the best can have a twin (the others hold
+    # unconverged copies): the masks are computed for those alone.
+    others = conv_s.copy()
+    others[ar, best] = False
+    rows = np.flatnonzero(others.any(1))
+    twin, close = np.zeros(cost_s.shape, bool), np.zeros(cost_s.shape, bool)
+    close[ar, best] = True                                 # the best is within its own band
+    if rows.size:
+        twin[rows], close[rows] = _twins(pos_s[rows], rot_s[rows], cost_s[rows], best[rows],
+                                         jac_s[rows], sw[rows], strict=layout.anchor_plane()
+                                         if mirror_always else None)
     twin &= conv_s
     cand = twin & close
     resolution = [''] * k
