@@ -313,3 +313,10 @@ def test_warm_up_leaves_the_serial_kernel_compiled_for_the_one_signature_calls_u
                                   lm_kernel.free_basis(solver.FREE_4DOF, 2), 'huber', 1.345,
                                   priors_for(2, pos, rot, 9))
     assert len(lm_kernel._lm_range.signatures) == 1
+    # solver.warm_up readies every compiled function a node calls, each with one signature.
+    solver.warm_up()
+    from uwb_relpose import covariance_kernel, geometry
+    geometry.so3_log(geometry.so3_exp(np.ones((4, 2, 3))))
+    for fn in (lm_kernel._exp_batch, lm_kernel._log_batch, lm_kernel._rotation_checks,
+               lm_kernel._curvature_batch, covariance_kernel._epoch_range):
+        assert len(fn.signatures) == 1, fn

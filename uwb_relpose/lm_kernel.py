@@ -837,8 +837,9 @@ def warm_up() -> float:
     Compile (or load from the cache) the serial kernel; return the seconds it took.
 
     Every call of levenberg_marquardt uses one signature (absent basis and priors are passed
-    as dummy arrays of the same types), so one tiny solve readies it for all of them: run it
-    at start-up or after installing, not inside the first epoch.
+    as dummy arrays of the same types), so one tiny solve readies it for all of them, and one
+    call each readies the SO(3) maps and rotation checks: run it at start-up or after
+    installing, not inside the first epoch.
     """
     import time
     start = time.perf_counter()
@@ -848,4 +849,7 @@ def warm_up() -> float:
     pos, rot = np.array([[10.0, 0.0, 0.0]]), np.eye(3)[None]
     out = levenberg_marquardt(tags, anchors, d, np.ones_like(d), pos, rot)
     residual_curvature(tags, rot, d, out[5], out[6], np.ones_like(d))
+    # The SO(3) maps and the rotation checks every node uses (geometry calls them).
+    so3_log(so3_exp(np.zeros((1, 3))))
+    rotation_checks(rot)
     return time.perf_counter() - start
