@@ -182,6 +182,32 @@ def test_uninformed_starts_far_from_the_solution_agree():
     assert n_off <= 0.25 * 40
 
 
+def test_steps_near_the_host_centre_agree_where_the_orbit_turn_is_refused():
+    # Robots 0.2-1 m from the anchors' centre, starts 0.6 m off: many steps would turn more
+    # than ORBIT_MAX_STEP about the centre and are taken straight instead.
+    layout = LAYOUTS['paper']
+    rng = np.random.default_rng(17)
+    k = 30
+    center = layout.anchors.mean(0)
+    pos = center + _unit(rng.normal(size=(k, 3))) * rng.uniform(0.2, 1.0, (k, 1))
+    rot = geometry.so3_exp(rng.normal(size=(k, 3)))
+    d = predict_ranges(layout.tags, layout.anchors, pos, rot) + rng.normal(size=(k, 3, 4)) * SIGMA
+    sw = np.full(d.shape, 1.0 / SIGMA)
+    pos0 = pos + _unit(rng.normal(size=(k, 3))) * 0.6
+    rot0 = geometry.so3_exp(rng.normal(size=(k, 3)) * 0.2) @ rot
+    # The case is what it claims: first steps whose turn exceeds the limit.
+    v = pos0 - center
+    assert np.mean(np.linalg.norm(np.cross(v, pos - pos0), axis=-1)
+                   / np.sum(v * v, -1) > lm_kernel.ORBIT_MAX_STEP) > 0.2
+    args = (layout.tags, layout.anchors, d, sw, pos0, rot0)
+    assert_same(lm_kernel.levenberg_marquardt(*args), lm_reference.levenberg_marquardt(*args),
+                'near the centre', sw, check_share=False)
+
+
+def _unit(v):
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
 def test_residual_curvature_matches_the_numpy_one():
     layout = LAYOUTS['hexagon']
     d, sw, pos0, rot0, _, _ = problems(layout, 5, 3, missing=0.2)
