@@ -695,6 +695,10 @@ def _epochs_parallel(chunks, jac, sw, basis, use_basis, has_prior, prior, has_bi
     return flagged
 
 
+# Stand-ins for absent arguments (never written): one argument type for every call.
+_DUMMY3, _DUMMY6, _DUMMY_POINTS = np.zeros((1, 3, 3)), np.zeros((1, 6, 6)), np.zeros((1, 3))
+
+
 def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
                     info_prior: Optional[np.ndarray] = None,
                     bias_sd: Optional[np.ndarray] = None, tilt_sd: Optional[float] = None,
@@ -715,16 +719,16 @@ def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
     """
     jac, sw = _f64(jac), _f64(sw)
     k = len(sw)
-    dummy3, dummy6 = np.zeros((1, 3, 3)), np.zeros((1, 6, 6))
+    dummy3, dummy6 = _DUMMY3, _DUMMY6
     use_basis = basis is not None
     has_curv = curvature is not None and not use_basis
     has_pose = pose is not None
-    tags = _f64(curvature[0] if has_curv else pose[3] if has_pose else np.zeros((1, 3)))
+    tags = _f64(curvature[0] if has_curv else pose[3] if has_pose else _DUMMY_POINTS)
     res, d0, rot = (_f64(a) for a in curvature[1:]) if has_curv else (sw, sw, dummy3)
     if has_pose:
         pos, rot, center, anchors = _f64(pose[0]), _f64(pose[1]), _f64(pose[2]), _f64(pose[4])
     else:
-        pos, center, anchors = np.zeros((1, 3)), np.zeros(3), np.zeros((1, 3))
+        pos, center, anchors = _DUMMY_POINTS, _DUMMY_POINTS[0], _DUMMY_POINTS
     out = (np.empty((k, 6, 6)), np.empty((k, 6, 6)), np.zeros((k, 6), np.bool_),
            np.empty((k, 6, 6)), np.zeros(k, np.bool_))
     args = (jac, sw, _f64(basis) if use_basis else dummy6, use_basis, info_prior is not None,

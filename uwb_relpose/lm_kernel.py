@@ -768,7 +768,7 @@ def use_parallel(k: int, parallel: Optional[bool]) -> bool:
     """Return whether a batch of k problems runs on numba's threads (None: by its size)."""
     if parallel is None:
         parallel = k >= PARALLEL_MIN_PROBLEMS
-    return bool(parallel) and numba.get_num_threads() > 1
+    return bool(parallel) and k > 1 and numba.get_num_threads() > 1
 
 
 def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis: Optional[np.ndarray] = None,

@@ -258,7 +258,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         raise ValueError(f'dof: must be 6 or 4 (x, y, z, yaw), got {dof!r}')
     if loss not in ('linear', 'huber', 'cauchy'):
         raise ValueError(f"loss: must be 'linear', 'huber' or 'cauchy', got {loss!r}")
-    if not np.isfinite(loss_scale) or loss_scale <= 0.0:
+    if not math.isfinite(loss_scale) or loss_scale <= 0.0:
         raise ValueError(f'loss_scale: must be a positive number of sigmas, got {loss_scale!r}')
     if half_space not in HALF_SPACES:
         raise ValueError(f'half_space: must be one of {HALF_SPACES}, got {half_space!r}')
@@ -266,11 +266,11 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         raise ValueError(f'half_space: {half_space!r} needs (near-)coplanar anchors, whose '
                          'mirror twin it rules out; these anchors span 3-D, so there is no '
                          "twin and no plane to choose a side of: use 'auto'")
-    if unobservable_variance is not None and not (np.isfinite(unobservable_variance)
+    if unobservable_variance is not None and not (math.isfinite(unobservable_variance)
                                                   and unobservable_variance > 0.0):
         raise ValueError('unobservable_variance: must be a positive variance (m^2 / rad^2) or '
                          f'None, got {unobservable_variance!r}')
-    if not (np.isfinite(tilt_sigma) and tilt_sigma >= 0.0):
+    if not (math.isfinite(tilt_sigma) and tilt_sigma >= 0.0):
         raise ValueError(f'tilt_sigma: must be a std in radians >= 0, got {tilt_sigma!r}')
     if dof == 6 and (tilt is not None or tilt_sigma != 0.0):
         raise ValueError('tilt/tilt_sigma: the held roll and pitch are only used in 4-DOF mode '
@@ -291,7 +291,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
                          f'{sigma!r}')
     if isinstance(sigma, (int, float)) or np.ndim(sigma) == 0:
         sigma = float(sigma)
-        if not np.isfinite(sigma) or sigma <= 0.0:
+        if not math.isfinite(sigma) or sigma <= 0.0:
             raise ValueError(f'sigma: must be a positive finite number of metres, got {sigma!r}')
         sw = valid * (1.0 / sigma)
     else:
