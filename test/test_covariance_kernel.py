@@ -187,3 +187,15 @@ def test_parallel_kernel_gives_the_serial_answers():
     for a, b in zip(serial[:2], threaded[:2]):
         assert np.array_equal(a, b)
     assert serial[-1] == threaded[-1]
+
+
+def test_a_pose_at_the_host_centre_gets_a_covariance_not_an_error():
+    """The orbit chart has no bearing at the host array's centre: the term is skipped there."""
+    layout = LAYOUTS['paper']
+    center = layout.anchors.mean(0)
+    pos, rot = center[None].copy(), np.eye(3)[None]
+    _, jac = ranges_and_jacobian(layout.tags, layout.anchors, pos, rot)
+    sw = np.full(jac.shape[:-1], 20.0)
+    crlb, cov, texts = _pose_covariance(jac, sw, None, np.eye(6)[None] * 1e-2,
+                                        pose=(pos, rot, center, layout.tags, layout.anchors))
+    assert np.all(np.isfinite(cov)) and np.all(np.linalg.eigvalsh(cov - crlb) > -1e-12)

@@ -24,11 +24,14 @@ from numba import prange
 import numpy as np
 
 from uwb_relpose.crlb import UNOBSERVABLE_RCOND
-from uwb_relpose.lm_kernel import (_curvature, _exp_left, _jit, _log, kernel_array as _f64,
-                                   use_parallel)
+from uwb_relpose.lm_kernel import (_curvature, _exp_left, _jit, _log, _PARALLEL_LOCK,
+                                   kernel_array as _f64, use_parallel)
 
 # The orbit chart's sigma points turn about the host by at most this much (rad).
 ORBIT_MAX_TURN = math.pi / 2
+# The orbit chart is not taken closer than this to the host array's centre (m): the bearing
+# it turns about is undefined there.
+ORBIT_MIN_RADIUS = 1e-6
 # A rotation direction whose variance exceeds this (rad^2, a std of one radian) is not
 # determined by the data in any useful sense: on SO(3) the local Gaussian model of the CRLB
 # means nothing there, and its tails would make the published covariance overconfident.
@@ -311,7 +314,11 @@ def _sandwich(a, m, out, tmp):
 
 @_jit()
 def _inverse_general(a, out, tmp):
-    """Invert a (6, 6) by Gauss-Jordan with partial pivoting into out; tmp is scratch."""
+    """
+    Invert a (6, 6) by Gauss-Jordan with partial pivoting into out; return False if singular.
+
+    tmp is scratch.
+    """
     for i in range(6):
         for j in range(6):
             tmp[i, j] = a[i, j]
@@ -321,6 +328,8 @@ def _inverse_general(a, out, tmp):
         for i in range(col + 1, 6):
             if abs(tmp[i, col]) > abs(tmp[piv, col]):
                 piv = i
+        if not tmp[piv, col] != 0.0:           # also NaN: the chart is undefined here
+            return False
         if piv != col:
             for k in range(6):
                 tmp[col, k], tmp[piv, k] = tmp[piv, k], tmp[col, k]
@@ -336,6 +345,7 @@ def _inverse_general(a, out, tmp):
                     for k in range(6):
                         tmp[i, k] -= fac * tmp[col, k]
                         out[i, k] -= fac * out[col, k]
+    return True
 
 
 # ----------------------------------------------------------------------------- the model
@@ -421,7 +431,9 @@ def _orbit(cov, pos, rot, center, ws6, ws3):
     v = np.empty(3)
     for a in range(3):
         v[a] = pos[a] - center[a]
-    rho = max(math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]), 1e-9)
+    rho = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if not rho > ORBIT_MIN_RADIUS:
+        return                      # at the host array's centre the chart has no bearing
     u = v / rho
     # e1 = u x (z if |u_z| < 0.9 else x), normalised; e2 = u x e1.
     if abs(u[2]) < 0.9:
@@ -442,7 +454,8 @@ def _orbit(cov, pos, rot, center, ws6, ws3):
                                  e1[0] * v[1] - e1[1] * v[0])
     m[0, 2], m[1, 2], m[2, 2] = (e2[1] * v[2] - e2[2] * v[1], e2[2] * v[0] - e2[0] * v[2],
                                  e2[0] * v[1] - e2[1] * v[0])
-    _inverse_general(m, minv, tmp)
+    if not _inverse_general(m, minv, tmp):
+        return
     _sandwich(minv, cov, p_xi, tmp)
     for i in range(6):
         for j in range(i + 1, 6):
@@ -711,7 +724,8 @@ def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
     bias_sd (K, m, n); tilt_sd (4-DOF); curvature: (tags, residuals (K, m, n) normalised,
     ranges (K, m, n) with 0 where missing, rotations (K, 3, 3)) for the observed information
     (6-DOF); pose: (positions, rotations, host centre, tags, anchors) for the averaged bound
-    and the orbit chart. bad (K, 6): the reduced directions without information (columns of
+    and the orbit chart; the rotations of curvature and pose must be the same (the estimates).
+    bad (K, 6): the reduced directions without information (columns of
     vecs (K, p, p), the reduced information's eigenvectors; both only filled where an epoch
     has a bad direction). weak (K,): the rotation block's trace exceeds WEAK_ROTATION_VARIANCE
     (or is NaN), so a rotation may be weaker than that. flagged: how many epochs have either.
@@ -736,8 +750,11 @@ def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
             sw if bias_sd is None else _f64(bias_sd), tilt_sd is not None,
             0.0 if tilt_sd is None else float(tilt_sd), has_curv, tags, res, d0, has_pose,
             pos, rot, center, anchors) + out
-    if use_parallel(k, parallel):
-        flagged = _epochs_parallel(4 * numba.get_num_threads(), *args)
+    if use_parallel(k, parallel) and _PARALLEL_LOCK.acquire(blocking=False):
+        try:
+            flagged = _epochs_parallel(4 * numba.get_num_threads(), *args)
+        finally:
+            _PARALLEL_LOCK.release()
     else:
         flagged = _epoch_range(0, k, *args)
     return out + (flagged,)

@@ -13,6 +13,7 @@ import math
 import os
 import stat
 import tempfile
+import threading
 from typing import Optional
 import warnings
 
@@ -764,6 +765,12 @@ def kernel_array(a) -> np.ndarray:
 PARALLEL_MIN_PROBLEMS = 64
 
 
+# One threaded kernel at a time per process: numba's workqueue threading layer (the one left
+# where neither TBB nor OpenMP is installed) must not be entered from two Python threads at
+# once, so a call that finds the threads busy runs serially instead.
+_PARALLEL_LOCK = threading.Lock()
+
+
 def use_parallel(k: int, parallel: Optional[bool]) -> bool:
     """Return whether a batch of k problems runs on numba's threads (None: by its size)."""
     if parallel is None:
@@ -783,7 +790,10 @@ def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis: Optional[np.ndarr
     (K, 6, 6)) and `gravity` (up_G (K, 3), up_B (K, 3), 1/sigma (K,)) tuples, each None if
     absent (solver.Priors). parallel: spread the problems over numba's threads (True, False,
     or None: for batches of PARALLEL_MIN_PROBLEMS or more; the first parallel call in a fresh
-    cache compiles a second kernel, and NUMBA_NUM_THREADS caps the threads). Returns pos,
+    cache compiles a second kernel, NUMBA_NUM_THREADS caps the threads, and a call made while
+    another thread runs a threaded kernel runs serially; numba's OpenMP layer is not safe
+    across fork(), so a process that forks after a threaded call should pass parallel=False
+    in its children). Returns pos,
     rot, cost, iterations, status, the Jacobian (K, m, n, 6) and the normalised residuals.
     """
     if loss not in LOSS_CODES:
@@ -810,8 +820,11 @@ def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis: Optional[np.ndarr
             float(loss_scale), pose is not None, pt0, pc0, pinfo, grav is not None, up_g, up_b,
             gw, int(max_iterations), out_pos, out_rot, out_cost, out_iter, out_status, out_jac,
             out_res)
-    if use_parallel(k, parallel):
-        _lm_parallel(4 * numba.get_num_threads(), *args)
+    if use_parallel(k, parallel) and _PARALLEL_LOCK.acquire(blocking=False):
+        try:
+            _lm_parallel(4 * numba.get_num_threads(), *args)
+        finally:
+            _PARALLEL_LOCK.release()
     else:
         _lm_range(0, k, *args)
     return out_pos, out_rot, out_cost, out_iter, out_status, out_jac, out_res
