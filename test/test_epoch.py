@@ -113,6 +113,47 @@ def test_a_lost_message_does_not_leave_later_epochs_straddling_two_cycles():
     assert tr.stats['incomplete_epochs'] == 1
 
 
+@pytest.mark.parametrize('lost', [[(0, 0)], [(0, 0), (0, 1), (0, 2), (0, 3)]])
+def test_ranges_lost_at_the_start_of_a_burst_do_not_leave_epochs_straddling(lost):
+    # The first pairs of a cycle lost (or the estimator started within a burst): no pair is
+    # measured twice before the epoch fills, so only the burst's shared stamp shows the cut.
+    from uwb_relpose.model import predict_ranges
+    from uwb_relpose.tracker import Tracker
+    layout = Layout.regular(2.5, 2.5)
+    tr = Tracker(layout)
+    d = predict_ranges(layout.tags, layout.anchors, np.array([8.0, 1.0, 1.0]), np.eye(3))
+    stamps = []
+    for burst in range(4):
+        ns = (burst + 1) * S
+        for i, tag in enumerate(layout.tag_ids):
+            for j, anc in enumerate(layout.anchor_ids):
+                if burst == 1 and (i, j) in lost:
+                    continue
+                _, outs = tr.add_range_all_pairs(f'{tag}:{anc}', float(d[i, j]), 0.0, 0.0,
+                                                 100.0, ns, ns)
+                stamps += [o.stamp for o in outs if o.publish]
+    assert stamps == [1 * S, 2 * S, 3 * S, 4 * S]
+    assert tr.stats['incomplete_epochs'] == 1
+
+
+def test_spread_ranging_is_never_cut_as_a_burst():
+    # Every range with its own stamp (pairs ranged one after another): complete epochs only.
+    from uwb_relpose.model import predict_ranges
+    from uwb_relpose.tracker import Tracker
+    layout = Layout.regular(2.5, 2.5)
+    tr = Tracker(layout)
+    d = predict_ranges(layout.tags, layout.anchors, np.array([8.0, 1.0, 1.0]), np.eye(3))
+    used, ns = [], S
+    for _ in range(3):
+        for i, tag in enumerate(layout.tag_ids):
+            for j, anc in enumerate(layout.anchor_ids):
+                ns += S // 100
+                _, outs = tr.add_range_all_pairs(f'{tag}:{anc}', float(d[i, j]), 0.0, 0.0,
+                                                 100.0, ns, ns)
+                used += [o.epoch.used for o in outs]
+    assert used == [12, 12, 12] and tr.stats['incomplete_epochs'] == 0
+
+
 def test_an_epoch_cut_short_uses_only_its_own_cycle():
     from uwb_relpose.model import predict_ranges
     from uwb_relpose.tracker import Tracker

@@ -24,8 +24,8 @@ from numba import prange
 import numpy as np
 
 from uwb_relpose.crlb import UNOBSERVABLE_RCOND
-from uwb_relpose.lm_kernel import (_curvature, _exp_left, _jit, _log, _PARALLEL_LOCK,
-                                   kernel_array as _f64, use_parallel)
+from uwb_relpose.lm_kernel import (_cholesky_ok, _curvature, _exp_left, _jit, _log,
+                                   _PARALLEL_LOCK, kernel_array as _f64, use_parallel)
 
 # The orbit chart's sigma points turn about the host by at most this much (rad).
 ORBIT_MAX_TURN = math.pi / 2
@@ -50,18 +50,8 @@ def _spd_inverse(a, p, low, out):
     1: positive definite, the bound inconclusive (the caller asks the eigenvalues);
     2: not positive definite (out is undefined).
     """
-    for j in range(p):
-        s = a[j, j]
-        for k in range(j):
-            s -= low[j, k] * low[j, k]
-        if not s > 0.0:
-            return 2
-        low[j, j] = math.sqrt(s)
-        for i in range(j + 1, p):
-            s = a[i, j]
-            for k in range(j):
-                s -= low[i, k] * low[j, k]
-            low[i, j] = s / low[j, j]
+    if not _cholesky_ok(a, p, low):
+        return 2
     # out = L^-T L^-1: first L^-1 into the strict upper part of low's transpose, via out.
     for j in range(p):
         out[j, j] = 1.0 / low[j, j]
@@ -277,13 +267,19 @@ def _finite(a):
 
 
 @_jit()
-def _add_positive_part(cov, extra):
-    """Add the positive part of the symmetric part of extra (6, 6) to cov; extra is scratch."""
+def _symmetrize(a):
+    """Replace a (6, 6) by its symmetric part (a + a^T) / 2, in place."""
     for i in range(6):
         for j in range(i + 1, 6):
-            s = 0.5 * (extra[i, j] + extra[j, i])
-            extra[i, j] = s
-            extra[j, i] = s
+            s = 0.5 * (a[i, j] + a[j, i])
+            a[i, j] = s
+            a[j, i] = s
+
+
+@_jit()
+def _add_positive_part(cov, extra):
+    """Add the positive part of the symmetric part of extra (6, 6) to cov; extra is scratch."""
+    _symmetrize(extra)
     if not _finite(extra):
         return
     vals, vecs = _eigh(extra, 6)
@@ -457,11 +453,7 @@ def _orbit(cov, pos, rot, center, ws6, ws3):
     if not _inverse_general(m, minv, tmp):
         return
     _sandwich(minv, cov, p_xi, tmp)
-    for i in range(6):
-        for j in range(i + 1, 6):
-            s = 0.5 * (p_xi[i, j] + p_xi[j, i])
-            p_xi[i, j] = s
-            p_xi[j, i] = s
+    _symmetrize(p_xi)
     if not _finite(p_xi):
         return
     vals, vecs = _eigh(p_xi, 6)
@@ -664,11 +656,7 @@ def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_
         _averaged_bound(cov, gain, tags, anchors, sw[kk], pos[kk], rot[kk], has_prior,
                         prior[kk if has_prior else 0], ws6[7:], ws3)
         _orbit(cov, pos[kk], rot[kk], center, ws6[7:], ws3)
-    for i in range(6):
-        for j in range(i + 1, 6):
-            s = 0.5 * (cov[i, j] + cov[j, i])
-            cov[i, j] = s
-            cov[j, i] = s
+    _symmetrize(cov)
     # A rotation variance above WEAK_ROTATION_VARIANCE needs the block's trace above it (the
     # caller looks at the eigenvalues of those epochs only); NaN counts as weak.
     out_weak[kk] = not cov[3, 3] + cov[4, 4] + cov[5, 5] <= WEAK_ROTATION_VARIANCE

@@ -131,6 +131,21 @@ class RangeBuffer:
         """Return True when every pair has a new range since the last take()."""
         return bool(self._fresh.all())
 
+    def starts_new_burst(self, stamp: int) -> bool:
+        """
+        Return True if this stamp is newer than that of a burst still being filled.
+
+        A burst: two or more new ranges that share one stamp (burst ranging stamps every pair
+        of a cycle at one instant). A newer stamp then starts the next burst, even when the
+        ranges that went missing were those at the start of the cycle, which a repeated pair
+        (starts_new_cycle) cannot show. Spread ranging never gives two ranges one stamp.
+        """
+        fresh = self._fresh
+        if fresh.sum() < 2:
+            return False
+        st = self._stamp[fresh]
+        return bool(np.all(st == st[0]) and stamp > st[0])
+
     def starts_new_cycle(self, frame_id: str, stamp: int) -> bool:
         """
         Return True if this range re-measures a pair already new in the current epoch.

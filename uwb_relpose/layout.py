@@ -137,6 +137,13 @@ class Layout:
         tol = self.flat_tolerance if tol is None else tol
         return self.m < 3 or geometry.linear_thickness(self.tags) <= tol
 
+    def _once(self, key: str, make):
+        """Return the value cached under key, made by make() on its first use."""
+        cache = self._index
+        if key not in cache:
+            cache[key] = make()
+        return cache[key]
+
     def kernel_arrays(self):
         """
         Return (tags, anchors, anchor centroid) as writable copies for the compiled kernels.
@@ -144,35 +151,20 @@ class Layout:
         The layout's own arrays are read-only (the layout is immutable); numba types those
         differently. Made once per layout; the kernels only read them.
         """
-        cache = self._index
-        if 'kernel' not in cache:
-            cache['kernel'] = (self.tags.copy(), self.anchors.copy(), self.anchors.mean(0))
-        return cache['kernel']
+        return self._once('kernel', lambda: (self.tags.copy(), self.anchors.copy(),
+                                             self.anchors.mean(0)))
 
     def checked_tags_coplanar(self) -> bool:
         """Return tags_coplanar() with the default tolerance, computed once per layout."""
-        cache = self._index
-        if 'tags_coplanar' not in cache:
-            cache['tags_coplanar'] = self.tags_coplanar()
-        return cache['tags_coplanar']
+        return self._once('tags_coplanar', self.tags_coplanar)
 
     def tag_plane(self):
         """Return (normal, point) of the tags' best-fit plane (computed once per layout)."""
-        cache = self._index
-        if 'tag_plane' not in cache:
-            _, normal, centroid = geometry.planar_thickness(self.tags)
-            normal.flags.writeable = centroid.flags.writeable = False
-            cache['tag_plane'] = (normal, centroid)
-        return cache['tag_plane']
+        return self._once('tag_plane', lambda: _plane(self.tags))
 
     def anchor_plane(self):
         """Return (normal, point) of the anchors' best-fit plane (computed once per layout)."""
-        cache = self._index
-        if 'anchor_plane' not in cache:
-            _, normal, centroid = geometry.planar_thickness(self.anchors)
-            normal.flags.writeable = centroid.flags.writeable = False
-            cache['anchor_plane'] = (normal, centroid)
-        return cache['anchor_plane']
+        return self._once('anchor_plane', lambda: _plane(self.anchors))
 
     def checked(self, dof: int = 6) -> list:
         """Return check(dof), computed once per layout (the layout is immutable)."""
@@ -183,10 +175,7 @@ class Layout:
 
     def checked_coplanar(self) -> bool:
         """Return anchors_coplanar() with the default tolerance, computed once per layout."""
-        cache = self._index
-        if 'coplanar' not in cache:
-            cache['coplanar'] = self.anchors_coplanar()
-        return cache['coplanar']
+        return self._once('coplanar', self.anchors_coplanar)
 
     def check(self, dof: int = 6) -> list:
         """
@@ -222,6 +211,13 @@ class Layout:
                                   'in 4-DOF mode (yaw about it is unobservable); offset a tag '
                                   'horizontally')
         return warnings
+
+
+def _plane(points: np.ndarray) -> tuple:
+    """Return (normal, point) of the best-fit plane of points, as read-only arrays."""
+    _, normal, centroid = geometry.planar_thickness(points)
+    normal.flags.writeable = centroid.flags.writeable = False
+    return normal, centroid
 
 
 def _positions(name: str, value) -> np.ndarray:

@@ -260,11 +260,15 @@ class Tracker:
         Add a range under the all_pairs epoch policy; return (reason, solved outputs).
 
         An epoch is solved as soon as every pair has a new range, or, when a pair is measured
-        again before that (a message was lost), just before the new cycle's first range, so
-        one lost message does not leave every later epoch straddling two cycles.
+        again before that or a burst of ranges with one stamp is followed by a newer stamp (a
+        message was lost, or the node started within a burst), just before the new cycle's
+        first range, so one lost message does not leave every later epoch straddling two
+        cycles.
         """
         outputs = []
-        if self.buffer.starts_new_cycle(frame_id, stamp) and self.buffer.any_fresh():
+        new_cycle = self.buffer.starts_new_cycle(frame_id, stamp) or \
+            self.buffer.starts_new_burst(stamp)
+        if new_cycle and self.buffer.any_fresh():
             outputs.append(self.solve(None, fresh_only=True))
             self.stats['incomplete_epochs'] += 1
         reason = self.add_range(frame_id, value, variance, min_range, max_range, stamp, now)
