@@ -269,7 +269,7 @@ def run_node(node_class, args: Optional[List[str]] = None) -> int:
     stop = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.append(True))
-    node = None
+    node = executor = None
     try:
         node = node_class()
         executor = make_executor()
@@ -285,6 +285,13 @@ def run_node(node_class, args: Optional[List[str]] = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if executor is not None:
+            # Take the node out of the executor before destroying it: the events executor
+            # holds the node's event handlers, and destroying one it still held once left a
+            # sim_ranges spinning at 100% CPU after SIGINT instead of exiting.
+            if node is not None:
+                executor.remove_node(node)
+            executor.shutdown(timeout_sec=1.0)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
