@@ -91,22 +91,28 @@ def test_epoch_stamp_is_the_mean_measurement_time(buf):
     assert ep.stamp == 1_015_000_000 and ep.newest == 1_030_000_000
 
 
-def test_a_lost_message_does_not_leave_later_epochs_straddling_two_cycles():
+def burst_stamps(lost, bursts=4):
+    """Feed `bursts` bursts of ranges (the pairs `lost` missing from burst 1) to all_pairs."""
     from uwb_relpose.model import predict_ranges
     from uwb_relpose.tracker import Tracker
     layout = Layout.regular(2.5, 2.5)
     tr = Tracker(layout)
     d = predict_ranges(layout.tags, layout.anchors, np.array([8.0, 1.0, 1.0]), np.eye(3))
     stamps = []
-    for burst in range(4):
+    for burst in range(bursts):
         ns = (burst + 1) * S
         for i, tag in enumerate(layout.tag_ids):
             for j, anc in enumerate(layout.anchor_ids):
-                if burst == 1 and (i, j) == (1, 2):
-                    continue                                  # one message lost
+                if burst == 1 and (i, j) in lost:
+                    continue
                 _, outs = tr.add_range_all_pairs(f'{tag}:{anc}', float(d[i, j]), 0.0, 0.0,
                                                  100.0, ns, ns)
                 stamps += [o.stamp for o in outs if o.publish]
+    return stamps, tr
+
+
+def test_a_lost_message_does_not_leave_later_epochs_straddling_two_cycles():
+    stamps, tr = burst_stamps([(1, 2)])
     # Each burst gives one epoch stamped with its own time (the lossy one with 11 ranges,
     # solved when the next cycle starts): none mixes two bursts.
     assert stamps == [1 * S, 2 * S, 3 * S, 4 * S]
@@ -117,21 +123,7 @@ def test_a_lost_message_does_not_leave_later_epochs_straddling_two_cycles():
 def test_ranges_lost_at_the_start_of_a_burst_do_not_leave_epochs_straddling(lost):
     # The first pairs of a cycle lost (or the estimator started within a burst): no pair is
     # measured twice before the epoch fills, so only the burst's shared stamp shows the cut.
-    from uwb_relpose.model import predict_ranges
-    from uwb_relpose.tracker import Tracker
-    layout = Layout.regular(2.5, 2.5)
-    tr = Tracker(layout)
-    d = predict_ranges(layout.tags, layout.anchors, np.array([8.0, 1.0, 1.0]), np.eye(3))
-    stamps = []
-    for burst in range(4):
-        ns = (burst + 1) * S
-        for i, tag in enumerate(layout.tag_ids):
-            for j, anc in enumerate(layout.anchor_ids):
-                if burst == 1 and (i, j) in lost:
-                    continue
-                _, outs = tr.add_range_all_pairs(f'{tag}:{anc}', float(d[i, j]), 0.0, 0.0,
-                                                 100.0, ns, ns)
-                stamps += [o.stamp for o in outs if o.publish]
+    stamps, tr = burst_stamps(lost)
     assert stamps == [1 * S, 2 * S, 3 * S, 4 * S]
     assert tr.stats['incomplete_epochs'] == 1
 

@@ -25,7 +25,8 @@ import numpy as np
 
 from uwb_relpose.crlb import UNOBSERVABLE_RCOND
 from uwb_relpose.lm_kernel import (_cholesky_ok, _curvature, _exp_left, _jit, _log,
-                                   _PARALLEL_LOCK, kernel_array as _f64, use_parallel)
+                                   _PARALLEL_LOCK, _reduce, kernel_array as _f64,
+                                   use_parallel)
 
 # The orbit chart's sigma points turn about the host by at most this much (rad).
 ORBIT_MAX_TURN = math.pi / 2
@@ -525,21 +526,7 @@ def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_
         for a in range(6):
             for b in range(6):
                 info[a, b] += prior[kk, a, b]
-    if use_basis:
-        for a in range(6):
-            for c in range(p):
-                s = 0.0
-                for b in range(6):
-                    s += info[a, b] * basis[kk, b, c]
-                tmp[a, c] = s
-        for i in range(p):
-            for c in range(p):
-                s = 0.0
-                for a in range(6):
-                    s += basis[kk, a, i] * tmp[a, c]
-                red[i, c] = s
-    else:
-        red[:, :] = info
+    _reduce(info, basis[kk if use_basis else 0], use_basis, p, red, tmp)
     observable = False
     for i in range(6):
         out_bad[kk, i] = False
