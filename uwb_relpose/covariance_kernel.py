@@ -82,6 +82,15 @@ def _spd_inverse(a, p, low, out):
 
 
 @_jit()
+def _norm2(x, y):
+    """Return sqrt(x^2 + y^2): the plain formula, or math.hypot where it would over/underflow."""
+    r = math.sqrt(x * x + y * y)
+    if 1e-150 < r < 1e150:
+        return r
+    return math.hypot(x, y)
+
+
+@_jit()
 def _eigh(a, n):
     """
     Return (eigenvalues ascending (n,), eigenvectors (n, n) as columns) of a symmetric a[:n, :n].
@@ -184,7 +193,7 @@ def _eigh(a, n):
             for it in range(100):
                 g = d[lo]
                 p = (d[lo + 1] - g) / (2.0 * e[lo])
-                r = math.hypot(p, 1.0)
+                r = _norm2(p, 1.0)
                 if p < 0:
                     r = -r
                 d[lo] = e[lo] / (p + r)
@@ -207,7 +216,7 @@ def _eigh(a, n):
                     s2 = s
                     g = c * e[i]
                     h = c * p
-                    r = math.hypot(p, e[i])
+                    r = _norm2(p, e[i])
                     e[i + 1] = s * r
                     s = e[i] / r
                     c = p / r
@@ -282,6 +291,20 @@ def _add_positive_part(cov, extra):
     """Add the positive part of the symmetric part of extra (6, 6) to cov; extra is scratch."""
     _symmetrize(extra)
     if not _finite(extra):
+        return
+    # Definite cases need no eigen-decomposition: a positive definite extra is its own positive
+    # part, a negative definite one has none (a Cholesky factor decides each).
+    low = np.empty((6, 6))
+    if _cholesky_ok(extra, 6, low):
+        for i in range(6):
+            for j in range(6):
+                cov[i, j] += extra[i, j]
+        return
+    neg = np.empty((6, 6))
+    for i in range(6):
+        for j in range(6):
+            neg[i, j] = -extra[i, j]
+    if _cholesky_ok(neg, 6, low):
         return
     vals, vecs = _eigh(extra, 6)
     for k in range(6):
