@@ -343,6 +343,9 @@ def test_warm_up_leaves_the_serial_kernel_compiled_for_the_one_signature_calls_u
     solver.warm_up()
     from uwb_relpose import covariance_kernel, geometry
     geometry.so3_log(geometry.so3_exp(np.ones((4, 2, 3))))
+    from uwb_relpose import twins
     for fn in (lm_kernel._exp_batch, lm_kernel._log_batch, lm_kernel._rotation_checks,
-               lm_kernel._curvature_batch, covariance_kernel._epoch_range):
+               lm_kernel._curvature_batch, covariance_kernel._epoch_range,
+               lm_kernel._start_checks, lm_kernel._prepare_ranges, lm_kernel._in_metres,
+               twins._twin_masks):
         assert len(fn.signatures) == 1, fn

@@ -33,18 +33,19 @@ The arithmetic is the compiled kernel uwb_relpose.covariance_kernel; this module
 texts that name unobservable directions and the declared variances.
 """
 
+import math
 from typing import Optional
 
 import numpy as np
 
-from uwb_relpose.covariance_kernel import pose_covariance, WEAK_ROTATION_VARIANCE
+from uwb_relpose.covariance_kernel import _eigh, pose_covariance, WEAK_ROTATION_VARIANCE
 from uwb_relpose.crlb import AXIS_NAMES, describe_direction, UnobservableError
 
 
 def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
                      bias_sd: Optional[np.ndarray] = None, tilt_sd: Optional[float] = None,
                      unobs_var: Optional[float] = None, pose: Optional[tuple] = None,
-                     curvature: Optional[tuple] = None):
+                     curvature: Optional[tuple] = None, texts: bool = True):
     """
     Return (pure CRLB (K, 6, 6), published covariance (K, 6, 6), direction texts per K).
 
@@ -57,11 +58,13 @@ def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
     pseudo-inverse over the observable directions. With unobs_var, that variance is declared
     along each unobservable direction and along rotations weaker than WEAK_ROTATION_VARIANCE
     (the observable part keeps its value); without it the covariance of an epoch with an
-    unobservable direction is NaN.
+    unobservable direction is NaN. texts=False leaves the direction texts empty (the
+    covariance is the same): for covariances only used as numbers, such as a twin's.
     """
     crlb, cov, bad, vecs, weak, flagged = pose_covariance(jac, sw, basis, info_prior, bias_sd,
                                                           tilt_sd, curvature, pose)
     k = len(cov)
+    want_texts = texts
     texts = [[] for _ in range(k)]
     if not flagged:
         return crlb, cov, texts
@@ -71,7 +74,8 @@ def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
     for kk in np.flatnonzero(some_bad):
         red_dirs = vecs[kk, :p, :p][:, bad[kk, :p]]
         dirs = (red_dirs if b is None else b[kk] @ red_dirs).T
-        texts[kk] = [str(UnobservableError(dirs, AXIS_NAMES))]
+        if want_texts:
+            texts[kk] = [str(UnobservableError(dirs, AXIS_NAMES))]
         if unobs_var is not None:
             cov[kk] += unobs_var * (dirs.T @ dirs)
             cov[kk] = 0.5 * (cov[kk] + cov[kk].T)
@@ -81,13 +85,19 @@ def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
         crlb[some_bad] = np.nan
         return crlb, cov, texts
     for kk in np.flatnonzero(weak):
-        rvals, rvecs = np.linalg.eigh(cov[kk, 3:, 3:])
-        for j in np.flatnonzero(rvals > WEAK_ROTATION_VARIANCE):
-            if rvals[j] >= 0.5 * unobs_var:
-                continue                        # already declared unobservable
-            v = np.zeros(6)
-            v[3:] = rvecs[:, j]
-            cov[kk] += (unobs_var - rvals[j]) * np.outer(v, v)
-            texts[kk].append(f'pose: weak rotation {describe_direction(v, AXIS_NAMES)} (CRLB '
-                             f'std {np.sqrt(rvals[j]):.2f} rad): declared unobservable')
+        block = np.ascontiguousarray(cov[kk, 3:, 3:])
+        if not np.isfinite(block).all():
+            continue
+        rvals, rvecs = _eigh(block, 3)
+        for j in range(3):
+            if not WEAK_ROTATION_VARIANCE < rvals[j] < 0.5 * unobs_var:
+                continue                        # not weak, or already declared unobservable
+            r = rvecs[:, j]
+            cov[kk, 3:, 3:] += (unobs_var - rvals[j]) * (r[:, None] * r)
+            if want_texts:
+                v = np.zeros(6)
+                v[3:] = r
+                texts[kk].append(f'pose: weak rotation {describe_direction(v, AXIS_NAMES)} '
+                                 f'(CRLB std {math.sqrt(rvals[j]):.2f} rad): declared '
+                                 'unobservable')
     return crlb, cov, texts

@@ -78,8 +78,9 @@ class RangeBuffer:
             max_range: float, stamp: int, now: int):
         """Store one range (stamp, now in ns); return None if accepted, else the reason."""
         reason, ij = self._validate(frame_id, value, variance, min_range, max_range, stamp, now)
-        if reason is None and self._stamp[ij] != _NEVER and stamp <= self._stamp[ij]:
-            if self._stamp[ij] - stamp > self.clock_reset:
+        last = int(self._stamp[ij]) if reason is None else _NEVER
+        if last != _NEVER and stamp <= last:
+            if last - stamp > self.clock_reset:
                 # A jump back of seconds is a restarted clock (a replayed log, a rebooted
                 # driver): keeping the old ranges would mix two timelines, so start over.
                 self.clock_resets += 1
@@ -90,8 +91,9 @@ class RangeBuffer:
             self.rejected[reason] += 1
             return reason
         self._range[ij] = value - self.bias[ij]
-        if np.isfinite(self.sigma_override[ij]):
-            self._sigma[ij] = self.sigma_override[ij]
+        override = float(self.sigma_override[ij])
+        if math.isfinite(override):
+            self._sigma[ij] = override
         else:
             self._sigma[ij] = math.sqrt(variance) if variance > 0.0 else self.default_sigma
         self._stamp[ij] = stamp

@@ -217,6 +217,88 @@ def rotation_checks(rot: np.ndarray):
     return _rotation_checks(kernel_array(rot))
 
 
+@_jit()
+def _start_checks(pos, rot):
+    """Return (all finite, then _rotation_checks of rot) for starts pos (K, 3), rot (K, 3, 3)."""
+    for k in range(pos.shape[0]):
+        for a in range(3):
+            if not math.isfinite(pos[k, a]):
+                return False, 0.0, 0.0, 0.0
+            for b in range(3):
+                if not math.isfinite(rot[k, a, b]):
+                    return False, 0.0, 0.0, 0.0
+    min_abs, min_det, dev = _rotation_checks(rot)
+    return True, min_abs, min_det, dev
+
+
+def start_checks(pos: np.ndarray, rot: np.ndarray):
+    """
+    Return (finite, smallest |det|, smallest det, largest |R R^T - I| entry) of K starts.
+
+    pos (K, 3), rot (K, 3, 3); the rotation figures are 0 where something is not finite.
+    """
+    return _start_checks(kernel_array(pos), kernel_array(rot))
+
+
+@_jit()
+def _prepare_ranges(d, inv_sigma, d0, sw, used):
+    """
+    Split ranges (K, m, n) into d0 (0 where NaN) and sw (inv_sigma where present, else 0).
+
+    used (K,) gets the present pairs per epoch. Returns (how many values are negative or
+    infinite, the fewest present pairs of an epoch).
+    """
+    bad = 0
+    fewest = d.shape[1] * d.shape[2]
+    for k in range(d.shape[0]):
+        count = 0
+        for i in range(d.shape[1]):
+            for j in range(d.shape[2]):
+                x = d[k, i, j]
+                if math.isnan(x):
+                    d0[k, i, j] = 0.0
+                    sw[k, i, j] = 0.0
+                    continue
+                if not (x >= 0.0 and x < math.inf):
+                    bad += 1
+                d0[k, i, j] = x
+                sw[k, i, j] = inv_sigma
+                count += 1
+        used[k] = count
+        fewest = min(fewest, count)
+    return bad, fewest
+
+
+def prepare_ranges(d: np.ndarray, inv_sigma: float = 1.0):
+    """
+    Return (bad, fewest, d0, sw, used) for K epochs of ranges d (K, m, n), NaN where missing.
+
+    d0: the ranges with 0 where missing; sw: inv_sigma where present, 0 where missing; used
+    (K,): present pairs per epoch; fewest: their minimum; bad: how many values are negative or
+    infinite (the caller refuses those). One compiled pass over the ranges.
+    """
+    d = kernel_array(d)
+    d0, sw, used = np.empty(d.shape), np.empty(d.shape), np.empty(d.shape[0], np.int64)
+    bad, fewest = _prepare_ranges(d, float(inv_sigma), d0, sw, used)
+    return bad, fewest, d0, sw, used
+
+
+@_jit()
+def _in_metres(res, sw, out):
+    """Write res / sw into out where sw > 0, NaN elsewhere (normalised residuals to metres)."""
+    flat_r, flat_w, flat_o = res.reshape(-1), sw.reshape(-1), out.reshape(-1)
+    for i in range(flat_r.size):
+        flat_o[i] = flat_r[i] / flat_w[i] if flat_w[i] > 0.0 else math.nan
+
+
+def residuals_in_metres(res: np.ndarray, sw: np.ndarray) -> np.ndarray:
+    """Return normalised residuals res (..., m, n) in metres: res / sw, NaN where sw is 0."""
+    res, sw = kernel_array(res), kernel_array(sw)
+    out = np.empty(res.shape)
+    _in_metres(res, sw, out)
+    return out
+
+
 # ----------------------------------------------------------------------------- model
 @_jit()
 def _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr, wc):
@@ -746,6 +828,9 @@ _NO_POSE = (np.zeros((1, 3)), np.zeros((1, 3, 3)), np.zeros((1, 6, 6)))
 _NO_GRAVITY = (np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1))
 
 
+_F64 = np.dtype(np.float64)
+
+
 def kernel_array(a) -> np.ndarray:
     """
     Return a as a writable, aligned, C-ordered float64 array (itself when it is one already).
@@ -753,7 +838,7 @@ def kernel_array(a) -> np.ndarray:
     numba types a read-only array (e.g. a Layout's tags) differently from a writable one, and
     each new type costs a full compile: every kernel argument goes through here.
     """
-    if type(a) is np.ndarray and a.dtype == np.float64:
+    if type(a) is np.ndarray and a.dtype is _F64:
         flags = a.flags
         if flags.c_contiguous and flags.writeable and flags.aligned:
             return a
@@ -865,4 +950,6 @@ def warm_up() -> float:
     # The SO(3) maps and the rotation checks every node uses (geometry calls them).
     so3_log(so3_exp(np.zeros((1, 3))))
     rotation_checks(rot)
+    start_checks(pos, rot)
+    residuals_in_metres(out[6], prepare_ranges(d)[3])
     return time.perf_counter() - start

@@ -20,7 +20,7 @@ from uwb_relpose.covariance import _pose_covariance
 from uwb_relpose.crlb import sigma_grid
 from uwb_relpose.layout import Layout
 from uwb_relpose.lm_kernel import (FREE_4DOF, FREE_6DOF, levenberg_marquardt,  # noqa: F401
-                                   MAX_ITERATIONS, rotation_checks, STATUS_CONVERGED,
+                                   MAX_ITERATIONS, STATUS_CONVERGED,
                                    STATUS_MAX_ITER, STATUS_TEXT as _LM_TEXT, STEP_TOL)
 from uwb_relpose.priors import make_priors, Priors  # noqa: F401
 from uwb_relpose.starts import (_kabsch_starts, _level_rotations, _mirror_pose,  # noqa: F401
@@ -104,16 +104,25 @@ class BatchResult:
 
 
 # ----------------------------------------------------------------------------- inputs
-def _check_ranges(layout: Layout, ranges, batched: bool) -> np.ndarray:
+_BAD_RANGES = ('ranges: contains negative or infinite values; ranges are metres >= 0 (use NaN '
+               'for a missing pair)')
+
+
+def _check_ranges(layout: Layout, ranges, batched: bool, values: bool = True) -> np.ndarray:
+    """
+    Return ranges as a float array of the layout's shape, refusing a wrong shape.
+
+    values: refuse negative and infinite values here too (else _solve does, in its one pass
+    over the ranges).
+    """
     d = np.array(ranges, dtype=float)
     want = (layout.m, layout.n)
     if (batched and (d.ndim != 3 or d.shape[1:] != want)) or (not batched and d.shape != want):
         shape = '(K, %d, %d)' % want if batched else '%r' % (want,)
         raise ValueError(f'ranges: must have shape {shape} (tags x anchors, NaN for a missing '
                          f'pair), got {d.shape}')
-    if not ((d >= 0.0) & (d < np.inf) | np.isnan(d)).all():
-        raise ValueError('ranges: contains negative or infinite values; ranges are metres >= 0 '
-                         '(use NaN for a missing pair)')
+    if values and lm_kernel.prepare_ranges(d.reshape((-1,) + want))[0]:
+        raise ValueError(_BAD_RANGES)
     return d
 
 
@@ -130,9 +139,9 @@ def _check_initial(initial, k: int):
     except (TypeError, ValueError):
         raise ValueError('initial: must be None or (position (3,), rotation (3, 3)) (batched: '
                          '(K, 3), (K, 3, 3))') from None
-    if not (np.isfinite(pos).all() and np.isfinite(rot).all()):
+    finite, min_abs_det, min_det, deviation = lm_kernel.start_checks(pos, rot)
+    if not finite:
         raise ValueError('initial: contains NaN or infinite values')
-    min_abs_det, min_det, deviation = rotation_checks(rot)
     if min_abs_det < 0.5:
         raise ValueError('initial: the rotation is not a rotation matrix (determinant far from '
                          '1); pass a proper 3x3 rotation')
@@ -172,7 +181,7 @@ def estimate_pose_batch(layout: Layout, ranges, sigma=0.05, initial: Optional[tu
     initial, prior, gravity, tilt, up, link_bias_sigma, carry_resolution: as in estimate_pose,
     with an optional leading K.
     """
-    d = _check_ranges(layout, ranges, batched=True)
+    d = _check_ranges(layout, ranges, batched=True, values=False)
     sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
                  half_space, max_iterations, False, link_bias_sigma, carry_resolution,
                  unobservable_variance, up, tilt_sigma)
@@ -214,7 +223,7 @@ def estimate_pose(layout: Layout, ranges, sigma=0.05, initial: Optional[tuple] =
     bias and tilt consider terms and, for an unresolved twin, covers every twin about the
     returned pose.
     """
-    d = _check_ranges(layout, ranges, batched=False)[None]
+    d = _check_ranges(layout, ranges, batched=False, values=False)[None]
     sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
                  half_space, max_iterations, True, link_bias_sigma, carry_resolution,
                  unobservable_variance, up, tilt_sigma)
@@ -229,7 +238,7 @@ def estimate_pose(layout: Layout, ranges, sigma=0.05, initial: Optional[tuple] =
                       ambiguous=bool(sol['ambiguous'][0]), alternatives=sol['alts'][0],
                       unobservable=unobs, resolution=sol['resolution'][0],
                       crlb=None if missing else sol['crlb'][0],
-                      twin_exact=layout_twin_exact(layout))
+                      twin_exact=sol['exact'])
 
 
 def _check_bias(link_bias_sigma, shape) -> Optional[np.ndarray]:
@@ -280,26 +289,28 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         raise ValueError(f'max_iterations: must be a whole number >= 1, got {max_iterations!r}')
     layout.checked(dof)
     k = len(d)
-    valid = np.isfinite(d)
-    used = valid.reshape(k, -1).sum(-1)
-    need = 6 if dof == 6 else 4
-    if used.min() < need:
-        raise ValueError(f'ranges: {int(used.min())} usable ranges in an epoch, at least {need} '
-                         f'are needed for {dof}-DOF; wait for more pairs')
     if sigma is None or isinstance(sigma, (str, bytes)):
         raise ValueError(f'sigma: must be a positive number of metres or an (m, n) array, got '
                          f'{sigma!r}')
-    if isinstance(sigma, (int, float)) or np.ndim(sigma) == 0:
+    scalar_sigma = isinstance(sigma, (int, float)) or np.ndim(sigma) == 0
+    if scalar_sigma:
         sigma = float(sigma)
         if not math.isfinite(sigma) or sigma <= 0.0:
             raise ValueError(f'sigma: must be a positive finite number of metres, got {sigma!r}')
-        sw = valid * (1.0 / sigma)
-    else:
-        sw = np.where(valid, 1.0 / sigma_grid(sigma, d.shape), 0.0)
+    # One pass over the ranges: refused values, present pairs, d0 (0 where missing) and the
+    # weights sw = 1/sigma (0 where missing).
+    bad, fewest, d0, sw, used = lm_kernel.prepare_ranges(d, 1.0 / sigma if scalar_sigma else 1.0)
+    if bad:
+        raise ValueError(_BAD_RANGES)
+    need = 6 if dof == 6 else 4
+    if fewest < need:
+        raise ValueError(f'ranges: {fewest} usable ranges in an epoch, at least {need} are '
+                         f'needed for {dof}-DOF; wait for more pairs')
+    if not scalar_sigma:
+        sw = np.where(sw > 0.0, 1.0 / sigma_grid(sigma, d.shape), 0.0)
     bias_sd = _check_bias(link_bias_sigma, d.shape)
-    carry = np.full(k, carry_resolution, bool) if isinstance(carry_resolution, bool) else \
+    carry = carry_resolution if isinstance(carry_resolution, bool) else \
         np.broadcast_to(np.asarray(carry_resolution, bool), (k,))
-    d0 = np.where(valid, d, 0.0)
     free = FREE_6DOF if dof == 6 else FREE_4DOF
     tilt_k = _check_tilt(tilt, k) if dof == 4 else None      # 6-DOF: no tilt is held
     basis = level = None
@@ -329,7 +340,8 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     # exactly as well (identical ranges), so stage 1 solves one start and takes the twin as
     # the mirror image of its solution instead of solving it again. A prior (gravity, an
     # altitude) breaks the symmetry: then the twin is solved, and where it goes is evidence.
-    copy_twin = mirror_always and dof == 6 and priors is None and layout_twin_exact(layout)
+    exact = layout_twin_exact(layout)
+    copy_twin = mirror_always and dof == 6 and priors is None and exact
     if not warm:
         # Stage 1: the multilateration start and, with coplanar anchors, its mirror twin.
         t0, c0 = _kabsch_starts(layout, d0, sw ** 2, free, tilt_k, level)
@@ -398,7 +410,6 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
             conv_s = stat_s == STATUS_CONVERGED
             allowed = _half_space_mask(layout, pos_s, half_space)
             best = np.lexsort((cost_s, ~conv_s, ~allowed), axis=-1)[:, 0]
-    exact = layout_twin_exact(layout)
     apart = None
     if exact:
         more, apart = twins.exact_twin(layout, pos_s[ar, best], rot_s[ar, best], jac_s[ar, best],
@@ -421,7 +432,8 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
             return a[ar, best]
     pos, rot, cost = pick(pos_s), pick(rot_s), pick(cost_s)
     iters, status = it_s.sum(1), pick(stat_s).copy()
-    status[~pick(allowed)] = STATUS_HALF_SPACE
+    if half_space != 'auto':
+        status[~pick(allowed)] = STATUS_HALF_SPACE
     cov_args = {'bias_sd': bias_sd, 'tilt_sd': None if dof == 6 else tilt_sigma,
                 'unobs_var': unobservable_variance}
     info_prior = None if priors is None else priors.information(rot)
@@ -436,8 +448,9 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
                                         pose=orbit(pos, rot), curvature=curv, **cov_args)
     amb = cand.any(1)
     alts = [[] for _ in range(k)]
-    pairs = [(kk, _distinct(pos_s[kk], rot_s[kk], np.flatnonzero(cand[kk])))
-             for kk in np.flatnonzero(amb)]
+    pairs = [] if cand.shape[1] == 1 else \
+        [(kk, _distinct(pos_s[kk], rot_s[kk], np.flatnonzero(cand[kk])))
+         for kk in np.flatnonzero(amb)]
     if pairs:
         # Each twin's own covariance, at its own pose, for the mixture below.
         kk_all = np.concatenate([np.full(len(tw), kk) for kk, tw in pairs])
@@ -448,7 +461,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
             jac_s[kk_all, jj_all], sw[kk_all], None if basis is None else basis[kk_all],
             tw_prior, pose=orbit(pos_s[kk_all, jj_all], rot_s[kk_all, jj_all]),
             bias_sd=None if bias_sd is None else bias_sd[kk_all], tilt_sd=cov_args['tilt_sd'],
-            unobs_var=unobservable_variance)
+            unobs_var=unobservable_variance, texts=False)
         at = 0
         for kk, tw in pairs:
             if detail:
@@ -464,10 +477,10 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
             at += len(tw)
     res = None
     if detail:
-        res = np.divide(pick(res_s), sw, out=np.full(sw.shape, np.nan), where=valid)
+        res = lm_kernel.residuals_in_metres(pick(res_s), sw)
     return {'pos': pos, 'rot': rot, 'cost': cost, 'iters': iters, 'status': status,
             'ambiguous': amb, 'cov': cov, 'crlb': crlb, 'alts': alts, 'unobs': unobs,
-            'used': used, 'res': res, 'resolution': resolution}
+            'used': used, 'res': res, 'resolution': resolution, 'exact': exact}
 
 
 def warm_up() -> float:
@@ -477,7 +490,7 @@ def warm_up() -> float:
     Run at start-up (the estimator does) or after installing, not inside the first epoch: a
     cold compile takes tens of seconds, a warm cache well under one.
     """
-    return lm_kernel.warm_up() + covariance_kernel.warm_up()
+    return lm_kernel.warm_up() + covariance_kernel.warm_up() + twins.warm_up()
 
 
 def _check_up(up, k: int) -> np.ndarray:

@@ -157,6 +157,15 @@ def mirror_pose(layout: Layout, position: np.ndarray, rotation: np.ndarray):
     return _mirror_pose(layout, position, rotation, FREE_6DOF, None)
 
 
+def _flat_mirror(layout):
+    """Return the flat-tag mirror's constants: R, S, p - S p and 2 (centroid . n) n."""
+    normal, centroid = layout.anchor_plane()
+    m, p = layout.tag_plane()
+    refl = np.eye(3) - 2.0 * np.outer(normal, normal)
+    flip = np.eye(3) - 2.0 * np.outer(m, m)
+    return refl, flip, p - flip @ p, 2.0 * float(centroid @ normal) * normal
+
+
 def _mirror_pose(layout, t, c, free, tilt, level: Optional[np.ndarray] = None):
     """Return the pose whose tags are the mirror images of (t, c)'s about the anchor plane."""
     normal, centroid = layout.anchor_plane()
@@ -165,12 +174,9 @@ def _mirror_pose(layout, t, c, free, tilt, level: Optional[np.ndarray] = None):
         # R = I - 2 n n^T (the anchor plane's reflection) and S = I - 2 m m^T (the tag
         # plane's, body frame, through the tags' centroid p): C' = R C S (proper again) and
         # t' = R t + R C (p - S p) + 2 (centroid . n) n.
-        m, p = layout.tag_plane()
-        refl = np.eye(3) - 2.0 * np.outer(normal, normal)
-        flip = np.eye(3) - 2.0 * np.outer(m, m)
+        refl, flip, lever, shift = layout._once('flat_mirror', lambda: _flat_mirror(layout))
         rc = refl @ c
-        t_m = t @ refl.T + rc @ (p - flip @ p) + 2.0 * float(centroid @ normal) * normal
-        return t_m, rc @ flip
+        return t @ refl.T + rc @ lever + shift, rc @ flip
     host = t[:, None, :] + np.einsum('kab,mb->kma', c, layout.tags)
     off = (host - centroid) @ normal
     mirrored = host - 2.0 * off[..., None] * normal

@@ -8,6 +8,7 @@ Tracker from CSV files, so a recorded session gives the same poses offline as li
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from functools import lru_cache
+import math
 from typing import Optional, Sequence
 
 import numpy as np
@@ -21,6 +22,13 @@ from uwb_relpose.solver import (anchors_nearly_coplanar, estimate_pose, HALF_SPA
                                 PoseResult)
 
 LOSSES = ('linear', 'huber', 'cauchy')
+
+
+def _median(values) -> float:
+    """Return the median of a few floats (np.median's value, without its array overhead)."""
+    s = sorted(values)
+    half = len(s) // 2
+    return float(s[half]) if len(s) % 2 else 0.5 * (s[half - 1] + s[half])
 
 
 @lru_cache(maxsize=None)
@@ -420,7 +428,7 @@ class Tracker:
                                    / _chi2_median(int(free)))
         if len(self._scale_samples) < min(10, window):
             return
-        ratio = float(np.sqrt(np.median(self._scale_samples)))
+        ratio = math.sqrt(_median(self._scale_samples))
         self.sigma_scale = ratio if ratio > self.config.adaptive_sigma_threshold else 1.0
 
     def _gate(self, epoch: Epoch, res: PoseResult, kw: dict, need: int,

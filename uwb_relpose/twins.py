@@ -8,13 +8,15 @@ evidence), the decision per epoch (ruled out by a prior, the data, the half-spac
 continuity, or left open), and the mixture covariance that covers an open twin.
 """
 
+import math
 from typing import Optional
 
 import numpy as np
 
 from uwb_relpose import geometry
+from uwb_relpose.covariance_kernel import _eigh, _finite
 from uwb_relpose.layout import Layout
-from uwb_relpose.lm_kernel import levenberg_marquardt, STATUS_CONVERGED
+from uwb_relpose.lm_kernel import _jit, _log, kernel_array, levenberg_marquardt, STATUS_CONVERGED
 from uwb_relpose.starts import _mirror_pose
 
 
@@ -93,49 +95,94 @@ def _twins(pos_s, rot_s, cost_s, best, jac_s, sw, strict: Optional[tuple] = None
     Distinct means farther than 5 sigma of the best's CRLB in position or rotation (the
     loosest direction's sigma, capped at 1 m and 0.5 rad). strict: None, or the anchors'
     plane (normal, point) of coplanar anchors: a minimum on its other side is a mirror twin,
-    distinct if it is a different minimum at all.
+    distinct if it is a different minimum at all (and only MIRROR_CHI2 of cost from the best
+    keeps it close). A minimum on the plane itself (within ON_PLANE) is its own mirror image:
+    its neighbours are told apart by the ordinary test.
     """
     k, s = cost_s.shape
+    distinct, close = np.zeros((k, s), bool), np.zeros((k, s), bool)
     if s == 1:
-        return np.zeros((k, s), bool), np.zeros((k, s), bool)
-    ar = np.arange(k)
-    dpos = np.linalg.norm(pos_s - pos_s[ar, best][:, None], axis=-1)
-    drot = geometry.rotation_error(rot_s[ar, best][:, None], rot_s)
-    jn = (jac_s[ar, best] * sw[..., None]).reshape(k, -1, 6)
-    info = np.swapaxes(jn, 1, 2) @ jn
-    with np.errstate(all='ignore'):
-        vals = np.linalg.eigvalsh(info)
-    # The loosest direction bounds both blocks: a conservative sigma for "distinct".
-    sig = 1.0 / np.sqrt(np.maximum(vals[:, 0], 1e-300))
-    lim_p = np.broadcast_to(np.minimum(5.0 * sig, 1.0)[:, None], (k, s)).copy()
-    lim_r = np.broadcast_to(np.minimum(5.0 * sig, 0.5)[:, None], (k, s)).copy()
-    if strict is not None:
-        # A minimum on the other side of the anchors' plane is the mirror twin: a separate
-        # pose however near, which the published covariance must cover or a prior rule out.
-        # A minimum on the plane itself (within ON_PLANE) is its own mirror image: its
-        # neighbours are told apart by the ordinary test.
-        normal, centroid = strict
-        height = (pos_s - centroid) @ normal
-        side = np.sign(np.where(np.abs(height) < ON_PLANE, 0.0, height))
-        side_best = side[ar, best][:, None]
-        other = (side != side_best) & (side != 0.0) & (side_best != 0.0)
-        lim_p[other] = lim_r[other] = 1e-4
-    distinct = (dpos > lim_p + 1e-6) | (drot > lim_r + 1e-6)
-    band = np.full((k, s), AMBIGUITY_CHI2)
-    if strict is not None:
-        band[other] = MIRROR_CHI2
-    close = (cost_s - cost_s[ar, best][:, None]) <= band
+        return distinct, close
+    normal, centroid = (np.zeros(3), np.zeros(3)) if strict is None else strict
+    f64 = kernel_array
+    _twin_masks(f64(pos_s), f64(rot_s), f64(cost_s), np.asarray(best, np.int64), f64(jac_s),
+                f64(sw), strict is not None, f64(normal), f64(centroid), distinct, close)
     return distinct, close
+
+
+@_jit()
+def _side(pos, normal, centroid):
+    """Return the side (+1, -1; 0 within ON_PLANE, NaN if undefined) of pos about a plane."""
+    h = (pos[0] - centroid[0]) * normal[0] + (pos[1] - centroid[1]) * normal[1] + \
+        (pos[2] - centroid[2]) * normal[2]
+    if abs(h) < ON_PLANE:
+        return 0.0
+    return 1.0 if h > 0.0 else -1.0 if h < 0.0 else math.nan
+
+
+@_jit()
+def _twin_masks(pos_s, rot_s, cost_s, best, jac_s, sw, strict, normal, centroid, distinct,
+                close):
+    """Fill the (K, S) masks of _twins, one epoch per loop (NaN compares as numpy's does)."""
+    k, s = cost_s.shape
+    m, n = sw.shape[1], sw.shape[2]
+    info = np.empty((6, 6))
+    rel = np.empty((3, 3))
+    phi = np.empty(3)
+    for kk in range(k):
+        b = best[kk]
+        # The loosest direction of the best's information bounds both blocks.
+        info[:, :] = 0.0
+        for i in range(m):
+            for j in range(n):
+                w = sw[kk, i, j]
+                if w == 0.0:
+                    continue
+                for a in range(6):
+                    ga = jac_s[kk, b, i, j, a] * w
+                    for c in range(6):
+                        info[a, c] += ga * jac_s[kk, b, i, j, c] * w
+        lam = _eigh(info, 6)[0][0] if _finite(info) else math.nan
+        sig = 1.0 / math.sqrt(lam if lam != lam or lam > 1e-300 else 1e-300)
+        lim_p0 = 5.0 * sig if not 5.0 * sig > 1.0 else 1.0
+        lim_r0 = 5.0 * sig if not 5.0 * sig > 0.5 else 0.5
+        side_b = _side(pos_s[kk, b], normal, centroid) if strict else 0.0
+        for j in range(s):
+            d0 = pos_s[kk, j, 0] - pos_s[kk, b, 0]
+            d1 = pos_s[kk, j, 1] - pos_s[kk, b, 1]
+            d2 = pos_s[kk, j, 2] - pos_s[kk, b, 2]
+            dpos = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            for a in range(3):
+                for c in range(3):
+                    rel[a, c] = rot_s[kk, b, 0, a] * rot_s[kk, j, 0, c] + \
+                        rot_s[kk, b, 1, a] * rot_s[kk, j, 1, c] + \
+                        rot_s[kk, b, 2, a] * rot_s[kk, j, 2, c]
+            _log(rel, phi)
+            drot = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
+            lim_p, lim_r, band = lim_p0, lim_r0, AMBIGUITY_CHI2
+            if strict:
+                side = _side(pos_s[kk, j], normal, centroid)
+                if side != side_b and side != 0.0 and side_b != 0.0:
+                    lim_p = lim_r = 1e-4
+                    band = MIRROR_CHI2
+            distinct[kk, j] = dpos > lim_p + 1e-6 or drot > lim_r + 1e-6
+            close[kk, j] = cost_s[kk, j] - cost_s[kk, b] <= band
 
 
 def _distinct(pos, rot, idx):
     """Return idx without hypotheses that converged to the same minimum as an earlier one."""
     keep = []
     for j in idx:
-        if all(np.linalg.norm(pos[j] - pos[i]) > 1e-4 or
-               geometry.rotation_error(rot[i], rot[j]) > 1e-4 for i in keep):
+        if all(math.dist(pos[j], pos[i]) > 1e-4 or _angle(rot[i], rot[j]) > 1e-4
+               for i in keep):
             keep.append(j)
     return np.array(keep, int)
+
+
+def _angle(a, b) -> float:
+    """Return the angle (rad) of the rotation a^T b, from its trace (good to ~1e-8 rad)."""
+    c = 0.5 * (float(np.vdot(a, b)) - 1.0)
+    return math.acos(min(max(c, -1.0), 1.0))
 
 
 def twin_offsets(pos, rot, best, idx) -> np.ndarray:
@@ -157,7 +204,7 @@ def _mixture_covariance(pos, rot, cost, best, twins, cov, twin_covs):
     w = w / w.sum()
     off = twin_offsets(pos, rot, best, idx)
     covs = np.concatenate([cov[None], twin_covs], 0)
-    return np.einsum('k,kij->ij', w, covs) + np.einsum('k,ki,kj->ij', w, off, off)
+    return np.tensordot(w, covs, 1) + (off.T * w) @ off
 
 
 def exact_twin(layout: Layout, pos_b, rot_b, jac_b, d0, sw, free, tilt, level, basis, loss,
@@ -261,3 +308,14 @@ def decide(layout: Layout, pos_s, rot_s, cost_s, conv_s, jac_s, sw, best, allowe
             resolution[kk] = 'continuity'
         cand[keep] = False
     return best, cand, resolution
+
+
+def warm_up() -> float:
+    """Compile (or load from the cache) the twin masks' kernel; return the seconds it took."""
+    import time
+    start = time.perf_counter()
+    k, s, m, n = 1, 2, 3, 3
+    _twins(np.zeros((k, s, 3)), np.tile(np.eye(3), (k, s, 1, 1)), np.zeros((k, s)),
+           np.zeros(k, int), np.ones((k, s, m, n, 6)), np.ones((k, m, n)),
+           (np.array([0.0, 0.0, 1.0]), np.zeros(3)))
+    return time.perf_counter() - start

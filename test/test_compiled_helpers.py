@@ -1,0 +1,117 @@
+"""The compiled helpers of a solve's bookkeeping give what the numpy forms they replace give."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from uwb_relpose import geometry, lm_kernel, twins
+from uwb_relpose.crlb import AXIS_NAMES, describe_direction
+from uwb_relpose.tracker import _median
+
+
+def test_prepare_ranges_splits_present_and_missing_pairs_and_counts_bad_values():
+    rng = np.random.default_rng(3)
+    d = rng.uniform(0.0, 20.0, (5, 3, 4))
+    d[rng.random(d.shape) < 0.3] = np.nan
+    bad, fewest, d0, sw, used = lm_kernel.prepare_ranges(d, 20.0)
+    valid = np.isfinite(d)
+    assert bad == 0
+    np.testing.assert_array_equal(d0, np.where(valid, d, 0.0))
+    np.testing.assert_array_equal(sw, valid * 20.0)
+    np.testing.assert_array_equal(used, valid.reshape(5, -1).sum(-1))
+    assert fewest == used.min()
+    d[0, 0, 0], d[1, 2, 3], d[4, 1, 1] = -0.1, np.inf, -np.inf
+    assert lm_kernel.prepare_ranges(d)[0] == 3
+
+
+def test_residuals_in_metres_are_nan_where_a_pair_is_missing():
+    rng = np.random.default_rng(4)
+    res = rng.standard_normal((2, 3, 4))
+    sw = np.where(rng.random((2, 3, 4)) < 0.3, 0.0, 20.0)
+    with np.errstate(divide='ignore', invalid='ignore'):
+        want = np.where(sw > 0.0, res / sw, np.nan)
+    np.testing.assert_array_equal(lm_kernel.residuals_in_metres(res, sw), want)
+
+
+def test_start_checks_find_non_finite_starts_and_report_the_rotation_figures():
+    rot = Rotation.random(4, random_state=5).as_matrix()
+    pos = np.ones((4, 3))
+    finite, *figures = lm_kernel.start_checks(pos, rot)
+    assert finite
+    assert figures == pytest.approx(list(lm_kernel.rotation_checks(rot)), abs=0.0)
+    for arr in (pos, rot):
+        bad = arr.copy()
+        bad.reshape(-1)[-1] = np.nan
+        assert not lm_kernel.start_checks(*((bad, rot) if arr is pos else (pos, bad)))[0]
+
+
+def _twins_numpy(pos_s, rot_s, cost_s, best, jac_s, sw, strict=None):
+    """Return the masks of twins._twins by numpy array operations (the replaced form)."""
+    k, s = cost_s.shape
+    ar = np.arange(k)
+    dpos = np.linalg.norm(pos_s - pos_s[ar, best][:, None], axis=-1)
+    drot = geometry.rotation_error(rot_s[ar, best][:, None], rot_s)
+    jn = (jac_s[ar, best] * sw[..., None]).reshape(k, -1, 6)
+    vals = np.linalg.eigvalsh(np.swapaxes(jn, 1, 2) @ jn)
+    sig = 1.0 / np.sqrt(np.maximum(vals[:, 0], 1e-300))
+    lim_p = np.broadcast_to(np.minimum(5.0 * sig, 1.0)[:, None], (k, s)).copy()
+    lim_r = np.broadcast_to(np.minimum(5.0 * sig, 0.5)[:, None], (k, s)).copy()
+    band = np.full((k, s), twins.AMBIGUITY_CHI2)
+    if strict is not None:
+        normal, centroid = strict
+        height = (pos_s - centroid) @ normal
+        side = np.sign(np.where(np.abs(height) < twins.ON_PLANE, 0.0, height))
+        side_best = side[ar, best][:, None]
+        other = (side != side_best) & (side != 0.0) & (side_best != 0.0)
+        lim_p[other] = lim_r[other] = 1e-4
+        band[other] = twins.MIRROR_CHI2
+    distinct = (dpos > lim_p + 1e-6) | (drot > lim_r + 1e-6)
+    return distinct, (cost_s - cost_s[ar, best][:, None]) <= band
+
+
+@pytest.mark.parametrize('strict', [False, True])
+def test_twin_masks_match_the_numpy_form(strict):
+    # Hypotheses spread from identical copies of the best to far minima, on both sides of
+    # the plane and on it, with costs around both bands: both masks take both values.
+    rng = np.random.default_rng(6 + strict)
+    k, s, m, n = 400, 4, 3, 4
+    best = rng.integers(0, s, k)
+    base = rng.uniform(-3.0, 3.0, (k, 1, 3))
+    scale = 10.0 ** rng.uniform(-6, 0, (k, s, 1))
+    pos = base + scale * rng.standard_normal((k, s, 3))
+    pos[rng.random((k, s)) < 0.1, 2] = 0.0                       # on the plane itself
+    rot = Rotation.random(k, random_state=8).as_matrix()[:, None].repeat(s, 1)
+    turn = geometry.so3_exp(scale * rng.standard_normal((k, s, 3)))
+    rot = turn @ rot
+    cost = rng.uniform(0.0, 14.0, (k, s))
+    jac = rng.standard_normal((k, s, m, n, 6)) * 10.0 ** rng.uniform(-3, 0, (k, 1, 1, 1, 1))
+    sw = np.where(rng.random((k, m, n)) < 0.1, 0.0, 20.0)
+    plane = (np.array([0.0, 0.0, 1.0]), np.zeros(3)) if strict else None
+    got = twins._twins(pos, rot, cost, best, jac, sw, plane)
+    want = _twins_numpy(pos, rot, cost, best, jac, sw, plane)
+    for g, w in zip(got, want):
+        assert 0 < w.sum() < w.size                 # not idle: both values occur
+        np.testing.assert_array_equal(g, w)
+
+
+def test_distinct_angle_from_the_trace_matches_the_rotation_error():
+    rng = np.random.default_rng(9)
+    a = Rotation.random(200, random_state=10).as_matrix()
+    phi = 10.0 ** rng.uniform(-3, 0.4, (200, 1)) * rng.standard_normal((200, 3))
+    b = geometry.so3_exp(phi) @ a
+    got = np.array([twins._angle(x, y) for x, y in zip(a, b)])
+    # The trace route loses precision only near zero (arccos near 1): 1e-7 rad is far below
+    # the 1e-4 rad threshold _distinct uses it for.
+    np.testing.assert_allclose(got, geometry.rotation_error(a, b), atol=1e-7)
+
+
+def test_describe_direction_and_median_match_their_numpy_forms():
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        vec = rng.standard_normal(6) * (rng.random(6) < 0.7)
+        v = vec * np.sign(vec[np.argmax(np.abs(vec))])
+        want = '(' + ' '.join(f'{x:+.2f} {n}' for x, n in zip(v, AXIS_NAMES)
+                              if abs(x) >= 0.05).lstrip('+') + ')'
+        assert describe_direction(vec) == want
+        vals = list(rng.standard_normal(rng.integers(1, 40)))
+        assert _median(vals) == float(np.median(vals))
