@@ -38,14 +38,14 @@ from typing import Optional
 
 import numpy as np
 
-from uwb_relpose.covariance_kernel import _eigh, pose_covariance, WEAK_ROTATION_VARIANCE
+from uwb_relpose.covariance_kernel import pose_covariance, WEAK_ROTATION_VARIANCE  # noqa: F401
 from uwb_relpose.crlb import AXIS_NAMES, describe_direction, UnobservableError
 
 
 def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
                      bias_sd: Optional[np.ndarray] = None, tilt_sd: Optional[float] = None,
                      unobs_var: Optional[float] = None, pose: Optional[tuple] = None,
-                     curvature: Optional[tuple] = None, texts: bool = True):
+                     curvature: Optional[tuple] = None, want_texts: bool = True):
     """
     Return (pure CRLB (K, 6, 6), published covariance (K, 6, 6), direction texts per K).
 
@@ -58,46 +58,34 @@ def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
     pseudo-inverse over the observable directions. With unobs_var, that variance is declared
     along each unobservable direction and along rotations weaker than WEAK_ROTATION_VARIANCE
     (the observable part keeps its value); without it the covariance of an epoch with an
-    unobservable direction is NaN. texts=False leaves the direction texts empty (the
+    unobservable direction is NaN. want_texts=False leaves the direction texts empty (the
     covariance is the same): for covariances only used as numbers, such as a twin's.
     """
-    crlb, cov, bad, vecs, weak, flagged = pose_covariance(jac, sw, basis, info_prior, bias_sd,
-                                                          tilt_sd, curvature, pose)
+    crlb, cov, bad, vecs, wvals, wvecs, flagged = pose_covariance(
+        jac, sw, basis, info_prior, bias_sd, tilt_sd, curvature, pose, unobs_var)
     k = len(cov)
-    want_texts = texts
     texts = [[] for _ in range(k)]
     if not flagged:
         return crlb, cov, texts
     some_bad = bad.any(-1)
-    p = 6 if basis is None else basis.shape[-1]
-    b = None if basis is None else np.asarray(basis)
-    for kk in np.flatnonzero(some_bad):
-        red_dirs = vecs[kk, :p, :p][:, bad[kk, :p]]
-        dirs = (red_dirs if b is None else b[kk] @ red_dirs).T
-        if want_texts:
+    if want_texts:
+        p = 6 if basis is None else basis.shape[-1]
+        b = None if basis is None else np.asarray(basis)
+        for kk in np.flatnonzero(some_bad):
+            red_dirs = vecs[kk, :p, :p][:, bad[kk, :p]]
+            dirs = (red_dirs if b is None else b[kk] @ red_dirs).T
             texts[kk] = [str(UnobservableError(dirs, AXIS_NAMES))]
-        if unobs_var is not None:
-            cov[kk] += unobs_var * (dirs.T @ dirs)
-            cov[kk] = 0.5 * (cov[kk] + cov[kk].T)
-            weak[kk] = True
     if unobs_var is None:
         cov[some_bad] = np.nan
         crlb[some_bad] = np.nan
         return crlb, cov, texts
-    for kk in np.flatnonzero(weak):
-        block = np.ascontiguousarray(cov[kk, 3:, 3:])
-        if not np.isfinite(block).all():
-            continue
-        rvals, rvecs = _eigh(block, 3)
-        for j in range(3):
-            if not WEAK_ROTATION_VARIANCE < rvals[j] < 0.5 * unobs_var:
-                continue                        # not weak, or already declared unobservable
-            r = rvecs[:, j]
-            cov[kk, 3:, 3:] += (unobs_var - rvals[j]) * (r[:, None] * r)
-            if want_texts:
+    if want_texts:
+        declared = ~np.isnan(wvals)
+        for kk in np.flatnonzero(declared.any(-1)):
+            for j in np.flatnonzero(declared[kk]):
                 v = np.zeros(6)
-                v[3:] = r
+                v[3:] = wvecs[kk, :, j]
                 texts[kk].append(f'pose: weak rotation {describe_direction(v, AXIS_NAMES)} '
-                                 f'(CRLB std {math.sqrt(rvals[j]):.2f} rad): declared '
+                                 f'(CRLB std {math.sqrt(wvals[kk, j]):.2f} rad): declared '
                                  'unobservable')
     return crlb, cov, texts

@@ -527,9 +527,16 @@ def _orbit(cov, pos, rot, center, ws6, ws3):
 # ----------------------------------------------------------------------------- one epoch
 @_jit()
 def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt, tilt_sd,
-           has_curv, tags, res, d0, has_pose, pos, rot, center, anchors, out_crlb, out_cov,
-           out_bad, out_vecs, out_weak, ws6, ws3):
-    """Write epoch kk's CRLB, published covariance and observability into the outputs."""
+           has_curv, tags, res, d0, has_pose, pos, rot, center, anchors, unobs_var, out_crlb,
+           out_cov, out_bad, out_vecs, out_wvals, out_wvecs, ws6, ws3):
+    """
+    Write epoch kk's CRLB, published covariance and observability into the outputs.
+
+    unobs_var > 0: that variance is declared along the unobservable directions and along
+    rotations weaker than WEAK_ROTATION_VARIANCE (their variances and directions go into
+    out_wvals (3,) and the columns of out_wvecs (3, 3), NaN where none was declared); 0: none
+    is declared (the caller makes such an epoch NaN).
+    """
     m, n = sw.shape[1], sw.shape[2]
     p = basis.shape[2] if use_basis else 6
     info, red, low, red_inv, gain, tmp = ws6[0], ws6[1], ws6[2], ws6[3], ws6[4], ws6[5]
@@ -667,26 +674,73 @@ def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_
                         prior[kk if has_prior else 0], ws6[7:], ws3)
         _orbit(cov, pos[kk], rot[kk], center, ws6[7:], ws3)
     _symmetrize(cov)
-    # A rotation variance above WEAK_ROTATION_VARIANCE needs the block's trace above it (the
-    # caller looks at the eigenvalues of those epochs only); NaN counts as weak.
-    out_weak[kk] = not cov[3, 3] + cov[4, 4] + cov[5, 5] <= WEAK_ROTATION_VARIANCE
+    for j in range(3):
+        out_wvals[kk, j] = math.nan
+    if not unobs_var > 0.0:
+        return
+    # The unobservable directions (B times the reduced eigenvectors without information).
+    nbad = 0
+    for c in range(p):
+        if not out_bad[kk, c]:
+            continue
+        nbad += 1
+        dirn = ws6[7, 0]
+        for a in range(6):
+            s = 0.0
+            if use_basis:
+                for i in range(p):
+                    s += basis[kk, a, i] * out_vecs[kk, i, c]
+            else:
+                s = out_vecs[kk, a, c]
+            dirn[a] = s
+        for a in range(6):
+            for b in range(6):
+                cov[a, b] += unobs_var * dirn[a] * dirn[b]
+    if nbad:
+        _symmetrize(cov)
+    # A rotation variance above WEAK_ROTATION_VARIANCE needs the block's trace above it, so
+    # only those epochs need the eigenvalues; NaN counts as weak and declares nothing.
+    if cov[3, 3] + cov[4, 4] + cov[5, 5] <= WEAK_ROTATION_VARIANCE:
+        return
+    block = ws3[0]
+    for a in range(3):
+        for b in range(3):
+            block[a, b] = cov[3 + a, 3 + b]
+    if not _finite(block):
+        return
+    vals, vecs = _eigh(block, 3)
+    for j in range(3):
+        if not WEAK_ROTATION_VARIANCE < vals[j] < 0.5 * unobs_var:
+            continue                        # not weak, or already declared unobservable
+        for a in range(3):
+            for b in range(3):
+                cov[3 + a, 3 + b] += (unobs_var - vals[j]) * vecs[a, j] * vecs[b, j]
+            out_wvecs[kk, a, j] = vecs[a, j]
+        out_wvals[kk, j] = vals[j]
 
 
 @_jit()
 def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt,
                  tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center, anchors,
-                 out_crlb, out_cov, out_bad, out_vecs, out_weak):
-    """Run _epoch for epochs lo..hi-1 with one workspace; return how many need a second look."""
+                 unobs_var, out_crlb, out_cov, out_bad, out_vecs, out_wvals, out_wvecs):
+    """
+    Run _epoch for epochs lo..hi-1 with one workspace.
+
+    Returns how many epochs have an unobservable or a declared weak direction (the caller
+    names those).
+    """
     ws6 = np.zeros((13, 6, 6))
     ws3 = np.zeros((4, 3, 3))
     flagged = 0
     for kk in range(lo, hi):
         _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt,
-               tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center, anchors, out_crlb,
-               out_cov, out_bad, out_vecs, out_weak, ws6, ws3)
-        bad = out_weak[kk]
+               tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center, anchors,
+               unobs_var, out_crlb, out_cov, out_bad, out_vecs, out_wvals, out_wvecs, ws6, ws3)
+        bad = False
         for i in range(6):
             bad = bad or out_bad[kk, i]
+        for j in range(3):
+            bad = bad or not math.isnan(out_wvals[kk, j])
         flagged += 1 if bad else 0
     return flagged
 
@@ -694,7 +748,8 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
 @_jit(parallel=True)
 def _epochs_parallel(chunks, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias,
                      has_tilt, tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center,
-                     anchors, out_crlb, out_cov, out_bad, out_vecs, out_weak):
+                     anchors, unobs_var, out_crlb, out_cov, out_bad, out_vecs, out_wvals,
+                     out_wvecs):
     """Run _epoch_range over `chunks` contiguous blocks, one block per thread at a time."""
     k = len(sw)
     flagged = 0
@@ -702,7 +757,8 @@ def _epochs_parallel(chunks, jac, sw, basis, use_basis, has_prior, prior, has_bi
         flagged += _epoch_range(b * k // chunks, (b + 1) * k // chunks, jac, sw, basis,
                                 use_basis, has_prior, prior, has_bias, bias, has_tilt, tilt_sd,
                                 has_curv, tags, res, d0, has_pose, pos, rot, center, anchors,
-                                out_crlb, out_cov, out_bad, out_vecs, out_weak)
+                                unobs_var, out_crlb, out_cov, out_bad, out_vecs, out_wvals,
+                                out_wvecs)
     return flagged
 
 
@@ -714,9 +770,9 @@ def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
                     info_prior: Optional[np.ndarray] = None,
                     bias_sd: Optional[np.ndarray] = None, tilt_sd: Optional[float] = None,
                     curvature: Optional[tuple] = None, pose: Optional[tuple] = None,
-                    parallel: Optional[bool] = None):
+                    unobs_var: Optional[float] = None, parallel: Optional[bool] = None):
     """
-    Return (crlb, cov, bad, vecs, weak, flagged) for K epochs (see covariance).
+    Return (crlb, cov, bad, vecs, wvals, wvecs, flagged) for K epochs (see covariance).
 
     jac (K, m, n, 6), sw (K, m, n); basis None (6-DOF) or (K, 6, p); info_prior (K, 6, 6);
     bias_sd (K, m, n); tilt_sd (4-DOF); curvature: (tags, residuals (K, m, n) normalised,
@@ -725,8 +781,10 @@ def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
     and the orbit chart; the rotations of curvature and pose must be the same (the estimates).
     bad (K, 6): the reduced directions without information (columns of
     vecs (K, p, p), the reduced information's eigenvectors; both only filled where an epoch
-    has a bad direction). weak (K,): the rotation block's trace exceeds WEAK_ROTATION_VARIANCE
-    (or is NaN), so a rotation may be weaker than that. flagged: how many epochs have either.
+    has a bad direction). unobs_var: None, or the variance declared along bad directions and
+    rotations weaker than WEAK_ROTATION_VARIANCE (added to cov); wvals (K, 3) the declared
+    weak rotations' variances (NaN where none) and wvecs (K, 3, 3) their directions (columns).
+    flagged: how many epochs have a bad or a declared weak direction.
     parallel: as in lm_kernel.levenberg_marquardt.
     """
     jac, sw = _f64(jac), _f64(sw)
@@ -742,12 +800,12 @@ def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
     else:
         pos, center, anchors = _DUMMY_POINTS, _DUMMY_POINTS[0], _DUMMY_POINTS
     out = (np.empty((k, 6, 6)), np.empty((k, 6, 6)), np.zeros((k, 6), np.bool_),
-           np.empty((k, 6, 6)), np.zeros(k, np.bool_))
+           np.empty((k, 6, 6)), np.empty((k, 3)), np.empty((k, 3, 3)))
     args = (jac, sw, _f64(basis) if use_basis else dummy6, use_basis, info_prior is not None,
             dummy6 if info_prior is None else _f64(info_prior), bias_sd is not None,
             sw if bias_sd is None else _f64(bias_sd), tilt_sd is not None,
             0.0 if tilt_sd is None else float(tilt_sd), has_curv, tags, res, d0, has_pose,
-            pos, rot, center, anchors) + out
+            pos, rot, center, anchors, 0.0 if unobs_var is None else float(unobs_var)) + out
     if use_parallel(k, parallel) and _PARALLEL_LOCK.acquire(blocking=False):
         try:
             flagged = _epochs_parallel(4 * numba.get_num_threads(), *args)

@@ -461,7 +461,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
             jac_s[kk_all, jj_all], sw[kk_all], None if basis is None else basis[kk_all],
             tw_prior, pose=orbit(pos_s[kk_all, jj_all], rot_s[kk_all, jj_all]),
             bias_sd=None if bias_sd is None else bias_sd[kk_all], tilt_sd=cov_args['tilt_sd'],
-            unobs_var=unobservable_variance, texts=False)
+            unobs_var=unobservable_variance, want_texts=False)
         at = 0
         for kk, tw in pairs:
             if detail:
