@@ -6,6 +6,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from uwb_relpose.layout import Layout
+from uwb_relpose.lm_kernel import grid_stats
 from uwb_relpose.model import ranges_and_jacobian
 
 AXIS_NAMES = ('x', 'y', 'z', 'rot_x', 'rot_y', 'rot_z')
@@ -41,7 +42,8 @@ def sigma_grid(sigma, shape) -> np.ndarray:
     except ValueError:
         raise ValueError(f'sigma: must be a scalar or shaped {shape[-2:]} (tags x anchors), got '
                          f'shape {np.shape(sigma)}') from None
-    if not np.all(np.isfinite(s)) or np.any(s <= 0.0):
+    finite, lowest, _ = grid_stats(sigma)
+    if not finite or lowest <= 0.0:
         raise ValueError('sigma: must be positive and finite (metres); use NaN in ranges, not '
                          'in sigma, to mark a missing pair')
     return s

@@ -178,21 +178,26 @@ class RangeBuffer:
         """
         newest = self.newest_stamp()
         ref = newest if now is None else now
-        have = self._stamp != _NEVER
-        ok = have & np.isfinite(self._range)
-        ok[have] &= (ref - self._stamp[have]) <= self.max_range_age
+        stored = np.isfinite(self._range)
+        if ref is None:
+            ok = np.zeros_like(stored)
+        else:
+            # Young enough: ref - stamp <= max_range_age. A pair never set (stamp _NEVER)
+            # lies below any such bound.
+            ok = stored & (self._stamp >= max(ref - self.max_range_age, _NEVER + 1))
         if fresh_only:
             ok &= self._fresh
-        stale = int(np.sum(np.isfinite(self._range) & ~ok))
+        n_ok = int(np.count_nonzero(ok))
+        stale = int(np.count_nonzero(stored)) - n_ok
         self._fresh[:] = False
         ranges = np.where(ok, self._range, np.nan)
         # A pose fitted to ranges spread over the epoch is the pose at about their mean time
         # (least squares averages them), so that is its stamp, not the newest range's.
         used = self._stamp[ok]
-        if used.size:
+        if n_ok:
             base = int(used.min())
             stamp = base + int(round(float(np.mean(used - base))))
             newest = int(used.max())
         else:
             stamp = newest = newest or 0
-        return Epoch(ranges, self._sigma.copy(), stamp, newest, int(ok.sum()), stale)
+        return Epoch(ranges, self._sigma.copy(), stamp, newest, n_ok, stale)

@@ -284,6 +284,25 @@ def prepare_ranges(d: np.ndarray, inv_sigma: float = 1.0):
 
 
 @_jit()
+def _grid_stats(a):
+    """Return (all finite, smallest, largest) of a 1-D array (0, 0 when empty)."""
+    if a.size == 0:
+        return True, 0.0, 0.0
+    lo, hi = math.inf, -math.inf
+    for x in a:
+        if not math.isfinite(x):
+            return False, 0.0, 0.0
+        lo = min(lo, x)
+        hi = max(hi, x)
+    return True, lo, hi
+
+
+def grid_stats(a) -> tuple:
+    """Return (all finite, smallest, largest) of the values of an array (one compiled pass)."""
+    return _grid_stats(kernel_array(np.ravel(a)))
+
+
+@_jit()
 def _in_metres(res, sw, out):
     """Write res / sw into out where sw > 0, NaN elsewhere (normalised residuals to metres)."""
     flat_r, flat_w, flat_o = res.reshape(-1), sw.reshape(-1), out.reshape(-1)
@@ -952,4 +971,5 @@ def warm_up() -> float:
     rotation_checks(rot)
     start_checks(pos, rot)
     residuals_in_metres(out[6], prepare_ranges(d)[3])
+    grid_stats(d)
     return time.perf_counter() - start

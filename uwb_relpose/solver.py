@@ -71,7 +71,7 @@ class PoseResult:
     def residual_rms(self) -> float:
         """Return the RMS of the range residuals in metres over the used pairs."""
         r = self.residuals[np.isfinite(self.residuals)]
-        return float(np.sqrt(np.mean(r * r))) if r.size else float('nan')
+        return math.sqrt(float(r @ r) / r.size) if r.size else float('nan')
 
 
 @dataclass
@@ -254,9 +254,10 @@ def _check_bias(link_bias_sigma, shape) -> Optional[np.ndarray]:
     except ValueError:
         raise ValueError(f'link_bias_sigma: must be a scalar or shaped {shape[-2:]} (tags x '
                          f'anchors), got shape {np.shape(link_bias_sigma)}') from None
-    if not np.all(np.isfinite(b)) or np.any(b < 0.0):
+    finite, lowest, highest = lm_kernel.grid_stats(link_bias_sigma)
+    if not finite or lowest < 0.0:
         raise ValueError('link_bias_sigma: must be finite and >= 0 (metres)')
-    return None if not np.any(b > 0.0) else b
+    return b if highest > 0.0 else None
 
 
 def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity, half_space,
@@ -307,7 +308,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         raise ValueError(f'ranges: {fewest} usable ranges in an epoch, at least {need} are '
                          f'needed for {dof}-DOF; wait for more pairs')
     if not scalar_sigma:
-        sw = np.where(sw > 0.0, 1.0 / sigma_grid(sigma, d.shape), 0.0)
+        sw /= sigma_grid(sigma, d.shape)               # sw was 1 where present, 0 elsewhere
     bias_sd = _check_bias(link_bias_sigma, d.shape)
     carry = carry_resolution if isinstance(carry_resolution, bool) else \
         np.broadcast_to(np.asarray(carry_resolution, bool), (k,))
@@ -580,10 +581,13 @@ def _fit_plausible(cost, used, p, z=PLAUSIBLE_Z):
 
 def _lost(sols, used, p) -> np.ndarray:
     """Return the epochs whose best converged fit is implausible (see _fit_plausible)."""
-    if len(used) == 1 and sols[2].shape[1] == 1:        # one epoch, one start: scalar maths
+    if len(used) == 1:                                  # one epoch: scalar maths
         dof = max(int(used[0]) - p, 1)
         a = 2.0 / (9.0 * dof)
-        fits = sols[4][0, 0] == STATUS_CONVERGED and \
-            float(sols[2][0, 0]) <= dof * (1.0 - a + PLAUSIBLE_Z * math.sqrt(a)) ** 3
+        costs = [c for c, s in zip(sols[2][0].tolist(), sols[4][0].tolist())
+                 if s == STATUS_CONVERGED]
+        # As _best_cost: the lowest converged cost (NaN if one is NaN, inf if none converged).
+        fits = bool(costs) and not any(math.isnan(c) for c in costs) and \
+            min(costs) <= dof * (1.0 - a + PLAUSIBLE_Z * math.sqrt(a)) ** 3
         return _NONE if fits else _FIRST
     return np.flatnonzero(~_fit_plausible(_best_cost(sols), used, p))

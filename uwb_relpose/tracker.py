@@ -422,10 +422,10 @@ class Tracker:
         # absorb (about free/used of their energy): that part is in the covariance already
         # (the consider term), so it is taken out here instead of inflating sigma for it.
         used = np.isfinite(z)
-        bias = float(np.sum((self.bias_sigma / stated)[used] ** 2)) * free / max(int(
-            used.sum()), 1)
-        self._scale_samples.append(max(float(np.nansum(z * z)) - bias, 0.0)
-                                   / _chi2_median(int(free)))
+        zu = z[used]
+        bu = (self.bias_sigma / stated)[used]
+        bias = float(bu @ bu) * free / max(zu.size, 1)
+        self._scale_samples.append(max(float(zu @ zu) - bias, 0.0) / _chi2_median(int(free)))
         if len(self._scale_samples) < min(10, window):
             return
         ratio = math.sqrt(_median(self._scale_samples))

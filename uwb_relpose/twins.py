@@ -231,7 +231,7 @@ def exact_twin(layout: Layout, pos_b, rot_b, jac_b, d0, sw, free, tilt, level, b
     if priors is not None:
         info_b = info_b + priors.information(rot_b)
     off = np.concatenate([tm - pos_b, geometry.so3_log(cm @ np.swapaxes(rot_b, 1, 2))], -1)
-    apart = np.einsum('ki,kij,kj->k', off, info_b, off) > AMBIGUITY_CHI2
+    apart = np.sum((info_b @ off[..., None])[..., 0] * off, -1) > AMBIGUITY_CHI2
     held = _height_held_basis(layout, k) if basis is None else None
     if held is None:
         # 4-DOF: the image as it is. No iterations: the kernel evaluates the cost, Jacobian
