@@ -58,6 +58,7 @@ class RangeBuffer:
         self.sigma_override = np.full(shape, np.nan) if calibration is None else \
             np.asarray(calibration.sigma)
         self.default_sigma = float(default_sigma)
+        self._pair_of = {}              # frame_id -> (tag, anchor) index, once parsed
         self.max_range_age = int(max_range_age * 1e9)
         self.max_future = int(max_future * 1e9)
         self.clock_reset = int(clock_reset * 1e9)
@@ -102,15 +103,18 @@ class RangeBuffer:
         return None
 
     def _validate(self, frame_id, value, variance, min_range, max_range, stamp, now):
-        parts = frame_id.split(':') if isinstance(frame_id, str) else []
-        if len(parts) != 2 or not parts[0] or not parts[1]:
-            return 'malformed_frame_id', None
-        i = self.layout.tag_index(parts[0])
-        if i < 0:
-            return 'unknown_tag', None
-        j = self.layout.anchor_index(parts[1])
-        if j < 0:
-            return 'unknown_anchor', None
+        ij = self._pair_of.get(frame_id) if isinstance(frame_id, str) else None
+        if ij is None:
+            parts = frame_id.split(':') if isinstance(frame_id, str) else []
+            if len(parts) != 2 or not parts[0] or not parts[1]:
+                return 'malformed_frame_id', None
+            i = self.layout.tag_index(parts[0])
+            if i < 0:
+                return 'unknown_tag', None
+            j = self.layout.anchor_index(parts[1])
+            if j < 0:
+                return 'unknown_anchor', None
+            ij = self._pair_of[frame_id] = (i, j)      # at most m x n known frame ids
         if math.isnan(value):
             return 'nan_range', None
         if math.isinf(value):
@@ -127,7 +131,7 @@ class RangeBuffer:
             return 'bad_variance', None
         if stamp > now + self.max_future:
             return 'future_stamp', None
-        return None, (i, j)
+        return None, ij
 
     def complete(self) -> bool:
         """Return True when every pair has a new range since the last take()."""
