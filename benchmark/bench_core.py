@@ -8,8 +8,8 @@ Problems (one set, measured in one run): the paper's layout (3 tags x 4 anchors,
 yaw, (b) uniformly random orientations. Besides: a flat 6-antenna array on both robots (the
 public data set's hexagon, 36 ranges) through the Tracker with its defaults (best of three
 runs of the same epochs), a cProfile of a warm single solve and of a hexagon Tracker epoch
-(where the time goes), and the start-up time of a fresh process. Prints figures and the targets beside them; asserts nothing except the
-correctness of the scipy baseline's Jacobian.
+(where the time goes), and the start-up time of a fresh process. Prints figures and the
+targets beside them; asserts nothing except the correctness of the scipy baseline's Jacobian.
 
 GTSAM (the `gtsam` wheel, optional, benchmark-only) is a second baseline: the same epochs from
 the same warm start, one Pose3 with RangeFactorWithTransform3D per range (tag offsets as the
