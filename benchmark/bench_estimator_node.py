@@ -5,6 +5,7 @@ Run inside the built environment (tools/env.sh sourced):
 
     python benchmark/bench_estimator_node.py                       # paper layout, 100 epochs/s
     python benchmark/bench_estimator_node.py --layout hexagon --rate 25 --robots 3 --compare
+    python benchmark/bench_estimator_node.py --fastdds-profile config/fastdds_discovery.xml
 
 It starts install/uwb_relpose/lib/uwb_relpose/estimator with a generated layout file and the
 installed estimator params (as `ros2 run` would), feeds it `rate` epochs/s per robot (burst,
@@ -268,7 +269,16 @@ def main() -> int:
     ap.add_argument('--install', default=str(ROOT / 'install'))
     ap.add_argument('--profile', metavar='FILE', help='run the estimator under cProfile, '
                     'writing its stats to FILE (for finding where the time goes)')
+    ap.add_argument('--fastdds-profile', metavar='XML', help='a Fast DDS profiles file for '
+                    'every process of the run (this one and the estimators), e.g. the '
+                    "package's config/fastdds_discovery.xml")
     args = ap.parse_args()
+    if args.fastdds_profile:
+        if not Path(args.fastdds_profile).is_file():
+            print(f'error: --fastdds-profile: no file {args.fastdds_profile}', file=sys.stderr)
+            return 2
+        # Read when a participant is created (rclpy.init below); the estimators inherit it.
+        os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(Path(args.fastdds_profile).resolve())
     if args.robots < 1:
         print('error: --robots must be >= 1', file=sys.stderr)
         return 2
@@ -279,7 +289,8 @@ def main() -> int:
         return 2
     lay = LAYOUTS[args.layout][0]()
     print(f'{args.layout} layout: {lay.m * lay.n} ranges per epoch, {args.rate:g} epochs/s '
-          f'per robot, {args.robots} robot(s), {args.seconds:g} s')
+          f'per robot, {args.robots} robot(s), {args.seconds:g} s, Fast DDS profile: '
+          f'{args.fastdds_profile or "none (defaults)"}')
     try:
         one = run(args, install, fleet=True)
         report('one node for all robots' if args.robots > 1 else 'single-robot node', one,
