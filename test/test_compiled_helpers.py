@@ -115,3 +115,21 @@ def test_describe_direction_and_median_match_their_numpy_forms():
         assert describe_direction(vec) == want
         vals = list(rng.standard_normal(rng.integers(1, 40)))
         assert _median(vals) == float(np.median(vals))
+
+
+def test_nan_gives_no_direction_and_a_nan_median():
+    assert describe_direction(np.array([1.0, np.nan, 0.0, 0.0, 0.0, 0.0])) == '()'
+    assert np.isnan(_median([1.0, np.nan, 2.0]))
+
+
+def test_input_errors_keep_their_order_bad_ranges_first_then_options_then_too_few_ranges():
+    from uwb_relpose import estimate_pose, Layout
+    lay = Layout.regular(2.5, 2.5)
+    d = np.full((3, 4), 10.0)
+    d[0, 0] = -1.0
+    with pytest.raises(ValueError, match='negative or infinite'):
+        estimate_pose(lay, d, 0.05, dof=5)
+    with pytest.raises(ValueError, match='dof'):
+        estimate_pose(lay, np.full((3, 4), 10.0), 0.05, dof=5)
+    with pytest.raises(ValueError, match='0 usable ranges'):
+        estimate_pose(lay, np.full((3, 4), np.nan), float('nan'))

@@ -104,36 +104,3 @@ def test_multi_robot_launch_file_starts_one_estimator_for_the_robots_of_the_layo
     desc = runpy.run_path(str(ROOT / 'launch/multi_robot_launch.py'))[
         'generate_launch_description']()
     assert isinstance(desc, launch.LaunchDescription)
-
-
-def _participant_output(profile: Path) -> str:
-    """Return what a fresh process creating one ROS participant with profile prints."""
-    import os
-    import subprocess
-    import sys
-    env = dict(os.environ, FASTRTPS_DEFAULT_PROFILES_FILE=str(profile),
-               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-               ROS_DOMAIN_ID=str(160 + os.getpid() % 40))
-    code = "import rclpy; rclpy.init(); rclpy.create_node('profile_check'); print('ok')"
-    out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True, text=True,
-                         timeout=60)
-    return out.stdout + out.stderr
-
-
-def test_fastdds_discovery_profile_announces_every_half_second_and_loads_without_errors(
-        tmp_path):
-    import xml.etree.ElementTree as ET
-    path = ROOT / 'config/fastdds_discovery.xml'
-    ns = {'p': 'http://www.eprosima.com'}
-    profile = ET.parse(path).getroot().find('p:participant', ns)
-    assert profile.get('is_default_profile') == 'true'
-    lease = profile.find('p:rtps/p:builtin/p:discovery_config/p:leaseAnnouncement', ns)
-    period = int(lease.find('p:sec', ns).text) + 1e-9 * int(lease.find('p:nanosec', ns).text)
-    assert period == 0.5
-    # Fast DDS reads the file when a participant is created and reports a bad one (XMLPARSER
-    # Error, on stdout) but goes on with its defaults: only clean output shows it was used.
-    pytest.importorskip('rclpy')
-    assert _participant_output(path).strip() == 'ok'
-    bad = tmp_path / 'bad.xml'
-    bad.write_text(path.read_text().replace('<sec>0</sec>', '<sec>soon</sec>'))
-    assert 'Error' in _participant_output(bad)          # the check above can see a bad one

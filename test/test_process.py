@@ -234,3 +234,35 @@ def test_demo_tool_refuses_an_unsupported_robot_count():
     out = subprocess.run(['bash', str(ROOT / 'tools/demo.sh'), '--robots', '5', '3'], env=env,
                          capture_output=True, text=True, timeout=30)
     assert out.returncode == 2 and '--robots must be 1 or 3' in out.stderr
+
+
+def _participant_output(profile: Path) -> str:
+    """Return what a fresh process creating one ROS participant with profile prints."""
+    import sys
+    env = dict(os.environ, FASTRTPS_DEFAULT_PROFILES_FILE=str(profile),
+               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(DOMAIN_ID))
+    code = "import rclpy; rclpy.init(); rclpy.create_node('profile_check'); print('ok')"
+    out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True, text=True,
+                         timeout=60)
+    return out.stdout + out.stderr
+
+
+@pytest.mark.skipif(os.environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp') !=
+                    'rmw_fastrtps_cpp', reason='a Fast DDS profile (another RMW is selected)')
+def test_installed_fastdds_profile_announces_every_half_second_and_loads_cleanly(
+        install, tmp_path):
+    import xml.etree.ElementTree as ET
+    path = install / 'uwb_relpose/share/uwb_relpose/config/fastdds_discovery.xml'
+    ns = {'p': 'http://www.eprosima.com'}
+    profile = ET.parse(path).getroot().find('p:participant', ns)
+    assert profile.get('is_default_profile') == 'true'
+    lease = profile.find('p:rtps/p:builtin/p:discovery_config/p:leaseAnnouncement', ns)
+    period = int(lease.find('p:sec', ns).text) + 1e-9 * int(lease.find('p:nanosec', ns).text)
+    assert period == 0.5
+    # Fast DDS reads the file when a participant is created and reports a bad one (XMLPARSER
+    # Error, on stdout) but goes on with its defaults: only clean output shows it was used.
+    out = _participant_output(path)
+    assert out.strip().splitlines()[-1] == 'ok' and 'Error' not in out, out
+    bad = tmp_path / 'bad.xml'
+    bad.write_text(path.read_text().replace('<sec>0</sec>', '<sec>soon</sec>'))
+    assert 'Error' in _participant_output(bad)          # the check above can see a bad one

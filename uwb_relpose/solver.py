@@ -108,20 +108,15 @@ _BAD_RANGES = ('ranges: contains negative or infinite values; ranges are metres 
                'for a missing pair)')
 
 
-def _check_ranges(layout: Layout, ranges, batched: bool, values: bool = True) -> np.ndarray:
-    """
-    Return ranges as a float array of the layout's shape, refusing a wrong shape.
-
-    values: refuse negative and infinite values here too (else _solve does, in its one pass
-    over the ranges).
-    """
+def _check_ranges(layout: Layout, ranges, batched: bool) -> np.ndarray:
+    """Return ranges as a float array of the layout's shape; refuse a wrong shape or value."""
     d = np.array(ranges, dtype=float)
     want = (layout.m, layout.n)
     if (batched and (d.ndim != 3 or d.shape[1:] != want)) or (not batched and d.shape != want):
         shape = '(K, %d, %d)' % want if batched else '%r' % (want,)
         raise ValueError(f'ranges: must have shape {shape} (tags x anchors, NaN for a missing '
                          f'pair), got {d.shape}')
-    if values and lm_kernel.prepare_ranges(d.reshape((-1,) + want))[0]:
+    if lm_kernel.prepare_ranges(d.reshape((-1,) + want))[0]:
         raise ValueError(_BAD_RANGES)
     return d
 
@@ -181,7 +176,7 @@ def estimate_pose_batch(layout: Layout, ranges, sigma=0.05, initial: Optional[tu
     initial, prior, gravity, tilt, up, link_bias_sigma, carry_resolution: as in estimate_pose,
     with an optional leading K.
     """
-    d = _check_ranges(layout, ranges, batched=True, values=False)
+    d = _check_ranges(layout, ranges, batched=True)
     sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
                  half_space, max_iterations, False, link_bias_sigma, carry_resolution,
                  unobservable_variance, up, tilt_sigma)
@@ -223,7 +218,7 @@ def estimate_pose(layout: Layout, ranges, sigma=0.05, initial: Optional[tuple] =
     bias and tilt consider terms and, for an unresolved twin, covers every twin about the
     returned pose.
     """
-    d = _check_ranges(layout, ranges, batched=False, values=False)[None]
+    d = _check_ranges(layout, ranges, batched=False)[None]
     sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
                  half_space, max_iterations, True, link_bias_sigma, carry_resolution,
                  unobservable_variance, up, tilt_sigma)
@@ -290,25 +285,25 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         raise ValueError(f'max_iterations: must be a whole number >= 1, got {max_iterations!r}')
     layout.checked(dof)
     k = len(d)
-    if sigma is None or isinstance(sigma, (str, bytes)):
-        raise ValueError(f'sigma: must be a positive number of metres or an (m, n) array, got '
-                         f'{sigma!r}')
-    scalar_sigma = isinstance(sigma, (int, float)) or np.ndim(sigma) == 0
-    if scalar_sigma:
-        sigma = float(sigma)
-        if not math.isfinite(sigma) or sigma <= 0.0:
-            raise ValueError(f'sigma: must be a positive finite number of metres, got {sigma!r}')
-    # One pass over the ranges: refused values, present pairs, d0 (0 where missing) and the
-    # weights sw = 1/sigma (0 where missing).
-    bad, fewest, d0, sw, used = lm_kernel.prepare_ranges(d, 1.0 / sigma if scalar_sigma else 1.0)
+    # One pass over the ranges: refused values, present pairs, d0 (0 where missing) and sw,
+    # 1 where present and 0 where missing (the weights 1/sigma once sigma is checked).
+    bad, fewest, d0, sw, used = lm_kernel.prepare_ranges(d)
     if bad:
         raise ValueError(_BAD_RANGES)
     need = 6 if dof == 6 else 4
     if fewest < need:
         raise ValueError(f'ranges: {fewest} usable ranges in an epoch, at least {need} are '
                          f'needed for {dof}-DOF; wait for more pairs')
-    if not scalar_sigma:
-        sw /= sigma_grid(sigma, d.shape)               # sw was 1 where present, 0 elsewhere
+    if sigma is None or isinstance(sigma, (str, bytes)):
+        raise ValueError(f'sigma: must be a positive number of metres or an (m, n) array, got '
+                         f'{sigma!r}')
+    if isinstance(sigma, (int, float)) or np.ndim(sigma) == 0:
+        sigma = float(sigma)
+        if not math.isfinite(sigma) or sigma <= 0.0:
+            raise ValueError(f'sigma: must be a positive finite number of metres, got {sigma!r}')
+        sw *= 1.0 / sigma
+    else:
+        sw /= sigma_grid(sigma, d.shape)
     bias_sd = _check_bias(link_bias_sigma, d.shape)
     carry = carry_resolution if isinstance(carry_resolution, bool) else \
         np.broadcast_to(np.asarray(carry_resolution, bool), (k,))

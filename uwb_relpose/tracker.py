@@ -27,6 +27,8 @@ LOSSES = ('linear', 'huber', 'cauchy')
 def _median(values) -> float:
     """Return the median of a few floats (np.median's value, without its array overhead)."""
     s = sorted(values)
+    if any(v != v for v in s):
+        return math.nan                            # as np.median: NaN in, NaN out
     half = len(s) // 2
     return float(s[half]) if len(s) % 2 else 0.5 * (s[half - 1] + s[half])
 
@@ -422,9 +424,9 @@ class Tracker:
         # absorb (about free/used of their energy): that part is in the covariance already
         # (the consider term), so it is taken out here instead of inflating sigma for it.
         used = np.isfinite(z)
-        zu = z[used]
         bu = (self.bias_sigma / stated)[used]
-        bias = float(bu @ bu) * free / max(zu.size, 1)
+        bias = float(bu @ bu) * free / max(int(np.count_nonzero(used)), 1)
+        zu = z[~np.isnan(z)]                       # as a NaN-sum: an infinite residual counts
         self._scale_samples.append(max(float(zu @ zu) - bias, 0.0) / _chi2_median(int(free)))
         if len(self._scale_samples) < min(10, window):
             return
