@@ -370,6 +370,21 @@ def _inverse_general(a, out, tmp):
 
 # ----------------------------------------------------------------------------- the model
 @_jit()
+def _information(jac, sw, out):
+    """Write J^T W J = sum_ij (sw_ij g_ij)(sw_ij g_ij)^T of one epoch (jac (m, n, 6)) into out."""
+    out[:, :] = 0.0
+    for i in range(sw.shape[0]):
+        for j in range(sw.shape[1]):
+            w = sw[i, j]
+            if w == 0.0:
+                continue
+            for a in range(6):
+                ga = jac[i, j, a] * w
+                for b in range(6):
+                    out[a, b] += ga * jac[i, j, b] * w
+
+
+@_jit()
 def _range_information(tags, anchors, swk, t, c, out):
     """Write sum_ij sw_ij^2 g_ij g_ij^T (g = [u, q x u], q = C p_i) into out (6, 6)."""
     m, n = swk.shape
@@ -542,16 +557,7 @@ def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_
     info, red, low, red_inv, gain, tmp = ws6[0], ws6[1], ws6[2], ws6[3], ws6[4], ws6[5]
     cov = out_cov[kk]
     # Information J^T W J (+ prior) and its reduction B^T H B to the free directions.
-    info[:, :] = 0.0
-    for i in range(m):
-        for j in range(n):
-            w = sw[kk, i, j]
-            if w == 0.0:
-                continue
-            for a in range(6):
-                ga = jac[kk, i, j, a] * w
-                for b in range(6):
-                    info[a, b] += ga * jac[kk, i, j, b] * w
+    _information(jac[kk], sw[kk], info)
     if has_prior:
         for a in range(6):
             for b in range(6):

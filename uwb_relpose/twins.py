@@ -14,7 +14,7 @@ from typing import Optional
 import numpy as np
 
 from uwb_relpose import geometry
-from uwb_relpose.covariance_kernel import _eigh, _finite
+from uwb_relpose.covariance_kernel import _eigh, _finite, _information
 from uwb_relpose.layout import Layout
 from uwb_relpose.lm_kernel import _jit, _log, kernel_array, levenberg_marquardt, STATUS_CONVERGED
 from uwb_relpose.starts import _mirror_pose
@@ -125,23 +125,13 @@ def _twin_masks(pos_s, rot_s, cost_s, best, jac_s, sw, strict, normal, centroid,
                 close):
     """Fill the (K, S) masks of _twins, one epoch per loop (NaN compares as numpy's does)."""
     k, s = cost_s.shape
-    m, n = sw.shape[1], sw.shape[2]
     info = np.empty((6, 6))
     rel = np.empty((3, 3))
     phi = np.empty(3)
     for kk in range(k):
         b = best[kk]
         # The loosest direction of the best's information bounds both blocks.
-        info[:, :] = 0.0
-        for i in range(m):
-            for j in range(n):
-                w = sw[kk, i, j]
-                if w == 0.0:
-                    continue
-                for a in range(6):
-                    ga = jac_s[kk, b, i, j, a] * w
-                    for c in range(6):
-                        info[a, c] += ga * jac_s[kk, b, i, j, c] * w
+        _information(jac_s[kk, b], sw[kk], info)
         lam = _eigh(info, 6)[0][0] if _finite(info) else math.nan
         sig = 1.0 / math.sqrt(lam if lam != lam or lam > 1e-300 else 1e-300)
         lim_p0 = 5.0 * sig if not 5.0 * sig > 1.0 else 1.0
