@@ -44,13 +44,11 @@ NEAR_COPLANAR_RATIO = 0.1
 
 def anchors_nearly_coplanar(layout: Layout) -> bool:
     """Return True if the anchors' thickness is at most NEAR_COPLANAR_RATIO of their spread."""
-    cache = layout._index
-    if 'near_coplanar' not in cache:
+    def near():
         thick, _, cen = geometry.planar_thickness(layout.anchors)
         spread = float(np.max(np.linalg.norm(layout.anchors - cen, axis=-1)))
-        cache['near_coplanar'] = layout.checked_coplanar() or thick <= NEAR_COPLANAR_RATIO * \
-            2.0 * spread
-    return cache['near_coplanar']
+        return layout.checked_coplanar() or thick <= NEAR_COPLANAR_RATIO * 2.0 * spread
+    return layout._once('near_coplanar', near)
 
 
 def layout_twin_exact(layout: Layout) -> bool:
@@ -65,8 +63,7 @@ def layout_twin_exact(layout: Layout) -> bool:
 
 def _height_held_basis(layout: Layout, k: int) -> np.ndarray:
     """Return (K, 6, 5): every direction but translation across the anchors' plane."""
-    cache = layout._index
-    if 'height_held' not in cache:
+    def held():
         normal, _ = layout.anchor_plane()
         e1 = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
         e1 /= np.linalg.norm(e1)
@@ -74,8 +71,8 @@ def _height_held_basis(layout: Layout, k: int) -> np.ndarray:
         b = np.zeros((6, 5))
         b[:3, 0], b[:3, 1] = e1, e2
         b[3:, 2:] = np.eye(3)
-        cache['height_held'] = b
-    return np.repeat(cache['height_held'][None], k, 0)
+        return b
+    return np.repeat(layout._once('height_held', held)[None], k, 0)
 
 
 def _half_space_mask(layout, pos_s, half_space):
