@@ -108,15 +108,20 @@ _BAD_RANGES = ('ranges: contains negative or infinite values; ranges are metres 
                'for a missing pair)')
 
 
-def _check_ranges(layout: Layout, ranges, batched: bool) -> np.ndarray:
-    """Return ranges as a float array of the layout's shape; refuse a wrong shape or value."""
+def _check_ranges(layout: Layout, ranges, batched: bool, values: bool = True) -> np.ndarray:
+    """
+    Return ranges as a float array of the layout's shape; refuse a wrong shape or value.
+
+    values=False leaves the values to _solve, which refuses them first, in its one pass over
+    the ranges (the public calls; batch.py checks each request's values on intake).
+    """
     d = np.array(ranges, dtype=float)
     want = (layout.m, layout.n)
     if (batched and (d.ndim != 3 or d.shape[1:] != want)) or (not batched and d.shape != want):
         shape = '(K, %d, %d)' % want if batched else '%r' % (want,)
         raise ValueError(f'ranges: must have shape {shape} (tags x anchors, NaN for a missing '
                          f'pair), got {d.shape}')
-    if lm_kernel.prepare_ranges(d.reshape((-1,) + want))[0]:
+    if values and lm_kernel.prepare_ranges(d.reshape((-1,) + want))[0]:
         raise ValueError(_BAD_RANGES)
     return d
 
@@ -176,7 +181,7 @@ def estimate_pose_batch(layout: Layout, ranges, sigma=0.05, initial: Optional[tu
     initial, prior, gravity, tilt, up, link_bias_sigma, carry_resolution: as in estimate_pose,
     with an optional leading K.
     """
-    d = _check_ranges(layout, ranges, batched=True)
+    d = _check_ranges(layout, ranges, batched=True, values=False)
     sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
                  half_space, max_iterations, False, link_bias_sigma, carry_resolution,
                  unobservable_variance, up, tilt_sigma)
@@ -218,7 +223,7 @@ def estimate_pose(layout: Layout, ranges, sigma=0.05, initial: Optional[tuple] =
     bias and tilt consider terms and, for an unresolved twin, covers every twin about the
     returned pose.
     """
-    d = _check_ranges(layout, ranges, batched=False)[None]
+    d = _check_ranges(layout, ranges, batched=False, values=False)[None]
     sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
                  half_space, max_iterations, True, link_bias_sigma, carry_resolution,
                  unobservable_variance, up, tilt_sigma)
@@ -259,6 +264,12 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
            max_iterations, detail=False, link_bias_sigma=0.0, carry_resolution=False,
            unobservable_variance: Optional[float] = None, up: Optional[np.ndarray] = None,
            tilt_sigma=0.0):
+    # One pass over the ranges: refused values (named before any other error), present pairs,
+    # d0 (0 where missing) and sw, 1 where present and 0 where missing (the weights 1/sigma
+    # once sigma is checked).
+    bad, fewest, d0, sw, used = lm_kernel.prepare_ranges(d)
+    if bad:
+        raise ValueError(_BAD_RANGES)
     if dof not in (4, 6):
         raise ValueError(f'dof: must be 6 or 4 (x, y, z, yaw), got {dof!r}')
     if loss not in ('linear', 'huber', 'cauchy'):
@@ -285,11 +296,6 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         raise ValueError(f'max_iterations: must be a whole number >= 1, got {max_iterations!r}')
     layout.checked(dof)
     k = len(d)
-    # One pass over the ranges: refused values, present pairs, d0 (0 where missing) and sw,
-    # 1 where present and 0 where missing (the weights 1/sigma once sigma is checked).
-    bad, fewest, d0, sw, used = lm_kernel.prepare_ranges(d)
-    if bad:
-        raise ValueError(_BAD_RANGES)
     need = 6 if dof == 6 else 4
     if fewest < need:
         raise ValueError(f'ranges: {fewest} usable ranges in an epoch, at least {need} are '
