@@ -13,11 +13,11 @@ def test_prepare_ranges_splits_present_and_missing_pairs_and_counts_bad_values()
     rng = np.random.default_rng(3)
     d = rng.uniform(0.0, 20.0, (5, 3, 4))
     d[rng.random(d.shape) < 0.3] = np.nan
-    bad, fewest, d0, sw, used = lm_kernel.prepare_ranges(d, 20.0)
+    bad, fewest, d0, sw, used = lm_kernel.prepare_ranges(d)
     valid = np.isfinite(d)
     assert bad == 0
     np.testing.assert_array_equal(d0, np.where(valid, d, 0.0))
-    np.testing.assert_array_equal(sw, valid * 20.0)
+    np.testing.assert_array_equal(sw, valid * 1.0)
     np.testing.assert_array_equal(used, valid.reshape(5, -1).sum(-1))
     assert fewest == used.min()
     d[0, 0, 0], d[1, 2, 3], d[4, 1, 1] = -0.1, np.inf, -np.inf

@@ -241,9 +241,9 @@ def start_checks(pos: np.ndarray, rot: np.ndarray):
 
 
 @_jit()
-def _prepare_ranges(d, inv_sigma, d0, sw, used):
+def _prepare_ranges(d, d0, sw, used):
     """
-    Split ranges (K, m, n) into d0 (0 where NaN) and sw (inv_sigma where present, else 0).
+    Split ranges (K, m, n) into d0 (0 where NaN) and the mask sw (1 where present, else 0).
 
     used (K,) gets the present pairs per epoch. Returns (how many values are negative or
     infinite, the fewest present pairs of an epoch).
@@ -262,24 +262,25 @@ def _prepare_ranges(d, inv_sigma, d0, sw, used):
                 if not (x >= 0.0 and x < math.inf):
                     bad += 1
                 d0[k, i, j] = x
-                sw[k, i, j] = inv_sigma
+                sw[k, i, j] = 1.0
                 count += 1
         used[k] = count
         fewest = min(fewest, count)
     return bad, fewest
 
 
-def prepare_ranges(d: np.ndarray, inv_sigma: float = 1.0):
+def prepare_ranges(d: np.ndarray):
     """
     Return (bad, fewest, d0, sw, used) for K epochs of ranges d (K, m, n), NaN where missing.
 
-    d0: the ranges with 0 where missing; sw: inv_sigma where present, 0 where missing; used
+    d0: the ranges with 0 where missing; sw: 1 where present, 0 where missing (the caller
+    scales it to the weights 1/sigma); used
     (K,): present pairs per epoch; fewest: their minimum; bad: how many values are negative or
     infinite (the caller refuses those). One compiled pass over the ranges.
     """
     d = kernel_array(d)
     d0, sw, used = np.empty(d.shape), np.empty(d.shape), np.empty(d.shape[0], np.int64)
-    bad, fewest = _prepare_ranges(d, float(inv_sigma), d0, sw, used)
+    bad, fewest = _prepare_ranges(d, d0, sw, used)
     return bad, fewest, d0, sw, used
 
 
