@@ -8,8 +8,8 @@
   Why: when a participant joins, the ones already running sometimes learn of it but are not
   learnt by it until their next periodic announcement, every 3 s by default, so its
   subscriptions match up to 3 s late (measured: the estimator's first pose 3.6-3.9 s after its
-  start in 2 of 27 idle starts and 3 of 5 with a core kept busy, 1.3-2.1 s otherwise; with this
-  profile 18 of 18 idle starts took 1.4-2.1 s). Announcing every 0.5 s bounds that wait; the
+  start in 4 of 33 idle starts and 3 of 5 with a core kept busy, 1.3-2.6 s otherwise; with this
+  profile 24 of 24 idle starts took 1.4-2.1 s). Announcing every 0.5 s bounds that wait; the
   cost is one small discovery message per participant every 0.5 s. The lease duration stays at
   Fast DDS's default (20 s). Nothing else (transports, discovery range) is changed, so
   ROS_AUTOMATIC_DISCOVERY_RANGE and ROS_STATIC_PEERS still apply.
