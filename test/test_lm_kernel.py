@@ -349,3 +349,34 @@ def test_warm_up_leaves_the_serial_kernel_compiled_for_the_one_signature_calls_u
                lm_kernel._start_checks, lm_kernel._prepare_ranges, lm_kernel._in_metres,
                twins._twin_masks):
         assert len(fn.signatures) == 1, fn
+
+
+
+def _borrow_probe(n):
+    """Write through a borrowed view of a local array while same-sized arrays come and go."""
+    owner = np.zeros(n)
+    view = lm_kernel._borrowed(owner)
+    junk = 0.0
+    for i in range(200):
+        other = np.full(n, -1.0)          # would take over the owner's block if it were freed
+        view[i % n] += 1.0
+        junk += other[0]
+    total = view.sum()
+    lm_kernel._keep_alive(owner)
+    return total, junk
+
+
+def test_a_borrowed_view_reads_and_writes_its_owner_and_keep_alive_holds_the_owner():
+    # The kernels' workspaces are borrowed views of local arrays kept alive by _keep_alive
+    # after their last use (numba frees a local after its last use, and a borrowed view is
+    # not one). Each of the 200 writes adds exactly 1 to the owner's memory, so the sum is
+    # exact. Without the _keep_alive line the owner is freed at once and the new arrays take
+    # its block: the same probe then read back -7 and -175 (numba 0.68), so this fails if
+    # _keep_alive stops holding its argument.
+    import numba
+    total, junk = numba.njit(_borrow_probe)(8)
+    assert total == 200.0 and junk == -200.0
+    # A compiled function's arguments outlive the call: a view of one is safe as it is.
+    a = np.zeros((3, 4))
+    numba.njit(lambda x: lm_kernel._borrowed(x)[1].fill(2.0))(a)
+    assert a.sum() == 8.0 and np.all(a[1] == 2.0)

@@ -24,9 +24,9 @@ from numba import prange
 import numpy as np
 
 from uwb_relpose.crlb import UNOBSERVABLE_RCOND
-from uwb_relpose.lm_kernel import (_cholesky_ok, _curvature, _exp_left, _jit, _log,
-                                   _PARALLEL_LOCK, _reduce, kernel_array as _f64,
-                                   use_parallel)
+from uwb_relpose.lm_kernel import (_borrowed, _cholesky_ok, _curvature, _exp_left, _jit,
+                                   _keep_alive, _log, _PARALLEL_LOCK, _reduce,
+                                   kernel_array as _f64, use_parallel)
 
 # The orbit chart's sigma points turn about the host by at most this much (rad).
 ORBIT_MAX_TURN = math.pi / 2
@@ -735,8 +735,13 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
     Returns how many epochs have an unobservable or a declared weak direction (the caller
     names those).
     """
-    ws6 = np.zeros((13, 6, 6))
-    ws3 = np.zeros((4, 3, 3))
+    own6, own3 = np.zeros((13, 6, 6)), np.zeros((4, 3, 3))
+    b = _borrowed                     # no reference counting below (see lm_kernel._borrowed)
+    ws6, ws3 = b(own6), b(own3)
+    jac, sw, basis, prior, bias, tags = b(jac), b(sw), b(basis), b(prior), b(bias), b(tags)
+    res, d0, pos, rot, center, anchors = b(res), b(d0), b(pos), b(rot), b(center), b(anchors)
+    out_crlb, out_cov, out_bad, out_vecs = b(out_crlb), b(out_cov), b(out_bad), b(out_vecs)
+    out_wvals, out_wvecs = b(out_wvals), b(out_wvecs)
     flagged = 0
     for kk in range(lo, hi):
         _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt,
@@ -748,6 +753,8 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
         for j in range(3):
             bad = bad or not math.isnan(out_wvals[kk, j])
         flagged += 1 if bad else 0
+    _keep_alive(own6)
+    _keep_alive(own3)
     return flagged
 
 

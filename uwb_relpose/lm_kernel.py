@@ -18,7 +18,9 @@ from typing import Optional
 import warnings
 
 import numba
-from numba import njit, prange
+from numba import njit, prange, types
+from numba.extending import intrinsic
+from numba.np.arrayobj import make_array
 import numpy as np
 
 # The LM's constants and status codes, in one place (the solver re-exports them). numba
@@ -96,6 +98,47 @@ def _jit(**options):
                           'NUMBA_CACHE_DIR); compiling the LM kernel in this process')
             return njit(cache=False, **options)(fn)
     return decorate
+
+
+# ----------------------------------------------------------------------------- references
+# numba counts references to every array a compiled function binds: an argument, a view, an
+# element of a tuple. Where its pruning pass cannot pair them up (large functions with loops
+# and branches, like the per-problem bodies here) each binding costs an atomic increment and
+# decrement at run time, about 8 ns each uncontended; threads that share an input array also
+# share its counter, whose cache line then bounces between cores. The per-problem bodies bind
+# about sixty arrays: 0.9 us of a 1.3 us warm solve's overhead went there, and it capped what
+# a second core could add. So the per-chunk entry points take borrowed views (_borrowed) of
+# their arrays once, and everything below them runs without reference counts.
+@intrinsic
+def _borrowed(typingctx, arr):
+    """
+    Return a view of arr that holds no reference to its memory (its counter is not touched).
+
+    Only for arrays that outlive every use of the view: a kernel's arguments (its caller
+    holds them for the whole call), or a local array kept alive by _keep_alive after the
+    view's last use. Views of a borrowed view are borrowed too.
+    """
+    if not isinstance(arr, types.Array):
+        return None
+
+    def codegen(context, builder, signature, args):
+        src = make_array(arr)(context, builder, value=args[0])
+        out = make_array(arr)(context, builder)
+        context.populate_array(out, data=src.data, shape=src.shape, strides=src.strides,
+                               itemsize=src.itemsize, meminfo=None)
+        return out._getvalue()
+    return arr(arr), codegen
+
+
+@_jit()
+def _keep_alive(owner):
+    """
+    Do nothing with owner: a call after the last use of its borrowed views keeps it alive.
+
+    numba frees a local array after its last use in the code; its borrowed views do not
+    count as uses, so the owner must be used once more after them.
+    """
+    return owner is None
 
 
 # ----------------------------------------------------------------------------- SO(3)
@@ -319,6 +362,24 @@ def residuals_in_metres(res: np.ndarray, sw: np.ndarray) -> np.ndarray:
     return out
 
 
+# ----------------------------------------------------------------------------- small copies
+# Loops, not slice assignments: each slice assignment builds views and runs a generic copy.
+@_jit()
+def _zero66(a):
+    """Set a (6, 6) to zero."""
+    for i in range(6):
+        for j in range(6):
+            a[i, j] = 0.0
+
+
+@_jit()
+def _copy_block(src, dst, p):
+    """Copy the leading p x p block of src into dst."""
+    for i in range(p):
+        for j in range(p):
+            dst[i, j] = src[i, j]
+
+
 # ----------------------------------------------------------------------------- model
 @_jit()
 def _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr, wc):
@@ -434,8 +495,10 @@ def _curvature(q, f, jac, r, swk, wr, out, sq):
     scratch.
     """
     m, n = f.shape
-    out[:, :] = 0.0
-    sq[:, :] = 0.0
+    _zero66(out)
+    for a in range(3):
+        for b in range(3):
+            sq[a, b] = 0.0
     sdotq = 0.0
     for i in range(m):
         q0, q1, q2 = q[i, 0], q[i, 1], q[i, 2]
@@ -561,7 +624,7 @@ def _solve_linear(m, v, p, x):
 def _reduce(full, bas, use_basis, p, out, tmp):
     """Write B^T full B (p, p) into out (full itself for 6-DOF); tmp (6, 6) is scratch."""
     if not use_basis:
-        out[:6, :6] = full
+        _copy_block(full, out, 6)
         return
     for a in range(6):
         for k in range(p):
@@ -604,11 +667,11 @@ def _retract(t, c, full, center, straight, t_new, c_new, turn, ra, tmp):
             for a in range(3):
                 for b in range(3):
                     tmp[a, b] = 1.0 if a == b else 0.0
-            _exp_left(turn[:3], tmp, ra)
+            _exp_left(turn, tmp, ra)
             for a in range(3):
                 t_new[a] = center[a] + grow * (ra[a, 0] * v0 + ra[a, 1] * v1 + ra[a, 2] * v2)
                 turn[a] = full[3 + a] - turn[a]
-            _exp_left(turn[:3], c, tmp)
+            _exp_left(turn, c, tmp)
             for a in range(3):
                 for b in range(3):
                     c_new[a, b] = ra[a, 0] * tmp[0, b] + ra[a, 1] * tmp[1, b] + \
@@ -616,7 +679,8 @@ def _retract(t, c, full, center, straight, t_new, c_new, turn, ra, tmp):
             return
     for a in range(3):
         t_new[a] = t[a] + full[a]
-    _exp_left(full[3:], c, c_new)
+    turn[0], turn[1], turn[2] = full[3], full[4], full[5]
+    _exp_left(turn, c, c_new)
 
 
 # ----------------------------------------------------------------------------- one problem
@@ -648,9 +712,12 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
     pg, pg_new, g, jb, step = ws6[0], ws6[1], ws6[2], ws6[3], ws6[4]
     full, diag, rhs, e6, t, t_new = ws6[5], ws6[6], ws6[7], ws6[8], ws6[9], ws6[10]
     c, c_new, rel, jr, sq = ws33[0], ws33[1], ws33[2], ws33[3], ws33[4]
-    t[:3] = pos[kk]
-    c[:, :] = rot[kk]
-    center = np.zeros(3)
+    for a in range(3):
+        t[a] = pos[kk, a]
+        for b in range(3):
+            c[a, b] = rot[kk, a, b]
+    center = ws6[11]
+    center[0] = center[1] = center[2] = 0.0
     for j in range(n):
         for a in range(3):
             center[a] += anchors[j, a] / n
@@ -666,13 +733,15 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
     for it in range(1, max_iterations + 1):
         iters = it
         # Normal equations J^T W J and J^T W r, one range at a time.
-        h[:, :] = 0.0
-        g[:] = 0.0
+        for a in range(6):
+            g[a] = 0.0
+            for b in range(6):
+                h[a, b] = 0.0
         # Newton's normal matrix takes each residual's curvature weight (see _evaluate); with
         # the linear loss that weight is 1 and it is h itself.
         own_curv = newton and robust
         if own_curv:
-            h_curv[:, :] = 0.0
+            _zero66(h_curv)
         for i in range(m):
             for j in range(n):
                 s = swk[i, j]
@@ -723,7 +792,7 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
                     g[a] += pg[a]
         for a in range(p):
             diag[a] = max(h[a, a], 1e-12)
-        h_use[:p, :p] = h[:p, :p]
+        _copy_block(h, h_use, p)
         if newton:
             # Newton where its Hessian is positive definite, Gauss-Newton elsewhere.
             _curvature(q, f, jac, r, swk, wr, curv, sq)
@@ -732,11 +801,12 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
                 for b in range(p):
                     red[a, b] = (h_curv[a, b] if own_curv else h[a, b]) - red[a, b]
             if _cholesky_ok(red, p, tmp66):
-                h_use[:p, :p] = red[:p, :p]
-        damped[:p, :p] = h_use[:p, :p]
+                _copy_block(red, h_use, p)
+        _copy_block(h_use, damped, p)
         for a in range(p):
             damped[a, a] += lam * diag[a]
-        rhs[:] = g
+        for a in range(6):
+            rhs[a] = g[a]
         _solve_linear(damped, rhs, p, step)
         if use_basis:
             for a in range(6):
@@ -745,7 +815,8 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
                     acc += bas[a, b] * step[b]
                 full[a] = acc
         else:
-            full[:] = step
+            for a in range(6):
+                full[a] = step[a]
         _retract(t, c, full, center, use_basis, t_new, c_new, e6, rel, jr)
         cost_new = _evaluate(tags, anchors, dk, swk, t_new, c_new, loss, scale, q_new, f_new,
                              jac_new, r_new, wr_new, wc_new)
@@ -773,18 +844,26 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
             or gmax <= GTOL
         lam = max(lam * 0.1, 1e-15) if accept else lam * 10.0
         if accept:
-            # Copy rather than swap references: a swap costs atomic reference counts.
-            t[:] = t_new
-            c[:, :] = c_new
-            q[:, :] = q_new
-            f[:, :] = f_new
-            jac[:, :, :] = jac_new
-            r[:, :] = r_new
-            wr[:, :] = wr_new
-            wc[:, :] = wc_new
+            # Copy rather than swap references (which would need reference counts), in
+            # loops: each slice assignment builds views and a generic copy (about 30 ns).
+            for a in range(3):
+                t[a] = t_new[a]
+                for b in range(3):
+                    c[a, b] = c_new[a, b]
+            for i in range(m):
+                for a in range(3):
+                    q[i, a] = q_new[i, a]
+                for j in range(n):
+                    f[i, j] = f_new[i, j]
+                    r[i, j] = r_new[i, j]
+                    wr[i, j] = wr_new[i, j]
+                    wc[i, j] = wc_new[i, j]
+                    for a in range(6):
+                        jac[i, j, a] = jac_new[i, j, a]
             if has_prior:
-                ph[:, :] = ph_new
-                pg[:] = pg_new
+                _copy_block(ph_new, ph, 6)
+                for a in range(6):
+                    pg[a] = pg_new[a]
             cost = cost_new
         stalled = lam > LAMBDA_MAX
         if conv:
@@ -799,32 +878,45 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
         # A NaN or infinite fit (ranges that overflow, a start at infinity) is no solution,
         # whatever the step tests said.
         status = STATUS_STALLED
-    out_pos[kk] = t[:3]
-    out_rot[kk] = c
+    for a in range(3):
+        out_pos[kk, a] = t[a]
+        for b in range(3):
+            out_rot[kk, a, b] = c[a, b]
     out_cost[kk] = cost
     out_iter[kk] = iters
     out_status[kk] = status
-    out_jac[kk] = jac
-    out_res[kk] = r
+    for i in range(m):
+        for j in range(n):
+            out_res[kk, i, j] = r[i, j]
+            for a in range(6):
+                out_jac[kk, i, j, a] = jac[i, j, a]
 
 
 @_jit()
 def _workspace(m, n):
     """Return the buffers of one running problem (see _solve_one for their roles)."""
     return (np.zeros((8, m, n)), np.zeros((2, m, n, 6)), np.zeros((2, m, 3)),
-            np.zeros((9, 6, 6)), np.zeros((11, 6)), np.zeros((5, 3, 3)))
+            np.zeros((9, 6, 6)), np.zeros((12, 6)), np.zeros((5, 3, 3)))
 
 
 @_jit()
 def _lm_range(lo, hi, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale, has_pose,
               pt0, pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations, out_pos, out_rot,
               out_cost, out_iter, out_status, out_jac, out_res):
-    """Solve problems lo..hi-1 with one workspace."""
-    ws = _workspace(d.shape[1], d.shape[2])
+    """Solve problems lo..hi-1 with one workspace (borrowed views: see _borrowed)."""
+    owner = _workspace(d.shape[1], d.shape[2])
+    b = _borrowed
+    ws = (b(owner[0]), b(owner[1]), b(owner[2]), b(owner[3]), b(owner[4]), b(owner[5]))
+    tags, anchors, d, sw, pos, rot, basis = (b(tags), b(anchors), b(d), b(sw), b(pos), b(rot),
+                                             b(basis))
+    pt0, pc0, pinfo, up_g, up_b, gw = b(pt0), b(pc0), b(pinfo), b(up_g), b(up_b), b(gw)
+    out_pos, out_rot, out_cost, out_iter = b(out_pos), b(out_rot), b(out_cost), b(out_iter)
+    out_status, out_jac, out_res = b(out_status), b(out_jac), b(out_res)
     for kk in range(lo, hi):
         _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale,
                    has_pose, pt0, pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations,
                    out_pos, out_rot, out_cost, out_iter, out_status, out_jac, out_res, ws)
+    _keep_alive(owner)
 
 
 @_jit(parallel=True)
