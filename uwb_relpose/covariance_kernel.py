@@ -92,17 +92,24 @@ def _norm2(x, y):
 
 @_jit()
 def _eigh(a, n):
+    """Return (eigenvalues ascending (n,), eigenvectors (n, n) as columns): see _eigh_into."""
+    d = np.empty(n)
+    v = np.empty((n, n))
+    _eigh_into(a, n, d, np.empty(n), v)
+    return d, v
+
+
+@_jit()
+def _eigh_into(a, n, d, e, v):
     """
-    Return (eigenvalues ascending (n,), eigenvectors (n, n) as columns) of a symmetric a[:n, :n].
+    Write the eigenvalues (ascending) of a symmetric a[:n, :n] into d and its eigenvectors
+    (columns) into v[:n, :n]; e (n,) is scratch.
 
     Householder reduction to tridiagonal form, then the implicit QL iteration with Wilkinson
     shifts (the tred2/tql2 pair of EISPACK): 1.3 against 3.5 us for LAPACK's driver on these
     6x6 matrices, where the driver's set-up (copies, workspace queries) is most of the cost.
     a must be finite.
     """
-    d = np.empty(n)
-    e = np.empty(n)
-    v = np.empty((n, n))
     for i in range(n):
         for j in range(n):
             v[i, j] = a[i, j]
@@ -247,7 +254,6 @@ def _eigh(a, n):
                 t = v[j, i]
                 v[j, i] = v[j, k]
                 v[j, k] = t
-    return d, v
 
 
 @_jit()
@@ -287,26 +293,29 @@ def _symmetrize(a):
 
 
 @_jit()
-def _add_positive_part(cov, extra):
-    """Add the positive part of the symmetric part of extra (6, 6) to cov; extra is scratch."""
+def _add_positive_part(cov, extra, low, neg):
+    """
+    Add the positive part of the symmetric part of extra (6, 6) to cov.
+
+    extra, low and neg (6, 6 each) are scratch.
+    """
     _symmetrize(extra)
     if not _finite(extra):
         return
     # Definite cases need no eigen-decomposition: a positive definite extra is its own positive
     # part, a negative definite one has none (a Cholesky factor decides each).
-    low = np.empty((6, 6))
     if _cholesky_ok(extra, 6, low):
         for i in range(6):
             for j in range(6):
                 cov[i, j] += extra[i, j]
         return
-    neg = np.empty((6, 6))
     for i in range(6):
         for j in range(6):
             neg[i, j] = -extra[i, j]
     if _cholesky_ok(neg, 6, low):
         return
-    vals, vecs = _eigh(extra, 6)
+    vals, vecs = low[0], neg
+    _eigh_into(extra, 6, vals, low[1], vecs)
     for k in range(6):
         if vals[k] > 0.0:
             for i in range(6):
@@ -388,8 +397,9 @@ def _information(jac, sw, out):
 def _range_information(tags, anchors, swk, t, c, out):
     """Write sum_ij sw_ij^2 g_ij g_ij^T (g = [u, q x u], q = C p_i) into out (6, 6)."""
     m, n = swk.shape
-    out[:, :] = 0.0
-    g = np.empty(6)
+    for a in range(6):
+        for b in range(6):
+            out[a, b] = 0.0
     for i in range(m):
         q0 = c[0, 0] * tags[i, 0] + c[0, 1] * tags[i, 1] + c[0, 2] * tags[i, 2]
         q1 = c[1, 0] * tags[i, 0] + c[1, 1] * tags[i, 1] + c[1, 2] * tags[i, 2]
@@ -401,15 +411,34 @@ def _range_information(tags, anchors, swk, t, c, out):
             d0 = t[0] + q0 - anchors[j, 0]
             d1 = t[1] + q1 - anchors[j, 1]
             d2 = t[2] + q2 - anchors[j, 2]
-            inv = max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), 1e-12)
-            u0, u1, u2 = d0 / inv, d1 / inv, d2 / inv
-            g[0], g[1], g[2] = u0 * w, u1 * w, u2 * w
-            g[3] = (q1 * u2 - q2 * u1) * w
-            g[4] = (q2 * u0 - q0 * u2) * w
-            g[5] = (q0 * u1 - q1 * u0) * w
-            for a in range(6):
-                for b in range(a, 6):
-                    out[a, b] += g[a] * g[b]
+            inv = 1.0 / max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), 1e-12)
+            u0, u1, u2 = d0 * inv, d1 * inv, d2 * inv
+            g0, g1, g2 = u0 * w, u1 * w, u2 * w
+            g3 = (q1 * u2 - q2 * u1) * w
+            g4 = (q2 * u0 - q0 * u2) * w
+            g5 = (q0 * u1 - q1 * u0) * w
+            # The upper triangle, entry by entry (scalars stay in registers).
+            out[0, 0] += g0 * g0
+            out[0, 1] += g0 * g1
+            out[0, 2] += g0 * g2
+            out[0, 3] += g0 * g3
+            out[0, 4] += g0 * g4
+            out[0, 5] += g0 * g5
+            out[1, 1] += g1 * g1
+            out[1, 2] += g1 * g2
+            out[1, 3] += g1 * g3
+            out[1, 4] += g1 * g4
+            out[1, 5] += g1 * g5
+            out[2, 2] += g2 * g2
+            out[2, 3] += g2 * g3
+            out[2, 4] += g2 * g4
+            out[2, 5] += g2 * g5
+            out[3, 3] += g3 * g3
+            out[3, 4] += g3 * g4
+            out[3, 5] += g3 * g5
+            out[4, 4] += g4 * g4
+            out[4, 5] += g4 * g5
+            out[5, 5] += g5 * g5
     for a in range(6):
         for b in range(a + 1, 6):
             out[b, a] = out[a, b]
@@ -431,12 +460,13 @@ def _averaged_bound(cov, gain, tags, anchors, swk, pos, rot, has_prior, prior, w
     """Add to cov what the bound averaged over its 12 sigma points exceeds gain (the CRLB) by."""
     if not _finite(cov):
         return
-    vals, vecs = _eigh(cov, 6)
-    info, low, inv, mean = ws6[0], ws6[1], ws6[2], ws6[3]
-    pt = np.empty(6)
-    tp = np.empty(3)
+    info, low, inv, mean, vecs, vec = ws6[0], ws6[1], ws6[2], ws6[3], ws6[4], ws6[5]
+    vals, pt, tp = vec[0], vec[1], vec[2]
+    _eigh_into(cov, 6, vals, vec[3], vecs)
     rp = ws3[0]
-    mean[:, :] = 0.0
+    for a in range(6):
+        for b in range(6):
+            mean[a, b] = 0.0
     for s in range(12):
         _sigma_point(vals, vecs, s, pt)
         for a in range(3):
@@ -450,35 +480,43 @@ def _averaged_bound(cov, gain, tags, anchors, swk, pos, rot, has_prior, prior, w
                     info[a, b] += prior[a, b]
         if not _information_inverse(info, 6, low, inv):
             return
-        for a in range(6):
-            for b in range(6):
-                mean[a, b] += inv[a, b] / 12.0
+        for a in range(6):              # the upper triangle: the inverses are symmetric
+            for b in range(a, 6):
+                mean[a, b] += inv[a, b]
     for a in range(6):
-        for b in range(6):
-            mean[a, b] -= gain[a, b]
-    _add_positive_part(cov, mean)
+        for b in range(a, 6):
+            mean[a, b] = mean[a, b] * (1.0 / 12.0) - gain[a, b]
+            mean[b, a] = mean[a, b]
+    _add_positive_part(cov, mean, low, inv)
 
 
 @_jit()
 def _orbit(cov, pos, rot, center, ws6, ws3):
     """Add to cov what the orbit chart's sigma points' second moment exceeds it by."""
-    m, minv, p_xi, moment, tmp = ws6[0], ws6[1], ws6[2], ws6[3], ws6[4]
-    v = np.empty(3)
+    m, minv, p_xi, moment, tmp, vecs = ws6[0], ws6[1], ws6[2], ws6[3], ws6[4], ws6[5]
+    vec, geo = ws6[6], ws6[7]
+    vals, pt, turn_vec, err, scratch = vec[0], vec[1], vec[2], vec[3], vec[4]
+    v, u, e1, e2 = geo[0], geo[1], geo[2], geo[3]
     for a in range(3):
         v[a] = pos[a] - center[a]
     rho = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
     if not rho > ORBIT_MIN_RADIUS:
         return                      # at the host array's centre the chart has no bearing
-    u = v / rho
+    for a in range(3):
+        u[a] = v[a] / rho
     # e1 = u x (z if |u_z| < 0.9 else x), normalised; e2 = u x e1.
     if abs(u[2]) < 0.9:
-        e1 = np.array([u[1], -u[0], 0.0])
+        e1[0], e1[1], e1[2] = u[1], -u[0], 0.0
     else:
-        e1 = np.array([0.0, u[2], -u[1]])
-    e1 /= math.sqrt(e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2])
-    e2 = np.array([u[1] * e1[2] - u[2] * e1[1], u[2] * e1[0] - u[0] * e1[2],
-                   u[0] * e1[1] - u[1] * e1[0]])
-    m[:, :] = 0.0
+        e1[0], e1[1], e1[2] = 0.0, u[2], -u[1]
+    norm_e1 = math.sqrt(e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2])
+    for a in range(3):
+        e1[a] = e1[a] / norm_e1
+    e2[0], e2[1], e2[2] = (u[1] * e1[2] - u[2] * e1[1], u[2] * e1[0] - u[0] * e1[2],
+                           u[0] * e1[1] - u[1] * e1[0])
+    for a in range(6):
+        for b in range(6):
+            m[a, b] = 0.0
     for a in range(3):
         m[a, 0] = u[a]
         m[3 + a, 1] = e1[a]
@@ -495,22 +533,21 @@ def _orbit(cov, pos, rot, center, ws6, ws3):
     _symmetrize(p_xi)
     if not _finite(p_xi):
         return
-    vals, vecs = _eigh(p_xi, 6)
+    _eigh_into(p_xi, 6, vals, scratch, vecs)
     big = 0.0
     for k in range(6):
         big = max(big, abs(vals[k]))
     for k in range(6):
         if not vals[k] > -1e-12 * big:
             return
-    pt = np.empty(6)
-    turn_vec = np.empty(3)
-    err = np.empty(6)
     turn, psi_rot, rel = ws3[0], ws3[1], ws3[2]
     eye = ws3[3]
-    eye[:, :] = 0.0
     for a in range(3):
-        eye[a, a] = 1.0
-    moment[:, :] = 0.0
+        for b in range(3):
+            eye[a, b] = 1.0 if a == b else 0.0
+    for a in range(6):
+        for b in range(6):
+            moment[a, b] = 0.0
     for s in range(12):
         _sigma_point(vals, vecs, s, pt)
         a1, a2 = pt[1], pt[2]
@@ -530,20 +567,21 @@ def _orbit(cov, pos, rot, center, ws6, ws3):
                 rel[a, b] = (turn[a, 0] * psi_rot[0, b] + turn[a, 1] * psi_rot[1, b]
                              + turn[a, 2] * psi_rot[2, b])
         _log(rel, err[3:])
-        for a in range(6):
-            for b in range(6):
-                moment[a, b] += err[a] * err[b] / 12.0
+        for a in range(6):              # the upper triangle of the symmetric second moment
+            for b in range(a, 6):
+                moment[a, b] += err[a] * err[b]
     for a in range(6):
-        for b in range(6):
-            moment[a, b] -= cov[a, b]
-    _add_positive_part(cov, moment)
+        for b in range(a, 6):
+            moment[a, b] = moment[a, b] * (1.0 / 12.0) - cov[a, b]
+            moment[b, a] = moment[a, b]
+    _add_positive_part(cov, moment, m, minv)
 
 
 # ----------------------------------------------------------------------------- one epoch
 @_jit()
 def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt, tilt_sd,
            has_curv, tags, res, d0, has_pose, pos, rot, center, anchors, unobs_var, out_crlb,
-           out_cov, out_bad, out_vecs, out_wvals, out_wvecs, ws6, ws3):
+           out_cov, out_bad, out_vecs, out_wvals, out_wvecs, ws6, ws3, wq, wmn):
     """
     Write epoch kk's CRLB, published covariance and observability into the outputs.
 
@@ -656,8 +694,7 @@ def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_
     if observable and has_curv and not use_basis:
         # The observed information's excess: where H - curvature is positive definite, what
         # its inverse exceeds the CRLB by.
-        q = np.empty((m, 3))
-        f = np.empty((m, n))
+        q, f, ones = wq, wmn[0], wmn[1]
         for i in range(m):
             for a in range(3):
                 q[i, a] = rot[kk, a, 0] * tags[i, 0] + rot[kk, a, 1] * tags[i, 1] + \
@@ -666,7 +703,7 @@ def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_
                 w = sw[kk, i, j]
                 f[i, j] = d0[kk, i, j] - res[kk, i, j] / w if w > 0.0 else 1.0
         curv = ws6[6]
-        _curvature(q, f, jac[kk], res[kk], sw[kk], np.ones((m, n)), curv, ws3[0])
+        _curvature(q, f, jac[kk], res[kk], sw[kk], ones, curv, ws3[0])
         for a in range(6):
             for b in range(6):
                 tmp[a, b] = info[a, b] - curv[a, b]
@@ -674,7 +711,7 @@ def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_
             for a in range(6):
                 for b in range(6):
                     red[a, b] -= gain[a, b]
-            _add_positive_part(cov, red)
+            _add_positive_part(cov, red, low, curv)
     if observable and has_pose:
         _averaged_bound(cov, gain, tags, anchors, sw[kk], pos[kk], rot[kk], has_prior,
                         prior[kk if has_prior else 0], ws6[7:], ws3)
@@ -735,9 +772,10 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
     Returns how many epochs have an unobservable or a declared weak direction (the caller
     names those).
     """
-    own6, own3 = np.zeros((13, 6, 6)), np.zeros((4, 3, 3))
+    own6, own3 = np.zeros((15, 6, 6)), np.zeros((4, 3, 3))
+    own_q, own_mn = np.zeros((sw.shape[1], 3)), np.ones((2, sw.shape[1], sw.shape[2]))
     b = _borrowed                     # no reference counting below (see lm_kernel._borrowed)
-    ws6, ws3 = b(own6), b(own3)
+    ws6, ws3, wq, wmn = b(own6), b(own3), b(own_q), b(own_mn)
     jac, sw, basis, prior, bias, tags = b(jac), b(sw), b(basis), b(prior), b(bias), b(tags)
     res, d0, pos, rot, center, anchors = b(res), b(d0), b(pos), b(rot), b(center), b(anchors)
     out_crlb, out_cov, out_bad, out_vecs = b(out_crlb), b(out_cov), b(out_bad), b(out_vecs)
@@ -746,7 +784,8 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
     for kk in range(lo, hi):
         _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt,
                tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center, anchors,
-               unobs_var, out_crlb, out_cov, out_bad, out_vecs, out_wvals, out_wvecs, ws6, ws3)
+               unobs_var, out_crlb, out_cov, out_bad, out_vecs, out_wvals, out_wvecs, ws6, ws3,
+               wq, wmn)
         bad = False
         for i in range(6):
             bad = bad or out_bad[kk, i]
@@ -755,6 +794,8 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
         flagged += 1 if bad else 0
     _keep_alive(own6)
     _keep_alive(own3)
+    _keep_alive(own_q)
+    _keep_alive(own_mn)
     return flagged
 
 

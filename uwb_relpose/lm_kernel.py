@@ -404,8 +404,8 @@ def _evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr, wc):
             d1 = t[1] + q1 - anchors[j, 1]
             d2 = t[2] + q2 - anchors[j, 2]
             fij = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            inv = max(fij, 1e-12)
-            u0, u1, u2 = d0 / inv, d1 / inv, d2 / inv
+            inv = 1.0 / max(fij, 1e-12)
+            u0, u1, u2 = d0 * inv, d1 * inv, d2 * inv
             f[i, j] = fij
             jac[i, j, 0] = u0
             jac[i, j, 1] = u1
