@@ -351,7 +351,6 @@ def test_warm_up_leaves_the_serial_kernel_compiled_for_the_one_signature_calls_u
         assert len(fn.signatures) == 1, fn
 
 
-
 def _borrow_probe(n):
     """Write through a borrowed view of a local array while same-sized arrays come and go."""
     owner = np.zeros(n)

@@ -102,8 +102,9 @@ def _eigh(a, n):
 @_jit()
 def _eigh_into(a, n, d, e, v):
     """
-    Write the eigenvalues (ascending) of a symmetric a[:n, :n] into d and its eigenvectors
-    (columns) into v[:n, :n]; e (n,) is scratch.
+    Write a symmetric a[:n, :n]'s eigenvalues (ascending) into d, its eigenvectors into v.
+
+    v[:n, :n] holds them as columns; e (n,) is scratch.
 
     Householder reduction to tridiagonal form, then the implicit QL iteration with Wilkinson
     shifts (the tred2/tql2 pair of EISPACK): 1.3 against 3.5 us for LAPACK's driver on these

@@ -510,9 +510,9 @@ def _curvature(q, f, jac, r, swk, wr, out, sq):
             wres = r[i, j] * swk[i, j] * wr[i, j]
             cij = wres / max(f[i, j], 1e-12)
             csum += cij
-            for a in range(6):
+            for a in range(6):              # the upper triangle (mirrored below)
                 ja = cij * jac[i, j, a]
-                for b in range(6):
+                for b in range(a, 6):
                     out[a, b] -= ja * jac[i, j, b]
             s0 += wres * jac[i, j, 0]
             s1 += wres * jac[i, j, 1]
@@ -545,6 +545,10 @@ def _curvature(q, f, jac, r, swk, wr, out, sq):
         for b in range(3):
             out[3 + a, 3 + b] += 0.5 * (sq[a, b] + sq[b, a])
         out[3 + a, 3 + a] -= sdotq
+    # Every term is symmetric: the lower triangle is the upper one's mirror image.
+    for a in range(6):
+        for b in range(a + 1, 6):
+            out[b, a] = out[a, b]
 
 
 @_jit()
@@ -618,6 +622,30 @@ def _solve_linear(m, v, p, x):
         for k in range(i + 1, p):
             s -= m[i, k] * x[k]
         x[i] = s / m[i, i]
+
+
+@_jit()
+def _solve_spd(m, v, p, x, low):
+    """
+    Solve m[:p, :p] x = v[:p] for a symmetric positive definite m by its Cholesky factor.
+
+    Half the arithmetic of elimination; where the factor fails (m not numerically positive
+    definite) Gaussian elimination solves instead. m and v are overwritten, low (6, 6) is
+    scratch.
+    """
+    if not _cholesky_ok(m, p, low):
+        _solve_linear(m, v, p, x)
+        return
+    for i in range(p):                  # L y = v
+        s = v[i]
+        for k in range(i):
+            s -= low[i, k] * x[k]
+        x[i] = s / low[i, i]
+    for i in range(p - 1, -1, -1):      # L^T x = y
+        s = x[i]
+        for k in range(i + 1, p):
+            s -= low[k, i] * x[k]
+        x[i] = s / low[i, i]
 
 
 @_jit()
@@ -807,7 +835,7 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
             damped[a, a] += lam * diag[a]
         for a in range(6):
             rhs[a] = g[a]
-        _solve_linear(damped, rhs, p, step)
+        _solve_spd(damped, rhs, p, step, tmp66)
         if use_basis:
             for a in range(6):
                 acc = 0.0
