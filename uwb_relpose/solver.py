@@ -375,10 +375,10 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     if retry.size and t_more.shape[1]:
         more = _screen_hypotheses(run, retry, t_more, c_more, _best_cost(sols)[retry])
         s = more[0].shape[1]
-        sols = [np.concatenate([a, np.repeat(a[:, :1], s, 1)], 1) for a in sols]
-        for a, b in zip(sols, more):
-            a[retry, -s:] = b
-        # Epochs that did not retry hold copies of hypothesis 0: count its iterations once.
+        # Epochs that did not retry hold copies of hypothesis 0 (zeros for the Jacobians and
+        # residuals, see _append_hypotheses): count its iterations once.
+        sols = [_append_hypotheses(a, b, retry, copy=i < 5)
+                for i, (a, b) in enumerate(zip(sols, more))]
         rest = np.setdiff1d(ar, retry)
         sols[3][rest, -s:] = 0
         sols[4][rest, -s:] = STATUS_MAX_ITER
@@ -534,6 +534,29 @@ def _with_mirror_image(run, layout, sols, idx):
     image[3] = np.zeros_like(sols[3])
     image[4] = sols[4].copy()
     return [np.concatenate([a, b], 1) for a, b in zip(sols, image)]
+
+
+def _append_hypotheses(a, b, rows, copy: bool) -> np.ndarray:
+    """
+    Return a (K, S, ...) with the hypotheses b (len(rows), s, ...) as new columns in rows.
+
+    The other rows' new columns are copies of column 0 (copy=True), which rank behind it (the
+    caller marks them unconverged, and ties keep the first), so they are never picked; or
+    zeros (copy=False), for the Jacobians and residuals, which are only read at a picked or a
+    converged hypothesis. Those are laid out hypothesis-major, so that when few epochs retry
+    the zeros of the rest are never written (the pages stay untouched): copying column 0
+    into every row cost a warm batch of 20,000 epochs 50 ms, about 14% of its time.
+    """
+    k, s0 = a.shape[:2]
+    if len(rows) == k:                      # every epoch retried (uninformed): in one copy
+        return np.concatenate([a, b[np.argsort(rows)]], 1)
+    if copy:
+        out = np.concatenate([a, np.repeat(a[:, :1], b.shape[1], 1)], 1)
+    else:
+        out = np.moveaxis(np.zeros((s0 + b.shape[1], k) + a.shape[2:]), 0, 1)
+        out[:, :s0] = a
+    out[rows, s0:] = b
+    return out
 
 
 def _best_cost(sols) -> np.ndarray:

@@ -14,9 +14,10 @@ from typing import Optional
 import numpy as np
 
 from uwb_relpose import geometry
-from uwb_relpose.covariance_kernel import _eigh, _finite, _information
+from uwb_relpose.covariance_kernel import _eigh_into, _finite, _information
 from uwb_relpose.layout import Layout
-from uwb_relpose.lm_kernel import _jit, _log, kernel_array, levenberg_marquardt, STATUS_CONVERGED
+from uwb_relpose.lm_kernel import (_borrowed, _jit, _keep_alive, _log, kernel_array,
+                                   levenberg_marquardt, STATUS_CONVERGED)
 from uwb_relpose.starts import _mirror_pose
 
 
@@ -122,14 +123,24 @@ def _twin_masks(pos_s, rot_s, cost_s, best, jac_s, sw, strict, normal, centroid,
                 close):
     """Fill the (K, S) masks of _twins, one epoch per loop (NaN compares as numpy's does)."""
     k, s = cost_s.shape
-    info = np.empty((6, 6))
-    rel = np.empty((3, 3))
-    phi = np.empty(3)
+    owner = np.empty((4, 6, 6))
+    # Borrowed views: no reference counting in the loop (see lm_kernel._borrowed).
+    ws = _borrowed(owner)
+    info, vecs, rel, vec = ws[0], ws[1], ws[2], ws[3]
+    phi, vals, scratch = vec[0], vec[1], vec[2]
+    pos_s, rot_s, cost_s, best = _borrowed(pos_s), _borrowed(rot_s), _borrowed(cost_s), \
+        _borrowed(best)
+    jac_s, sw, normal, centroid = _borrowed(jac_s), _borrowed(sw), _borrowed(normal), \
+        _borrowed(centroid)
+    distinct, close = _borrowed(distinct), _borrowed(close)
     for kk in range(k):
         b = best[kk]
         # The loosest direction of the best's information bounds both blocks.
         _information(jac_s[kk, b], sw[kk], info)
-        lam = _eigh(info, 6)[0][0] if _finite(info) else math.nan
+        lam = math.nan
+        if _finite(info):
+            _eigh_into(info, 6, vals, scratch, vecs)
+            lam = vals[0]
         sig = 1.0 / math.sqrt(lam if lam != lam or lam > 1e-300 else 1e-300)
         lim_p0 = 5.0 * sig if not 5.0 * sig > 1.0 else 1.0
         lim_r0 = 5.0 * sig if not 5.0 * sig > 0.5 else 0.5
@@ -154,6 +165,7 @@ def _twin_masks(pos_s, rot_s, cost_s, best, jac_s, sw, strict, normal, centroid,
                     band = MIRROR_CHI2
             distinct[kk, j] = dpos > lim_p + 1e-6 or drot > lim_r + 1e-6
             close[kk, j] = cost_s[kk, j] - cost_s[kk, b] <= band
+    _keep_alive(owner)
 
 
 def _distinct(pos, rot, idx):
