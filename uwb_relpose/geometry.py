@@ -101,11 +101,7 @@ def kabsch(body: np.ndarray, host: np.ndarray, weights: Optional[np.ndarray] = N
     cb = np.einsum('...i,...ij->...j', w, body)
     ch = np.einsum('...i,...ij->...j', w, host)
     cov = np.einsum('...i,...ij,...ik->...jk', w, host - ch[..., None, :], body - cb[..., None, :])
-    u, _, vt = np.linalg.svd(cov)
-    d = np.ones(cov.shape[:-1])
-    d[..., 2] = np.sign(np.linalg.det(u @ vt))
-    d[..., 2] = np.where(d[..., 2] == 0.0, 1.0, d[..., 2])
-    rot = (u * d[..., None, :]) @ vt
+    rot = lm_kernel.procrustes_rotations(cov)           # compiled (Horn's quaternion form)
     t = ch - np.einsum('...ij,...j->...i', rot, cb)
     return t, rot
 

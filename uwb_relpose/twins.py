@@ -14,9 +14,9 @@ from typing import Optional
 import numpy as np
 
 from uwb_relpose import geometry
-from uwb_relpose.covariance_kernel import _eigh_into, _finite, _information
+from uwb_relpose.covariance_kernel import _finite, _information
 from uwb_relpose.layout import Layout
-from uwb_relpose.lm_kernel import (_borrowed, _jit, _keep_alive, _log, kernel_array,
+from uwb_relpose.lm_kernel import (_borrowed, _eigh_into, _jit, _keep_alive, _log, kernel_array,
                                    levenberg_marquardt, STATUS_CONVERGED)
 from uwb_relpose.starts import _mirror_pose
 
