@@ -199,3 +199,17 @@ def test_a_pose_at_the_host_centre_gets_a_covariance_not_an_error():
     crlb, cov, texts = _pose_covariance(jac, sw, None, np.eye(6)[None] * 1e-2,
                                         pose=(pos, rot, center, layout.tags, layout.anchors))
     assert np.all(np.isfinite(cov)) and np.all(np.linalg.eigvalsh(cov - crlb) > -1e-12)
+
+
+def test_empty_lists_behave_as_a_list_of_lists():
+    from uwb_relpose.covariance import EmptyLists
+    texts = EmptyLists(3)
+    assert len(texts) == 3 and texts == [[], [], []]
+    texts[1].append('a')                 # a read list persists
+    texts[-1] = ['b']
+    assert texts == [[], ['a'], ['b']] and texts[2] is texts[-1]
+    assert [len(t) for t in texts] == [0, 1, 1] and texts[:2] == [[], ['a']]
+    with pytest.raises(IndexError):
+        texts[3]
+    with pytest.raises(IndexError):
+        texts[-4] = []

@@ -33,6 +33,7 @@ The arithmetic is the compiled kernel uwb_relpose.covariance_kernel; this module
 texts that name unobservable directions and the declared variances.
 """
 
+from collections.abc import Sequence
 import math
 from typing import Optional
 
@@ -40,6 +41,43 @@ import numpy as np
 
 from uwb_relpose.covariance_kernel import pose_covariance, WEAK_ROTATION_VARIANCE  # noqa: F401
 from uwb_relpose.crlb import AXIS_NAMES, describe_direction, UnobservableError
+
+
+class EmptyLists(Sequence):
+    """
+    K lists, each empty until read or written: a per-epoch list of texts or alternatives.
+
+    A batch holds one per epoch, nearly all empty. K fresh lists are K objects for Python's
+    garbage collector: a 10,000-epoch batch made 20,000 of them, and every other batch then
+    paid a full collection (about 60 ms, 10% of an uninformed batch). Here only the lists that
+    are used exist. Compares equal to the plain list of its lists.
+    """
+
+    def __init__(self, k: int):
+        self._k = k
+        self._lists = {}
+
+    def __len__(self) -> int:
+        return self._k
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(self._k))]
+        j = i + self._k if i < 0 else i
+        if not 0 <= j < self._k:
+            raise IndexError(f'index {i} out of range for {self._k} lists')
+        return self._lists.setdefault(j, [])
+
+    def __setitem__(self, i, value):
+        self[i]                                     # the same bounds check
+        self._lists[i + self._k if i < 0 else i] = value
+
+    def __eq__(self, other):
+        return list(self) == list(other) if isinstance(other, (Sequence, list)) else \
+            NotImplemented
+
+    def __repr__(self) -> str:
+        return f'EmptyLists({list(self)!r})'
 
 
 def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
@@ -64,7 +102,7 @@ def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
     crlb, cov, bad, vecs, wvals, wvecs, flagged = pose_covariance(
         jac, sw, basis, info_prior, bias_sd, tilt_sd, curvature, pose, unobs_var)
     k = len(cov)
-    texts = [[] for _ in range(k)]
+    texts = EmptyLists(k)
     if not flagged:
         return crlb, cov, texts
     some_bad = bad.any(-1)

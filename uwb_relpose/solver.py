@@ -16,7 +16,7 @@ from typing import Optional
 import numpy as np
 
 from uwb_relpose import covariance_kernel, geometry, lm_kernel, twins
-from uwb_relpose.covariance import _pose_covariance
+from uwb_relpose.covariance import _pose_covariance, EmptyLists
 from uwb_relpose.crlb import sigma_grid
 from uwb_relpose.layout import Layout
 from uwb_relpose.lm_kernel import (FREE_4DOF, FREE_6DOF, levenberg_marquardt,  # noqa: F401
@@ -449,7 +449,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     crlb, cov, unobs = _pose_covariance(pick(jac_s), sw, basis, info_prior,
                                         pose=orbit(pos, rot), curvature=curv, **cov_args)
     amb = cand.any(1)
-    alts = [[] for _ in range(k)]
+    alts = EmptyLists(k)
     pairs = [] if cand.shape[1] == 1 else \
         [(kk, _distinct(pos_s[kk], rot_s[kk], np.flatnonzero(cand[kk])))
          for kk in np.flatnonzero(amb)]
