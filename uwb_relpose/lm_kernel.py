@@ -986,80 +986,87 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
                              up_b[kg], gw[kg], ph, pg, rel, e6, jr)
     lam = LAMBDA_INIT
     newton = False
+    newton_used = False
+    rejected = False
     status = STATUS_MAX_ITER
     iters = 0
     for it in range(1, max_iterations + 1):
         iters = it
-        # Normal equations J^T W J and J^T W r, one range at a time.
-        for a in range(6):
-            g[a] = 0.0
-            for b in range(6):
-                h[a, b] = 0.0
-        # Newton's normal matrix takes each residual's curvature weight (see _evaluate); with
-        # the linear loss that weight is 1 and it is h itself.
-        own_curv = newton and robust
-        if own_curv:
-            _zero66(h_curv)
-        for i in range(m):
-            for j in range(n):
-                s = swk[i, j]
-                if s == 0.0:
-                    continue
+        # After a rejected step the state is the same, so are its normal equations and the
+        # Newton decision (once Newton is on): only the damping changes. About a quarter of
+        # the iterations from far starts are rejected steps.
+        if not (rejected and newton == newton_used):
+            newton_used = newton
+            # Normal equations J^T W J and J^T W r, one range at a time.
+            for a in range(6):
+                g[a] = 0.0
+                for b in range(6):
+                    h[a, b] = 0.0
+            # Newton's normal matrix takes each residual's curvature weight (see _evaluate); with
+            # the linear loss that weight is 1 and it is h itself.
+            own_curv = newton and robust
+            if own_curv:
+                _zero66(h_curv)
+            for i in range(m):
+                for j in range(n):
+                    s = swk[i, j]
+                    if s == 0.0:
+                        continue
+                    if use_basis:
+                        for a in range(p):
+                            acc = 0.0
+                            for b in range(6):
+                                acc += jac[i, j, b] * bas[b, a]
+                            jb[a] = acc * s
+                    else:
+                        for a in range(6):
+                            jb[a] = jac[i, j, a] * s
+                    w = wr[i, j]
+                    rij = r[i, j]
+                    for a in range(p):
+                        ja = jb[a] * w
+                        g[a] += ja * rij
+                        for b in range(a + 1):
+                            h[a, b] += ja * jb[b]
+                    if own_curv:
+                        w = wc[i, j]
+                        for a in range(p):
+                            ja = jb[a] * w
+                            for b in range(a + 1):
+                                h_curv[a, b] += ja * jb[b]
+            for a in range(p):
+                for b in range(a):
+                    h[b, a] = h[a, b]
+                    if own_curv:
+                        h_curv[b, a] = h_curv[a, b]
+            if has_prior:
+                _reduce(ph, bas, use_basis, p, red, tmp66)
+                for a in range(p):
+                    for b in range(p):
+                        h[a, b] += red[a, b]
+                        if own_curv:
+                            h_curv[a, b] += red[a, b]
                 if use_basis:
                     for a in range(p):
                         acc = 0.0
                         for b in range(6):
-                            acc += jac[i, j, b] * bas[b, a]
-                        jb[a] = acc * s
+                            acc += bas[b, a] * pg[b]
+                        g[a] += acc
                 else:
                     for a in range(6):
-                        jb[a] = jac[i, j, a] * s
-                w = wr[i, j]
-                rij = r[i, j]
-                for a in range(p):
-                    ja = jb[a] * w
-                    g[a] += ja * rij
-                    for b in range(a + 1):
-                        h[a, b] += ja * jb[b]
-                if own_curv:
-                    w = wc[i, j]
-                    for a in range(p):
-                        ja = jb[a] * w
-                        for b in range(a + 1):
-                            h_curv[a, b] += ja * jb[b]
-        for a in range(p):
-            for b in range(a):
-                h[b, a] = h[a, b]
-                if own_curv:
-                    h_curv[b, a] = h_curv[a, b]
-        if has_prior:
-            _reduce(ph, bas, use_basis, p, red, tmp66)
+                        g[a] += pg[a]
             for a in range(p):
-                for b in range(p):
-                    h[a, b] += red[a, b]
-                    if own_curv:
-                        h_curv[a, b] += red[a, b]
-            if use_basis:
+                diag[a] = max(h[a, a], 1e-12)
+            _copy_block(h, h_use, p)
+            if newton:
+                # Newton where its Hessian is positive definite, Gauss-Newton elsewhere.
+                _curvature(q, f, jac, r, swk, wr, curv, sq)
+                _reduce(curv, bas, use_basis, p, red, tmp66)
                 for a in range(p):
-                    acc = 0.0
-                    for b in range(6):
-                        acc += bas[b, a] * pg[b]
-                    g[a] += acc
-            else:
-                for a in range(6):
-                    g[a] += pg[a]
-        for a in range(p):
-            diag[a] = max(h[a, a], 1e-12)
-        _copy_block(h, h_use, p)
-        if newton:
-            # Newton where its Hessian is positive definite, Gauss-Newton elsewhere.
-            _curvature(q, f, jac, r, swk, wr, curv, sq)
-            _reduce(curv, bas, use_basis, p, red, tmp66)
-            for a in range(p):
-                for b in range(p):
-                    red[a, b] = (h_curv[a, b] if own_curv else h[a, b]) - red[a, b]
-            if _cholesky_ok(red, p, tmp66):
-                _copy_block(red, h_use, p)
+                    for b in range(p):
+                        red[a, b] = (h_curv[a, b] if own_curv else h[a, b]) - red[a, b]
+                if _cholesky_ok(red, p, tmp66):
+                    _copy_block(red, h_use, p)
         _copy_block(h_use, damped, p)
         for a in range(p):
             damped[a, a] += lam * diag[a]
@@ -1083,6 +1090,7 @@ def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale
                                      has_grav, up_g[kg], up_b[kg], gw[kg], ph_new, pg_new, rel,
                                      e6, jr)
         accept = cost_new <= cost
+        rejected = not accept
         if not accept or it >= NEWTON_AFTER:
             # A rejected Gauss-Newton step: its quadratic model is poor here (the curved
             # valley of a weakly observed rotation), so this problem continues with Newton.
