@@ -5,7 +5,8 @@ Benchmark the core solver: speed vs scipy and GTSAM, global-optimum rate, effici
 Problems (one set, measured in one run): the paper's layout (3 tags x 4 anchors, regular,
 2.5 m edges), tracked robot at 10 m horizontal distance, random azimuth, altitude in
 [-2, 4] m, range noise sigma = 5 cm, and two orientation sets: (a) level robots with a random
-yaw, (b) uniformly random orientations. Besides: a flat 6-antenna array on both robots (the
+yaw, (b) uniformly random orientations; batched rates are the best of three interleaved
+passes, all printed. Besides: a flat 6-antenna array on both robots (the
 public data set's hexagon, 36 ranges) through the Tracker with its defaults (best of three
 runs of the same epochs), a cProfile of a warm single solve and of a hexagon Tracker epoch
 (where the time goes), and the start-up time of a fresh process. Prints figures and the
@@ -63,6 +64,7 @@ OPTIMUM_TOL = 1e-6                # chi-square slack for "landed on the best res
 GTSAM_REL_TOL = 1e-9              # "ours at least as good as GTSAM": cost <= GTSAM's (1 + tol)
 HEX_RATE = 10.0                   # Hz, epoch rate of the simulated hexagon run
 HEX_REPEATS = 3                   # hexagon runs; the best rate is the figure
+BATCH_PASSES = 3                  # batched passes of each kind; the best rate is the figure
 
 
 # ----------------------------------------------------------------------------- problems
@@ -532,13 +534,16 @@ def run_set(layout, name, prob, sizes, rng):
     n_par = lm_kernel.PARALLEL_MIN_PROBLEMS
     estimate_pose_batch(layout, d[:n_par], SIGMA)
     estimate_pose_batch(layout, d[:n_par], SIGMA, initial=(warm[0][:n_par], warm[1][:n_par]))
-    t_cold, cold = min((time_once(lambda: estimate_pose_batch(layout, d, SIGMA))
-                        for _ in range(2)), key=lambda r: r[0])
-    t_warm, warm_res = min((time_once(lambda: estimate_pose_batch(layout, d, SIGMA,
-                                                                  initial=warm))
-                            for _ in range(2)), key=lambda r: r[0])
-    out['batch_cold'] = t_cold / k_batch
-    out['batch_warm'] = t_warm / k_batch
+    # BATCH_PASSES passes of each, interleaved; the best is the figure (a slow spell of a
+    # shared machine only ever lowers a rate) and every pass is printed.
+    passes = {'cold': [], 'warm': []}
+    for _ in range(BATCH_PASSES):
+        t, cold = time_once(lambda: estimate_pose_batch(layout, d, SIGMA))
+        passes['cold'].append(t / k_batch)
+        t, warm_res = time_once(lambda: estimate_pose_batch(layout, d, SIGMA, initial=warm))
+        passes['warm'].append(t / k_batch)
+    out['batch_cold'], out['batch_warm'] = min(passes['cold']), min(passes['warm'])
+    out['batch_passes'] = passes
     # scipy baseline from the same starts: the solver's first uninformed hypothesis, or the
     # same warm start. One start only (no alternative hypotheses).
     t0, c0 = first_start(layout, d)
@@ -601,8 +606,9 @@ def report(results, extra, sizes, elapsed):
             ours, base = r[f'batch_{mode}'], r[f'scipy_loop_{mode}']
             label = 'uninformed' if mode == 'cold' else 'warm 0.3 m/0.1 rad'
             target = '20,000' if mode == 'cold' else '100,000'
+            every = ', '.join(f'{1 / t:,.0f}' for t in r['batch_passes'][mode])
             print(f'  {label:20s} {rate(ours)}   scipy lm {rate(base)}   speed-up '
-                  f'{base / ours:6.1f}x   (target >= {target} solves/s)')
+                  f'{base / ours:6.1f}x   (target >= {target} solves/s; best of {every})')
         if 'gtsam' in r:
             g = r['gtsam']
             print(f'GTSAM warm single solve (RangeFactorWithTransform3D, LM defaults, graph built '
