@@ -105,10 +105,11 @@ def _jit(**options):
 # element of a tuple. Where its pruning pass cannot pair them up (large functions with loops
 # and branches, like the per-problem bodies here) each binding costs an atomic increment and
 # decrement at run time, about 8 ns each uncontended; threads that share an input array also
-# share its counter, whose cache line then bounces between cores. The per-problem bodies bind
-# about sixty arrays: 0.9 us of a 1.3 us warm solve's overhead went there, and it capped what
-# a second core could add. So the per-chunk entry points take borrowed views (_borrowed) of
-# their arrays once, and everything below them runs without reference counts.
+# share its counter, whose cache line then bounces between cores. The per-problem LM body binds
+# about sixty arrays: with their counts, its fixed cost per problem was 0.95 us and each
+# iteration 1.05 us; without, 0.38 and 0.84 us, and the second core adds more. So the
+# per-chunk entry points take borrowed views (_borrowed) of their arrays once, and everything
+# below them runs without reference counts.
 @intrinsic
 def _borrowed(typingctx, arr):
     """
