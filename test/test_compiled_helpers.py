@@ -87,7 +87,7 @@ def test_twin_masks_match_the_numpy_form(strict):
     jac = rng.standard_normal((k, s, m, n, 6)) * 10.0 ** rng.uniform(-3, 0, (k, 1, 1, 1, 1))
     sw = np.where(rng.random((k, m, n)) < 0.1, 0.0, 20.0)
     plane = (np.array([0.0, 0.0, 1.0]), np.zeros(3)) if strict else None
-    got = twins._twins(pos, rot, cost, best, jac, sw, plane)
+    got = twins._twins(pos, rot, cost, best, jac[np.arange(k), best], sw, plane)
     want = _twins_numpy(pos, rot, cost, best, jac, sw, plane)
     for g, w in zip(got, want):
         assert 0 < w.sum() < w.size                 # not idle: both values occur

@@ -86,9 +86,11 @@ def _half_space_mask(layout, pos_s, half_space):
     return side >= 0.0 if half_space == 'above' else side <= 0.0
 
 
-def _twins(pos_s, rot_s, cost_s, best, jac_s, sw, strict: Optional[tuple] = None):
+def _twins(pos_s, rot_s, cost_s, best, jac_best, sw, strict: Optional[tuple] = None):
     """
     Return ((K, S) minima distinct from the best, (K, S) within AMBIGUITY_CHI2 of it).
+
+    jac_best (K, m, n, 6): the Jacobian at each epoch's best (only its information is used).
 
     Distinct means farther than 5 sigma of the best's CRLB in position or rotation (the
     loosest direction's sigma, capped at 1 m and 0.5 rad). strict: None, or the anchors'
@@ -103,7 +105,7 @@ def _twins(pos_s, rot_s, cost_s, best, jac_s, sw, strict: Optional[tuple] = None
         return distinct, close
     normal, centroid = (np.zeros(3), np.zeros(3)) if strict is None else strict
     f64 = kernel_array
-    _twin_masks(f64(pos_s), f64(rot_s), f64(cost_s), np.asarray(best, np.int64), f64(jac_s),
+    _twin_masks(f64(pos_s), f64(rot_s), f64(cost_s), np.asarray(best, np.int64), f64(jac_best),
                 f64(sw), strict is not None, f64(normal), f64(centroid), distinct, close)
     return distinct, close
 
@@ -119,7 +121,7 @@ def _side(pos, normal, centroid):
 
 
 @_jit()
-def _twin_masks(pos_s, rot_s, cost_s, best, jac_s, sw, strict, normal, centroid, distinct,
+def _twin_masks(pos_s, rot_s, cost_s, best, jac_best, sw, strict, normal, centroid, distinct,
                 close):
     """Fill the (K, S) masks of _twins, one epoch per loop (NaN compares as numpy's does)."""
     k, s = cost_s.shape
@@ -130,13 +132,13 @@ def _twin_masks(pos_s, rot_s, cost_s, best, jac_s, sw, strict, normal, centroid,
     phi, vals, scratch = vec[0], vec[1], vec[2]
     pos_s, rot_s, cost_s, best = _borrowed(pos_s), _borrowed(rot_s), _borrowed(cost_s), \
         _borrowed(best)
-    jac_s, sw, normal, centroid = _borrowed(jac_s), _borrowed(sw), _borrowed(normal), \
+    jac_best, sw, normal, centroid = _borrowed(jac_best), _borrowed(sw), _borrowed(normal), \
         _borrowed(centroid)
     distinct, close = _borrowed(distinct), _borrowed(close)
     for kk in range(k):
         b = best[kk]
         # The loosest direction of the best's information bounds both blocks.
-        _information(jac_s[kk, b], sw[kk], info)
+        _information(jac_best[kk], sw[kk], info)
         lam = math.nan
         if _finite(info):
             _eigh_into(info, 6, vals, scratch, vecs)
@@ -268,7 +270,8 @@ def decide(layout: Layout, pos_s, rot_s, cost_s, conv_s, jac_s, sw, best, allowe
     close[ar, best] = True                                 # the best is within its own band
     if rows.size:
         twin[rows], close[rows] = _twins(pos_s[rows], rot_s[rows], cost_s[rows], best[rows],
-                                         jac_s[rows], sw[rows], strict=layout.anchor_plane()
+                                         jac_s[rows, best[rows]], sw[rows],
+                                         strict=layout.anchor_plane()
                                          if mirror_always else None)
     twin &= conv_s
     cand = twin & close
@@ -315,6 +318,6 @@ def warm_up() -> float:
     start = time.perf_counter()
     k, s, m, n = 1, 2, 3, 3
     _twins(np.zeros((k, s, 3)), np.tile(np.eye(3), (k, s, 1, 1)), np.zeros((k, s)),
-           np.zeros(k, int), np.ones((k, s, m, n, 6)), np.ones((k, m, n)),
+           np.zeros(k, int), np.ones((k, m, n, 6)), np.ones((k, m, n)),
            (np.array([0.0, 0.0, 1.0]), np.zeros(3)))
     return time.perf_counter() - start
