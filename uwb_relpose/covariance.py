@@ -60,17 +60,19 @@ class EmptyLists(Sequence):
     def __len__(self) -> int:
         return self._k
 
-    def __getitem__(self, i):
-        if isinstance(i, slice):
-            return [self[j] for j in range(*i.indices(self._k))]
+    def _index(self, i: int) -> int:
         j = i + self._k if i < 0 else i
         if not 0 <= j < self._k:
             raise IndexError(f'index {i} out of range for {self._k} lists')
-        return self._lists.setdefault(j, [])
+        return j
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(self._k))]
+        return self._lists.setdefault(self._index(i), [])
 
     def __setitem__(self, i, value):
-        self[i]                                     # the same bounds check
-        self._lists[i + self._k if i < 0 else i] = value
+        self._lists[self._index(i)] = value
 
     def __eq__(self, other):
         return list(self) == list(other) if isinstance(other, (Sequence, list)) else \

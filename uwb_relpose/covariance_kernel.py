@@ -242,7 +242,7 @@ def _range_information(tags, anchors, swk, t, c, out):
             g3 = (q1 * u2 - q2 * u1) * w
             g4 = (q2 * u0 - q0 * u2) * w
             g5 = (q0 * u1 - q1 * u0) * w
-            # The upper triangle, entry by entry (scalars stay in registers).
+            # The upper triangle, entry by entry (g in scalars: no array per range).
             out[0, 0] += g0 * g0
             out[0, 1] += g0 * g1
             out[0, 2] += g0 * g2
@@ -617,10 +617,7 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
         for j in range(3):
             bad = bad or not math.isnan(out_wvals[kk, j])
         flagged += 1 if bad else 0
-    _keep_alive(own6)
-    _keep_alive(own3)
-    _keep_alive(own_q)
-    _keep_alive(own_mn)
+    _keep_alive((own6, own3, own_q, own_mn))
     return flagged
 
 

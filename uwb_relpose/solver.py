@@ -376,8 +376,8 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         more = _screen_hypotheses(run, retry, t_more, c_more, _best_cost(sols)[retry])
         s = more[0].shape[1]
         # Epochs that did not retry hold copies of hypothesis 0 (zeros for the Jacobians and
-        # residuals, see _append_hypotheses): count its iterations once.
-        sols = [_append_hypotheses(a, b, retry, copy=i < 5)
+        # residuals, the last two of sols; see _append_hypotheses): count its iterations once.
+        sols = [_append_hypotheses(a, b, retry, copy=i < len(sols) - 2)
                 for i, (a, b) in enumerate(zip(sols, more))]
         rest = np.setdiff1d(ar, retry)
         sols[3][rest, -s:] = 0
