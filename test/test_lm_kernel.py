@@ -329,16 +329,18 @@ def test_private_cache_dir_is_made_private_and_refuses_one_others_can_write(tmp_
     assert lm_kernel._private_cache_dir() is None
 
 
-def test_warm_up_leaves_the_serial_kernel_compiled_for_the_one_signature_calls_use():
+def test_warm_up_leaves_the_serial_kernel_compiled_for_the_two_signatures_calls_use():
     # No timing asserted (the cache may be cold or warm): the kernel must be ready after it,
-    # with the single signature that 6-DOF, 4-DOF, with and without priors all share.
+    # with one signature for 6-DOF and one for reduced problems, with and without priors.
     lm_kernel.warm_up()
+    assert len(lm_kernel._lm_range.signatures) == 2
     layout = LAYOUTS['paper']
-    d, sw, pos0, rot0, pos, rot = problems(layout, 2, 8, dof=4)
-    lm_kernel.levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0,
-                                  lm_kernel.free_basis(solver.FREE_4DOF, 2), 'huber', 1.345,
-                                  priors_for(2, pos, rot, 9))
-    assert len(lm_kernel._lm_range.signatures) == 1
+    for dof in (4, 6):
+        d, sw, pos0, rot0, pos, rot = problems(layout, 2, 8, dof=dof)
+        basis = lm_kernel.free_basis(solver.FREE_4DOF, 2) if dof == 4 else None
+        lm_kernel.levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0, basis,
+                                      'huber', 1.345, priors_for(2, pos, rot, 9))
+    assert len(lm_kernel._lm_range.signatures) == 2
     # solver.warm_up readies every compiled function a node calls, each with one signature.
     solver.warm_up()
     from uwb_relpose import covariance_kernel, geometry

@@ -944,17 +944,22 @@ def _retract(t, c, full, center, straight, t_new, c_new, turn, ra, tmp):
 
 # ----------------------------------------------------------------------------- one problem
 @_jit()
-def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale, has_pose,
-               pt0, pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations, out_pos, out_rot,
-               out_cost, out_iter, out_status, out_jac, out_res, ws):
+def _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, loss, scale, has_pose, pt0, pc0,
+               pinfo, has_grav, up_g, up_b, gw, max_iterations, out_pos, out_rot, out_cost,
+               out_iter, out_status, out_jac, out_res, ws):
     """
     Run LM for problem kk and write its outputs (the per-problem body of the numpy LM).
 
     ws: the workspace of _workspace, reused from problem to problem (no allocation here).
     """
+    # A basis (K, 6, p) for reduced problems, the 2-D stand-in _NO_BASIS for 6-DOF: an array's
+    # ndim is part of its numba type, so use_basis is a compile-time constant and each case
+    # compiles on its own, the 6-DOF one with p = 6 fixed and no basis branches left in its
+    # loops (a quarter faster per iteration than one body testing a flag at run time).
+    use_basis = basis.ndim == 3
     m, n = d.shape[1], d.shape[2]
     p = basis.shape[2] if use_basis else 6
-    bas = basis[kk] if use_basis else basis[0]
+    bas = basis[kk] if use_basis else basis
     dk, swk = d[kk], sw[kk]
     # kk - kk, not 0: a prange index is unsigned, and numba unifies uint64 with int64 as float.
     kp = kk if has_pose else kk - kk
@@ -1167,9 +1172,9 @@ def _workspace(m, n):
 
 
 @_jit()
-def _lm_range(lo, hi, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale, has_pose,
-              pt0, pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations, out_pos, out_rot,
-              out_cost, out_iter, out_status, out_jac, out_res):
+def _lm_range(lo, hi, tags, anchors, d, sw, pos, rot, basis, loss, scale, has_pose, pt0, pc0,
+              pinfo, has_grav, up_g, up_b, gw, max_iterations, out_pos, out_rot, out_cost,
+              out_iter, out_status, out_jac, out_res):
     """Solve problems lo..hi-1 with one workspace (borrowed views: see _borrowed)."""
     owner = _workspace(d.shape[1], d.shape[2])
     b = _borrowed
@@ -1180,29 +1185,30 @@ def _lm_range(lo, hi, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, sc
     out_pos, out_rot, out_cost, out_iter = b(out_pos), b(out_rot), b(out_cost), b(out_iter)
     out_status, out_jac, out_res = b(out_status), b(out_jac), b(out_res)
     for kk in range(lo, hi):
-        _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale,
-                   has_pose, pt0, pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations,
-                   out_pos, out_rot, out_cost, out_iter, out_status, out_jac, out_res, ws)
+        _solve_one(kk, tags, anchors, d, sw, pos, rot, basis, loss, scale, has_pose, pt0,
+                   pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations, out_pos, out_rot,
+                   out_cost, out_iter, out_status, out_jac, out_res, ws)
     _keep_alive(owner)
 
 
 @_jit(parallel=True)
-def _lm_parallel(chunks, tags, anchors, d, sw, pos, rot, basis, use_basis, loss, scale,
-                 has_pose, pt0, pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations, out_pos,
-                 out_rot, out_cost, out_iter, out_status, out_jac, out_res):
+def _lm_parallel(chunks, tags, anchors, d, sw, pos, rot, basis, loss, scale, has_pose, pt0,
+                 pc0, pinfo, has_grav, up_g, up_b, gw, max_iterations, out_pos, out_rot,
+                 out_cost, out_iter, out_status, out_jac, out_res):
     """Solve the problems in `chunks` contiguous blocks, one block per thread at a time."""
     k = len(pos)
     for b in prange(chunks):
         _lm_range(b * k // chunks, (b + 1) * k // chunks, tags, anchors, d, sw, pos, rot,
-                  basis, use_basis, loss, scale, has_pose, pt0, pc0, pinfo, has_grav, up_g,
-                  up_b, gw, max_iterations, out_pos, out_rot, out_cost, out_iter, out_status,
-                  out_jac, out_res)
+                  basis, loss, scale, has_pose, pt0, pc0, pinfo, has_grav, up_g, up_b, gw,
+                  max_iterations, out_pos, out_rot, out_cost, out_iter, out_status, out_jac,
+                  out_res)
 
 
 # ----------------------------------------------------------------------------- Python entry
 # Stand-ins for absent arguments (the kernels never write to them): one argument type for
-# every call, so one compiled signature.
-_NO_BASIS = np.zeros((1, 6, 6))
+# every call of a kind, so two compiled signatures: 6-DOF (the 2-D _NO_BASIS) and reduced by a
+# basis (see _solve_one).
+_NO_BASIS = np.zeros((6, 6))
 _NO_POSE = (np.zeros((1, 3)), np.zeros((1, 3, 3)), np.zeros((1, 6, 6)))
 _NO_GRAVITY = (np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1))
 
@@ -1280,7 +1286,7 @@ def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis: Optional[np.ndarr
     out_status = np.empty(k, np.int64)
     out_status[:] = STATUS_MAX_ITER
     out_jac, out_res = np.empty(d.shape + (6,)), np.empty(d.shape)
-    args = (tags, anchors, d, sw, pos, rot, basis, use_basis, LOSS_CODES[loss],
+    args = (tags, anchors, d, sw, pos, rot, basis, LOSS_CODES[loss],
             float(loss_scale), pose is not None, pt0, pc0, pinfo, grav is not None, up_g, up_b,
             gw, int(max_iterations), out_pos, out_rot, out_cost, out_iter, out_status, out_jac,
             out_res)
@@ -1313,10 +1319,10 @@ def warm_up() -> float:
     """
     Compile (or load from the cache) the serial kernel; return the seconds it took.
 
-    Every call of levenberg_marquardt uses one signature (absent basis and priors are passed
-    as dummy arrays of the same types), so one tiny solve readies it for all of them, and one
-    call each readies the SO(3) maps and rotation checks: run it at start-up or after
-    installing, not inside the first epoch.
+    levenberg_marquardt has two signatures, 6-DOF and reduced by a basis (absent priors are
+    passed as dummy arrays of the same types), so one tiny solve of each readies it for every
+    call, and one call each readies the SO(3) maps and rotation checks: run it at start-up or
+    after installing, not inside the first epoch.
     """
     import time
     start = time.perf_counter()
@@ -1325,6 +1331,7 @@ def warm_up() -> float:
     d = np.linalg.norm(tags[:, None] + [10.0, 0.0, 0.0] - anchors, axis=-1)[None]
     pos, rot = np.array([[10.0, 0.0, 0.0]]), np.eye(3)[None]
     out = levenberg_marquardt(tags, anchors, d, np.ones_like(d), pos, rot)
+    levenberg_marquardt(tags, anchors, d, np.ones_like(d), pos, rot, yaw_basis([0.0, 0.0, 1.0]))
     residual_curvature(tags, rot, d, out[5], out[6], np.ones_like(d))
     # The SO(3) maps and the rotation checks every node uses (geometry calls them).
     so3_log(so3_exp(np.zeros((1, 3))))
