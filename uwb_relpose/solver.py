@@ -375,8 +375,8 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     if retry.size and t_more.shape[1]:
         more = _screen_hypotheses(run, retry, t_more, c_more, _best_cost(sols)[retry])
         s = more[0].shape[1]
-        # Epochs that did not retry hold copies of hypothesis 0 (zeros for the Jacobians and
-        # residuals, the last two of sols; see _append_hypotheses): count its iterations once.
+        # Epochs that did not retry hold copies of hypothesis 0 (unset Jacobians and residuals,
+        # the last two of sols; see _append_hypotheses): count its iterations once.
         sols = [_append_hypotheses(a, b, retry, copy=i < len(sols) - 2)
                 for i, (a, b) in enumerate(zip(sols, more))]
         rest = np.setdiff1d(ar, retry)
@@ -542,10 +542,11 @@ def _append_hypotheses(a, b, rows, copy: bool) -> np.ndarray:
 
     The other rows' new columns are copies of column 0 (copy=True), which rank behind it (the
     caller marks them unconverged, and ties keep the first), so they are never picked; or
-    zeros (copy=False), for the Jacobians and residuals, which are only read at a picked or a
-    converged hypothesis. Those are laid out hypothesis-major, so that when few epochs retry
-    the zeros of the rest are never written (the pages stay untouched): copying column 0
-    into every row cost a warm batch of 20,000 epochs 50 ms, about 14% of its time.
+    left unset (copy=False), for the Jacobians and residuals, which are only read at a picked
+    or a converged hypothesis. Those are laid out hypothesis-major, so that when few epochs
+    retry the rest's new columns are never written: copying column 0 into every row cost a
+    warm batch of 20,000 epochs 50 ms, about 14% of its time, and zero-filling them (np.zeros)
+    cost a 10,000-epoch batch 10-28 ms on a machine slow to hand out fresh pages.
     """
     k, s0 = a.shape[:2]
     if len(rows) == k:                      # every epoch retried (uninformed): in one copy
@@ -553,7 +554,7 @@ def _append_hypotheses(a, b, rows, copy: bool) -> np.ndarray:
     if copy:
         out = np.concatenate([a, np.repeat(a[:, :1], b.shape[1], 1)], 1)
     else:
-        out = np.moveaxis(np.zeros((s0 + b.shape[1], k) + a.shape[2:]), 0, 1)
+        out = np.moveaxis(np.empty((s0 + b.shape[1], k) + a.shape[2:]), 0, 1)
         out[:, :s0] = a
     out[rows, s0:] = b
     return out
