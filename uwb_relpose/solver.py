@@ -379,7 +379,8 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         # the last two of sols; see _append_hypotheses): count its iterations once.
         sols = [_append_hypotheses(a, b, retry, copy=i < len(sols) - 2)
                 for i, (a, b) in enumerate(zip(sols, more))]
-        rest = np.setdiff1d(ar, retry)
+        rest = np.ones(k, bool)
+        rest[retry] = False
         sols[3][rest, -s:] = 0
         sols[4][rest, -s:] = STATUS_MAX_ITER
     pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s = sols
@@ -552,10 +553,11 @@ def _append_hypotheses(a, b, rows, copy: bool) -> np.ndarray:
     if len(rows) == k:                      # every epoch retried (uninformed): in one copy
         return np.concatenate([a, b[np.argsort(rows)]], 1)
     if copy:
-        out = np.concatenate([a, np.repeat(a[:, :1], b.shape[1], 1)], 1)
+        out = np.empty((k, s0 + b.shape[1]) + a.shape[2:], a.dtype)
+        out[:, s0:] = a[:, :1]
     else:
-        out = np.moveaxis(np.empty((s0 + b.shape[1], k) + a.shape[2:]), 0, 1)
-        out[:, :s0] = a
+        out = np.moveaxis(np.empty((s0 + b.shape[1], k) + a.shape[2:], a.dtype), 0, 1)
+    out[:, :s0] = a
     out[rows, s0:] = b
     return out
 
