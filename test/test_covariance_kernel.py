@@ -173,6 +173,49 @@ def test_symmetric_eigen_solver_matches_lapack():
         assert np.abs(vecs.T @ vecs - np.eye(n)).max() <= 1e-13, t
 
 
+def test_sigma_lanes_do_the_scalar_arithmetic_bit_for_bit():
+    """The lanes of the averaged bound give each lane what the one-pose code gives it."""
+    ck = covariance_kernel
+    rng = np.random.default_rng(9)
+    layout = LAYOUTS['paper']
+    tags, anchors = layout.tags, layout.anchors
+    n_lanes = ck.SIGMA_LANES
+    for trial in range(20):
+        lanes = np.zeros(ck._L_ROWS * n_lanes)
+        pos = rng.normal([10.0, 0.0, 1.0], 2.0, (n_lanes, 3))
+        rot = geometry.so3_exp(rng.normal(0.0, 1.0, (n_lanes, 3)))
+        sw = rng.uniform(5.0, 30.0, (len(tags), len(anchors)))
+        sw[rng.uniform(size=sw.shape) < 0.2] = 0.0           # missing ranges are skipped
+        prior = np.diag(rng.uniform(0.0, 1e2, 6)) if trial % 2 else np.zeros((6, 6))
+        lanes.reshape(ck._L_ROWS, n_lanes)[ck._L_POS:ck._L_POS + 3] = pos.T
+        lanes.reshape(ck._L_ROWS, n_lanes)[ck._L_ROT:ck._L_ROT + 9] = rot.reshape(-1, 9).T
+        ck._lane_information(tags, anchors, sw, lanes, prior, bool(trial % 2))
+        rows = lanes.reshape(ck._L_ROWS, n_lanes)
+        info = rows[ck._L_INFO:ck._L_INFO + 36].T.reshape(n_lanes, 6, 6)
+        for s in range(n_lanes):
+            one = np.empty((6, 6))
+            ck._range_information(tags, anchors, sw, pos[s], rot[s], one)
+            assert np.array_equal(info[s], one + prior), (trial, s)
+        # The inverse on these and on harder matrices: near-singular (status 1 or 0 by the
+        # eigenvalues), indefinite (2), not finite (2).
+        hard = info.copy()
+        v = rng.standard_normal((n_lanes, 6))
+        hard[1] = np.outer(v[1], v[1]) * 1e6 + np.eye(6) * 1e-9
+        hard[2] = np.diag([1.0, 2.0, -1e-3, 4.0, 5.0, 6.0])
+        hard[3, 0, 0] = np.nan
+        hard[4] = np.diag(10.0 ** np.arange(0, 12, 2))
+        for m in (info, hard):
+            rows[ck._L_INFO:ck._L_INFO + 36] = m.reshape(n_lanes, 36).T
+            ck._lane_inverse(lanes)
+            inv = rows[ck._L_INV:ck._L_INV + 36].T.reshape(n_lanes, 6, 6)
+            for s in range(n_lanes):
+                low, out = np.empty((6, 6)), np.empty((6, 6))
+                status = ck._spd_inverse(m[s].copy(), 6, low, out)
+                assert rows[ck._L_STATUS, s] == status, (trial, s)
+                if status != 2:
+                    assert np.array_equal(inv[s], out), (trial, s)
+
+
 def test_parallel_kernel_gives_the_serial_answers():
     """Threads split the epochs, not the arithmetic: the answers are bit for bit the same."""
     layout = LAYOUTS['paper']

@@ -280,39 +280,221 @@ def _sigma_point(vals, vecs, s, pt):
         pt[i] = scale * vecs[i, j]
 
 
+# ----------------------------------------------------------------------------- sigma lanes
+# The averaged bound's 12 sigma points are 12 independent copies of the same arithmetic: the
+# range information at a pose and its inverse. They run side by side in SIMD lanes. One flat
+# array (`lanes`) holds every quantity as rows of SIGMA_LANES values, lane s of row r at
+# r * SIGMA_LANES + s: the positions (3 rows), rotations (9), then (6, 6) matrices of 36 rows
+# each, row-major. Everything in one array at fixed offsets lets the compiler see that the
+# rows do not overlap; the lane loops run to a count read at run time (the array's length),
+# since a constant count of 12 is unrolled into scalar code instead. Each lane does the
+# scalar code's operations in the scalar code's order, so its results are the same to the bit.
+# Four spare lanes make 16, four vectors of four: with 12 the compiled lane loops ran partly
+# in their scalar remainder (the inverse took 1.4 instead of 1.0 us).
+SIGMA_LANES = 16
+_L_POS, _L_ROT, _L_INFO, _L_LOW, _L_LINV, _L_INV = 0, 3, 12, 48, 84, 120
+_L_STATUS = 156
+_L_ROWS = 157
+
+
+@_jit(error_model='numpy')
+def _lane_information(tags, anchors, swk, lanes, prior, has_prior):
+    """
+    Write each lane's range information (+ prior) into its _L_INFO matrix (see above).
+
+    The lanes' poses are rows _L_POS (t) and _L_ROT (C, row-major); per lane this is
+    _range_information's arithmetic.
+    """
+    ns = lanes.shape[0] // _L_ROWS
+    S = SIGMA_LANES
+    m, n = swk.shape
+    for r in range(36 * S):
+        lanes[_L_INFO * S + r] = 0.0
+    for i in range(m):
+        p0, p1, p2 = tags[i, 0], tags[i, 1], tags[i, 2]
+        for j in range(n):
+            w = swk[i, j]
+            if w == 0.0:
+                continue
+            b0, b1, b2 = anchors[j, 0], anchors[j, 1], anchors[j, 2]
+            for s in range(ns):
+                R, T, H = _L_ROT * S + s, _L_POS * S + s, _L_INFO * S + s
+                q0 = lanes[R] * p0 + lanes[R + S] * p1 + lanes[R + 2 * S] * p2
+                q1 = lanes[R + 3 * S] * p0 + lanes[R + 4 * S] * p1 + lanes[R + 5 * S] * p2
+                q2 = lanes[R + 6 * S] * p0 + lanes[R + 7 * S] * p1 + lanes[R + 8 * S] * p2
+                d0 = lanes[T] + q0 - b0
+                d1 = lanes[T + S] + q1 - b1
+                d2 = lanes[T + 2 * S] + q2 - b2
+                r = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                inv = 1.0 / (1e-12 if 1e-12 > r else r)         # max(r, 1e-12), NaN kept
+                u0, u1, u2 = d0 * inv, d1 * inv, d2 * inv
+                g0, g1, g2 = u0 * w, u1 * w, u2 * w
+                g3 = (q1 * u2 - q2 * u1) * w
+                g4 = (q2 * u0 - q0 * u2) * w
+                g5 = (q0 * u1 - q1 * u0) * w
+                lanes[H + 0 * S] += g0 * g0
+                lanes[H + 1 * S] += g0 * g1
+                lanes[H + 2 * S] += g0 * g2
+                lanes[H + 3 * S] += g0 * g3
+                lanes[H + 4 * S] += g0 * g4
+                lanes[H + 5 * S] += g0 * g5
+                lanes[H + 7 * S] += g1 * g1
+                lanes[H + 8 * S] += g1 * g2
+                lanes[H + 9 * S] += g1 * g3
+                lanes[H + 10 * S] += g1 * g4
+                lanes[H + 11 * S] += g1 * g5
+                lanes[H + 14 * S] += g2 * g2
+                lanes[H + 15 * S] += g2 * g3
+                lanes[H + 16 * S] += g2 * g4
+                lanes[H + 17 * S] += g2 * g5
+                lanes[H + 21 * S] += g3 * g3
+                lanes[H + 22 * S] += g3 * g4
+                lanes[H + 23 * S] += g3 * g5
+                lanes[H + 28 * S] += g4 * g4
+                lanes[H + 29 * S] += g4 * g5
+                lanes[H + 35 * S] += g5 * g5
+    for a in range(6):
+        for b in range(a):
+            H, src = (_L_INFO + 6 * a + b) * S, (_L_INFO + 6 * b + a) * S
+            for s in range(ns):
+                lanes[H + s] = lanes[src + s]
+    if has_prior:
+        for a in range(6):
+            for b in range(6):
+                H, pab = (_L_INFO + 6 * a + b) * S, prior[a, b]
+                for s in range(ns):
+                    lanes[H + s] += pab
+
+
+@_jit(error_model='numpy')
+def _lane_inverse(lanes):
+    """
+    Invert each lane's _L_INFO matrix into _L_INV as _spd_inverse does; status in _L_STATUS.
+
+    The status is _spd_inverse's (0 conditioned by the trace bound, 1 bound inconclusive,
+    2 not positive definite: _L_INV undefined). A lane that fails carries NaN through
+    instead of stopping, and is marked.
+    """
+    ns = lanes.shape[0] // _L_ROWS
+    S = SIGMA_LANES
+    A, L, V, X, ST = _L_INFO * S, _L_LOW * S, _L_LINV * S, _L_INV * S, _L_STATUS * S
+    for s in range(ns):
+        lanes[ST + s] = 0.0
+    # Each entry below takes its terms in _spd_inverse's order; the loops are ordered so
+    # that consecutive lane loops update different entries (independent chains).
+    # The Cholesky factor L (_cholesky_ok), a lane whose pivot is not positive marked 2.
+    for j in range(6):
+        for i in range(j, 6):
+            ij = (6 * i + j) * S
+            for s in range(ns):
+                lanes[L + ij + s] = lanes[A + ij + s]
+        for k in range(j):
+            jk = (6 * j + k) * S
+            for i in range(j, 6):
+                ij, ik = (6 * i + j) * S, (6 * i + k) * S
+                for s in range(ns):
+                    lanes[L + ij + s] -= lanes[L + ik + s] * lanes[L + jk + s]
+        jj = 7 * j * S
+        for s in range(ns):
+            piv = lanes[L + jj + s]
+            if not piv > 0.0:
+                lanes[ST + s] = 2.0
+            lanes[L + jj + s] = math.sqrt(piv)
+        for i in range(j + 1, 6):
+            ij = (6 * i + j) * S
+            for s in range(ns):
+                lanes[L + ij + s] = lanes[L + ij + s] / lanes[L + jj + s]
+    # L^-1 (lower triangle of V), row by row, all columns of a row together.
+    for i in range(6):
+        ii = 7 * i * S
+        for s in range(ns):
+            lanes[V + ii + s] = 1.0 / lanes[L + ii + s]
+        for j in range(i):
+            ij = (6 * i + j) * S
+            for s in range(ns):
+                lanes[V + ij + s] = 0.0
+        for k in range(i):
+            ik = (6 * i + k) * S
+            for j in range(k + 1):
+                ij, kj = (6 * i + j) * S, (6 * k + j) * S
+                for s in range(ns):
+                    lanes[V + ij + s] -= lanes[L + ik + s] * lanes[V + kj + s]
+        for j in range(i):
+            ij = (6 * i + j) * S
+            for s in range(ns):
+                lanes[V + ij + s] = lanes[V + ij + s] / lanes[L + ii + s]
+    # (L^-1)^T L^-1 into the upper triangle of X, then mirrored.
+    for r in range(36 * S):
+        lanes[X + r] = 0.0
+    for k in range(6):
+        for j in range(k + 1):
+            kj = (6 * k + j) * S
+            for i in range(j + 1):
+                ij, ki = (6 * i + j) * S, (6 * k + i) * S
+                for s in range(ns):
+                    lanes[X + ij + s] += lanes[V + ki + s] * lanes[V + kj + s]
+    for i in range(6):
+        for j in range(i + 1, 6):
+            ij, ji = (6 * i + j) * S, (6 * j + i) * S
+            for s in range(ns):
+                lanes[X + ji + s] = lanes[X + ij + s]
+    # The trace bound, with _spd_inverse's sums in its order.
+    for s in range(ns):
+        trace_a = 0.0
+        trace_inv = 0.0
+        for i in range(6):
+            trace_a += lanes[A + 7 * i * S + s]
+        for i in range(6):
+            trace_inv += lanes[X + 7 * i * S + s]
+        if lanes[ST + s] == 0.0 and not trace_inv * trace_a * UNOBSERVABLE_RCOND < 1.0:
+            lanes[ST + s] = 1.0
+
+
 @_jit()
-def _averaged_bound(cov, gain, tags, anchors, swk, pos, rot, has_prior, prior, ws6, ws3):
+def _averaged_bound(cov, gain, tags, anchors, swk, pos, rot, has_prior, prior, ws6, ws3,
+                    lanes):
     """Add to cov what the bound averaged over its 12 sigma points exceeds gain (the CRLB) by."""
     if not _finite(cov):
         return
-    info, low, inv, mean, vecs, vec = ws6[0], ws6[1], ws6[2], ws6[3], ws6[4], ws6[5]
-    vals, pt, tp = vec[0], vec[1], vec[2]
+    info, low, mean, vecs, vec = ws6[0], ws6[1], ws6[3], ws6[4], ws6[5]
+    vals, pt = vec[0], vec[1]
     _eigh_into(cov, 6, vals, vec[3], vecs)
     rp = ws3[0]
-    for a in range(6):
-        for b in range(6):
-            mean[a, b] = 0.0
+    S = SIGMA_LANES
     for s in range(12):
         _sigma_point(vals, vecs, s, pt)
         for a in range(3):
             pt[3 + a] = min(max(pt[3 + a], -AVERAGED_MAX_TURN), AVERAGED_MAX_TURN)
-            tp[a] = pos[a] + pt[a]
+            lanes[(_L_POS + a) * S + s] = pos[a] + pt[a]
         _exp_left(pt[3:], rot, rp)
-        _range_information(tags, anchors, swk, tp, rp, info)
-        if has_prior:
-            for a in range(6):
-                for b in range(6):
-                    info[a, b] += prior[a, b]
-        if not _information_inverse(info, 6, low, inv):
+        for a in range(3):
+            for b in range(3):
+                lanes[(_L_ROT + 3 * a + b) * S + s] = rp[a, b]
+    for r in range(_L_INFO):            # the spare lanes repeat the first ones (unread)
+        for s in range(12, S):
+            lanes[r * S + s] = lanes[r * S + s - 12]
+    _lane_information(tags, anchors, swk, lanes, prior, has_prior)
+    _lane_inverse(lanes)
+    for s in range(12):
+        status = lanes[_L_STATUS * S + s]
+        if status == 0.0:
+            continue
+        if status == 2.0:
             return
-        for a in range(6):              # the upper triangle: the inverses are symmetric
-            for b in range(a, 6):
-                mean[a, b] += inv[a, b]
-    for a in range(6):
+        for a in range(6):
+            for b in range(6):
+                info[a, b] = lanes[(_L_INFO + 6 * a + b) * S + s]
+        if not _well_conditioned(info, 6):
+            return
+    for a in range(6):              # the upper triangle: the inverses are symmetric
         for b in range(a, 6):
-            mean[a, b] = mean[a, b] * (1.0 / 12.0) - gain[a, b]
+            acc = 0.0
+            row = (_L_INV + 6 * a + b) * S
+            for s in range(12):
+                acc += lanes[row + s]
+            mean[a, b] = acc * (1.0 / 12.0) - gain[a, b]
             mean[b, a] = mean[a, b]
-    _add_positive_part(cov, mean, low, inv)
+    _add_positive_part(cov, mean, low, info)
 
 
 @_jit()
@@ -406,7 +588,7 @@ def _orbit(cov, pos, rot, center, ws6, ws3):
 @_jit()
 def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt, tilt_sd,
            has_curv, tags, res, d0, has_pose, pos, rot, center, anchors, unobs_var, out_crlb,
-           out_cov, out_bad, out_vecs, out_wvals, out_wvecs, ws6, ws3, wq, wmn):
+           out_cov, out_bad, out_vecs, out_wvals, out_wvecs, ws6, ws3, wq, wmn, lanes):
     """
     Write epoch kk's CRLB, published covariance and observability into the outputs.
 
@@ -539,7 +721,7 @@ def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_
             _add_positive_part(cov, red, low, curv)
     if observable and has_pose:
         _averaged_bound(cov, gain, tags, anchors, sw[kk], pos[kk], rot[kk], has_prior,
-                        prior[kk if has_prior else 0], ws6[7:], ws3)
+                        prior[kk if has_prior else 0], ws6[7:], ws3, lanes)
         _orbit(cov, pos[kk], rot[kk], center, ws6[7:], ws3)
     _symmetrize(cov)
     for j in range(3):
@@ -599,8 +781,9 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
     """
     own6, own3 = np.zeros((15, 6, 6)), np.zeros((4, 3, 3))
     own_q, own_mn = np.zeros((sw.shape[1], 3)), np.ones((2, sw.shape[1], sw.shape[2]))
+    own_lanes = np.zeros(_L_ROWS * SIGMA_LANES)
     b = _borrowed                     # no reference counting below (see lm_kernel._borrowed)
-    ws6, ws3, wq, wmn = b(own6), b(own3), b(own_q), b(own_mn)
+    ws6, ws3, wq, wmn, lanes = b(own6), b(own3), b(own_q), b(own_mn), b(own_lanes)
     jac, sw, basis, prior, bias, tags = b(jac), b(sw), b(basis), b(prior), b(bias), b(tags)
     res, d0, pos, rot, center, anchors = b(res), b(d0), b(pos), b(rot), b(center), b(anchors)
     out_crlb, out_cov, out_bad, out_vecs = b(out_crlb), b(out_cov), b(out_bad), b(out_vecs)
@@ -610,14 +793,14 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
         _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt,
                tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center, anchors,
                unobs_var, out_crlb, out_cov, out_bad, out_vecs, out_wvals, out_wvecs, ws6, ws3,
-               wq, wmn)
+               wq, wmn, lanes)
         bad = False
         for i in range(6):
             bad = bad or out_bad[kk, i]
         for j in range(3):
             bad = bad or not math.isnan(out_wvals[kk, j])
         flagged += 1 if bad else 0
-    _keep_alive((own6, own3, own_q, own_mn))
+    _keep_alive((own6, own3, own_q, own_mn, own_lanes))
     return flagged
 
 
