@@ -547,8 +547,7 @@ def _orbit(cov, pos, rot, center, ws6, ws3):
     for k in range(6):
         if not vals[k] > -1e-12 * big:
             return
-    turn, psi_rot, rel = ws3[0], ws3[1], ws3[2]
-    eye = ws3[3]
+    rel, eye = ws3[0], ws3[1]
     for a in range(3):
         for b in range(3):
             eye[a, b] = 1.0 if a == b else 0.0
@@ -557,18 +556,28 @@ def _orbit(cov, pos, rot, center, ws6, ws3):
             moment[a, b] = 0.0
     for s in range(12):
         _sigma_point(vals, vecs, s, pt)
-        a1, a2 = pt[1], pt[2]
-        norm_a = math.sqrt(a1 * a1 + a2 * a2)
-        shrink = min(1.0, ORBIT_MAX_TURN / max(norm_a, 1e-300))
-        a1 *= shrink
-        a2 *= shrink
-        for a in range(3):
-            turn_vec[a] = e1[a] * a1 + e2[a] * a2
-        _exp_left(turn_vec, eye, turn)
+        if s < 6:
+            a1, a2 = pt[1], pt[2]
+            norm_a = math.sqrt(a1 * a1 + a2 * a2)
+            shrink = min(1.0, ORBIT_MAX_TURN / max(norm_a, 1e-300))
+            a1 *= shrink
+            a2 *= shrink
+            for a in range(3):
+                turn_vec[a] = e1[a] * a1 + e2[a] * a2
+            turn, psi_rot = ws3[4 + s], ws3[10 + s]
+            _exp_left(turn_vec, eye, turn)
+            _exp_left(pt[3:], eye, psi_rot)
+        else:
+            # Point s is minus point s - 6 (clipped alike): its rotations are the transposes,
+            # exp(-phi) = exp(phi)^T to the bit in the quaternion route.
+            turn, psi_rot = ws3[2], ws3[3]
+            for a in range(3):
+                for b in range(3):
+                    turn[a, b] = ws3[4 + s - 6][b, a]
+                    psi_rot[a, b] = ws3[10 + s - 6][b, a]
         grow = 1.0 + pt[0] / rho
         for a in range(3):
             err[a] = (turn[a, 0] * v[0] + turn[a, 1] * v[1] + turn[a, 2] * v[2]) * grow - v[a]
-        _exp_left(pt[3:], eye, psi_rot)
         for a in range(3):
             for b in range(3):
                 rel[a, b] = (turn[a, 0] * psi_rot[0, b] + turn[a, 1] * psi_rot[1, b]
@@ -779,7 +788,7 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
     Returns how many epochs have an unobservable or a declared weak direction (the caller
     names those).
     """
-    own6, own3 = np.zeros((15, 6, 6)), np.zeros((4, 3, 3))
+    own6, own3 = np.zeros((15, 6, 6)), np.zeros((16, 3, 3))
     own_q, own_mn = np.zeros((sw.shape[1], 3)), np.ones((2, sw.shape[1], sw.shape[2]))
     own_lanes = np.zeros(_L_ROWS * SIGMA_LANES)
     b = _borrowed                     # no reference counting below (see lm_kernel._borrowed)
