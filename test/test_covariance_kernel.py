@@ -151,20 +151,7 @@ def test_symmetric_eigen_solver_matches_lapack():
     rng = np.random.default_rng(4)
     for t in range(3000):
         n = 6 if t % 3 else int(rng.integers(1, 7))
-        kind = t % 4
-        if kind == 0:                                   # indefinite
-            a = rng.standard_normal((n, n))
-            a = a + a.T
-        elif kind == 1:                                 # 14 decades of spread, both signs
-            q, _ = np.linalg.qr(rng.standard_normal((n, n)))
-            a = q @ np.diag(10 ** rng.uniform(-10, 4, n) * rng.choice([-1, 1], n)) @ q.T
-        elif kind == 2:                                 # information matrices, m vs rad
-            x = rng.standard_normal((12, n))
-            x[:, :n // 2] *= 1e3
-            a = x.T @ x
-        else:                                           # (nearly) diagonal
-            a = np.diag(rng.standard_normal(n))
-            a[0, -1] = a[-1, 0] = 1e-20
+        a = hard_symmetric(rng, t % 4, n)
         vals, vecs = covariance_kernel._eigh(a, n)
         scale = np.abs(np.linalg.eigvalsh(a)).max()
         # Backward-stable solvers: errors of a few float64 eps of the largest eigenvalue.
@@ -214,6 +201,81 @@ def test_sigma_lanes_do_the_scalar_arithmetic_bit_for_bit():
                 assert rows[ck._L_STATUS, s] == status, (trial, s)
                 if status != 2:
                     assert np.array_equal(inv[s], out), (trial, s)
+
+
+def hard_symmetric(rng, kind, n=6):
+    """Return a symmetric test matrix of one of four hard kinds (see the eigen-solver tests)."""
+    if kind == 0:                                   # indefinite
+        a = rng.standard_normal((n, n))
+        return a + a.T
+    if kind == 1:                                   # 14 decades of spread, both signs
+        q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+        return q @ np.diag(10 ** rng.uniform(-10, 4, n) * rng.choice([-1, 1], n)) @ q.T
+    if kind == 2:                                   # information matrices, m vs rad
+        x = rng.standard_normal((12, n))
+        x[:, :n // 2] *= 1e3
+        return x.T @ x
+    a = np.diag(rng.standard_normal(n))             # (nearly) diagonal
+    a[0, -1] = a[-1, 0] = 1e-20
+    return a
+
+
+def lane_eigh(mats):
+    """Run the eigen lanes on up to EIGEN_LANES (6, 6) matrices; return (vals, vecs) each."""
+    ck = covariance_kernel
+    eig = np.zeros(ck._E_ROWS * ck.EIGEN_LANES)
+    for s, a in enumerate(mats):
+        ck._eig_load(eig, s, a)
+    ck._lane_eigh(eig, len(mats))
+    rows = eig.reshape(ck._E_ROWS, ck.EIGEN_LANES)
+    vals = np.array([[rows[ck._E_A + 7 * i, s] for i in range(6)] for s in range(len(mats))])
+    vecs = rows[ck._E_V:ck._E_V + 36, :len(mats)].T.reshape(-1, 6, 6)
+    return vals, vecs
+
+
+def test_eigen_lanes_match_lapack():
+    """The Jacobi eigen lanes against numpy's LAPACK, 16 hard matrices at a time."""
+    rng = np.random.default_rng(5)
+    for t in range(200):
+        mats = [hard_symmetric(rng, (t + s) % 4) for s in range(16)]
+        vals, vecs = lane_eigh(mats)
+        for a, d, v in zip(mats, vals, vecs):
+            ref = np.linalg.eigvalsh(a)
+            scale = np.abs(ref).max()
+            # As for the QL solver: a few float64 eps of the largest eigenvalue (the worst
+            # seen is about 2e-14).
+            assert np.abs(np.sort(d) - ref).max() <= 1e-13 * scale, t
+            assert np.abs(v @ np.diag(d) @ v.T - a).max() <= 1e-13 * scale, t
+            assert np.abs(v.T @ v - np.eye(6)).max() <= 1e-13, t
+
+
+def test_an_eigen_lane_does_not_depend_on_the_other_lanes():
+    """A converged lane is frozen exactly, so its result is its own, whatever its block."""
+    rng = np.random.default_rng(6)
+    target = hard_symmetric(rng, 1)
+    alone = lane_eigh([target])
+    for ns in (2, 5, 16):
+        mats = [hard_symmetric(rng, s % 4) for s in range(ns)]
+        mats[ns // 2] = target
+        vals, vecs = lane_eigh(mats)
+        assert np.array_equal(vals[ns // 2], alone[0][0])
+        assert np.array_equal(vecs[ns // 2], alone[1][0])
+
+
+def test_epochs_alone_and_in_a_block_agree():
+    """Calls of fewer than EIGEN_LANES_MIN_EPOCHS use the QL solver, larger ones the lanes."""
+    layout = LAYOUTS['paper']
+    k = covariance_kernel.EIGEN_LANES_MIN_EPOCHS + 4
+    pos, rot, jac, res, d, sw, _ = solved(layout, k, 14, 6)
+    pose = (pos, rot, layout.anchors.mean(0), layout.tags, layout.anchors)
+    block = covariance_kernel.pose_covariance(jac, sw, None, None, None, None,
+                                              (layout.tags, res, d, rot), pose)
+    for kk in range(k):
+        one = slice(kk, kk + 1)
+        alone = covariance_kernel.pose_covariance(
+            jac[one], sw[one], None, None, None, None, (layout.tags, res[one], d[one], rot[one]),
+            (pos[one], rot[one]) + pose[2:])
+        assert_cov_close(alone[1], block[1][one], f'epoch {kk}')
 
 
 def test_parallel_kernel_gives_the_serial_answers():

@@ -118,35 +118,44 @@ def _symmetrize(a):
 
 
 @_jit()
-def _add_positive_part(cov, extra, low, neg):
+def _positive_part_begin(cov, extra, low, neg, eig, slot):
     """
-    Add the positive part of the symmetric part of extra (6, 6) to cov.
+    Start adding the positive part of the symmetric part of extra (6, 6) to cov.
 
-    extra, low and neg (6, 6 each) are scratch.
+    Definite cases are done here without an eigen-decomposition: a positive definite extra
+    is its own positive part (added now), a negative definite one has none (a Cholesky
+    factor decides each); a non-finite one adds nothing. Otherwise extra goes into eigen
+    lane `slot` and True is returned: _positive_part_end adds it after the lanes are solved.
+    low and neg (6, 6) are scratch.
     """
     _symmetrize(extra)
     if not _finite(extra):
-        return
-    # Definite cases need no eigen-decomposition: a positive definite extra is its own positive
-    # part, a negative definite one has none (a Cholesky factor decides each).
+        return False
     if _cholesky_ok(extra, 6, low):
         for i in range(6):
             for j in range(6):
                 cov[i, j] += extra[i, j]
-        return
+        return False
     for i in range(6):
         for j in range(6):
             neg[i, j] = -extra[i, j]
     if _cholesky_ok(neg, 6, low):
-        return
-    vals, vecs = low[0], neg
-    _eigh_into(extra, 6, vals, low[1], vecs)
+        return False
+    _eig_load(eig, slot, extra)
+    return True
+
+
+@_jit()
+def _positive_part_end(cov, eig, slot):
+    """Add the eigen-components of eigen lane `slot` with positive eigenvalues to cov."""
+    S = EIGEN_LANES
     for k in range(6):
-        if vals[k] > 0.0:
+        val = eig[(_E_A + 7 * k) * S + slot]
+        if val > 0.0:
             for i in range(6):
-                vi = vals[k] * vecs[i, k]
+                vi = val * eig[(_E_V + 6 * i + k) * S + slot]
                 for j in range(6):
-                    cov[i, j] += vi * vecs[j, k]
+                    cov[i, j] += vi * eig[(_E_V + 6 * j + k) * S + slot]
 
 
 @_jit()
@@ -267,17 +276,6 @@ def _range_information(tags, anchors, swk, t, c, out):
     for a in range(6):
         for b in range(a + 1, 6):
             out[b, a] = out[a, b]
-
-
-@_jit()
-def _sigma_point(vals, vecs, s, pt):
-    """Write the unscented sigma point s (0..11) of a (6, 6) eigen-decomposition into pt."""
-    j = s % 6
-    scale = math.sqrt(max(vals[j], 0.0) * 6.0)
-    if s >= 6:
-        scale = -scale
-    for i in range(6):
-        pt[i] = scale * vecs[i, j]
 
 
 # ----------------------------------------------------------------------------- sigma lanes
@@ -450,19 +448,155 @@ def _lane_inverse(lanes):
             lanes[ST + s] = 1.0
 
 
+# ----------------------------------------------------------------------------- eigen lanes
+# Each epoch's published covariance takes five symmetric 6x6 eigen-decompositions, one after
+# the other (each needs the result of the one before). A block of up to EIGEN_LANES epochs
+# goes through them stage by stage, so each stage's decompositions are independent and run
+# side by side in SIMD lanes: cyclic Jacobi rotations, whose arithmetic does not branch on
+# the data (the QL iteration's does). Layout as for the sigma lanes: row r, lane s at
+# r * EIGEN_LANES + s; the matrix's upper triangle in rows _E_A.. (the eigenvalues end on its
+# diagonal), the eigenvectors as the columns of rows _E_V.. (row-major). A lane that has
+# converged is frozen (its rotations are exactly the identity), so each lane's result
+# depends only on its own matrix: not on the other epochs of its block, nor on the threads.
+# One lane alone runs in scalar code at 4x the QL solver's time, so calls of fewer than
+# EIGEN_LANES_MIN_EPOCHS epochs (a single solve, a Tracker's pose and twin) use the QL solver.
+EIGEN_LANES = 16
+EIGEN_LANES_MIN_EPOCHS = 16
+_E_A, _E_V, _E_C, _E_S, _E_ACTIVE, _E_TURNED = 0, 36, 72, 73, 74, 75
+_E_ROWS = 76
+_E_SWEEPS = 40
+_E_EPS2 = (2.0 ** -53) ** 2
+
+
+@_jit()
+def _eig_load(eig, slot, a):
+    """Put the symmetric a (6, 6) into eigen lane `slot` (the upper triangle is read)."""
+    S = EIGEN_LANES
+    for i in range(6):
+        for j in range(i, 6):
+            eig[(_E_A + 6 * i + j) * S + slot] = a[i, j]
+
+
+@_jit(error_model='numpy')
+def _lane_eigh(eig, ns):
+    """
+    Diagonalise the matrices of eigen lanes 0..ns-1 by cyclic Jacobi rotations.
+
+    A rotation (p, q) is skipped where a_pq^2 <= eps^2 |a_pp a_qq| (eps = 2^-53: relative to
+    the diagonal, so small eigenvalues keep their accuracy); a lane with a sweep of skipped
+    rotations has converged and is frozen.
+    """
+    S = EIGEN_LANES
+    for r in range(36):
+        one = 1.0 if r // 6 == r % 6 else 0.0
+        for s in range(ns):
+            eig[(_E_V + r) * S + s] = one
+    for s in range(ns):
+        eig[_E_ACTIVE * S + s] = 1.0
+    for _ in range(_E_SWEEPS):
+        for s in range(ns):
+            eig[_E_TURNED * S + s] = 0.0
+        for p in range(5):
+            for q in range(p + 1, 6):
+                PQ, PP, QQ = (_E_A + 6 * p + q) * S, (_E_A + 7 * p) * S, (_E_A + 7 * q) * S
+                for s in range(ns):
+                    apq = eig[PQ + s]
+                    app = eig[PP + s]
+                    aqq = eig[QQ + s]
+                    turn = apq * apq > _E_EPS2 * abs(app * aqq) and \
+                        eig[_E_ACTIVE * S + s] != 0.0
+                    dif = aqq - app
+                    num = 2.0 * apq if dif >= 0.0 else -2.0 * apq
+                    t = num / (abs(dif) + math.sqrt(dif * dif + 4.0 * apq * apq))
+                    t = t if turn else 0.0
+                    c = 1.0 / math.sqrt(t * t + 1.0)
+                    eig[_E_C * S + s] = c
+                    eig[_E_S * S + s] = t * c
+                    eig[PP + s] = app - t * apq
+                    eig[QQ + s] = aqq + t * apq
+                    eig[PQ + s] = 0.0 if turn else apq
+                    eig[_E_TURNED * S + s] += 1.0 if turn else 0.0
+                for r in range(6):
+                    if r == p or r == q:
+                        continue
+                    RP = (_E_A + 6 * min(r, p) + max(r, p)) * S
+                    RQ = (_E_A + 6 * min(r, q) + max(r, q)) * S
+                    for s in range(ns):
+                        c, sn = eig[_E_C * S + s], eig[_E_S * S + s]
+                        arp, arq = eig[RP + s], eig[RQ + s]
+                        eig[RP + s] = c * arp - sn * arq
+                        eig[RQ + s] = sn * arp + c * arq
+                for r in range(6):
+                    RP, RQ = (_E_V + 6 * r + p) * S, (_E_V + 6 * r + q) * S
+                    for s in range(ns):
+                        c, sn = eig[_E_C * S + s], eig[_E_S * S + s]
+                        vrp, vrq = eig[RP + s], eig[RQ + s]
+                        eig[RP + s] = c * vrp - sn * vrq
+                        eig[RQ + s] = sn * vrp + c * vrq
+        active = 0
+        for s in range(ns):
+            if eig[_E_TURNED * S + s] == 0.0:
+                eig[_E_ACTIVE * S + s] = 0.0
+            active += 1 if eig[_E_ACTIVE * S + s] != 0.0 else 0
+        if active == 0:
+            break
+
+
+@_jit()
+def _eig_solve(eig, ns, lanes, need, a, d, e, v):
+    """
+    Diagonalise eigen lanes 0..ns-1 (where need): side by side (lanes) or by the QL solver.
+
+    Either way the eigenvalues end on the lanes' diagonals and the eigenvectors in their
+    _E_V rows (unsorted). Side by side, every lane is diagonalised (those not needed hold
+    finite leftovers of an earlier stage: no extra time in SIMD lanes). a, v (6, 6), d, e
+    (6,) are scratch.
+    """
+    if lanes:
+        _lane_eigh(eig, ns)
+        return
+    S = EIGEN_LANES
+    for s in range(ns):
+        if not need[s]:
+            continue
+        for i in range(6):
+            for j in range(i, 6):
+                a[i, j] = eig[(_E_A + 6 * i + j) * S + s]
+                a[j, i] = a[i, j]
+        _eigh_into(a, 6, d, e, v)
+        for i in range(6):
+            eig[(_E_A + 7 * i) * S + s] = d[i]
+            for j in range(6):
+                eig[(_E_V + 6 * i + j) * S + s] = v[i, j]
+
+
+@_jit()
+def _eig_sigma_point(eig, slot, s, pt):
+    """Write the unscented sigma point s (0..11) of eigen lane `slot` into pt."""
+    S = EIGEN_LANES
+    j = s % 6
+    scale = math.sqrt(max(eig[(_E_A + 7 * j) * S + slot], 0.0) * 6.0)
+    if s >= 6:
+        scale = -scale
+    for i in range(6):
+        pt[i] = scale * eig[(_E_V + 6 * i + j) * S + slot]
+
+
 @_jit()
 def _averaged_bound(cov, gain, tags, anchors, swk, pos, rot, has_prior, prior, ws6, ws3,
-                    lanes):
-    """Add to cov what the bound averaged over its 12 sigma points exceeds gain (the CRLB) by."""
-    if not _finite(cov):
-        return
-    info, low, mean, vecs, vec = ws6[0], ws6[1], ws6[3], ws6[4], ws6[5]
-    vals, pt = vec[0], vec[1]
-    _eigh_into(cov, 6, vals, vec[3], vecs)
+                    lanes, eig, slot):
+    """
+    Start adding what the bound averaged over cov's 12 sigma points exceeds gain (the CRLB) by.
+
+    Eigen lane `slot` holds cov's eigen-decomposition; the excess goes into it in turn when
+    its positive part needs one (returns True: see _positive_part_begin).
+    """
+    info, low = ws6[0], ws6[1]
+    mean, pt = ws6[3], ws6[5, 1]
     rp = ws3[0]
     S = SIGMA_LANES
     for s in range(12):
-        _sigma_point(vals, vecs, s, pt)
+        _eig_sigma_point(eig, slot, s, pt)
         for a in range(3):
             pt[3 + a] = min(max(pt[3 + a], -AVERAGED_MAX_TURN), AVERAGED_MAX_TURN)
             lanes[(_L_POS + a) * S + s] = pos[a] + pt[a]
@@ -480,12 +614,12 @@ def _averaged_bound(cov, gain, tags, anchors, swk, pos, rot, has_prior, prior, w
         if status == 0.0:
             continue
         if status == 2.0:
-            return
+            return False
         for a in range(6):
             for b in range(6):
                 info[a, b] = lanes[(_L_INFO + 6 * a + b) * S + s]
         if not _well_conditioned(info, 6):
-            return
+            return False
     for a in range(6):              # the upper triangle: the inverses are symmetric
         for b in range(a, 6):
             acc = 0.0
@@ -494,21 +628,25 @@ def _averaged_bound(cov, gain, tags, anchors, swk, pos, rot, has_prior, prior, w
                 acc += lanes[row + s]
             mean[a, b] = acc * (1.0 / 12.0) - gain[a, b]
             mean[b, a] = mean[a, b]
-    _add_positive_part(cov, mean, low, info)
+    return _positive_part_begin(cov, mean, low, info, eig, slot)
 
 
 @_jit()
-def _orbit(cov, pos, rot, center, ws6, ws3):
-    """Add to cov what the orbit chart's sigma points' second moment exceeds it by."""
-    m, minv, p_xi, moment, tmp, vecs = ws6[0], ws6[1], ws6[2], ws6[3], ws6[4], ws6[5]
-    vec, geo = ws6[6], ws6[7]
-    vals, pt, turn_vec, err, scratch = vec[0], vec[1], vec[2], vec[3], vec[4]
-    v, u, e1, e2 = geo[0], geo[1], geo[2], geo[3]
+def _orbit_chart(cov, pos, center, ws6, geo, eig, slot):
+    """
+    Map cov into the orbit chart (see covariance.py) and put it into eigen lane `slot`.
+
+    Returns False where the chart is undefined (nothing is added then). geo (4, 3) receives
+    what _orbit_moment needs: v = pos - center, e1, e2, and rho in geo[3, 0].
+    """
+    m, minv, p_xi, tmp = ws6[0], ws6[1], ws6[2], ws6[4]
+    v, u, e1, e2 = geo[0], ws6[7, 0, :3], geo[1], geo[2]
     for a in range(3):
         v[a] = pos[a] - center[a]
     rho = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
     if not rho > ORBIT_MIN_RADIUS:
-        return                      # at the host array's centre the chart has no bearing
+        return False                # at the host array's centre the chart has no bearing
+    geo[3, 0] = rho
     for a in range(3):
         u[a] = v[a] / rho
     # e1 = u x (z if |u_z| < 0.9 else x), normalised; e2 = u x e1.
@@ -535,18 +673,34 @@ def _orbit(cov, pos, rot, center, ws6, ws3):
     m[0, 2], m[1, 2], m[2, 2] = (e2[1] * v[2] - e2[2] * v[1], e2[2] * v[0] - e2[0] * v[2],
                                  e2[0] * v[1] - e2[1] * v[0])
     if not _inverse_general(m, minv, tmp):
-        return
+        return False
     _sandwich(minv, cov, p_xi, tmp)
     _symmetrize(p_xi)
     if not _finite(p_xi):
-        return
-    _eigh_into(p_xi, 6, vals, scratch, vecs)
+        return False
+    _eig_load(eig, slot, p_xi)
+    return True
+
+
+@_jit()
+def _orbit_moment(cov, geo, ws6, ws3, eig, slot):
+    """
+    Start adding what the orbit chart's sigma points' second moment exceeds cov by.
+
+    Eigen lane `slot` holds the chart covariance's eigen-decomposition (see _orbit_chart);
+    returns True where the excess goes into it in turn (see _positive_part_begin).
+    """
+    m, minv, moment = ws6[0], ws6[1], ws6[3]
+    vec = ws6[6]
+    pt, turn_vec, err = vec[1], vec[2], vec[3]
+    v, e1, e2, rho = geo[0], geo[1], geo[2], geo[3, 0]
+    S = EIGEN_LANES
     big = 0.0
     for k in range(6):
-        big = max(big, abs(vals[k]))
+        big = max(big, abs(eig[(_E_A + 7 * k) * S + slot]))
     for k in range(6):
-        if not vals[k] > -1e-12 * big:
-            return
+        if not eig[(_E_A + 7 * k) * S + slot] > -1e-12 * big:
+            return False
     rel, eye = ws3[0], ws3[1]
     for a in range(3):
         for b in range(3):
@@ -555,7 +709,7 @@ def _orbit(cov, pos, rot, center, ws6, ws3):
         for b in range(6):
             moment[a, b] = 0.0
     for s in range(12):
-        _sigma_point(vals, vecs, s, pt)
+        _eig_sigma_point(eig, slot, s, pt)
         if s < 6:
             a1, a2 = pt[1], pt[2]
             norm_a = math.sqrt(a1 * a1 + a2 * a2)
@@ -590,21 +744,19 @@ def _orbit(cov, pos, rot, center, ws6, ws3):
         for b in range(a, 6):
             moment[a, b] = moment[a, b] * (1.0 / 12.0) - cov[a, b]
             moment[b, a] = moment[a, b]
-    _add_positive_part(cov, moment, m, minv)
+    return _positive_part_begin(cov, moment, m, minv, eig, slot)
 
 
 # ----------------------------------------------------------------------------- one epoch
 @_jit()
-def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt, tilt_sd,
-           has_curv, tags, res, d0, has_pose, pos, rot, center, anchors, unobs_var, out_crlb,
-           out_cov, out_bad, out_vecs, out_wvals, out_wvecs, ws6, ws3, wq, wmn, lanes):
+def _epoch_head(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt,
+                tilt_sd, has_curv, tags, res, d0, rot, out_crlb, out_cov, out_bad, out_vecs,
+                ws6, ws3, wq, wmn, eig, slot):
     """
-    Write epoch kk's CRLB, published covariance and observability into the outputs.
+    Write epoch kk's CRLB, observability and covariance up to its pose terms.
 
-    unobs_var > 0: that variance is declared along the unobservable directions and along
-    rotations weaker than WEAK_ROTATION_VARIANCE (their variances and directions go into
-    out_wvals (3,) and the columns of out_wvecs (3, 3), NaN where none was declared); 0: none
-    is declared (the caller makes such an epoch NaN).
+    Returns 0 if the epoch is not observable, else 1, + 2 where the curvature term's positive
+    part waits in eigen lane `slot` (see _positive_part_begin).
     """
     m, n = sw.shape[1], sw.shape[2]
     p = basis.shape[2] if use_basis else 6
@@ -727,11 +879,24 @@ def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_
             for a in range(6):
                 for b in range(6):
                     red[a, b] -= gain[a, b]
-            _add_positive_part(cov, red, low, curv)
-    if observable and has_pose:
-        _averaged_bound(cov, gain, tags, anchors, sw[kk], pos[kk], rot[kk], has_prior,
-                        prior[kk if has_prior else 0], ws6[7:], ws3, lanes)
-        _orbit(cov, pos[kk], rot[kk], center, ws6[7:], ws3)
+            if _positive_part_begin(cov, red, low, curv, eig, slot):
+                return 3
+    return 1 if observable else 0
+
+
+@_jit()
+def _epoch_tail(kk, basis, use_basis, unobs_var, out_cov, out_bad, out_vecs, out_wvals,
+                out_wvecs, ws6, ws3):
+    """
+    Finish epoch kk's published covariance: the declared unobservable and weak directions.
+
+    unobs_var > 0: that variance is declared along the unobservable directions and along
+    rotations weaker than WEAK_ROTATION_VARIANCE (their variances and directions go into
+    out_wvals (3,) and the columns of out_wvecs (3, 3), NaN where none was declared); 0: none
+    is declared (the caller makes such an epoch NaN).
+    """
+    p = basis.shape[2] if use_basis else 6
+    cov = out_cov[kk]
     _symmetrize(cov)
     for j in range(3):
         out_wvals[kk, j] = math.nan
@@ -781,35 +946,103 @@ def _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_
 @_jit()
 def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt,
                  tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center, anchors,
-                 unobs_var, out_crlb, out_cov, out_bad, out_vecs, out_wvals, out_wvecs):
+                 unobs_var, out_crlb, out_cov, out_bad, out_vecs, out_wvals, out_wvecs,
+                 use_lanes):
     """
-    Run _epoch for epochs lo..hi-1 with one workspace.
+    Write the covariances of epochs lo..hi-1, in blocks of up to EIGEN_LANES epochs.
 
-    Returns how many epochs have an unobservable or a declared weak direction (the caller
-    names those).
+    Each block goes through the stages between its five eigen-decompositions together (see
+    the eigen lanes); use_lanes: solve those side by side, else one by one (QL). Returns how
+    many epochs have an unobservable or a declared weak direction (the caller names those).
     """
     own6, own3 = np.zeros((15, 6, 6)), np.zeros((16, 3, 3))
     own_q, own_mn = np.zeros((sw.shape[1], 3)), np.ones((2, sw.shape[1], sw.shape[2]))
     own_lanes = np.zeros(_L_ROWS * SIGMA_LANES)
+    own_eig = np.zeros(_E_ROWS * EIGEN_LANES)
+    own_geo = np.zeros((EIGEN_LANES, 4, 3))
+    own_state = np.zeros(EIGEN_LANES, np.int64)
+    own_need = np.zeros(EIGEN_LANES, np.bool_)
     b = _borrowed                     # no reference counting below (see lm_kernel._borrowed)
     ws6, ws3, wq, wmn, lanes = b(own6), b(own3), b(own_q), b(own_mn), b(own_lanes)
+    eig, geo, state, need = b(own_eig), b(own_geo), b(own_state), b(own_need)
     jac, sw, basis, prior, bias, tags = b(jac), b(sw), b(basis), b(prior), b(bias), b(tags)
     res, d0, pos, rot, center, anchors = b(res), b(d0), b(pos), b(rot), b(center), b(anchors)
     out_crlb, out_cov, out_bad, out_vecs = b(out_crlb), b(out_cov), b(out_bad), b(out_vecs)
     out_wvals, out_wvecs = b(out_wvals), b(out_wvecs)
+    ea, ev, ed, ee = ws6[14], ws6[13], ws6[12, 0], ws6[12, 1]
+    S = EIGEN_LANES
     flagged = 0
-    for kk in range(lo, hi):
-        _epoch(kk, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt,
-               tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center, anchors,
-               unobs_var, out_crlb, out_cov, out_bad, out_vecs, out_wvals, out_wvecs, ws6, ws3,
-               wq, wmn, lanes)
-        bad = False
-        for i in range(6):
-            bad = bad or out_bad[kk, i]
-        for j in range(3):
-            bad = bad or not math.isnan(out_wvals[kk, j])
-        flagged += 1 if bad else 0
-    _keep_alive((own6, own3, own_q, own_mn, own_lanes))
+    for b0 in range(lo, hi, S):
+        ns = min(S, hi - b0)
+        # Stage 1: CRLB, consider terms, the curvature excess; then its positive part.
+        wait = False
+        for i in range(ns):
+            state[i] = _epoch_head(b0 + i, jac, sw, basis, use_basis, has_prior, prior,
+                                   has_bias, bias, has_tilt, tilt_sd, has_curv, tags, res, d0,
+                                   rot, out_crlb, out_cov, out_bad, out_vecs, ws6, ws3, wq, wmn,
+                                   eig, i)
+            need[i] = state[i] >= 2
+            wait = wait or need[i]
+        if wait:
+            _eig_solve(eig, ns, use_lanes, need, ea, ed, ee, ev)
+            for i in range(ns):
+                if need[i]:
+                    _positive_part_end(out_cov[b0 + i], eig, i)
+        if has_pose:
+            # Stage 2: the bound averaged over each covariance's sigma points; its excess's
+            # positive part.
+            wait = False
+            for i in range(ns):
+                need[i] = state[i] != 0 and _finite(out_cov[b0 + i])
+                if need[i]:
+                    _eig_load(eig, i, out_cov[b0 + i])
+                    wait = True
+            if wait:
+                _eig_solve(eig, ns, use_lanes, need, ea, ed, ee, ev)
+                wait = False
+                for i in range(ns):
+                    kk = b0 + i
+                    if need[i]:
+                        need[i] = _averaged_bound(
+                            out_cov[kk], out_crlb[kk], tags, anchors, sw[kk], pos[kk], rot[kk],
+                            has_prior, prior[kk if has_prior else 0], ws6[7:], ws3, lanes, eig,
+                            i)
+                        wait = wait or need[i]
+                if wait:
+                    _eig_solve(eig, ns, use_lanes, need, ea, ed, ee, ev)
+                    for i in range(ns):
+                        if need[i]:
+                            _positive_part_end(out_cov[b0 + i], eig, i)
+            # Stage 3: the orbit chart's sigma points; their excess's positive part.
+            wait = False
+            for i in range(ns):
+                need[i] = state[i] != 0 and _orbit_chart(out_cov[b0 + i], pos[b0 + i], center,
+                                                         ws6[7:], geo[i], eig, i)
+                wait = wait or need[i]
+            if wait:
+                _eig_solve(eig, ns, use_lanes, need, ea, ed, ee, ev)
+                wait = False
+                for i in range(ns):
+                    if need[i]:
+                        need[i] = _orbit_moment(out_cov[b0 + i], geo[i], ws6[7:], ws3, eig, i)
+                        wait = wait or need[i]
+                if wait:
+                    _eig_solve(eig, ns, use_lanes, need, ea, ed, ee, ev)
+                    for i in range(ns):
+                        if need[i]:
+                            _positive_part_end(out_cov[b0 + i], eig, i)
+        # Stage 4: the declared unobservable and weak directions.
+        for i in range(ns):
+            kk = b0 + i
+            _epoch_tail(kk, basis, use_basis, unobs_var, out_cov, out_bad, out_vecs, out_wvals,
+                        out_wvecs, ws6, ws3)
+            bad = False
+            for j in range(6):
+                bad = bad or out_bad[kk, j]
+            for j in range(3):
+                bad = bad or not math.isnan(out_wvals[kk, j])
+            flagged += 1 if bad else 0
+    _keep_alive((own6, own3, own_q, own_mn, own_lanes, own_eig, own_geo, own_state, own_need))
     return flagged
 
 
@@ -817,7 +1050,7 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
 def _epochs_parallel(chunks, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias,
                      has_tilt, tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center,
                      anchors, unobs_var, out_crlb, out_cov, out_bad, out_vecs, out_wvals,
-                     out_wvecs):
+                     out_wvecs, use_lanes):
     """Run _epoch_range over `chunks` contiguous blocks, one block per thread at a time."""
     k = len(sw)
     flagged = 0
@@ -826,7 +1059,7 @@ def _epochs_parallel(chunks, jac, sw, basis, use_basis, has_prior, prior, has_bi
                                 use_basis, has_prior, prior, has_bias, bias, has_tilt, tilt_sd,
                                 has_curv, tags, res, d0, has_pose, pos, rot, center, anchors,
                                 unobs_var, out_crlb, out_cov, out_bad, out_vecs, out_wvals,
-                                out_wvecs)
+                                out_wvecs, use_lanes)
     return flagged
 
 
@@ -873,7 +1106,8 @@ def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
             dummy6 if info_prior is None else _f64(info_prior), bias_sd is not None,
             sw if bias_sd is None else _f64(bias_sd), tilt_sd is not None,
             0.0 if tilt_sd is None else float(tilt_sd), has_curv, tags, res, d0, has_pose,
-            pos, rot, center, anchors, 0.0 if unobs_var is None else float(unobs_var)) + out
+            pos, rot, center, anchors, 0.0 if unobs_var is None else float(unobs_var)) + out + \
+        (k >= EIGEN_LANES_MIN_EPOCHS,)
     if use_parallel(k, parallel) and _PARALLEL_LOCK.acquire(blocking=False):
         try:
             flagged = _epochs_parallel(4 * numba.get_num_threads(), *args)
