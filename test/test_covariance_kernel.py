@@ -160,8 +160,8 @@ def test_symmetric_eigen_solver_matches_lapack():
         assert np.abs(vecs.T @ vecs - np.eye(n)).max() <= 1e-13, t
 
 
-def test_sigma_lanes_do_the_scalar_arithmetic_bit_for_bit():
-    """The lanes of the averaged bound give each lane what the one-pose code gives it."""
+def test_sigma_lanes_match_the_model_and_the_one_matrix_inverse():
+    """Each lane's information is the model's; its inverse is _spd_inverse's, bit for bit."""
     ck = covariance_kernel
     rng = np.random.default_rng(9)
     layout = LAYOUTS['paper']
@@ -179,10 +179,13 @@ def test_sigma_lanes_do_the_scalar_arithmetic_bit_for_bit():
         ck._lane_information(tags, anchors, sw, lanes, prior, bool(trial % 2))
         rows = lanes.reshape(ck._L_ROWS, n_lanes)
         info = rows[ck._L_INFO:ck._L_INFO + 36].T.reshape(n_lanes, 6, 6)
-        for s in range(n_lanes):
-            one = np.empty((6, 6))
-            ck._range_information(tags, anchors, sw, pos[s], rot[s], one)
-            assert np.array_equal(info[s], one + prior), (trial, s)
+        _, jac = ranges_and_jacobian(tags, anchors, pos, rot)
+        jw = (jac * sw[..., None]).reshape(n_lanes, -1, 6)
+        ref = np.swapaxes(jw, 1, 2) @ jw + prior
+        # The numpy model's information (sums in another order): rounding of its largest
+        # entries, ~1e-16 relative, times the dozen terms of each sum.
+        scale = np.abs(ref).max(axis=(1, 2), keepdims=True)
+        assert (np.abs(info - ref) <= 1e-13 * scale).all(), trial
         # The inverse on these and on harder matrices: near-singular (status 1 or 0 by the
         # eigenvalues), indefinite (2), not finite (2).
         hard = info.copy()

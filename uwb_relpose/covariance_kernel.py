@@ -227,57 +227,6 @@ def _information(jac, sw, out):
                     out[a, b] += ga * jac[i, j, b] * w
 
 
-@_jit()
-def _range_information(tags, anchors, swk, t, c, out):
-    """Write sum_ij sw_ij^2 g_ij g_ij^T (g = [u, q x u], q = C p_i) into out (6, 6)."""
-    m, n = swk.shape
-    for a in range(6):
-        for b in range(6):
-            out[a, b] = 0.0
-    for i in range(m):
-        q0 = c[0, 0] * tags[i, 0] + c[0, 1] * tags[i, 1] + c[0, 2] * tags[i, 2]
-        q1 = c[1, 0] * tags[i, 0] + c[1, 1] * tags[i, 1] + c[1, 2] * tags[i, 2]
-        q2 = c[2, 0] * tags[i, 0] + c[2, 1] * tags[i, 1] + c[2, 2] * tags[i, 2]
-        for j in range(n):
-            w = swk[i, j]
-            if w == 0.0:
-                continue
-            d0 = t[0] + q0 - anchors[j, 0]
-            d1 = t[1] + q1 - anchors[j, 1]
-            d2 = t[2] + q2 - anchors[j, 2]
-            inv = 1.0 / max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), 1e-12)
-            u0, u1, u2 = d0 * inv, d1 * inv, d2 * inv
-            g0, g1, g2 = u0 * w, u1 * w, u2 * w
-            g3 = (q1 * u2 - q2 * u1) * w
-            g4 = (q2 * u0 - q0 * u2) * w
-            g5 = (q0 * u1 - q1 * u0) * w
-            # The upper triangle, entry by entry (g in scalars: no array per range).
-            out[0, 0] += g0 * g0
-            out[0, 1] += g0 * g1
-            out[0, 2] += g0 * g2
-            out[0, 3] += g0 * g3
-            out[0, 4] += g0 * g4
-            out[0, 5] += g0 * g5
-            out[1, 1] += g1 * g1
-            out[1, 2] += g1 * g2
-            out[1, 3] += g1 * g3
-            out[1, 4] += g1 * g4
-            out[1, 5] += g1 * g5
-            out[2, 2] += g2 * g2
-            out[2, 3] += g2 * g3
-            out[2, 4] += g2 * g4
-            out[2, 5] += g2 * g5
-            out[3, 3] += g3 * g3
-            out[3, 4] += g3 * g4
-            out[3, 5] += g3 * g5
-            out[4, 4] += g4 * g4
-            out[4, 5] += g4 * g5
-            out[5, 5] += g5 * g5
-    for a in range(6):
-        for b in range(a + 1, 6):
-            out[b, a] = out[a, b]
-
-
 # ----------------------------------------------------------------------------- sigma lanes
 # The averaged bound's 12 sigma points are 12 independent copies of the same arithmetic: the
 # range information at a pose and its inverse. They run side by side in SIMD lanes. One flat
@@ -285,8 +234,8 @@ def _range_information(tags, anchors, swk, t, c, out):
 # r * SIGMA_LANES + s: the positions (3 rows), rotations (9), then (6, 6) matrices of 36 rows
 # each, row-major. Everything in one array at fixed offsets lets the compiler see that the
 # rows do not overlap; the lane loops run to a count read at run time (the array's length),
-# since a constant count of 12 is unrolled into scalar code instead. Each lane does the
-# scalar code's operations in the scalar code's order, so its results are the same to the bit.
+# since a constant count of 12 is unrolled into scalar code instead. Each lane's inverse does
+# _spd_inverse's operations in its order, so it is the same to the bit.
 # Four spare lanes make 16, four vectors of four: with 12 the compiled lane loops ran partly
 # in their scalar remainder (the inverse took 1.4 instead of 1.0 us).
 SIGMA_LANES = 16
@@ -300,8 +249,9 @@ def _lane_information(tags, anchors, swk, lanes, prior, has_prior):
     """
     Write each lane's range information (+ prior) into its _L_INFO matrix (see above).
 
-    The lanes' poses are rows _L_POS (t) and _L_ROT (C, row-major); per lane this is
-    _range_information's arithmetic.
+    The lanes' poses are rows _L_POS (t) and _L_ROT (C, row-major); per lane the
+    information is sum_ij sw_ij^2 g_ij g_ij^T with g = [u, q x u], q = C p_i (u the unit
+    vector from anchor j to tag i), its upper triangle summed and then mirrored.
     """
     ns = lanes.shape[0] // _L_ROWS
     S = SIGMA_LANES
