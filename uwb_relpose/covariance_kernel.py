@@ -493,18 +493,19 @@ def _lane_eigh(eig, ns):
 
 
 @_jit()
-def _eig_solve(eig, ns, lanes, need, a, d, e, v):
+def _eig_solve(eig, ns, lanes, need, ws6):
     """
     Diagonalise eigen lanes 0..ns-1 (where need): side by side (lanes) or by the QL solver.
 
     Either way the eigenvalues end on the lanes' diagonals and the eigenvectors in their
     _E_V rows (unsorted). Side by side, every lane is diagonalised (those not needed hold
-    finite leftovers of an earlier stage: no extra time in SIMD lanes). a, v (6, 6), d, e
-    (6,) are scratch.
+    finite leftovers of an earlier stage: no extra time in SIMD lanes). ws6[12:15] are
+    scratch.
     """
     if lanes:
         _lane_eigh(eig, ns)
         return
+    a, d, e, v = ws6[14], ws6[12, 0], ws6[12, 1], ws6[13]
     S = EIGEN_LANES
     for s in range(ns):
         if not need[s]:
@@ -894,6 +895,15 @@ def _epoch_tail(kk, basis, use_basis, unobs_var, out_cov, out_bad, out_vecs, out
 
 
 @_jit()
+def _positive_parts(eig, ns, use_lanes, need, out_cov, b0, ws6):
+    """Solve eigen lanes 0..ns-1, then add lane i's positive part to epoch b0 + i where need."""
+    _eig_solve(eig, ns, use_lanes, need, ws6)
+    for i in range(ns):
+        if need[i]:
+            _positive_part_end(out_cov[b0 + i], eig, i)
+
+
+@_jit()
 def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, bias, has_tilt,
                  tilt_sd, has_curv, tags, res, d0, has_pose, pos, rot, center, anchors,
                  unobs_var, out_crlb, out_cov, out_bad, out_vecs, out_wvals, out_wvecs,
@@ -919,7 +929,6 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
     res, d0, pos, rot, center, anchors = b(res), b(d0), b(pos), b(rot), b(center), b(anchors)
     out_crlb, out_cov, out_bad, out_vecs = b(out_crlb), b(out_cov), b(out_bad), b(out_vecs)
     out_wvals, out_wvecs = b(out_wvals), b(out_wvecs)
-    ea, ev, ed, ee = ws6[14], ws6[13], ws6[12, 0], ws6[12, 1]
     S = EIGEN_LANES
     flagged = 0
     for b0 in range(lo, hi, S):
@@ -934,10 +943,7 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
             need[i] = state[i] >= 2
             wait = wait or need[i]
         if wait:
-            _eig_solve(eig, ns, use_lanes, need, ea, ed, ee, ev)
-            for i in range(ns):
-                if need[i]:
-                    _positive_part_end(out_cov[b0 + i], eig, i)
+            _positive_parts(eig, ns, use_lanes, need, out_cov, b0, ws6)
         if has_pose:
             # Stage 2: the bound averaged over each covariance's sigma points; its excess's
             # positive part.
@@ -948,7 +954,7 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
                     _eig_load(eig, i, out_cov[b0 + i])
                     wait = True
             if wait:
-                _eig_solve(eig, ns, use_lanes, need, ea, ed, ee, ev)
+                _eig_solve(eig, ns, use_lanes, need, ws6)
                 wait = False
                 for i in range(ns):
                     kk = b0 + i
@@ -959,10 +965,7 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
                             i)
                         wait = wait or need[i]
                 if wait:
-                    _eig_solve(eig, ns, use_lanes, need, ea, ed, ee, ev)
-                    for i in range(ns):
-                        if need[i]:
-                            _positive_part_end(out_cov[b0 + i], eig, i)
+                    _positive_parts(eig, ns, use_lanes, need, out_cov, b0, ws6)
             # Stage 3: the orbit chart's sigma points; their excess's positive part.
             wait = False
             for i in range(ns):
@@ -970,17 +973,14 @@ def _epoch_range(lo, hi, jac, sw, basis, use_basis, has_prior, prior, has_bias, 
                                                          ws6[7:], geo[i], eig, i)
                 wait = wait or need[i]
             if wait:
-                _eig_solve(eig, ns, use_lanes, need, ea, ed, ee, ev)
+                _eig_solve(eig, ns, use_lanes, need, ws6)
                 wait = False
                 for i in range(ns):
                     if need[i]:
                         need[i] = _orbit_moment(out_cov[b0 + i], geo[i], ws6[7:], ws3, eig, i)
                         wait = wait or need[i]
                 if wait:
-                    _eig_solve(eig, ns, use_lanes, need, ea, ed, ee, ev)
-                    for i in range(ns):
-                        if need[i]:
-                            _positive_part_end(out_cov[b0 + i], eig, i)
+                    _positive_parts(eig, ns, use_lanes, need, out_cov, b0, ws6)
         # Stage 4: the declared unobservable and weak directions.
         for i in range(ns):
             kk = b0 + i
