@@ -329,11 +329,25 @@ print(t1 - t0, t2 - t1)
 """
 
 
+def child_env(**extra) -> dict:
+    """
+    Return an environment in which a fresh `python -c` imports this process's uwb_relpose.
+
+    Run from a checkout, `python -c` would put the working directory first on its path and
+    import the source tree instead of the installed copy measured here; so the children run
+    in / with the measured copy's directory first on PYTHONPATH.
+    """
+    env = dict(os.environ, **extra)
+    here = os.path.dirname(os.path.dirname(os.path.abspath(lm_kernel.__file__)))
+    env['PYTHONPATH'] = here + os.pathsep + env.get('PYTHONPATH', '')
+    return env
+
+
 def startup():
     """Return (import s, first uninformed solve s, process wall s) of a fresh interpreter."""
     t = time.perf_counter()
     out = subprocess.run([sys.executable, '-c', STARTUP_SCRIPT], capture_output=True,
-                         text=True, check=True, env=dict(os.environ))
+                         text=True, check=True, env=child_env(), cwd='/')
     wall = time.perf_counter() - t
     imp, first = (float(v) for v in out.stdout.split())
     return imp, first, wall
@@ -364,10 +378,10 @@ def kernel_startup(cache_dir, parallel=True):
     Fresh process; the serial warm-up is solver.warm_up (what the estimator runs at start),
     the parallel one a batch of 64 epochs (both kernels' threaded versions).
     """
-    env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
     out = subprocess.run([sys.executable, '-c', KERNEL_STARTUP,
                           'parallel' if parallel else 'serial'], capture_output=True,
-                         text=True, check=True, env=env)
+                         text=True, check=True, env=child_env(NUMBA_CACHE_DIR=cache_dir),
+                         cwd='/')
     return tuple(float(v) for v in out.stdout.split())
 
 
