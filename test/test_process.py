@@ -116,7 +116,15 @@ def test_errors_agree_with_the_published_covariance_over_100_poses(install, tmp_
         node.create_subscription(PoseStamped, 'uwb/ground_truth', lambda m: truth.__setitem__(
             (m.header.stamp.sec, m.header.stamp.nanosec), m), 500)
         node.create_subscription(PoseWithCovarianceStamped, 'uwb/pose', poses.append, 500)
-        assert ros.spin_until(lambda: len(poses) >= 130, 60.0), f'only {len(poses)} poses'
+
+        def matched():
+            return sum((m.header.stamp.sec, m.header.stamp.nanosec) in truth
+                       for m in poses[10:])
+        # Until 100 poses (after the first 10, which may still be converging) have their
+        # truth: a truth message can be missed while the probe's subscription is still being
+        # matched, so a fixed count of poses is not enough on a loaded machine.
+        assert ros.spin_until(lambda: matched() >= 100, 90.0), \
+            f'only {matched()} of {len(poses)} poses matched a ground-truth stamp'
     finally:
         ros.close()
         for p in procs:
@@ -133,7 +141,6 @@ def test_errors_agree_with_the_published_covariance_over_100_poses(install, tmp_
         err = np.concatenate([pos - t_pos, geometry.so3_log(rot @ t_rot.T)])
         nees.append(err @ np.linalg.solve(cov, err))
     n = len(nees)
-    assert n >= 100, f'only {n} poses matched a ground-truth stamp'
     # A consistent estimator's NEES sum is chi-square with 6n dof; two-sided 99.9% bounds.
     lo, hi = chi2.ppf([0.0005, 0.9995], 6 * n)
     assert lo <= np.sum(nees) <= hi, (np.mean(nees), lo / n, hi / n)
