@@ -94,6 +94,101 @@ def test_twin_masks_match_the_numpy_form(strict):
         np.testing.assert_array_equal(g, w)
 
 
+def _decide_numpy(mirror, plane, pos_s, rot_s, cost_s, conv_s, jac_s, sw, best, allowed, apart,
+                  has_priors, carry):
+    """Return twins.decide's answer by numpy array operations (the replaced form)."""
+    k = len(best)
+    ar = np.arange(k)
+    exact = apart is not None
+    others = conv_s.copy()
+    others[ar, best] = False
+    rows = np.flatnonzero(others.any(1))
+    twin, close = np.zeros(cost_s.shape, bool), np.zeros(cost_s.shape, bool)
+    close[ar, best] = True
+    if rows.size:
+        twin[rows], close[rows] = _twins_numpy(pos_s[rows], rot_s[rows], cost_s[rows],
+                                               best[rows], jac_s[rows], sw[rows],
+                                               plane if mirror else None)
+    twin &= conv_s
+    cand = twin & close
+    resolution = [''] * k
+    if mirror:
+        ruled = apart & has_priors & conv_s[:, -1] & ~close[:, -1] if exact else np.ones(k, bool)
+        normal, centroid = plane
+        side = np.sign((pos_s - centroid) @ normal)
+        across = cand & (side != side[ar, best][:, None])
+        if exact:
+            cand &= ~(across & ruled[:, None])
+            across &= ~ruled[:, None]
+        for kk in np.flatnonzero(ruled & ~across.any(1)):
+            resolution[kk] = 'prior' if has_priors else 'data'
+    for kk in np.flatnonzero((cand & ~allowed).any(1)):
+        resolution[kk] = 'half_space'
+    cand &= allowed
+    if carry is not None:
+        keep = carry & cand.any(1) & (cand[:, 0] | (best == 0)) & conv_s[:, 0] & allowed[:, 0]
+        best = np.where(keep, 0, best)
+        for kk in np.flatnonzero(keep):
+            resolution[kk] = 'continuity'
+        cand[keep] = False
+    return best, cand, resolution
+
+
+class _FlatLayout:
+    """The two facts of a layout decide() reads: coplanar anchors and their plane."""
+
+    def __init__(self, mirror):
+        self.mirror = mirror
+
+    def checked_coplanar(self):
+        return self.mirror
+
+    def anchor_plane(self):
+        return np.array([0.0, 0.0, 1.0]), np.zeros(3)
+
+
+@pytest.mark.parametrize('mirror', [False, True])
+@pytest.mark.parametrize('exact', [False, True])
+@pytest.mark.parametrize('has_priors', [False, True])
+@pytest.mark.parametrize('carry', ['none', 'array'])
+def test_decide_matches_the_numpy_form(mirror, exact, has_priors, carry):
+    # Random hypotheses around the band edges, on both sides of the plane and on it, some
+    # unconverged, some outside the half-space: every resolution that the case allows occurs.
+    rng = np.random.default_rng(12 + 8 * mirror + 4 * exact + 2 * has_priors + (carry == 'none'))
+    k, s, m, n = 600, 3, 3, 4
+    best = rng.integers(0, s, k)
+    base = rng.uniform(-3.0, 3.0, (k, 1, 3))
+    scale = 10.0 ** rng.uniform(-6, 0, (k, s, 1))
+    pos = base + scale * rng.standard_normal((k, s, 3))
+    flip = rng.random((k, s)) < 0.4
+    pos[..., 2] = np.where(flip, -pos[..., 2], pos[..., 2])          # mirror-like twins
+    pos[rng.random((k, s)) < 0.05, 2] = 0.0                           # on the plane itself
+    rot = Rotation.random(k, random_state=13).as_matrix()[:, None].repeat(s, 1)
+    rot = geometry.so3_exp(scale * rng.standard_normal((k, s, 3))) @ rot
+    cost = rng.uniform(0.0, 14.0, (k, s))
+    conv = rng.random((k, s)) < 0.8
+    jac = rng.standard_normal((k, s, m, n, 6)) * 10.0 ** rng.uniform(-3, 0, (k, 1, 1, 1, 1))
+    sw = np.where(rng.random((k, m, n)) < 0.1, 0.0, 20.0)
+    allowed = rng.random((k, s)) < 0.9
+    apart = rng.random(k) < 0.5 if exact else None
+    carry_k = rng.random(k) < 0.5 if carry == 'array' else None
+    plane = (np.array([0.0, 0.0, 1.0]), np.zeros(3))
+    got = twins.decide(_FlatLayout(mirror), pos, rot, cost, conv, jac, sw, best, allowed, apart,
+                       has_priors, carry_k)
+    want = _decide_numpy(mirror, plane, pos, rot, cost, conv, jac, sw, best, allowed, apart,
+                         has_priors, carry_k)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+    assert got[2] == want[2]
+    assert 0 < want[1].sum() < want[1].size                  # not idle: open twins and none
+    seen = set(want[2])
+    assert 'half_space' in seen and '' in seen
+    if mirror and not (exact and not has_priors):
+        assert ('prior' if has_priors else 'data') in seen
+    if carry == 'array':
+        assert 'continuity' in seen and np.any(want[0] != best)
+
+
 def test_distinct_angle_from_the_trace_matches_the_rotation_error():
     rng = np.random.default_rng(9)
     a = Rotation.random(200, random_state=10).as_matrix()

@@ -121,10 +121,47 @@ def _side(pos, normal, centroid):
 
 
 @_jit()
+def _twin_row(pos_s, rot_s, cost_s, kk, b, jac_b, sw_k, strict, normal, centroid, distinct,
+              close, info, vecs, phi, vals, scratch, rel):
+    """Fill one epoch's rows (S,) of _twins' masks for its best b (NaN compares as numpy's)."""
+    s = cost_s.shape[1]
+    # The loosest direction of the best's information bounds both blocks.
+    _information(jac_b, sw_k, info)
+    lam = math.nan
+    if _finite(info):
+        _eigh_into(info, 6, vals, scratch, vecs)
+        lam = vals[0]
+    sig = 1.0 / math.sqrt(lam if lam != lam or lam > 1e-300 else 1e-300)
+    lim_p0 = 5.0 * sig if not 5.0 * sig > 1.0 else 1.0
+    lim_r0 = 5.0 * sig if not 5.0 * sig > 0.5 else 0.5
+    side_b = _side(pos_s[kk, b], normal, centroid) if strict else 0.0
+    for j in range(s):
+        d0 = pos_s[kk, j, 0] - pos_s[kk, b, 0]
+        d1 = pos_s[kk, j, 1] - pos_s[kk, b, 1]
+        d2 = pos_s[kk, j, 2] - pos_s[kk, b, 2]
+        dpos = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        for a in range(3):
+            for c in range(3):
+                rel[a, c] = rot_s[kk, b, 0, a] * rot_s[kk, j, 0, c] + \
+                    rot_s[kk, b, 1, a] * rot_s[kk, j, 1, c] + \
+                    rot_s[kk, b, 2, a] * rot_s[kk, j, 2, c]
+        _log(rel, phi)
+        drot = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
+        lim_p, lim_r, band = lim_p0, lim_r0, AMBIGUITY_CHI2
+        if strict:
+            side = _side(pos_s[kk, j], normal, centroid)
+            if side != side_b and side != 0.0 and side_b != 0.0:
+                lim_p = lim_r = 1e-4
+                band = MIRROR_CHI2
+        distinct[j] = dpos > lim_p + 1e-6 or drot > lim_r + 1e-6
+        close[j] = cost_s[kk, j] - cost_s[kk, b] <= band
+
+
+@_jit()
 def _twin_masks(pos_s, rot_s, cost_s, best, jac_best, sw, strict, normal, centroid, distinct,
                 close):
     """Fill the (K, S) masks of _twins, one epoch per loop (NaN compares as numpy's does)."""
-    k, s = cost_s.shape
+    k = cost_s.shape[0]
     owner = np.empty((4, 6, 6))
     # Borrowed views: no reference counting in the loop (see lm_kernel._borrowed).
     ws = _borrowed(owner)
@@ -136,38 +173,88 @@ def _twin_masks(pos_s, rot_s, cost_s, best, jac_best, sw, strict, normal, centro
         _borrowed(centroid)
     distinct, close = _borrowed(distinct), _borrowed(close)
     for kk in range(k):
-        b = best[kk]
-        # The loosest direction of the best's information bounds both blocks.
-        _information(jac_best[kk], sw[kk], info)
-        lam = math.nan
-        if _finite(info):
-            _eigh_into(info, 6, vals, scratch, vecs)
-            lam = vals[0]
-        sig = 1.0 / math.sqrt(lam if lam != lam or lam > 1e-300 else 1e-300)
-        lim_p0 = 5.0 * sig if not 5.0 * sig > 1.0 else 1.0
-        lim_r0 = 5.0 * sig if not 5.0 * sig > 0.5 else 0.5
-        side_b = _side(pos_s[kk, b], normal, centroid) if strict else 0.0
-        for j in range(s):
-            d0 = pos_s[kk, j, 0] - pos_s[kk, b, 0]
-            d1 = pos_s[kk, j, 1] - pos_s[kk, b, 1]
-            d2 = pos_s[kk, j, 2] - pos_s[kk, b, 2]
-            dpos = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            for a in range(3):
-                for c in range(3):
-                    rel[a, c] = rot_s[kk, b, 0, a] * rot_s[kk, j, 0, c] + \
-                        rot_s[kk, b, 1, a] * rot_s[kk, j, 1, c] + \
-                        rot_s[kk, b, 2, a] * rot_s[kk, j, 2, c]
-            _log(rel, phi)
-            drot = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
-            lim_p, lim_r, band = lim_p0, lim_r0, AMBIGUITY_CHI2
-            if strict:
-                side = _side(pos_s[kk, j], normal, centroid)
-                if side != side_b and side != 0.0 and side_b != 0.0:
-                    lim_p = lim_r = 1e-4
-                    band = MIRROR_CHI2
-            distinct[kk, j] = dpos > lim_p + 1e-6 or drot > lim_r + 1e-6
-            close[kk, j] = cost_s[kk, j] - cost_s[kk, b] <= band
+        _twin_row(pos_s, rot_s, cost_s, kk, best[kk], jac_best[kk], sw[kk], strict, normal,
+                  centroid, distinct[kk], close[kk], info, vecs, phi, vals, scratch, rel)
     _keep_alive(owner)
+
+
+# How decide() says a mirror twin was ruled out (its kernel's codes, in order).
+RESOLUTIONS = ('', 'prior', 'data', 'half_space', 'continuity')
+
+
+@_jit()
+def _plane_sign(pos, normal, centroid):
+    """Return the sign (+1, -1, 0; NaN if undefined) of pos's height above a plane."""
+    h = (pos[0] - centroid[0]) * normal[0] + (pos[1] - centroid[1]) * normal[1] + \
+        (pos[2] - centroid[2]) * normal[2]
+    return 1.0 if h > 0.0 else -1.0 if h < 0.0 else 0.0 if h == 0.0 else math.nan
+
+
+@_jit()
+def _decide_epochs(pos_s, rot_s, cost_s, conv_s, jac_s, sw, best, allowed, apart, exact,
+                   has_priors, carry, has_carry, mirror, normal, centroid, cand, code):
+    """Run decide() per epoch: best (updated in place), cand (K, S), resolution codes (K,)."""
+    k, s = cost_s.shape
+    owner = np.empty((4, 6, 6))
+    ws = _borrowed(owner)
+    info, vecs, rel, vec = ws[0], ws[1], ws[2], ws[3]
+    phi, vals, scratch = vec[0], vec[1], vec[2]
+    rows = np.empty((2, s), np.bool_)
+    wr = _borrowed(rows)
+    distinct, close = wr[0], wr[1]
+    for kk in range(k):
+        b = best[kk]
+        # Only an epoch with a converged minimum besides the best can have a twin (the others
+        # hold unconverged copies).
+        other = False
+        for j in range(s):
+            other = other or (conv_s[kk, j] and j != b)
+        if other:
+            _twin_row(pos_s, rot_s, cost_s, kk, b, jac_s[kk, b], sw[kk], mirror, normal,
+                      centroid, distinct, close, info, vecs, phi, vals, scratch, rel)
+        else:
+            for j in range(s):
+                distinct[j] = False
+                close[j] = j == b                          # the best is within its own band
+        for j in range(s):
+            cand[kk, j] = distinct[j] and conv_s[kk, j] and close[j]
+        c = 0
+        if mirror:
+            # The last column is the height-held twin (exact): ruled out where it fits clearly
+            # worse. Only a candidate across the plane keeps the mirror twin open.
+            ruled = (apart[kk] and has_priors and conv_s[kk, s - 1] and not close[s - 1]) \
+                if exact else True
+            side_b = _plane_sign(pos_s[kk, b], normal, centroid)
+            across = False
+            for j in range(s):
+                acr = cand[kk, j] and _plane_sign(pos_s[kk, j], normal, centroid) != side_b
+                if exact:
+                    # Ruled out by the re-solved twin: its image (maybe in the band) goes too.
+                    if acr and ruled:
+                        cand[kk, j] = False
+                    acr = acr and not ruled
+                across = across or acr
+            if ruled and not across:
+                c = 1 if has_priors else 2
+        excluded = False
+        for j in range(s):
+            excluded = excluded or (cand[kk, j] and not allowed[kk, j])
+            cand[kk, j] = cand[kk, j] and allowed[kk, j]
+        if excluded:
+            c = 3
+        if has_carry:
+            some = False
+            for j in range(s):
+                some = some or cand[kk, j]
+            if carry[kk] and some and (cand[kk, 0] or b == 0) and conv_s[kk, 0] and \
+                    allowed[kk, 0]:
+                best[kk] = 0
+                c = 4
+                for j in range(s):
+                    cand[kk, j] = False
+        code[kk] = c
+    _keep_alive(owner)
+    _keep_alive(rows)
 
 
 def _distinct(pos, rot, idx):
@@ -259,65 +346,57 @@ def decide(layout: Layout, pos_s, rot_s, cost_s, conv_s, jac_s, sw, best, allowe
     mirror_always = layout.checked_coplanar()
     if cost_s.shape[1] == 1 and not mirror_always:
         return best, np.zeros((k, 1), bool), [''] * k          # one minimum: nothing to decide
-    ar = np.arange(k)
+    # Per epoch (compiled, one pass):
+    # - Twins: converged minima distinct from the best (_twins) within its band.
+    # - Flat anchors (their mirror twin was solved): with flat tags the twin is exact, so only
+    #   a twin minimum that the priors made clearly worse is evidence (one that merged with
+    #   the best, near the anchors' plane, tells nothing): the last column, the height-held
+    #   twin, is ruled out where it fits clearly worse, and its image goes with it. 3-D tags:
+    #   a twin that fits clearly worse, or fell back onto the best, is ruled out by the
+    #   priors or by the data. Other minima on the same side (a weakly held tilt) are
+    #   ambiguities of their own, not the mirror twin's: only a candidate across the plane
+    #   keeps the twin open.
+    # - Twins outside the allowed half-space are ruled out by it.
+    # - Continuity: once a twin was ruled out, one that fits no better than the tracked
+    #   solution does not replace it. Only the caller knows whether the track was resolved.
     exact = apart is not None
-    # Only epochs with a converged minimum besides the best can have a twin (the others hold
-    # unconverged copies): the masks are computed for those alone.
-    others = conv_s.copy()
-    others[ar, best] = False
-    rows = np.flatnonzero(others.any(1))
-    twin, close = np.zeros(cost_s.shape, bool), np.zeros(cost_s.shape, bool)
-    close[ar, best] = True                                 # the best is within its own band
-    if rows.size:
-        twin[rows], close[rows] = _twins(pos_s[rows], rot_s[rows], cost_s[rows], best[rows],
-                                         jac_s[rows, best[rows]], sw[rows],
-                                         strict=layout.anchor_plane()
-                                         if mirror_always else None)
-    twin &= conv_s
-    cand = twin & close
-    resolution = [''] * k
-    if mirror_always:
-        # The mirror twin of flat anchors was solved. Flat tags too: the twin is exact, so only
-        # a twin minimum that the priors made clearly worse is evidence (one that merged with
-        # the best, near the anchors' plane, tells nothing). 3-D tags: a twin that fits clearly
-        # worse, or fell back onto the best, is ruled out by the priors or by the data.
-        if exact:
-            # The last column is the height-held twin: ruled out where it fits clearly worse.
-            ruled = apart & has_priors & conv_s[:, -1] & ~close[:, -1]
-        else:
-            ruled = np.ones(k, bool)
-        # Other minima on the same side (a weakly held tilt) are ambiguities of their own, not
-        # the mirror twin's: only a candidate across the plane keeps the twin open.
-        normal, centroid = layout.anchor_plane()
-        side = np.sign((pos_s - centroid) @ normal)
-        across = cand & (side != side[ar, best][:, None])
-        if exact:
-            # Ruled out by the re-solved twin: its image (which may sit in the band) goes too.
-            cand &= ~(across & ruled[:, None])
-            across &= ~ruled[:, None]
-        for kk in np.flatnonzero(ruled & ~across.any(1)):
-            resolution[kk] = 'prior' if has_priors else 'data'
-    excluded = (cand & ~allowed).any(1)
-    for kk in np.flatnonzero(excluded):
-        resolution[kk] = 'half_space'
-    cand &= allowed
-    if carry is not None:
-        # Continuity: once a twin was ruled out, one that fits no better than the tracked
-        # solution does not replace it. Only the caller knows whether the track was resolved.
-        keep = carry & cand.any(1) & (cand[:, 0] | (best == 0)) & conv_s[:, 0] & allowed[:, 0]
-        best = np.where(keep, 0, best)
-        for kk in np.flatnonzero(keep):
-            resolution[kk] = 'continuity'
-        cand[keep] = False
-    return best, cand, resolution
+    normal, centroid = layout.anchor_plane() if mirror_always else (_ZERO3, _ZERO3)
+    out_best = np.array(best, np.int64)
+    cand = np.empty(cost_s.shape, np.bool_)
+    code = np.empty(k, np.int64)
+    f64 = kernel_array
+    _decide_epochs(f64(pos_s), f64(rot_s), f64(cost_s), _flags(conv_s, k), f64(jac_s),
+                   f64(sw), out_best, _flags(allowed, k), _flags(apart, k), exact,
+                   bool(has_priors), _flags(carry, k), carry is not None, mirror_always,
+                   f64(normal), f64(centroid), cand, code)
+    return out_best, cand, [RESOLUTIONS[c] for c in code.tolist()]
+
+
+_ZERO3 = np.zeros(3)
+
+
+def _flags(a, k: int) -> np.ndarray:
+    """Return a writable C-ordered bool array of a (None: K False; a bool: K copies of it)."""
+    if type(a) is np.ndarray and a.dtype == np.bool_ and a.flags.c_contiguous and \
+            a.flags.writeable:
+        return a
+    out = np.empty(np.shape(a) if a is not None and np.ndim(a) else (k,), np.bool_)
+    out[...] = False if a is None else a
+    return out
 
 
 def warm_up() -> float:
-    """Compile (or load from the cache) the twin masks' kernel; return the seconds it took."""
+    """Compile (or load from the cache) the twin kernels; return the seconds it took."""
     import time
     start = time.perf_counter()
     k, s, m, n = 1, 2, 3, 3
     _twins(np.zeros((k, s, 3)), np.tile(np.eye(3), (k, s, 1, 1)), np.zeros((k, s)),
            np.zeros(k, int), np.ones((k, m, n, 6)), np.ones((k, m, n)),
            (np.array([0.0, 0.0, 1.0]), np.zeros(3)))
+    cand, code = np.empty((k, s), np.bool_), np.empty(k, np.int64)
+    flags = np.ones((k, s), np.bool_)
+    _decide_epochs(np.zeros((k, s, 3)), np.tile(np.eye(3), (k, s, 1, 1)), np.zeros((k, s)),
+                   flags, np.ones((k, s, m, n, 6)), np.ones((k, m, n)), np.zeros(k, np.int64),
+                   flags, flags[:, 0].copy(), True, True, flags[:, 0].copy(), True, True,
+                   np.array([0.0, 0.0, 1.0]), np.zeros(3), cand, code)
     return time.perf_counter() - start
