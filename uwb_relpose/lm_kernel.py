@@ -1223,10 +1223,8 @@ def kernel_array(a) -> np.ndarray:
     numba types a read-only array (e.g. a Layout's tags) differently from a writable one, and
     each new type costs a full compile: every kernel argument goes through here.
     """
-    if type(a) is np.ndarray and a.dtype is _F64:
-        flags = a.flags
-        if flags.c_contiguous and flags.writeable and flags.aligned:
-            return a
+    if type(a) is np.ndarray and a.dtype is _F64 and a.flags.carray:   # C, aligned, writable
+        return a
     return np.require(a, np.float64, ['C', 'A', 'W'])
 
 
@@ -1269,7 +1267,7 @@ def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis: Optional[np.ndarr
     if loss not in LOSS_CODES:
         raise ValueError(f"loss: must be 'linear', 'huber' or 'cauchy', got {loss!r}")
     f64 = kernel_array
-    tags, anchors, d, sw, pos, rot = (f64(a) for a in (tags, anchors, d, sw, pos, rot))
+    tags, anchors, d, sw, pos, rot = f64(tags), f64(anchors), f64(d), f64(sw), f64(pos), f64(rot)
     k = len(pos)
     use_basis = basis is not None
     basis = f64(basis) if use_basis else _NO_BASIS
@@ -1279,8 +1277,9 @@ def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis: Optional[np.ndarr
                          f'{basis.shape}')
     pose = None if prior is None else prior.pose
     grav = None if prior is None else prior.gravity
-    pt0, pc0, pinfo = _NO_POSE if pose is None else (f64(a) for a in pose)
-    up_g, up_b, gw = _NO_GRAVITY if grav is None else (f64(a) for a in grav)
+    pt0, pc0, pinfo = _NO_POSE if pose is None else (f64(pose[0]), f64(pose[1]), f64(pose[2]))
+    up_g, up_b, gw = _NO_GRAVITY if grav is None else \
+        (f64(grav[0]), f64(grav[1]), f64(grav[2]))
     out_pos, out_rot = np.empty((k, 3)), np.empty((k, 3, 3))
     out_cost, out_iter = np.empty(k), np.zeros(k, np.int64)
     out_status = np.empty(k, np.int64)

@@ -362,8 +362,9 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
             tm, cm = _mirror_pose(layout, t0[:, 0], c0[:, 0], free, tilt_k, level)
             t0, c0 = np.concatenate([t0, tm[:, None]], 1), np.concatenate([c0, cm[:, None]], 1)
         sols = _run_hypotheses(run, ar, t0, c0)
+    image = None
     if copy_twin:
-        sols = _with_mirror_image(run, layout, sols, ar)
+        sols, image = _with_mirror_image(run, layout, sols, ar)
     if warm:
         retry = _lost(sols, used, len(free))
         if retry.size:
@@ -415,9 +416,11 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
             best = np.lexsort((cost_s, ~conv_s, ~allowed), axis=-1)[:, 0]
     apart = None
     if exact:
+        # Where every best is the first solution, its mirror image was made above already.
         more, apart = twins.exact_twin(layout, pos_s[ar, best], rot_s[ar, best], jac_s[ar, best],
                                        d0, sw, free, tilt_k, level, basis, loss, loss_scale,
-                                       priors, max_iterations)
+                                       priors, max_iterations,
+                                       None if image is None or best.any() else image)
         sols = [np.concatenate([a, b], 1) for a, b in
                 zip([pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s], more)]
         pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s = sols
@@ -526,7 +529,7 @@ def _with_mirror_image(run, layout, sols, idx):
     """
     Return one-hypothesis solutions (K, 1, ...) with the exact mirror image as a second.
 
-    The image of each solution about the anchors' plane (flat tags: a rigid motion, see
+    Also returns the image pose (positions, rotations) as _mirror_pose made it. The image of each solution about the anchors' plane (flat tags: a rigid motion, see
     starts._mirror_pose) fits the ranges exactly as well; a zero-iteration run evaluates its
     Jacobian and residuals there. It keeps the solution's status, and no iterations of its own.
     """
@@ -534,7 +537,7 @@ def _with_mirror_image(run, layout, sols, idx):
     image = list(_run_hypotheses(run, idx, tm[:, None], cm[:, None], 0))
     image[3] = np.zeros_like(sols[3])
     image[4] = sols[4].copy()
-    return [np.concatenate([a, b], 1) for a, b in zip(sols, image)]
+    return [np.concatenate([a, b], 1) for a, b in zip(sols, image)], (tm, cm)
 
 
 def _append_hypotheses(a, b, rows, copy: bool) -> np.ndarray:

@@ -292,11 +292,13 @@ def _mixture_covariance(pos, rot, cost, best, twins, cov, twin_covs):
     w = w / w.sum()
     off = twin_offsets(pos, rot, best, idx)
     covs = np.concatenate([cov[None], twin_covs], 0)
-    return np.tensordot(w, covs, 1) + (off.T * w) @ off
+    # sum_i w_i P_i as np.tensordot(w, covs, 1) computes it (the same product), without its
+    # Python-level reshaping, which cost a Tracker epoch more than the product.
+    return np.dot(w[None], covs.reshape(len(w), 36)).reshape(6, 6) + (off.T * w) @ off
 
 
 def exact_twin(layout: Layout, pos_b, rot_b, jac_b, d0, sw, free, tilt, level, basis, loss,
-               loss_scale, priors, max_iterations):
+               loss_scale, priors, max_iterations, image: Optional[tuple] = None):
     """
     Return (the exact twin's LM outputs, each (K, 1, ...), apart (K,)) for the best minima.
 
@@ -306,10 +308,11 @@ def exact_twin(layout: Layout, pos_b, rot_b, jac_b, d0, sw, free, tilt, level, b
     dislikes is free to turn; an altitude prior is not satisfied on the wrong side whatever
     the rest does). A free re-solve could drift back across a flat valley and pass for
     evidence that is not there. apart: the image is farther from the best than the ambiguity
-    band in the data's own metric.
+    band in the data's own metric. image: the best's mirror image (_mirror_pose's answer for
+    the same arguments) when the caller has it already.
     """
     k = len(pos_b)
-    tm, cm = _mirror_pose(layout, pos_b, rot_b, free, tilt, level)
+    tm, cm = _mirror_pose(layout, pos_b, rot_b, free, tilt, level) if image is None else image
     # Apart in the data's own metric: the quadratic cost of the step to the mirror image
     # (off^T I off) beyond the ambiguity band. A mirror image within the best's own
     # uncertainty (the twins merged near the anchors' plane) cannot be ruled out: it stays a
