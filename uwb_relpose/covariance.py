@@ -120,12 +120,12 @@ def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
         crlb[some_bad] = np.nan
         return crlb, cov, texts
     if want_texts:
-        declared = ~np.isnan(wvals)
-        for kk in np.flatnonzero(declared.any(-1)):
-            for j in np.flatnonzero(declared[kk]):
-                v = np.zeros(6)
-                v[3:] = wvecs[kk, :, j]
-                texts[kk].append(f'pose: weak rotation {describe_direction(v, AXIS_NAMES)} '
-                                 f'(CRLB std {math.sqrt(wvals[kk, j]):.2f} rad): declared '
-                                 'unobservable')
+        # As Python floats: a text costs string formatting, not numpy calls per number.
+        for kk in np.flatnonzero(~np.isnan(wvals).all(-1)).tolist():
+            for val, vec in zip(wvals[kk].tolist(), wvecs[kk].T.tolist()):
+                if val == val:                                      # declared (not NaN)
+                    texts[kk].append(f'pose: weak rotation '
+                                     f'{describe_direction([0.0, 0.0, 0.0] + vec, AXIS_NAMES)} '
+                                     f'(CRLB std {math.sqrt(val):.2f} rad): declared '
+                                     'unobservable')
     return crlb, cov, texts

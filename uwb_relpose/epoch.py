@@ -200,7 +200,8 @@ class RangeBuffer:
         used = self._stamp[ok]
         if n_ok:
             base = int(used.min())
-            stamp = base + int(round(float(np.mean(used - base))))
+            # The mean offset as np.mean gives it (an exact integer sum, one division).
+            stamp = base + int(round(int((used - base).sum()) / used.size))
             newest = int(used.max())
         else:
             stamp = newest = newest or 0

@@ -529,9 +529,10 @@ def _with_mirror_image(run, layout, sols, idx):
     """
     Return one-hypothesis solutions (K, 1, ...) with the exact mirror image as a second.
 
-    Also returns the image pose (positions, rotations) as _mirror_pose made it. The image of each solution about the anchors' plane (flat tags: a rigid motion, see
+    The image of each solution about the anchors' plane (flat tags: a rigid motion, see
     starts._mirror_pose) fits the ranges exactly as well; a zero-iteration run evaluates its
     Jacobian and residuals there. It keeps the solution's status, and no iterations of its own.
+    Also returns the image pose (positions, rotations) as _mirror_pose made it.
     """
     tm, cm = _mirror_pose(layout, sols[0][:, 0], sols[1][:, 0], FREE_6DOF, None)
     image = list(_run_hypotheses(run, idx, tm[:, None], cm[:, None], 0))
