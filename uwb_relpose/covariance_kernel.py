@@ -1045,7 +1045,8 @@ def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
     has_curv = curvature is not None and not use_basis
     has_pose = pose is not None
     tags = _f64(curvature[0] if has_curv else pose[3] if has_pose else _DUMMY_POINTS)
-    res, d0, rot = (_f64(a) for a in curvature[1:]) if has_curv else (sw, sw, dummy3)
+    res, d0, rot = (_f64(curvature[1]), _f64(curvature[2]), _f64(curvature[3])) if has_curv \
+        else (sw, sw, dummy3)
     if has_pose:
         pos, rot, center, anchors = _f64(pose[0]), _f64(pose[1]), _f64(pose[2]), _f64(pose[4])
     else:

@@ -1,5 +1,6 @@
 """Cramer-Rao lower bound (eq. 2-6) and the paper's analytic error approximations."""
 
+import math
 from typing import Optional
 
 import numpy as np
@@ -36,15 +37,27 @@ def describe_direction(vec: np.ndarray, names=AXIS_NAMES) -> str:
     return '(' + ' '.join(parts).lstrip('+') + ')'
 
 
+def broadcast_grid(a: np.ndarray, shape: tuple) -> np.ndarray:
+    """
+    Return the float array a broadcast to shape (a ValueError if it does not broadcast).
+
+    One epoch's grid for one epoch (the common call) is a reshaped view, without the cost of
+    np.broadcast_to.
+    """
+    if a.shape == shape[len(shape) - a.ndim:] and a.size == math.prod(shape):
+        return a.reshape(shape)
+    return np.broadcast_to(a, shape)
+
+
 def sigma_grid(sigma, shape) -> np.ndarray:
     """Return sigma broadcast to `shape`, refusing non-positive or non-finite values."""
     s = np.asarray(sigma, dtype=float)
     try:
-        s = np.broadcast_to(s, shape)
+        s = broadcast_grid(s, shape)
     except ValueError:
         raise ValueError(f'sigma: must be a scalar or shaped {shape[-2:]} (tags x anchors), got '
                          f'shape {np.shape(sigma)}') from None
-    finite, lowest, _ = grid_stats(sigma)
+    finite, lowest, _ = grid_stats(s)
     if not finite or lowest <= 0.0:
         raise ValueError('sigma: must be positive and finite (metres); use NaN in ranges, not '
                          'in sigma, to mark a missing pair')

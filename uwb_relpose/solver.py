@@ -17,7 +17,7 @@ import numpy as np
 
 from uwb_relpose import covariance_kernel, geometry, lm_kernel, twins
 from uwb_relpose.covariance import _pose_covariance, EmptyLists
-from uwb_relpose.crlb import sigma_grid
+from uwb_relpose.crlb import broadcast_grid, sigma_grid
 from uwb_relpose.layout import Layout
 from uwb_relpose.lm_kernel import (FREE_4DOF, FREE_6DOF, levenberg_marquardt,  # noqa: F401
                                    MAX_ITERATIONS, STATUS_CONVERGED,
@@ -250,11 +250,11 @@ def _check_bias(link_bias_sigma, shape) -> Optional[np.ndarray]:
         return None                                     # the default: no consider term
     b = np.asarray(link_bias_sigma, float)
     try:
-        b = np.broadcast_to(b, shape)
+        b = broadcast_grid(b, shape)
     except ValueError:
         raise ValueError(f'link_bias_sigma: must be a scalar or shaped {shape[-2:]} (tags x '
                          f'anchors), got shape {np.shape(link_bias_sigma)}') from None
-    finite, lowest, highest = lm_kernel.grid_stats(link_bias_sigma)
+    finite, lowest, highest = lm_kernel.grid_stats(b)
     if not finite or lowest < 0.0:
         raise ValueError('link_bias_sigma: must be finite and >= 0 (metres)')
     return b if highest > 0.0 else None
