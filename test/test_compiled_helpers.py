@@ -189,15 +189,93 @@ def test_decide_matches_the_numpy_form(mirror, exact, has_priors, carry):
         assert 'continuity' in seen and np.any(want[0] != best)
 
 
-def test_distinct_angle_from_the_trace_matches_the_rotation_error():
-    rng = np.random.default_rng(9)
-    a = Rotation.random(200, random_state=10).as_matrix()
-    phi = 10.0 ** rng.uniform(-3, 0.4, (200, 1)) * rng.standard_normal((200, 3))
-    b = geometry.so3_exp(phi) @ a
-    got = np.array([twins._angle(x, y) for x, y in zip(a, b)])
-    # The trace route loses precision only near zero (arccos near 1): 1e-7 rad is far below
-    # the 1e-4 rad threshold _distinct uses it for.
-    np.testing.assert_allclose(got, geometry.rotation_error(a, b), atol=1e-7)
+def _twin_set_python(pos_s, rot_s, cand):
+    """Return twins.twin_set's mask by Python loops and exact rotation angles."""
+    keep = np.zeros(cand.shape, bool)
+    for kk in range(len(cand)):
+        kept = []
+        for j in np.flatnonzero(cand[kk]):
+            if all(np.linalg.norm(pos_s[kk, j] - pos_s[kk, i]) > 1e-4
+                   or geometry.rotation_error(rot_s[kk, i], rot_s[kk, j]) > 1e-4 for i in kept):
+                kept.append(j)
+        keep[kk, kept] = True
+    return keep
+
+
+def test_twin_set_keeps_each_minimum_once():
+    # Hypotheses that copy an earlier one to within a position step or a turn below the 1e-4
+    # threshold, or differ by more: steps are at most half the threshold or at least twice it,
+    # so the trace angle's ~1e-8 rad error cannot flip a decision.
+    rng = np.random.default_rng(21)
+    k, s = 800, 4
+    pos = rng.uniform(-3.0, 3.0, (k, s, 3))
+    rot = Rotation.random(k * s, random_state=22).as_matrix().reshape(k, s, 3, 3)
+    for j in range(1, s):
+        src = rng.integers(0, j, k)
+        copy = rng.random(k) < 0.6
+        step = np.where(rng.random(k) < 0.5, 0.5e-4, 2e-4)[:, None]
+        turn = np.where(rng.random(k) < 0.5, 0.5e-4, 2e-4)[:, None]
+        u, v = rng.standard_normal((2, k, 3))
+        u /= np.linalg.norm(u, axis=-1, keepdims=True)
+        v /= np.linalg.norm(v, axis=-1, keepdims=True)
+        near_p = pos[np.arange(k), src] + step * u
+        near_r = geometry.so3_exp(turn * v) @ rot[np.arange(k), src]
+        pos[copy, j] = near_p[copy]
+        rot[copy, j] = near_r[copy]
+    cand = rng.random((k, s)) < 0.8
+    got = twins.twin_set(pos, rot, cand)
+    want = _twin_set_python(pos, rot, cand)
+    np.testing.assert_array_equal(got, want)
+    assert 0 < (cand & ~want).sum() < cand.sum()          # not idle: copies dropped and kept
+
+
+def _mixture_numpy(pos, rot, cost, best, tw, cov, twin_covs):
+    """Return one epoch's mixture covariance by numpy array operations (the replaced form)."""
+    idx = np.concatenate([[best], tw])
+    w = np.exp(-0.5 * (cost[idx] - cost[best]))
+    w = w / w.sum()
+    off = np.concatenate([pos[idx] - pos[best], geometry.so3_log(rot[idx] @ rot[best].T)], -1)
+    twin_covs = np.where(np.isfinite(twin_covs).all((-1, -2))[:, None, None], twin_covs, cov)
+    covs = np.concatenate([cov[None], twin_covs], 0)
+    return np.tensordot(w, covs, 1) + (off.T * w) @ off
+
+
+def test_mixture_covariances_match_the_numpy_form():
+    # One to three twins per epoch, some epochs without any; some twins without a finite
+    # covariance of their own (they borrow the best's) and some epochs without one (kept).
+    rng = np.random.default_rng(23)
+    k, s = 300, 4
+    pos = rng.uniform(-3.0, 3.0, (k, s, 3))
+    rot = Rotation.random(k * s, random_state=24).as_matrix().reshape(k, s, 3, 3)
+    cost = rng.uniform(0.0, 12.0, (k, s))
+    best = rng.integers(0, s, k)
+    a = rng.standard_normal((k, 6, 6)) * 10.0 ** rng.uniform(-4, 1, (k, 1, 1))
+    cov = a @ np.swapaxes(a, 1, 2)
+    cov[rng.random(k) < 0.05, 2, 3] = np.nan
+    rows, cols = [], []
+    for kk in range(k):
+        others = [j for j in range(s) if j != best[kk] and rng.random() < 0.5]
+        rows += [kk] * len(others)
+        cols += others
+    rows, cols = np.array(rows), np.array(cols)
+    b = rng.standard_normal((len(rows), 6, 6))
+    twin_cov = b @ np.swapaxes(b, 1, 2)
+    twin_cov[rng.random(len(rows)) < 0.1, 0, 0] = np.inf
+    want = cov.copy()
+    for kk in range(k):
+        sel = rows == kk
+        if sel.any() and np.all(np.isfinite(cov[kk])):
+            want[kk] = _mixture_numpy(pos[kk], rot[kk], cost[kk], best[kk], cols[sel], cov[kk],
+                                      twin_cov[sel])
+    got = cov.copy()
+    twins.mixture_covariances(pos, rot, cost, best, rows, cols, got, twin_cov)
+    # The same sums in another order: a few roundings of each epoch's largest entry.
+    scale = np.nanmax(np.abs(want), axis=(1, 2))[:, None, None]
+    err = np.abs(np.nan_to_num(got - want)) / scale
+    assert err.max() < 1e-13, err.max()
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    changed = ~np.isclose(want, cov, equal_nan=True).all((1, 2))
+    assert 0 < changed.sum() < k                              # not idle: widened and kept
 
 
 def test_describe_direction_and_median_match_their_numpy_forms():

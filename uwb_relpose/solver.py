@@ -25,7 +25,7 @@ from uwb_relpose.lm_kernel import (FREE_4DOF, FREE_6DOF, levenberg_marquardt,  #
 from uwb_relpose.priors import make_priors, Priors  # noqa: F401
 from uwb_relpose.starts import (_kabsch_starts, _level_rotations, _mirror_pose,  # noqa: F401
                                 _project_yaw, mirror_pose, multilaterate)
-from uwb_relpose.twins import (_distinct, _half_space_mask, _mixture_covariance,  # noqa: F401
+from uwb_relpose.twins import (_half_space_mask,  # noqa: F401
                                AMBIGUITY_CHI2, anchors_nearly_coplanar, layout_twin_exact)
 
 # Alternative start hypotheses get this many iterations before only the competitive ones are
@@ -454,13 +454,10 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
                                         pose=orbit(pos, rot), curvature=curv, **cov_args)
     amb = cand.any(1)
     alts = EmptyLists(k)
-    pairs = [] if cand.shape[1] == 1 else \
-        [(kk, _distinct(pos_s[kk], rot_s[kk], np.flatnonzero(cand[kk])))
-         for kk in np.flatnonzero(amb)]
-    if pairs:
-        # Each twin's own covariance, at its own pose, for the mixture below.
-        kk_all = np.concatenate([np.full(len(tw), kk) for kk, tw in pairs])
-        jj_all = np.concatenate([tw for _, tw in pairs])
+    if cand.shape[1] > 1 and amb.any():
+        # The open twins, each minimum once, and each twin's own covariance at its own pose,
+        # for the mixture that widens the best's to cover them (twins.mixture_covariances).
+        kk_all, jj_all = np.nonzero(twins.twin_set(pos_s, rot_s, cand))
         tw_prior = None if priors is None else priors.select(kk_all).information(
             rot_s[kk_all, jj_all])
         _, tw_cov, _ = _pose_covariance(
@@ -468,19 +465,11 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
             tw_prior, pose=orbit(pos_s[kk_all, jj_all], rot_s[kk_all, jj_all]),
             bias_sd=None if bias_sd is None else bias_sd[kk_all], tilt_sd=cov_args['tilt_sd'],
             unobs_var=unobservable_variance, want_texts=False)
-        at = 0
-        for kk, tw in pairs:
-            if detail:
-                alts[kk] = [{'position': pos_s[kk, j], 'rotation': rot_s[kk, j],
-                             'cost': float(cost_s[kk, j])} for j in tw]
-            covs = tw_cov[at:at + len(tw)]
-            # A twin without a finite covariance of its own (unobservable there) borrows the
-            # best's: its offset still enters, which is what keeps the bound honest.
-            covs = np.where(np.isfinite(covs).all((-1, -2))[:, None, None], covs, cov[kk])
-            if np.all(np.isfinite(cov[kk])):
-                cov[kk] = _mixture_covariance(pos_s[kk], rot_s[kk], cost_s[kk], best[kk], tw,
-                                              cov[kk], covs)
-            at += len(tw)
+        if detail:
+            for kk, j in zip(kk_all.tolist(), jj_all.tolist()):
+                alts[kk].append({'position': pos_s[kk, j], 'rotation': rot_s[kk, j],
+                                 'cost': float(cost_s[kk, j])})
+        twins.mixture_covariances(pos_s, rot_s, cost_s, best, kk_all, jj_all, cov, tw_cov)
     res = None
     if detail:
         res = lm_kernel.residuals_in_metres(pick(res_s), sw)

@@ -257,44 +257,112 @@ def _decide_epochs(pos_s, rot_s, cost_s, conv_s, jac_s, sw, best, allowed, apart
     _keep_alive(rows)
 
 
-def _distinct(pos, rot, idx):
-    """Return idx without hypotheses that converged to the same minimum as an earlier one."""
-    keep = []
-    for j in idx:
-        if all(math.dist(pos[j], pos[i]) > 1e-4 or _angle(rot[i], rot[j]) > 1e-4
-               for i in keep):
-            keep.append(j)
-    return np.array(keep, int)
-
-
-def _angle(a, b) -> float:
-    """Return the angle (rad) of the rotation a^T b, from its trace (good to ~1e-8 rad)."""
-    c = 0.5 * (float(np.vdot(a, b)) - 1.0)
-    return math.acos(min(max(c, -1.0), 1.0))
-
-
-def twin_offsets(pos, rot, best, idx) -> np.ndarray:
-    """Return the offsets (len(idx), 6) of hypotheses idx from the best (position, rotation)."""
-    return np.concatenate([pos[idx] - pos[best], geometry.so3_log(rot[idx] @ rot[best].T)], -1)
-
-
-def _mixture_covariance(pos, rot, cost, best, twins, cov, twin_covs):
+@_jit()
+def _twin_set(pos_s, rot_s, cand, keep):
     """
-    Return the covariance about the best minimum of the mixture of it and its twins.
+    Fill keep (K, S): the candidates that are not the same minimum as an earlier kept one.
 
-    Weights are the likelihood ratios exp(-cost/2). The error of the returned pose is the
-    chosen twin's own error plus its offset from the best (position offset, left rotation
-    offset), so sum_i w_i (P_i + off_i off_i^T): it covers every twin the data cannot tell
-    apart about the pose that is published, not about the mixture's mean.
+    The same minimum: within 1e-4 m and 1e-4 rad (the angle of R_i^T R_j from its trace, good
+    to ~1e-8 rad there) of it.
     """
-    idx = np.concatenate([[best], twins])
-    w = np.exp(-0.5 * (cost[idx] - cost[best]))
-    w = w / w.sum()
-    off = twin_offsets(pos, rot, best, idx)
-    covs = np.concatenate([cov[None], twin_covs], 0)
-    # sum_i w_i P_i as np.tensordot(w, covs, 1) computes it (the same product), without its
-    # Python-level reshaping, which cost a Tracker epoch more than the product.
-    return np.dot(w[None], covs.reshape(len(w), 36)).reshape(6, 6) + (off.T * w) @ off
+    k, s = cand.shape
+    for kk in range(k):
+        for j in range(s):
+            new = cand[kk, j]
+            i = 0
+            while new and i < j:
+                if keep[kk, i]:
+                    d0 = pos_s[kk, j, 0] - pos_s[kk, i, 0]
+                    d1 = pos_s[kk, j, 1] - pos_s[kk, i, 1]
+                    d2 = pos_s[kk, j, 2] - pos_s[kk, i, 2]
+                    tr = 0.0
+                    for a in range(3):
+                        for b in range(3):
+                            tr += rot_s[kk, i, a, b] * rot_s[kk, j, a, b]
+                    c = 0.5 * (tr - 1.0)
+                    c = -1.0 if c < -1.0 else 1.0 if c > 1.0 else c       # NaN stays NaN
+                    new = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) > 1e-4 or math.acos(c) > 1e-4
+                i += 1
+            keep[kk, j] = new
+
+
+def twin_set(pos_s, rot_s, cand) -> np.ndarray:
+    """Return (K, S): the open twins cand without copies of the same minimum (see _twin_set)."""
+    keep = np.empty(cand.shape, np.bool_)
+    _twin_set(kernel_array(pos_s), kernel_array(rot_s), _flags(cand, 0), keep)
+    return keep
+
+
+@_jit()
+def _mixture_epochs(pos_s, rot_s, cost_s, best, rows, cols, cov, twin_cov):
+    """
+    Replace cov[kk] by its twins' mixture covariance about the best, for each epoch in rows.
+
+    rows, cols (T,): the twins (epoch, hypothesis), grouped by epoch; twin_cov (T, 6, 6) their
+    own covariances. Weights are the likelihood ratios exp(-cost/2). The error of the returned
+    pose is the chosen twin's own error plus its offset from the best (position offset, left
+    rotation offset), so sum_i w_i (P_i + off_i off_i^T): it covers every twin the data
+    cannot tell apart about the pose that is published, not about the mixture's mean. A twin
+    without a finite covariance of its own (unobservable there) borrows the best's: its
+    offset still enters, which is what keeps the bound honest. An epoch whose own covariance
+    is not finite keeps it.
+    """
+    owner = np.empty((3, 6, 6))
+    ws = _borrowed(owner)
+    acc, rel = ws[0], ws[1, :3, :3]
+    off = ws[2, 0]
+    pos_s, rot_s, cost_s, best = _borrowed(pos_s), _borrowed(rot_s), _borrowed(cost_s), \
+        _borrowed(best)
+    rows, cols, cov, twin_cov = _borrowed(rows), _borrowed(cols), _borrowed(cov), \
+        _borrowed(twin_cov)
+    t = len(rows)
+    at = 0
+    while at < t:
+        kk = rows[at]
+        end = at
+        while end < t and rows[end] == kk:
+            end += 1
+        b = best[kk]
+        if _finite(cov[kk]):
+            # The weights of the best and its twins, normalised (the best's own first).
+            total = 1.0 * math.exp(-0.5 * (cost_s[kk, b] - cost_s[kk, b]))
+            for tw in range(at, end):
+                total += math.exp(-0.5 * (cost_s[kk, cols[tw]] - cost_s[kk, b]))
+            w = math.exp(-0.5 * (cost_s[kk, b] - cost_s[kk, b])) / total
+            for a in range(6):
+                for c in range(6):
+                    acc[a, c] = w * cov[kk, a, c]
+            for tw in range(at, end):
+                j = cols[tw]
+                w = math.exp(-0.5 * (cost_s[kk, j] - cost_s[kk, b])) / total
+                own = _finite(twin_cov[tw])
+                # The twin's offset from the best: position, then the left rotation offset.
+                for a in range(3):
+                    off[a] = pos_s[kk, j, a] - pos_s[kk, b, a]
+                    for c in range(3):
+                        rel[a, c] = rot_s[kk, j, a, 0] * rot_s[kk, b, c, 0] + \
+                            rot_s[kk, j, a, 1] * rot_s[kk, b, c, 1] + \
+                            rot_s[kk, j, a, 2] * rot_s[kk, b, c, 2]
+                _log(rel, off[3:])
+                for a in range(6):
+                    for c in range(6):
+                        acc[a, c] += w * ((twin_cov[tw, a, c] if own else cov[kk, a, c])
+                                          + off[a] * off[c])
+            for a in range(6):
+                for c in range(6):
+                    cov[kk, a, c] = acc[a, c]
+        at = end
+    _keep_alive(owner)
+
+
+def mixture_covariances(pos_s, rot_s, cost_s, best, rows, cols, cov, twin_cov) -> None:
+    """Widen cov (K, 6, 6) in place to each epoch's twin mixture (see _mixture_epochs)."""
+    f64 = kernel_array
+    if not (type(cov) is np.ndarray and cov.dtype == np.float64 and cov.flags.carray):
+        raise ValueError('cov: must be a writable C-ordered float64 array (written in place)')
+    _mixture_epochs(f64(pos_s), f64(rot_s), f64(cost_s), np.ascontiguousarray(best, np.int64),
+                    np.ascontiguousarray(rows, np.int64), np.ascontiguousarray(cols, np.int64),
+                    cov, f64(twin_cov))
 
 
 def exact_twin(layout: Layout, pos_b, rot_b, jac_b, d0, sw, free, tilt, level, basis, loss,
@@ -402,4 +470,8 @@ def warm_up() -> float:
                    flags, np.ones((k, s, m, n, 6)), np.ones((k, m, n)), np.zeros(k, np.int64),
                    flags, flags[:, 0].copy(), True, True, flags[:, 0].copy(), True, True,
                    np.array([0.0, 0.0, 1.0]), np.zeros(3), cand, code)
+    pos, rot = np.zeros((k, s, 3)), np.tile(np.eye(3), (k, s, 1, 1))
+    twin_set(pos, rot, flags)
+    mixture_covariances(pos, rot, np.zeros((k, s)), np.zeros(k, np.int64), np.zeros(1, np.int64),
+                        np.ones(1, np.int64), np.ones((k, 6, 6)), np.ones((1, 6, 6)))
     return time.perf_counter() - start
