@@ -107,17 +107,17 @@ def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
     texts = EmptyLists(k)
     if not flagged:
         return crlb, cov, texts
-    some_bad = bad.any(-1)
-    if want_texts:
+    bad_rows = np.flatnonzero(bad.any(-1))
+    if want_texts and bad_rows.size:
         p = 6 if basis is None else basis.shape[-1]
         b = None if basis is None else np.asarray(basis)
-        for kk in np.flatnonzero(some_bad):
+        for kk in bad_rows:
             red_dirs = vecs[kk, :p, :p][:, bad[kk, :p]]
             dirs = (red_dirs if b is None else b[kk] @ red_dirs).T
             texts[kk] = [str(UnobservableError(dirs, AXIS_NAMES))]
     if unobs_var is None:
-        cov[some_bad] = np.nan
-        crlb[some_bad] = np.nan
+        cov[bad_rows] = np.nan
+        crlb[bad_rows] = np.nan
         return crlb, cov, texts
     if want_texts:
         # As Python floats: a text costs string formatting, not numpy calls per number.

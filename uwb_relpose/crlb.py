@@ -28,10 +28,13 @@ class UnobservableError(ValueError):
 
 def describe_direction(vec: np.ndarray, names=AXIS_NAMES) -> str:
     """Return a short text for a unit direction in state space, e.g. '0.71 x + 0.71 rot_z'."""
-    vals = np.asarray(vec, float).tolist()
-    if any(v != v for v in vals):
-        return '()'                                # NaN: no direction to name
-    big = max(vals, key=abs)                       # the first of the largest, as np.argmax
+    vals = vec if type(vec) is list else np.asarray(vec, float).tolist()
+    big = vals[0]
+    for v in vals:
+        if v != v:
+            return '()'                            # NaN: no direction to name
+        if abs(v) > abs(big):
+            big = v                                # the first of the largest, as np.argmax
     sign = (big > 0.0) - (big < 0.0)
     parts = [f'{v * sign:+.2f} {n}' for v, n in zip(vals, names) if abs(v) >= 0.05]
     return '(' + ' '.join(parts).lstrip('+') + ')'

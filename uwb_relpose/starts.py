@@ -91,7 +91,7 @@ def _kabsch_starts(layout: Layout, d: np.ndarray, w: np.ndarray, free, tilt: np.
     cen = layout.tags.mean(0)
     if len(free) == 6:
         # The tag triangle seen from its other side: the start a noisy multilateration misses.
-        turn = _tag_plane_turn(layout)
+        turn = layout._once('tag_plane_turn', lambda: _tag_plane_turn(layout))
         for t, c in list(zip(starts_t, starts_c)):
             c2 = c @ turn
             starts_t.append(t + (c - c2) @ cen)
