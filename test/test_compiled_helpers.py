@@ -278,6 +278,33 @@ def test_mixture_covariances_match_the_numpy_form():
     assert 0 < changed.sum() < k                              # not idle: widened and kept
 
 
+@pytest.mark.parametrize('with_prior', [False, True])
+def test_mirror_image_apart_matches_the_numpy_form(with_prior):
+    # Offsets scaled so that the step's cost off^T I off spreads over both sides of the band.
+    rng = np.random.default_rng(25 + with_prior)
+    k, m, n = 500, 3, 4
+    jac = rng.standard_normal((k, m, n, 6))
+    sw = np.where(rng.random((k, m, n)) < 0.1, 0.0, 2.0)
+    pos_b = rng.uniform(-3.0, 3.0, (k, 3))
+    rot_b = Rotation.random(k, random_state=27).as_matrix()
+    size = 10.0 ** rng.uniform(-2.5, 0.0, (k, 1))
+    pos_m = pos_b + size * rng.standard_normal((k, 3))
+    rot_m = geometry.so3_exp(size * rng.standard_normal((k, 3))) @ rot_b
+    a = rng.standard_normal((k, 6, 6)) * 3.0              # as strong as the ranges
+    prior = a @ np.swapaxes(a, 1, 2) if with_prior else None
+    jn = (jac * sw[..., None]).reshape(k, -1, 6)
+    info = np.swapaxes(jn, 1, 2) @ jn + (prior if with_prior else 0.0)
+    off = np.concatenate([pos_m - pos_b, geometry.so3_log(rot_m @ np.swapaxes(rot_b, 1, 2))], -1)
+    q = np.sum((info @ off[..., None])[..., 0] * off, -1)
+    got = np.empty(k, bool)
+    twins._apart_epochs(jac, sw, with_prior, prior if with_prior else np.zeros((1, 6, 6)),
+                        pos_m, pos_b, rot_m, rot_b, got)
+    # Another summation order moves q by a few roundings: compare away from the band's edge.
+    clear = np.abs(q - twins.AMBIGUITY_CHI2) > 1e-9 * twins.AMBIGUITY_CHI2
+    np.testing.assert_array_equal(got[clear], (q > twins.AMBIGUITY_CHI2)[clear])
+    assert clear.sum() > 0.99 * k and 0.2 < got.mean() < 0.8      # not idle: both sides
+
+
 def test_describe_direction_and_median_match_their_numpy_forms():
     rng = np.random.default_rng(11)
     for _ in range(200):

@@ -365,6 +365,43 @@ def mixture_covariances(pos_s, rot_s, cost_s, best, rows, cols, cov, twin_cov) -
                     cov, f64(twin_cov))
 
 
+@_jit()
+def _apart_epochs(jac_b, sw, has_prior, prior_info, pos_m, pos_b, rot_m, rot_b, apart):
+    """
+    Fill apart (K,): the step from each best to its mirror image costs more than the band.
+
+    The cost of the step off = (position offset, left rotation offset) in the best's own
+    information (ranges and prior): off^T I off > AMBIGUITY_CHI2.
+    """
+    owner = np.empty((2, 6, 6))
+    ws = _borrowed(owner)
+    info, rel = ws[0], ws[1, :3, :3]
+    off = ws[1, 3]
+    for kk in range(len(apart)):
+        _information(jac_b[kk], sw[kk], info)
+        if has_prior:
+            for a in range(6):
+                for c in range(6):
+                    info[a, c] += prior_info[kk, a, c]
+        for a in range(3):
+            off[a] = pos_m[kk, a] - pos_b[kk, a]
+            for c in range(3):
+                rel[a, c] = rot_m[kk, a, 0] * rot_b[kk, c, 0] + rot_m[kk, a, 1] * rot_b[kk, c, 1] \
+                    + rot_m[kk, a, 2] * rot_b[kk, c, 2]
+        _log(rel, off[3:])
+        q = 0.0
+        for a in range(6):
+            row = 0.0
+            for c in range(6):
+                row += info[a, c] * off[c]
+            q += row * off[a]
+        apart[kk] = q > AMBIGUITY_CHI2
+    _keep_alive(owner)
+
+
+_NO_INFO = np.zeros((1, 6, 6))
+
+
 def exact_twin(layout: Layout, pos_b, rot_b, jac_b, d0, sw, free, tilt, level, basis, loss,
                loss_scale, priors, max_iterations, image: Optional[tuple] = None):
     """
@@ -385,12 +422,11 @@ def exact_twin(layout: Layout, pos_b, rot_b, jac_b, d0, sw, free, tilt, level, b
     # (off^T I off) beyond the ambiguity band. A mirror image within the best's own
     # uncertainty (the twins merged near the anchors' plane) cannot be ruled out: it stays a
     # candidate, whose small offset hardly widens the mixture.
-    jn = (jac_b * sw[..., None]).reshape(k, -1, 6)
-    info_b = np.swapaxes(jn, 1, 2) @ jn
-    if priors is not None:
-        info_b = info_b + priors.information(rot_b)
-    off = np.concatenate([tm - pos_b, geometry.so3_log(cm @ np.swapaxes(rot_b, 1, 2))], -1)
-    apart = np.sum((info_b @ off[..., None])[..., 0] * off, -1) > AMBIGUITY_CHI2
+    apart = np.empty(k, np.bool_)
+    f64 = kernel_array
+    _apart_epochs(f64(jac_b), f64(sw), priors is not None,
+                  f64(priors.information(rot_b)) if priors is not None else _NO_INFO,
+                  f64(tm), f64(pos_b), f64(cm), f64(rot_b), apart)
     held = _height_held_basis(layout, k) if basis is None else None
     if held is None:
         # 4-DOF: the image as it is. No iterations: the kernel evaluates the cost, Jacobian
@@ -472,6 +508,9 @@ def warm_up() -> float:
                    np.array([0.0, 0.0, 1.0]), np.zeros(3), cand, code)
     pos, rot = np.zeros((k, s, 3)), np.tile(np.eye(3), (k, s, 1, 1))
     twin_set(pos, rot, flags)
+    _apart_epochs(np.ones((k, m, n, 6)), np.ones((k, m, n)), True, np.ones((k, 6, 6)),
+                  pos[:, 0].copy(), pos[:, 1].copy(), rot[:, 0].copy(), rot[:, 1].copy(),
+                  np.empty(k, np.bool_))
     mixture_covariances(pos, rot, np.zeros((k, s)), np.zeros(k, np.int64), np.zeros(1, np.int64),
                         np.ones(1, np.int64), np.ones((k, 6, 6)), np.ones((1, 6, 6)))
     return time.perf_counter() - start
