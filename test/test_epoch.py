@@ -164,3 +164,46 @@ def test_an_epoch_cut_short_uses_only_its_own_cycle():
                 used += [o.epoch.used for o in outs]
     # The lossy cycle is solved from its own 11 ranges, not padded with the previous cycle's.
     assert used == [12, 11, 12]
+
+
+def _take_numpy(rng, stamp, fresh, now, max_age, fresh_only):
+    """Return take()'s (ranges, stamp, newest, used, stale) by numpy array operations."""
+    never = np.iinfo(np.int64).min
+    newest = None if int(stamp.max()) == never else int(stamp.max())
+    ref = newest if now is None else now
+    stored = np.isfinite(rng)
+    ok = np.zeros_like(stored) if ref is None else stored & (stamp >= max(ref - max_age,
+                                                                          never + 1))
+    if fresh_only:
+        ok &= fresh
+    used = stamp[ok]
+    if used.size:
+        base = int(used.min())
+        t, last = base + int(round(float(np.mean(used - base)))), int(used.max())
+    else:
+        t = last = newest or 0
+    return np.where(ok, rng, np.nan), t, last, int(ok.sum()), int(stored.sum() - ok.sum())
+
+
+@pytest.mark.parametrize('fresh_only', [False, True])
+def test_take_matches_the_numpy_form(buf, fresh_only):
+    # Random buffers: missing, stale, never-set and fresh pairs, stamps over two seconds.
+    rng = np.random.default_rng(31 + fresh_only)
+    m, n = buf.layout.m, buf.layout.n
+    kinds = set()
+    for trial in range(300):
+        buf.clear()
+        buf._range[:] = np.where(rng.random((m, n)) < 0.2, np.nan, rng.uniform(1, 20, (m, n)))
+        buf._stamp[:] = rng.integers(0, 2 * S, (m, n))
+        buf._stamp[rng.random((m, n)) < 0.1] = np.iinfo(np.int64).min
+        buf._range[buf._stamp == np.iinfo(np.int64).min] = np.nan
+        buf._fresh[:] = rng.random((m, n)) < 0.5
+        now = None if trial % 3 else int(rng.integers(0, 3 * S))
+        want = _take_numpy(buf._range.copy(), buf._stamp.copy(), buf._fresh.copy(), now,
+                           buf.max_range_age, fresh_only)
+        ep = buf.take(now, fresh_only)
+        np.testing.assert_array_equal(ep.ranges, want[0])
+        assert (ep.stamp, ep.newest, ep.used, ep.stale) == want[1:]
+        assert not buf._fresh.any()
+        kinds.add((ep.used > 0, ep.stale > 0))
+    assert {(True, True), (False, True)} <= kinds                    # not idle

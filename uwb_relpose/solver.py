@@ -15,7 +15,7 @@ from typing import Optional
 
 import numpy as np
 
-from uwb_relpose import covariance_kernel, geometry, lm_kernel, twins
+from uwb_relpose import covariance_kernel, epoch, geometry, lm_kernel, twins
 from uwb_relpose.covariance import _pose_covariance, EmptyLists
 from uwb_relpose.crlb import broadcast_grid, sigma_grid
 from uwb_relpose.layout import Layout
@@ -485,7 +485,8 @@ def warm_up() -> float:
     Run at start-up (the estimator does) or after installing, not inside the first epoch: a
     cold compile takes tens of seconds, a warm cache well under one.
     """
-    return lm_kernel.warm_up() + covariance_kernel.warm_up() + twins.warm_up()
+    return lm_kernel.warm_up() + covariance_kernel.warm_up() + twins.warm_up() + \
+        epoch.warm_up()
 
 
 def _check_up(up, k: int) -> np.ndarray:
