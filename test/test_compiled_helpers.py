@@ -313,6 +313,9 @@ def test_describe_direction_and_median_match_their_numpy_forms():
         want = '(' + ' '.join(f'{x:+.2f} {n}' for x, n in zip(v, AXIS_NAMES)
                               if abs(x) >= 0.05).lstrip('+') + ')'
         assert describe_direction(vec) == want
+        # A rotation direction named by its rotation components alone (how weak rotations are).
+        rot = [0.0, 0.0, 0.0] + list(vec[3:])
+        assert describe_direction(vec[3:].tolist(), AXIS_NAMES[3:]) == describe_direction(rot)
         vals = list(rng.standard_normal(rng.integers(1, 40)))
         assert _median(vals) == float(np.median(vals))
 

@@ -42,6 +42,8 @@ import numpy as np
 from uwb_relpose.covariance_kernel import pose_covariance, WEAK_ROTATION_VARIANCE  # noqa: F401
 from uwb_relpose.crlb import AXIS_NAMES, describe_direction, UnobservableError
 
+ROTATION_NAMES = AXIS_NAMES[3:]
+
 
 class EmptyLists(Sequence):
     """
@@ -120,12 +122,14 @@ def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
         crlb[bad_rows] = np.nan
         return crlb, cov, texts
     if want_texts:
-        # As Python floats: a text costs string formatting, not numpy calls per number.
-        for kk in np.flatnonzero(~np.isnan(wvals).all(-1)).tolist():
-            for val, vec in zip(wvals[kk].tolist(), wvecs[kk].T.tolist()):
+        # As Python floats: a text costs string formatting, not numpy calls per number. A
+        # rotation direction is named by its rotation components (the rest are zero).
+        rows = np.flatnonzero(~np.isnan(wvals).all(-1))
+        for kk, vals, vecs in zip(rows.tolist(), wvals[rows].tolist(),
+                                  np.swapaxes(wvecs[rows], 1, 2).tolist()):
+            lines = texts[kk]
+            for val, vec in zip(vals, vecs):
                 if val == val:                                      # declared (not NaN)
-                    texts[kk].append(f'pose: weak rotation '
-                                     f'{describe_direction([0.0, 0.0, 0.0] + vec, AXIS_NAMES)} '
-                                     f'(CRLB std {math.sqrt(val):.2f} rad): declared '
-                                     'unobservable')
+                    lines.append(f'pose: weak rotation {describe_direction(vec, ROTATION_NAMES)} '
+                                 f'(CRLB std {math.sqrt(val):.2f} rad): declared unobservable')
     return crlb, cov, texts

@@ -28,7 +28,7 @@ class UnobservableError(ValueError):
 
 def describe_direction(vec: np.ndarray, names=AXIS_NAMES) -> str:
     """Return a short text for a unit direction in state space, e.g. '0.71 x + 0.71 rot_z'."""
-    vals = vec if type(vec) is list else np.asarray(vec, float).tolist()
+    vals = [float(v) for v in vec] if type(vec) is list else np.asarray(vec, float).tolist()
     big = vals[0]
     for v in vals:
         if v != v:
