@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from uwb_relpose import geometry, lm_kernel, twins
 from uwb_relpose.crlb import AXIS_NAMES, describe_direction
-from uwb_relpose.tracker import _median
+from uwb_relpose.tracker import RunningMedian
 
 
 def test_prepare_ranges_splits_present_and_missing_pairs_and_counts_bad_values():
@@ -305,7 +305,7 @@ def test_mirror_image_apart_matches_the_numpy_form(with_prior):
     assert clear.sum() > 0.99 * k and 0.2 < got.mean() < 0.8      # not idle: both sides
 
 
-def test_describe_direction_and_median_match_their_numpy_forms():
+def test_describe_direction_matches_its_numpy_form():
     rng = np.random.default_rng(11)
     for _ in range(200):
         vec = rng.standard_normal(6) * (rng.random(6) < 0.7)
@@ -316,13 +316,31 @@ def test_describe_direction_and_median_match_their_numpy_forms():
         # A rotation direction named by its rotation components alone (how weak rotations are).
         rot = [0.0, 0.0, 0.0] + list(vec[3:])
         assert describe_direction(vec[3:].tolist(), AXIS_NAMES[3:]) == describe_direction(rot)
-        vals = list(rng.standard_normal(rng.integers(1, 40)))
-        assert _median(vals) == float(np.median(vals))
 
 
-def test_nan_gives_no_direction_and_a_nan_median():
+@pytest.mark.parametrize('window', [1, 2, 7, 50])
+def test_running_median_is_the_windows_numpy_median(window):
+    # Values with repeats, signed zeros, infinities and NaNs passing through the window.
+    rng = np.random.default_rng(33 + window)
+    values = rng.choice([0.0, -0.0, 1.0, 2.5, np.inf, np.nan], 400).tolist() + \
+        rng.standard_normal(400).tolist()
+    rng.shuffle(values)
+    run = RunningMedian(window)
+    nan_seen = finite_seen = False
+    for i, v in enumerate(values):
+        run.append(v)
+        win = values[max(0, i + 1 - window):i + 1]
+        assert list(run) == win or np.array_equal(list(run), win, equal_nan=True)
+        want = float(np.median(win))
+        got = run.median()
+        assert got == want or (np.isnan(got) and np.isnan(want)), (i, win)
+        nan_seen |= np.isnan(want)
+        finite_seen |= np.isfinite(want)
+    assert nan_seen and finite_seen                          # not idle
+
+
+def test_nan_gives_no_direction():
     assert describe_direction(np.array([1.0, np.nan, 0.0, 0.0, 0.0, 0.0])) == '()'
-    assert np.isnan(_median([1.0, np.nan, 2.0]))
 
 
 def test_input_errors_keep_their_order_bad_ranges_first_then_options_then_too_few_ranges():

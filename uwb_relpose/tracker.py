@@ -5,6 +5,7 @@ The estimator node feeds a Tracker from its subscriptions; the offline evaluator
 Tracker from CSV files, so a recorded session gives the same poses offline as live.
 """
 
+from bisect import bisect_left, insort
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -24,13 +25,46 @@ from uwb_relpose.solver import (anchors_nearly_coplanar, estimate_pose, HALF_SPA
 LOSSES = ('linear', 'huber', 'cauchy')
 
 
-def _median(values) -> float:
-    """Return the median of a few floats (np.median's value, without its array overhead)."""
-    s = sorted(values)
-    if any(v != v for v in s):
-        return math.nan                            # as np.median: NaN in, NaN out
-    half = len(s) // 2
-    return float(s[half]) if len(s) % 2 else 0.5 * (s[half - 1] + s[half])
+class RunningMedian:
+    """
+    The median of the last `window` floats (np.median's value), kept as the values arrive.
+
+    A sorted copy of the window is updated by bisection instead of sorted again every epoch;
+    NaNs are counted apart (np.median of a window with one is NaN).
+    """
+
+    def __init__(self, window: int):
+        self._values = deque(maxlen=max(int(window), 1))
+        self._sorted = []
+        self._nans = 0
+
+    def append(self, value: float) -> None:
+        """Add a value, dropping the oldest when the window is full."""
+        if len(self._values) == self._values.maxlen:
+            old = self._values[0]
+            if old != old:
+                self._nans -= 1
+            else:
+                del self._sorted[bisect_left(self._sorted, old)]
+        self._values.append(value)
+        if value != value:
+            self._nans += 1
+        else:
+            insort(self._sorted, value)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def __iter__(self):
+        return iter(self._values)
+
+    def median(self) -> float:
+        """Return the median of the window (NaN if it holds a NaN or nothing)."""
+        s = self._sorted
+        if self._nans or not s:
+            return math.nan
+        half = len(s) // 2
+        return float(s[half]) if len(s) % 2 else 0.5 * (s[half - 1] + s[half])
 
 
 @lru_cache(maxsize=None)
@@ -161,7 +195,7 @@ class Tracker:
         self.gated = Counter()     # link id -> ranges dropped by the residual gate
         self.rejected_inputs = Counter()   # imu_* / prior_* rejections
         self.last_priors = ''      # which priors the last solve used
-        self._scale_samples = deque(maxlen=max(self.config.adaptive_sigma_window, 1))
+        self._scale_samples = RunningMedian(self.config.adaptive_sigma_window)
         self.sigma_scale = 1.0     # factor applied to every range sigma (adaptive_sigma_*)
         # Per-link std of the bias left in the ranges: the calibration's standard error where
         # a link was calibrated, else the configured link_bias_sigma.
@@ -430,7 +464,7 @@ class Tracker:
         self._scale_samples.append(max(float(zu @ zu) - bias, 0.0) / _chi2_median(int(free)))
         if len(self._scale_samples) < min(10, window):
             return
-        ratio = math.sqrt(_median(self._scale_samples))
+        ratio = math.sqrt(self._scale_samples.median())
         self.sigma_scale = ratio if ratio > self.config.adaptive_sigma_threshold else 1.0
 
     def _gate(self, epoch: Epoch, res: PoseResult, kw: dict, need: int,
