@@ -180,6 +180,13 @@ def test_decide_matches_the_numpy_form(mirror, exact, has_priors, carry):
     np.testing.assert_array_equal(got[0], want[0])
     np.testing.assert_array_equal(got[1], want[1])
     assert got[2] == want[2]
+    # The same Jacobians laid out hypothesis-major (as a warm batch's retries append them).
+    hyp_major = np.moveaxis(np.ascontiguousarray(np.moveaxis(jac, 1, 0)), 0, 1)
+    again = twins.decide(_FlatLayout(mirror), pos, rot, cost, conv, hyp_major, sw, best,
+                         allowed, apart, has_priors, carry_k)
+    np.testing.assert_array_equal(again[0], want[0])
+    np.testing.assert_array_equal(again[1], want[1])
+    assert again[2] == want[2]
     assert 0 < want[1].sum() < want[1].size                  # not idle: open twins and none
     seen = set(want[2])
     assert 'half_space' in seen and '' in seen

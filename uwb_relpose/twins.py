@@ -191,9 +191,14 @@ def _plane_sign(pos, normal, centroid):
 
 
 @_jit()
-def _decide_epochs(pos_s, rot_s, cost_s, conv_s, jac_s, sw, best, allowed, apart, exact,
-                   has_priors, carry, has_carry, mirror, normal, centroid, cand, code):
-    """Run decide() per epoch: best (updated in place), cand (K, S), resolution codes (K,)."""
+def _decide_epochs(pos_s, rot_s, cost_s, conv_s, jac_s, hyp_major, sw, best, allowed, apart,
+                   exact, has_priors, carry, has_carry, mirror, normal, centroid, cand, code):
+    """
+    Run decide() per epoch: best (updated in place), cand (K, S), resolution codes (K,).
+
+    jac_s: the Jacobians (K, S, m, n, 6), or (S, K, m, n, 6) where hyp_major (the layout in
+    which a warm batch appends its few retried epochs' hypotheses).
+    """
     k, s = cost_s.shape
     owner = np.empty((4, 6, 6))
     ws = _borrowed(owner)
@@ -210,8 +215,9 @@ def _decide_epochs(pos_s, rot_s, cost_s, conv_s, jac_s, sw, best, allowed, apart
         for j in range(s):
             other = other or (conv_s[kk, j] and j != b)
         if other:
-            _twin_row(pos_s, rot_s, cost_s, kk, b, jac_s[kk, b], sw[kk], mirror, normal,
-                      centroid, distinct, close, info, vecs, phi, vals, scratch, rel)
+            _twin_row(pos_s, rot_s, cost_s, kk, b, jac_s[b, kk] if hyp_major else jac_s[kk, b],
+                      sw[kk], mirror, normal, centroid, distinct, close, info, vecs, phi, vals,
+                      scratch, rel)
         else:
             for j in range(s):
                 distinct[j] = False
@@ -472,7 +478,11 @@ def decide(layout: Layout, pos_s, rot_s, cost_s, conv_s, jac_s, sw, best, allowe
     cand = np.empty(cost_s.shape, np.bool_)
     code = np.empty(k, np.int64)
     f64 = kernel_array
-    _decide_epochs(f64(pos_s), f64(rot_s), f64(cost_s), _flags(conv_s, k), f64(jac_s),
+    # A warm batch's Jacobians may be laid out hypothesis-major (solver._append_hypotheses):
+    # read them so rather than copy them (a warm batch of 10,000 spent 57 ms copying).
+    hyp_major = not jac_s.flags.c_contiguous and np.moveaxis(jac_s, 1, 0).flags.c_contiguous
+    jac = np.moveaxis(jac_s, 1, 0) if hyp_major else jac_s
+    _decide_epochs(f64(pos_s), f64(rot_s), f64(cost_s), _flags(conv_s, k), f64(jac), hyp_major,
                    f64(sw), out_best, _flags(allowed, k), _flags(apart, k), exact,
                    bool(has_priors), _flags(carry, k), carry is not None, mirror_always,
                    f64(normal), f64(centroid), cand, code)
@@ -503,7 +513,8 @@ def warm_up() -> float:
     cand, code = np.empty((k, s), np.bool_), np.empty(k, np.int64)
     flags = np.ones((k, s), np.bool_)
     _decide_epochs(np.zeros((k, s, 3)), np.tile(np.eye(3), (k, s, 1, 1)), np.zeros((k, s)),
-                   flags, np.ones((k, s, m, n, 6)), np.ones((k, m, n)), np.zeros(k, np.int64),
+                   flags, np.ones((k, s, m, n, 6)), False, np.ones((k, m, n)),
+                   np.zeros(k, np.int64),
                    flags, flags[:, 0].copy(), True, True, flags[:, 0].copy(), True, True,
                    np.array([0.0, 0.0, 1.0]), np.zeros(3), cand, code)
     pos, rot = np.zeros((k, s, 3)), np.tile(np.eye(3), (k, s, 1, 1))
