@@ -46,7 +46,7 @@ def test_start_checks_find_non_finite_starts_and_report_the_rotation_figures():
 
 
 def _twins_numpy(pos_s, rot_s, cost_s, best, jac_s, sw, strict=None):
-    """Return the masks of twins._twins by numpy array operations (the replaced form)."""
+    """Return the masks of twins._twin_row for K epochs by numpy array operations."""
     k, s = cost_s.shape
     ar = np.arange(k)
     dpos = np.linalg.norm(pos_s - pos_s[ar, best][:, None], axis=-1)
@@ -87,7 +87,13 @@ def test_twin_masks_match_the_numpy_form(strict):
     jac = rng.standard_normal((k, s, m, n, 6)) * 10.0 ** rng.uniform(-3, 0, (k, 1, 1, 1, 1))
     sw = np.where(rng.random((k, m, n)) < 0.1, 0.0, 20.0)
     plane = (np.array([0.0, 0.0, 1.0]), np.zeros(3)) if strict else None
-    got = twins._twins(pos, rot, cost, best, jac[np.arange(k), best], sw, plane)
+    normal, centroid = plane if strict else (np.zeros(3), np.zeros(3))
+    got = np.zeros((2, k, s), bool)
+    ws = np.empty((4, 6, 6))
+    for kk in range(k):
+        twins._twin_row(pos, rot, cost, kk, best[kk], jac[kk, best[kk]], sw[kk], strict, normal,
+                        centroid, got[0, kk], got[1, kk], ws[0], ws[1], ws[3, 0], ws[3, 1],
+                        ws[3, 2], ws[2])
     want = _twins_numpy(pos, rot, cost, best, jac, sw, plane)
     for g, w in zip(got, want):
         assert 0 < w.sum() < w.size                 # not idle: both values occur

@@ -349,7 +349,7 @@ def test_warm_up_leaves_the_serial_kernel_compiled_for_the_two_signatures_calls_
     for fn in (lm_kernel._exp_batch, lm_kernel._log_batch, lm_kernel._rotation_checks,
                lm_kernel._curvature_batch, covariance_kernel._epoch_range,
                lm_kernel._start_checks, lm_kernel._prepare_ranges, lm_kernel._in_metres,
-               lm_kernel._procrustes_batch, twins._twin_masks, twins._decide_epochs,
+               lm_kernel._procrustes_batch, twins._decide_epochs,
                twins._twin_set, twins._mixture_epochs, twins._apart_epochs, epoch._take):
         assert len(fn.signatures) == 1, fn
 

@@ -86,30 +86,6 @@ def _half_space_mask(layout, pos_s, half_space):
     return side >= 0.0 if half_space == 'above' else side <= 0.0
 
 
-def _twins(pos_s, rot_s, cost_s, best, jac_best, sw, strict: Optional[tuple] = None):
-    """
-    Return ((K, S) minima distinct from the best, (K, S) within AMBIGUITY_CHI2 of it).
-
-    jac_best (K, m, n, 6): the Jacobian at each epoch's best (only its information is used).
-
-    Distinct means farther than 5 sigma of the best's CRLB in position or rotation (the
-    loosest direction's sigma, capped at 1 m and 0.5 rad). strict: None, or the anchors'
-    plane (normal, point) of coplanar anchors: a minimum on its other side is a mirror twin,
-    distinct if it is a different minimum at all (and only MIRROR_CHI2 of cost from the best
-    keeps it close). A minimum on the plane itself (within ON_PLANE) is its own mirror image:
-    its neighbours are told apart by the ordinary test.
-    """
-    k, s = cost_s.shape
-    distinct, close = np.zeros((k, s), bool), np.zeros((k, s), bool)
-    if s == 1:
-        return distinct, close
-    normal, centroid = (np.zeros(3), np.zeros(3)) if strict is None else strict
-    f64 = kernel_array
-    _twin_masks(f64(pos_s), f64(rot_s), f64(cost_s), np.asarray(best, np.int64), f64(jac_best),
-                f64(sw), strict is not None, f64(normal), f64(centroid), distinct, close)
-    return distinct, close
-
-
 @_jit()
 def _side(pos, normal, centroid):
     """Return the side (+1, -1; 0 within ON_PLANE, NaN if undefined) of pos about a plane."""
@@ -123,7 +99,17 @@ def _side(pos, normal, centroid):
 @_jit()
 def _twin_row(pos_s, rot_s, cost_s, kk, b, jac_b, sw_k, strict, normal, centroid, distinct,
               close, info, vecs, phi, vals, scratch, rel):
-    """Fill one epoch's rows (S,) of _twins' masks for its best b (NaN compares as numpy's)."""
+    """
+    Fill one epoch's masks (S,): minima distinct from its best b, and within AMBIGUITY_CHI2.
+
+    jac_b (m, n, 6): the Jacobian at the best (only its information is used). Distinct means
+    farther than 5 sigma of the best's CRLB in position or rotation (the loosest direction's
+    sigma, capped at 1 m and 0.5 rad). strict: the anchors are coplanar, with the plane
+    (normal, centroid): a minimum on its other side is a mirror twin, distinct if it is a
+    different minimum at all (and only MIRROR_CHI2 of cost from the best keeps it close). A
+    minimum on the plane itself (within ON_PLANE) is its own mirror image: its neighbours are
+    told apart by the ordinary test. NaN compares as numpy's does.
+    """
     s = cost_s.shape[1]
     # The loosest direction of the best's information bounds both blocks.
     _information(jac_b, sw_k, info)
@@ -158,24 +144,11 @@ def _twin_row(pos_s, rot_s, cost_s, kk, b, jac_b, sw_k, strict, normal, centroid
 
 
 @_jit()
-def _twin_masks(pos_s, rot_s, cost_s, best, jac_best, sw, strict, normal, centroid, distinct,
-                close):
-    """Fill the (K, S) masks of _twins, one epoch per loop (NaN compares as numpy's does)."""
-    k = cost_s.shape[0]
-    owner = np.empty((4, 6, 6))
-    # Borrowed views: no reference counting in the loop (see lm_kernel._borrowed).
-    ws = _borrowed(owner)
-    info, vecs, rel, vec = ws[0], ws[1], ws[2], ws[3]
-    phi, vals, scratch = vec[0], vec[1], vec[2]
-    pos_s, rot_s, cost_s, best = _borrowed(pos_s), _borrowed(rot_s), _borrowed(cost_s), \
-        _borrowed(best)
-    jac_best, sw, normal, centroid = _borrowed(jac_best), _borrowed(sw), _borrowed(normal), \
-        _borrowed(centroid)
-    distinct, close = _borrowed(distinct), _borrowed(close)
-    for kk in range(k):
-        _twin_row(pos_s, rot_s, cost_s, kk, best[kk], jac_best[kk], sw[kk], strict, normal,
-                  centroid, distinct[kk], close[kk], info, vecs, phi, vals, scratch, rel)
-    _keep_alive(owner)
+def _times_transpose(r, r0, out):
+    """Write r r0^T (3x3) into out: the left rotation offset of r from r0, before its log."""
+    for a in range(3):
+        for c in range(3):
+            out[a, c] = r[a, 0] * r0[c, 0] + r[a, 1] * r0[c, 1] + r[a, 2] * r0[c, 2]
 
 
 # How decide() says a mirror twin was ruled out (its kernel's codes, in order).
@@ -330,11 +303,13 @@ def _mixture_epochs(pos_s, rot_s, cost_s, best, rows, cols, cov, twin_cov):
             end += 1
         b = best[kk]
         if _finite(cov[kk]):
-            # The weights of the best and its twins, normalised (the best's own first).
-            total = 1.0 * math.exp(-0.5 * (cost_s[kk, b] - cost_s[kk, b]))
+            # The weights of the best and its twins, normalised (the best's is 1, or NaN for
+            # an infinite cost, as numpy's form gave).
+            own_w = math.exp(-0.5 * (cost_s[kk, b] - cost_s[kk, b]))
+            total = own_w
             for tw in range(at, end):
                 total += math.exp(-0.5 * (cost_s[kk, cols[tw]] - cost_s[kk, b]))
-            w = math.exp(-0.5 * (cost_s[kk, b] - cost_s[kk, b])) / total
+            w = own_w / total
             for a in range(6):
                 for c in range(6):
                     acc[a, c] = w * cov[kk, a, c]
@@ -345,10 +320,7 @@ def _mixture_epochs(pos_s, rot_s, cost_s, best, rows, cols, cov, twin_cov):
                 # The twin's offset from the best: position, then the left rotation offset.
                 for a in range(3):
                     off[a] = pos_s[kk, j, a] - pos_s[kk, b, a]
-                    for c in range(3):
-                        rel[a, c] = rot_s[kk, j, a, 0] * rot_s[kk, b, c, 0] + \
-                            rot_s[kk, j, a, 1] * rot_s[kk, b, c, 1] + \
-                            rot_s[kk, j, a, 2] * rot_s[kk, b, c, 2]
+                _times_transpose(rot_s[kk, j], rot_s[kk, b], rel)
                 _log(rel, off[3:])
                 for a in range(6):
                     for c in range(6):
@@ -391,9 +363,7 @@ def _apart_epochs(jac_b, sw, has_prior, prior_info, pos_m, pos_b, rot_m, rot_b, 
                     info[a, c] += prior_info[kk, a, c]
         for a in range(3):
             off[a] = pos_m[kk, a] - pos_b[kk, a]
-            for c in range(3):
-                rel[a, c] = rot_m[kk, a, 0] * rot_b[kk, c, 0] + rot_m[kk, a, 1] * rot_b[kk, c, 1] \
-                    + rot_m[kk, a, 2] * rot_b[kk, c, 2]
+        _times_transpose(rot_m[kk], rot_b[kk], rel)
         _log(rel, off[3:])
         q = 0.0
         for a in range(6):
@@ -460,7 +430,7 @@ def decide(layout: Layout, pos_s, rot_s, cost_s, conv_s, jac_s, sw, best, allowe
     if cost_s.shape[1] == 1 and not mirror_always:
         return best, np.zeros((k, 1), bool), [''] * k          # one minimum: nothing to decide
     # Per epoch (compiled, one pass):
-    # - Twins: converged minima distinct from the best (_twins) within its band.
+    # - Twins: converged minima distinct from the best (_twin_row) within its band.
     # - Flat anchors (their mirror twin was solved): with flat tags the twin is exact, so only
     #   a twin minimum that the priors made clearly worse is evidence (one that merged with
     #   the best, near the anchors' plane, tells nothing): the last column, the height-held
@@ -507,9 +477,6 @@ def warm_up() -> float:
     import time
     start = time.perf_counter()
     k, s, m, n = 1, 2, 3, 3
-    _twins(np.zeros((k, s, 3)), np.tile(np.eye(3), (k, s, 1, 1)), np.zeros((k, s)),
-           np.zeros(k, int), np.ones((k, m, n, 6)), np.ones((k, m, n)),
-           (np.array([0.0, 0.0, 1.0]), np.zeros(3)))
     cand, code = np.empty((k, s), np.bool_), np.empty(k, np.int64)
     flags = np.ones((k, s), np.bool_)
     _decide_epochs(np.zeros((k, s, 3)), np.tile(np.eye(3), (k, s, 1, 1)), np.zeros((k, s)),
