@@ -27,11 +27,11 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            'sim_ranges = uwb_relpose.sim_ranges_node:main',
-            'estimator = uwb_relpose.estimator_node:main',
+            'sim_ranges = uwb_relpose.node_main:sim_ranges',
+            'estimator = uwb_relpose.node_main:estimator',
             'plan = uwb_relpose.plan:main',
-            'monitor = uwb_relpose.monitor_node:main',
-            'replay_ranges = uwb_relpose.replay_ranges_node:main',
+            'monitor = uwb_relpose.node_main:monitor',
+            'replay_ranges = uwb_relpose.node_main:replay_ranges',
             'evaluate = uwb_relpose.evaluate:main',
             'calibrate = uwb_relpose.calibrate:main',
         ],

@@ -21,6 +21,7 @@ from scipy.stats import chi2
 
 from uwb_relpose import geometry
 from uwb_relpose import node_common as nc
+from uwb_relpose import node_main as nm
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.skipif(shutil.which('colcon') is None, reason='colcon not installed')
@@ -85,6 +86,12 @@ def test_installed_nodes_expose_the_design_topics_with_their_types(install):
                               and probe.count_subscribers('/uwb/ranges') == 1, 10.0)
         assert ros.spin_until(lambda: {'sim_ranges', 'estimator'} <= {
             n for n, _ in probe.get_node_names_and_namespaces()}, 10.0)
+        # The node that held each process's participant during its imports is gone once the
+        # real node runs (and, named with a leading underscore, was hidden from `ros2 node list`).
+        assert nm.BOOT_NODE_NAME.startswith('_')
+        assert ros.spin_until(lambda: nm.BOOT_NODE_NAME not in {
+            n for n, _ in probe.get_node_names_and_namespaces()}, 10.0), \
+            probe.get_node_names_and_namespaces()
     finally:
         ros.close()
         for p in procs:

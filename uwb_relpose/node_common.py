@@ -1,25 +1,21 @@
 """rclpy glue shared by the nodes: layout parameters, message conversion, diagnostics, main()."""
 
 import copy
-import os
-import signal
-import sys
-from typing import List, Optional
+from typing import Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Pose
 import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
-import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data, QoSProfile
-from rclpy.signals import SignalHandlerOptions
 
 from uwb_relpose import geometry
 from uwb_relpose.fleet import check_robot_names, Fleet, fleet_from_parameters, Robot
 from uwb_relpose.layout import Layout, LayoutError
+# Re-exported: the nodes and the tests know them as node_common's.
+from uwb_relpose.node_main import make_executor, run_node, StartupError  # noqa: F401
 
 DESCRIPTIONS = {
     'tag_ids': 'Ids of the tags on the tracked robot (FB), e.g. [t0, t1, t2].',
@@ -32,10 +28,6 @@ DESCRIPTIONS = {
               '<name>.tag_positions and <name>.tracked_frame; empty: the single robot of '
               'tag_ids/tag_positions (topics without a robot prefix).',
 }
-
-
-class StartupError(Exception):
-    """A bad parameter at start-up: main() prints the one-line message and exits 2."""
 
 
 def descriptor(name: str, text: str, read_only: bool = True, lo: Optional[float] = None,
@@ -234,65 +226,3 @@ def _fmt(v) -> str:
 OK = DiagnosticStatus.OK[0] if isinstance(DiagnosticStatus.OK, bytes) else DiagnosticStatus.OK
 WARN = DiagnosticStatus.WARN[0] if isinstance(DiagnosticStatus.WARN, bytes) else \
     DiagnosticStatus.WARN
-
-
-def make_executor():
-    """
-    Return the executor for the nodes: rclpy's EventsExecutor where available.
-
-    The default SingleThreadedExecutor rebuilds its wait set in Python for every callback,
-    which at 1,200 ranges/s costs more CPU than the solves; the events executor dispatches
-    from C++. UWB_RELPOSE_EXECUTOR=single selects the classic one.
-    """
-    if os.environ.get('UWB_RELPOSE_EXECUTOR', 'events') != 'single':
-        try:
-            from rclpy.experimental import EventsExecutor
-        except ImportError:
-            pass
-        else:
-            return EventsExecutor()
-    return SingleThreadedExecutor()
-
-
-def run_node(node_class, args: Optional[List[str]] = None) -> int:
-    """
-    Run a node the Jazzy-demo way; a StartupError is one line on stderr and exit code 2.
-
-    A node with a `finished()` method (a replay at its end, a timed monitor) ends the loop
-    when it returns True; its `exit_code` attribute (default 0) is returned.
-    """
-    # rclpy's own SIGINT handler shuts the context down at once, even in the middle of a
-    # callback, which then fails to publish; a KeyboardInterrupt raised inside a callback is
-    # swallowed by the events executor. So SIGINT/SIGTERM only set a flag, and the loop
-    # below, which wakes at least every 0.1 s, ends cleanly.
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.append(True))
-    node = executor = None
-    try:
-        node = node_class()
-        executor = make_executor()
-        executor.add_node(node)
-        # spin_once with a timeout, not spin(): the loop sees a SIGINT-triggered shutdown
-        # within 0.1 s whichever executor runs it.
-        finished = getattr(node, 'finished', None)
-        while rclpy.ok() and not stop and not (finished and finished()):
-            executor.spin_once(timeout_sec=0.1)
-    except StartupError as exc:
-        print(f'[{node_class.NODE_NAME}] error: {exc}', file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if executor is not None:
-            # Take the node out of the executor before destroying it: the events executor
-            # holds the node's event handlers, and destroying one it still held once left a
-            # sim_ranges spinning at 100% CPU after SIGINT instead of exiting.
-            if node is not None:
-                executor.remove_node(node)
-            executor.shutdown(timeout_sec=1.0)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return getattr(node, 'exit_code', 0)

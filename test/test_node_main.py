@@ -1,0 +1,57 @@
+"""The executables' start: participant first (uwb_relpose.node_main), a lazy package namespace."""
+
+from pathlib import Path
+import subprocess
+import sys
+
+import pytest
+
+import ros_helpers  # noqa: F401 (first: the network-safe env, and a skip without rclpy)
+
+import uwb_relpose  # noqa: I100
+from uwb_relpose import node_main
+
+HEAVY = ('numpy', 'scipy', 'numba')
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _modules_after(statement: str) -> set:
+    """Return the heavy modules a fresh interpreter has loaded after running `statement`."""
+    code = f'import sys\n{statement}\nprint(" ".join(m for m in {HEAVY!r} if m in sys.modules))'
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    return set(out.stdout.split())
+
+
+def test_the_entry_module_imports_no_numerics_before_the_participant_exists():
+    # Everything node_main imports comes before the node, so before the DDS participant: a
+    # numpy/scipy/numba import here would delay the participant by up to a second again.
+    assert _modules_after('import uwb_relpose.node_main') == set()
+    assert _modules_after('import uwb_relpose') == set()
+    # The check itself can see an import: the lazy names do load the numerics.
+    assert _modules_after('from uwb_relpose import estimate_pose') == set(HEAVY)
+
+
+def test_every_public_name_resolves_lazily_and_unknown_names_fail_as_usual():
+    for name in uwb_relpose.__all__:
+        value = getattr(uwb_relpose, name)
+        assert getattr(value, '__name__', name) == name
+        assert name in dir(uwb_relpose)
+    from uwb_relpose import solver
+    assert uwb_relpose.estimate_pose is solver.estimate_pose
+    with pytest.raises(AttributeError, match='no_such_name'):
+        uwb_relpose.no_such_name  # noqa: B018
+
+
+@pytest.mark.parametrize('exe', sorted(node_main.NODES))
+def test_each_executable_runs_the_node_class_of_its_name_through_node_main(exe, monkeypatch):
+    # The class is named by a string, imported only at start-up: a typo would show only when
+    # the node runs, so each entry point is followed here to the class it would start.
+    ran = []
+    monkeypatch.setattr(node_main, 'run_node', lambda spec, args: ran.append((spec, args)) or 7)
+    assert getattr(node_main, exe)(['--ros-args']) == 7
+    assert ran == [(node_main.NODES[exe], ['--ros-args'])]
+    assert node_main.load_class(node_main.NODES[exe]).NODE_NAME == exe
+    setup = (ROOT / 'setup.py').read_text()
+    assert f"'{exe} = uwb_relpose.node_main:{exe}'" in setup
