@@ -6,6 +6,7 @@ Run inside the built environment (tools/env.sh sourced):
     python benchmark/bench_estimator_node.py                       # paper layout, 100 epochs/s
     python benchmark/bench_estimator_node.py --layout hexagon --rate 25 --robots 3 --compare
     python benchmark/bench_estimator_node.py --fastdds-profile config/fastdds_discovery.xml
+    python benchmark/bench_estimator_node.py --seconds 2 --join-after 1   # start-up only
 
 It starts install/uwb_relpose/lib/uwb_relpose/estimator with a generated layout file and the
 installed estimator params (as `ros2 run` would), feeds it `rate` epochs/s per robot (burst,
@@ -109,12 +110,18 @@ def run(args, install: Path, fleet: bool) -> dict:
     names = [f'robot{k + 1}' for k in range(args.robots)]
     layouts = {name: make(f'r{k + 1}') for k, name in enumerate(names)}
     tmp = Path(tempfile.mkdtemp(prefix='bench_est_'))
-    t_start = time.perf_counter()
-    procs = start_estimators(install, layouts, fleet, tmp, args.profile)
     one_topic = fleet and args.robots > 1
     # One robot in "fleet" mode is the classic single-robot node, namespaced like the rest.
-    rclpy.init()
-    node = rclpy.create_node('bench_feeder')
+    if args.join_after > 0:
+        # The estimators join a running system: this process's participant exists first.
+        rclpy.init()
+        node = rclpy.create_node('bench_feeder')
+        time.sleep(args.join_after)
+    t_start = time.perf_counter()
+    procs = start_estimators(install, layouts, fleet, tmp, args.profile)
+    if args.join_after <= 0:
+        rclpy.init()
+        node = rclpy.create_node('bench_feeder')
     qos = nc.ranges_qos(sum(lay.m * lay.n for lay in layouts.values()))
     if one_topic:
         shared = node.create_publisher(Range, 'uwb/ranges', qos)
@@ -269,6 +276,10 @@ def main() -> int:
     ap.add_argument('--install', default=str(ROOT / 'install'))
     ap.add_argument('--profile', metavar='FILE', help='run the estimator under cProfile, '
                     'writing its stats to FILE (for finding where the time goes)')
+    ap.add_argument('--join-after', type=float, default=0.0, metavar='SECONDS',
+                    help="start the estimator(s) this long after this process's DDS "
+                    'participant (a node joining a running system); default 0: both at once, '
+                    'as a launch file does')
     ap.add_argument('--fastdds-profile', metavar='XML', help='a Fast DDS profiles file for '
                     'every process of the run (this one and the estimators), e.g. the '
                     "package's config/fastdds_discovery.xml")
@@ -290,7 +301,9 @@ def main() -> int:
     lay = LAYOUTS[args.layout][0]()
     print(f'{args.layout} layout: {lay.m * lay.n} ranges per epoch, {args.rate:g} epochs/s '
           f'per robot, {args.robots} robot(s), {args.seconds:g} s, Fast DDS profile: '
-          f'{args.fastdds_profile or "none (defaults)"}')
+          f'{args.fastdds_profile or "none (defaults)"}'
+          + (f', estimators started {args.join_after:g} s after the feeder'
+             if args.join_after > 0 else ''))
     try:
         one = run(args, install, fleet=True)
         report('one node for all robots' if args.robots > 1 else 'single-robot node', one,

@@ -4,11 +4,12 @@ How a node process starts and runs: the executables' entry points and run_node()
 This module imports only rclpy, on purpose. An executable first creates its DDS participant
 (the rmw creates it with a context's first node), and only then imports the package's numerical
 modules (numpy, scipy, numba: about a second) and warms the compiled kernels. Discovery then
-runs while the process is busy importing, and the participant appears at the same moment as
-those of the processes started with it (a launch file, a benchmark), which matters under Fast
-DDS's defaults: a participant that appears about a second after another one was seen to wait,
-in a few starts in twenty, for that one's next periodic announcement (3 s) before its
-subscriptions matched (doc/benchmarks.md, "start-up").
+runs while the process is busy importing: the participant appears together with those of the
+processes started with it (a launch file, a benchmark) and is known to them by the time the
+node subscribes. Under Fast DDS's defaults this matters: when the participant appeared only
+after the imports, an estimator started beside a fresh feeder was matched in about one start
+in three only at the feeder's next periodic announcement, 3 s later (doc/benchmarks.md,
+"Start-up and DDS discovery").
 """
 
 import importlib
