@@ -128,18 +128,35 @@ class MonitorNode(Node):
         if not robot.rows:
             print(f'{head}: no pose received', flush=True)
             return 1
-        arr = np.array(robot.rows)
-        n = len(arr)
-        # A consistent 6-DOF estimator's NEES sum over n independent epochs is chi-square
-        # with 6n dof: its two-sided 99% band for the mean.
-        lo, hi = chi2.ppf([0.005, 0.995], 6 * n) / n
-        print(f'{head}: {n} poses, RMSE position {np.sqrt(np.mean(arr[:, 0] ** 2)):.3f} m '
-              f'(CRLB {np.sqrt(np.mean(arr[:, 2] ** 2)):.3f}), rotation '
-              f'{np.sqrt(np.mean(arr[:, 1] ** 2)):.3f} rad (CRLB '
-              f'{np.sqrt(np.mean(arr[:, 3] ** 2)):.3f}), mean NEES {arr[:, 4].mean():.2f} '
-              f'(6 if consistent; 99% band {lo:.2f}-{hi:.2f}); {robot.poses} poses for '
-              f'{robot.epochs} simulated epochs', flush=True)
+        print(summary_line(head, robot.rows, robot.poses, robot.epochs), flush=True)
         return 0
+
+
+# A published covariance this wide declares a direction unknown (the estimator's
+# unobservable_variance, 1e6 by default), not a bound: such a pose is left out of the CRLB's
+# RMS, which one declared variance would otherwise dominate (a rotation "CRLB" of 96 rad).
+DECLARED_POSITION_M = 100.0
+DECLARED_ROTATION_RAD = np.pi
+
+
+def summary_line(head: str, rows, poses: int, epochs: int) -> str:
+    """Return the summary of error rows (pos err, rot err, CRLB pos, CRLB rot, NEES)."""
+    arr = np.array(rows, float)
+    n = len(arr)
+    # A consistent 6-DOF estimator's NEES sum over n independent epochs is chi-square
+    # with 6n dof: its two-sided 99% band for the mean.
+    lo, hi = chi2.ppf([0.005, 0.995], 6 * n) / n
+    declared = (arr[:, 2] > DECLARED_POSITION_M) | (arr[:, 3] > DECLARED_ROTATION_RAD)
+    bound = arr[~declared]
+
+    def rms(col):
+        return f'{np.sqrt(np.mean(col ** 2)):.3f}' if len(col) else 'n/a'
+    left_out = (f'; {int(declared.sum())} pose(s) declaring a direction unknown left out of '
+                'the CRLB' if declared.any() else '')
+    return (f'{head}: {n} poses, RMSE position {rms(arr[:, 0])} m (CRLB {rms(bound[:, 2])}), '
+            f'rotation {rms(arr[:, 1])} rad (CRLB {rms(bound[:, 3])}), mean NEES '
+            f'{arr[:, 4].mean():.2f} (6 if consistent; 99% band {lo:.2f}-{hi:.2f}); {poses} '
+            f'poses for {epochs} simulated epochs{left_out}')
 
 
 def _interpolate(samples, stamp: float):
