@@ -10,9 +10,8 @@ from uwb_relpose.monitor_node import summary_line  # noqa: I100
 
 
 def _figures(line: str) -> dict:
-    keys = ('RMSE position', 'CRLB', 'rotation', 'CRLB', 'mean NEES')
     values = re.findall(r'(?:RMSE position|CRLB|rotation|mean NEES) ([0-9.]+|n/a)', line)
-    assert len(values) == len(keys), line
+    assert len(values) == 5, line
     return dict(zip(('pos', 'crlb_pos', 'rot', 'crlb_rot', 'nees'), values))
 
 
