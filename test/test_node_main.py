@@ -55,3 +55,36 @@ def test_each_executable_runs_the_node_class_of_its_name_through_node_main(exe, 
     assert node_main.load_class(node_main.NODES[exe]).NODE_NAME == exe
     setup = (ROOT / 'setup.py').read_text()
     assert f"'{exe} = uwb_relpose.node_main:{exe}'" in setup
+
+
+def test_a_signal_during_a_long_start_up_ends_the_node_at_once_and_cleanly():
+    # A node whose construction takes long (a cold-cache kernel compile takes about a minute)
+    # and receives SIGINT meanwhile: the start-up is cut short, the exit is clean (code 0),
+    # and the caller's own signal handler is back afterwards.
+    code = """if True:
+        import os, signal, time
+        from rclpy.node import Node
+        from uwb_relpose import node_main
+        built = []
+
+        class SlowStart(Node):
+            NODE_NAME = 'slow_start'
+
+            def __init__(self):
+                super().__init__(self.NODE_NAME)
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(30)
+                built.append(True)
+
+        def mine(*_):
+            pass
+
+        signal.signal(signal.SIGINT, mine)
+        rc = node_main.run_node(SlowStart, [])
+        print('built' if built else 'interrupted', rc, signal.getsignal(signal.SIGINT) is mine)
+    """
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ['interrupted', '0', 'True'], out.stdout + out.stderr
+    assert 'Traceback' not in out.stderr, out.stderr

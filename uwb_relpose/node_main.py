@@ -74,12 +74,18 @@ def run_node(node_class: Union[type, str], args: Optional[List[str]] = None) -> 
     """
     # rclpy's own SIGINT handler shuts the context down at once, even in the middle of a
     # callback, which then fails to publish; a KeyboardInterrupt raised inside a callback is
-    # swallowed by the events executor. So SIGINT/SIGTERM only set a flag, and the loop
-    # below, which wakes at least every 0.1 s, ends cleanly.
+    # swallowed by the events executor. So once the node spins, SIGINT/SIGTERM only set a
+    # flag, and the loop below, which wakes at least every 0.1 s, ends cleanly. Before that
+    # (the imports, the node's construction with its kernel warm-up, up to a minute of JIT
+    # compile on a cold cache) no callback runs, and a signal interrupts at once.
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.append(True))
+
+    def interrupt(*_):
+        raise KeyboardInterrupt
+
+    signals = (signal.SIGINT, signal.SIGTERM)
+    previous = [signal.signal(sig, interrupt) for sig in signals]
     node = executor = boot = None
     label = node_class if isinstance(node_class, str) else node_class.NODE_NAME
     try:
@@ -88,15 +94,14 @@ def run_node(node_class: Union[type, str], args: Optional[List[str]] = None) -> 
                                      enable_rosout=False, start_parameter_services=False)
             node_class = load_class(node_class)
             label = node_class.NODE_NAME
-        if not stop:
-            node = node_class()
+        node = node_class()
         if boot is not None:
             boot.destroy_node()
             boot = None
-        if node is None:
-            return 0
         executor = make_executor()
         executor.add_node(node)
+        for sig in signals:
+            signal.signal(sig, lambda *_: stop.append(True))
         # spin_once with a timeout, not spin(): the loop sees a SIGINT-triggered shutdown
         # within 0.1 s whichever executor runs it.
         finished = getattr(node, 'finished', None)
@@ -119,6 +124,8 @@ def run_node(node_class: Union[type, str], args: Optional[List[str]] = None) -> 
             if n is not None:
                 n.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in zip(signals, previous):
+            signal.signal(sig, handler)
     return getattr(node, 'exit_code', 0)
 
 
