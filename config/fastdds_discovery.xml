@@ -11,7 +11,7 @@
   created their participant only after importing the numerics: the estimator's first pose came
   3.6-4.4 s after its start in about one start in seven to one in three, 1.3-2.6 s otherwise;
   with this profile 24 of 24 starts took 1.4-2.1 s. The executables now create their
-  participant first, and no start measured since waited (0 of 119), but other processes (a
+  participant first, and no start measured since waited (0 of 129), but other processes (a
   driver, a restarted node) may still join at an unlucky moment. Announcing every 0.5 s bounds
   that wait; the cost is one small discovery message per participant every 0.5 s. The lease
   duration stays at Fast DDS's default (20 s). Nothing else (transports, discovery range) is
