@@ -84,6 +84,9 @@ def run_node(node_class: Union[type, str], args: Optional[List[str]] = None) -> 
     def interrupt(*_):
         raise KeyboardInterrupt
 
+    def flag(*_):
+        stop.append(True)
+
     signals = (signal.SIGINT, signal.SIGTERM)
     previous = [signal.signal(sig, interrupt) for sig in signals]
     node = executor = boot = None
@@ -101,7 +104,7 @@ def run_node(node_class: Union[type, str], args: Optional[List[str]] = None) -> 
         executor = make_executor()
         executor.add_node(node)
         for sig in signals:
-            signal.signal(sig, lambda *_: stop.append(True))
+            signal.signal(sig, flag)
         # spin_once with a timeout, not spin(): the loop sees a SIGINT-triggered shutdown
         # within 0.1 s whichever executor runs it.
         finished = getattr(node, 'finished', None)
@@ -113,6 +116,8 @@ def run_node(node_class: Union[type, str], args: Optional[List[str]] = None) -> 
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        for sig in signals:         # a second Ctrl-C must not interrupt the clean-up
+            signal.signal(sig, flag)
         if executor is not None:
             # Take the node out of the executor before destroying it: the events executor
             # holds the node's event handlers, and destroying one it still held once left a
