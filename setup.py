@@ -27,13 +27,13 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            'sim_ranges = uwb_relpose.node_main:sim_ranges',
-            'estimator = uwb_relpose.node_main:estimator',
-            'plan = uwb_relpose.plan:main',
-            'monitor = uwb_relpose.node_main:monitor',
-            'replay_ranges = uwb_relpose.node_main:replay_ranges',
-            'evaluate = uwb_relpose.evaluate:main',
-            'calibrate = uwb_relpose.calibrate:main',
+            'sim_ranges = uwb_relpose.ros.node_main:sim_ranges',
+            'estimator = uwb_relpose.ros.node_main:estimator',
+            'plan = uwb_relpose.tools.plan:main',
+            'monitor = uwb_relpose.ros.node_main:monitor',
+            'replay_ranges = uwb_relpose.ros.node_main:replay_ranges',
+            'evaluate = uwb_relpose.tools.evaluate:main',
+            'calibrate = uwb_relpose.tools.calibrate:main',
         ],
     },
 )

@@ -17,11 +17,12 @@ import time
 
 import numpy as np
 
-from uwb_relpose import geometry, Layout
-from uwb_relpose.batch import solve_trackers
-from uwb_relpose.model import predict_ranges
-from uwb_relpose.solver import estimate_pose, estimate_pose_batch
-from uwb_relpose.tracker import Tracker
+from uwb_relpose import Layout
+from uwb_relpose.core import geometry
+from uwb_relpose.core.model import predict_ranges
+from uwb_relpose.core.solver import estimate_pose, estimate_pose_batch
+from uwb_relpose.tracking.batch import solve_trackers
+from uwb_relpose.tracking.tracker import Tracker
 
 
 def layouts() -> dict:

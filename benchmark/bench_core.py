@@ -17,7 +17,7 @@ the same warm start, one Pose3 with RangeFactorWithTransform3D per range (tag of
 body-to-sensor transform, anchors held fixed), Levenberg-Marquardt with GTSAM's defaults.
 Without the wheel that section is skipped with a note.
 
-The solver's arithmetic runs in two compiled kernels (numba: uwb_relpose.lm_kernel and
+The solver's arithmetic runs in two compiled kernels (numba: uwb_relpose.kernels.lm and
 covariance_kernel). The LM is measured alone too (one problem, a batch serial and parallel),
 and both kernels' start-up in fresh processes: JIT compile on an empty cache, load from a warm
 cache, and a read-only install (the package on a read-only mount with no writable home, where
@@ -45,10 +45,12 @@ import scipy
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from uwb_relpose import (crlb_covariance, estimate_pose, estimate_pose_batch, geometry, Layout,
-                         lm_kernel, predict_ranges, ranges_and_jacobian, solver)
-from uwb_relpose.sim import Motion, MotionConfig, RangeSimulator
-from uwb_relpose.tracker import Tracker
+from uwb_relpose import (crlb_covariance, estimate_pose, estimate_pose_batch, Layout,
+                         predict_ranges, ranges_and_jacobian)
+from uwb_relpose.core import geometry, solver
+from uwb_relpose.data.sim import Motion, MotionConfig, RangeSimulator
+from uwb_relpose.kernels import lm as lm_kernel
+from uwb_relpose.tracking.tracker import Tracker
 
 try:                      # optional baseline: pip install gtsam (not a package dependency)
     import gtsam
@@ -358,7 +360,8 @@ KERNEL_STARTUP = """
 import sys, time
 t0 = time.perf_counter()
 import numpy as np
-from uwb_relpose import estimate_pose_batch, Layout, solver
+from uwb_relpose import estimate_pose_batch, Layout
+from uwb_relpose.core import solver
 t1 = time.perf_counter()
 solver.warm_up()
 t2 = time.perf_counter()

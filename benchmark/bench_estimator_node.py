@@ -42,9 +42,10 @@ from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: E402
 import rclpy  # noqa: E402
 from sensor_msgs.msg import Range  # noqa: E402
 
-from uwb_relpose import geometry, Layout  # noqa: E402
-from uwb_relpose import node_common as nc  # noqa: E402
-from uwb_relpose.model import predict_ranges  # noqa: E402
+from uwb_relpose import Layout  # noqa: E402
+from uwb_relpose.core import geometry  # noqa: E402
+from uwb_relpose.core.model import predict_ranges  # noqa: E402
+from uwb_relpose.ros import node_common as nc  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

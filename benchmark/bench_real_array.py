@@ -29,12 +29,13 @@ import time
 import numpy as np
 from scipy.stats import chi2
 
-from uwb_relpose import geometry, Layout
-from uwb_relpose.calibration import estimate_calibration
-from uwb_relpose.evaluate import on_wrong_twin
-from uwb_relpose.model import predict_ranges
-from uwb_relpose.sim import rpy_to_rotation
-from uwb_relpose.tracker import Tracker, TrackerConfig
+from uwb_relpose import Layout
+from uwb_relpose.core import geometry
+from uwb_relpose.core.model import predict_ranges
+from uwb_relpose.data.sim import rpy_to_rotation
+from uwb_relpose.tools.evaluate import on_wrong_twin
+from uwb_relpose.tracking.calibration import estimate_calibration
+from uwb_relpose.tracking.tracker import Tracker, TrackerConfig
 
 RADIUS = 0.32
 STATED_SIGMA = 0.086

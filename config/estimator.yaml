@@ -30,5 +30,5 @@ estimator:
     publish_unobservable: true     # publish epochs with an unobservable direction...
     unobservable_variance: 1.0e+6  # ...with this variance (m^2, rad^2) along it
     level_sigma: 0.05        # rad, 4-DOF without gravity: std of the level-robots assumption
-    calibration_file: ''     # optional per-link bias/sigma params file (uwb_relpose.calibrate)
+    calibration_file: ''     # optional per-link bias/sigma params file (uwb_relpose.tools.calibrate)
     diagnostics_period: 1.0  # s

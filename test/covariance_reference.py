@@ -2,7 +2,7 @@
 Reference covariance in numpy: what the compiled covariance kernel must reproduce.
 
 The solver computed its published covariance with these batched numpy operations before the
-kernel (uwb_relpose.covariance_kernel) replaced them; they stay here, in the tests only, as an
+kernel (uwb_relpose.kernels.covariance) replaced them; they stay here, in the tests only, as an
 independent statement of the same terms (the CRLB over the observable directions, the
 link-bias and tilt consider terms, the observed-information excess, the bound averaged over
 the estimate's sigma points and the orbit chart's bend), written with whole-array operations
@@ -13,11 +13,12 @@ from typing import Optional
 
 import numpy as np
 
-from uwb_relpose import geometry
-from uwb_relpose.covariance import WEAK_ROTATION_VARIANCE
-from uwb_relpose.covariance_kernel import ORBIT_MAX_TURN
-from uwb_relpose.crlb import AXIS_NAMES, describe_direction, UNOBSERVABLE_RCOND, UnobservableError
-from uwb_relpose.model import ranges_and_jacobian
+from uwb_relpose.core import geometry
+from uwb_relpose.core.covariance import WEAK_ROTATION_VARIANCE
+from uwb_relpose.core.crlb import (AXIS_NAMES, describe_direction, UNOBSERVABLE_RCOND,
+                                   UnobservableError)
+from uwb_relpose.core.model import ranges_and_jacobian
+from uwb_relpose.kernels.covariance import ORBIT_MAX_TURN
 
 
 def _reduce(h: np.ndarray, basis: np.ndarray) -> np.ndarray:

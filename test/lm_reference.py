@@ -11,12 +11,12 @@ from typing import Optional
 
 import numpy as np
 
-from uwb_relpose import geometry
-from uwb_relpose.lm_kernel import (FTOL, GTOL, LAMBDA_INIT, LAMBDA_MAX, MAX_ITERATIONS,
-                                   NEWTON_AFTER, ORBIT_MAX_STEP, STATUS_CONVERGED,
-                                   STATUS_MAX_ITER, STATUS_STALLED, STEP_TOL)
-from uwb_relpose.model import ranges_and_jacobian
-from uwb_relpose.solver import Priors
+from uwb_relpose.core import geometry
+from uwb_relpose.core.model import ranges_and_jacobian
+from uwb_relpose.core.solver import Priors
+from uwb_relpose.kernels.lm import (FTOL, GTOL, LAMBDA_INIT, LAMBDA_MAX, MAX_ITERATIONS,
+                                    NEWTON_AFTER, ORBIT_MAX_STEP, STATUS_CONVERGED,
+                                    STATUS_MAX_ITER, STATUS_STALLED, STEP_TOL)
 
 
 def _retract(t, c, full, center, straight):

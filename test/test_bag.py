@@ -8,11 +8,13 @@ import sys
 import numpy as np
 import pytest
 
-from uwb_relpose import bag, calibrate, evaluate, Layout, recording, sim_bag
-from uwb_relpose.layout_io import load_layout, save_layout
-from uwb_relpose.recording import (gravity_as_imu, PriorRecording, RangeRecording,
-                                   read_gravity_csv, read_prior_csv, read_ranges_csv,
-                                   RecordingError, write_ranges_csv)
+from uwb_relpose import Layout
+from uwb_relpose.data import bag, recording
+from uwb_relpose.data.layout_io import load_layout, save_layout
+from uwb_relpose.data.recording import (gravity_as_imu, PriorRecording, RangeRecording,
+                                        read_gravity_csv, read_prior_csv, read_ranges_csv,
+                                        RecordingError, write_ranges_csv)
+from uwb_relpose.tools import calibrate, convert, evaluate, sim_bag
 
 ROOT = Path(__file__).resolve().parents[1]
 LAYOUT_FILE = ROOT / 'config/layout.yaml'
@@ -237,12 +239,12 @@ def test_the_converter_goes_csv_to_bag_and_back_with_the_same_rows(tmp_path, cap
                      '7.000000001,5,0,1,0,0,0,1,1e12,1e12,0.18,1e12,1e12,1e12\n')
     grav = tmp_path / 'G.csv'
     grav.write_text('t,frame,gx,gy,gz\n7.0,host,0,0,1\n7.0,tracked,0,0.6,0.8\n')
-    code, out, err = run_cli(capsys, recording, 'to-bag', '--ranges', tmp_path / 'R.csv',
+    code, out, err = run_cli(capsys, convert, 'to-bag', '--ranges', tmp_path / 'R.csv',
                              '--imu', grav, '--prior', prior, '--out', tmp_path / 'b',
                              '--storage', 'mcap')
     assert code == 0, err
     (tmp_path / 'out').mkdir()
-    code, out, err = run_cli(capsys, recording, 'to-csv', '--bag', tmp_path / 'b', '--out-dir',
+    code, out, err = run_cli(capsys, convert, 'to-csv', '--bag', tmp_path / 'b', '--out-dir',
                              tmp_path / 'out')
     assert code == 0, err
     back = read_ranges_csv(tmp_path / 'out/ranges.csv')
@@ -256,10 +258,10 @@ def test_the_converter_goes_csv_to_bag_and_back_with_the_same_rows(tmp_path, cap
     a = evaluate.run_tracker(layout, ranges, prior=read_prior_csv(prior))
     b = evaluate.run_tracker(layout, back, prior=p)
     assert np.array_equal(a.position, b.position)
-    code, out, err = run_cli(capsys, recording, 'to-bag', '--ranges', tmp_path / 'R.csv',
+    code, out, err = run_cli(capsys, convert, 'to-bag', '--ranges', tmp_path / 'R.csv',
                              '--out', tmp_path / 'b')
     assert code == 2 and 'already exists' in err
-    code, out, err = run_cli(capsys, recording, 'to-csv', '--bag', tmp_path / 'b', '--out-dir',
+    code, out, err = run_cli(capsys, convert, 'to-csv', '--bag', tmp_path / 'b', '--out-dir',
                              tmp_path / 'out')
     assert code == 2 and 'already exists' in err
 
@@ -340,7 +342,7 @@ def test_gravity_rows_become_the_imu_messages_replay_publishes(tmp_path):
 def test_reading_a_bag_and_evaluating_it_does_not_import_rclpy(sim_session):
     import subprocess
     code = ('import sys; from uwb_relpose import bag, evaluate; '
-            'from uwb_relpose.layout_io import load_layout; '
+            'from uwb_relpose.data.layout_io import load_layout; '
             f's = bag.read_bag({str(sim_session / "bag")!r}); '
             f'ev = evaluate.run_tracker(load_layout({str(LAYOUT_FILE)!r}), s.ranges); '
             'assert len(ev) > 0; '

@@ -3,11 +3,12 @@
 import numpy as np
 import pytest
 
-from uwb_relpose import batch
-from uwb_relpose import estimate_pose, geometry, Layout
-from uwb_relpose.batch import estimate_pose_list, solve_trackers
-from uwb_relpose.model import predict_ranges
-from uwb_relpose.tracker import Tracker, TrackerConfig
+from uwb_relpose import estimate_pose, Layout
+from uwb_relpose.core import geometry
+from uwb_relpose.core.model import predict_ranges
+from uwb_relpose.tracking import batch
+from uwb_relpose.tracking.batch import estimate_pose_list, solve_trackers
+from uwb_relpose.tracking.tracker import Tracker, TrackerConfig
 
 PAPER = Layout.regular(2.5, 2.5)
 ROBOTS = ('r1', 'r2', 'r3')

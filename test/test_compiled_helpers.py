@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from uwb_relpose import geometry, lm_kernel, twins
-from uwb_relpose.crlb import AXIS_NAMES, describe_direction
-from uwb_relpose.tracker import RunningMedian
+from uwb_relpose.core import geometry, twins
+from uwb_relpose.core.crlb import AXIS_NAMES, describe_direction
+from uwb_relpose.kernels import lm as lm_kernel
+from uwb_relpose.tracking.tracker import RunningMedian
 
 
 def test_prepare_ranges_splits_present_and_missing_pairs_and_counts_bad_values():

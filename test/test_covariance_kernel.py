@@ -5,9 +5,11 @@ import zlib
 import numpy as np
 import pytest
 
-from uwb_relpose import covariance_kernel, geometry, Layout, lm_kernel, solver
-from uwb_relpose.covariance import _pose_covariance
-from uwb_relpose.model import ranges_and_jacobian
+from uwb_relpose import Layout
+from uwb_relpose.core import geometry, solver
+from uwb_relpose.core.covariance import _pose_covariance
+from uwb_relpose.core.model import ranges_and_jacobian
+from uwb_relpose.kernels import covariance as covariance_kernel, lm as lm_kernel
 
 import covariance_reference  # noqa: I100 (the tests' own modules, after the package's)
 import lm_reference
@@ -310,7 +312,7 @@ def test_a_pose_at_the_host_centre_gets_a_covariance_not_an_error():
 
 
 def test_empty_lists_behave_as_a_list_of_lists():
-    from uwb_relpose.covariance import EmptyLists
+    from uwb_relpose.core.covariance import EmptyLists
     texts = EmptyLists(3)
     assert len(texts) == 3 and texts == [[], [], []]
     texts[1].append('a')                 # a read list persists

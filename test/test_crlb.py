@@ -9,9 +9,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from uwb_relpose import (crlb_covariance, crlb_covariance_4dof, estimate_pose_batch,
-                         fisher_information, geometry, Layout, orientation_error_approx,
+                         fisher_information, Layout, orientation_error_approx,
                          position_error_approx, predict_ranges, smallest_singular_value,
                          UnobservableError)
+from uwb_relpose.core import geometry
 
 SIGMA = 0.05           # the paper's range noise (section IV)
 # Facing: the body z axis (the tag triangle's normal) points back at the host from (10, 0, 1),

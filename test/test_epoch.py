@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from uwb_relpose import Layout
-from uwb_relpose.epoch import RangeBuffer, REJECT_REASONS
+from uwb_relpose.tracking.epoch import RangeBuffer, REJECT_REASONS
 
 
 @pytest.fixture
@@ -93,8 +93,8 @@ def test_epoch_stamp_is_the_mean_measurement_time(buf):
 
 def burst_stamps(lost, bursts=4):
     """Feed `bursts` bursts of ranges (the pairs `lost` missing from burst 1) to all_pairs."""
-    from uwb_relpose.model import predict_ranges
-    from uwb_relpose.tracker import Tracker
+    from uwb_relpose.core.model import predict_ranges
+    from uwb_relpose.tracking.tracker import Tracker
     layout = Layout.regular(2.5, 2.5)
     tr = Tracker(layout)
     d = predict_ranges(layout.tags, layout.anchors, np.array([8.0, 1.0, 1.0]), np.eye(3))
@@ -130,8 +130,8 @@ def test_ranges_lost_at_the_start_of_a_burst_do_not_leave_epochs_straddling(lost
 
 def test_spread_ranging_is_never_cut_as_a_burst():
     # Every range with its own stamp (pairs ranged one after another): complete epochs only.
-    from uwb_relpose.model import predict_ranges
-    from uwb_relpose.tracker import Tracker
+    from uwb_relpose.core.model import predict_ranges
+    from uwb_relpose.tracking.tracker import Tracker
     layout = Layout.regular(2.5, 2.5)
     tr = Tracker(layout)
     d = predict_ranges(layout.tags, layout.anchors, np.array([8.0, 1.0, 1.0]), np.eye(3))
@@ -147,8 +147,8 @@ def test_spread_ranging_is_never_cut_as_a_burst():
 
 
 def test_an_epoch_cut_short_uses_only_its_own_cycle():
-    from uwb_relpose.model import predict_ranges
-    from uwb_relpose.tracker import Tracker
+    from uwb_relpose.core.model import predict_ranges
+    from uwb_relpose.tracking.tracker import Tracker
     layout = Layout.regular(2.5, 2.5)
     tr = Tracker(layout)
     d = predict_ranges(layout.tags, layout.anchors, np.array([8.0, 1.0, 1.0]), np.eye(3))

@@ -5,9 +5,9 @@ from pathlib import Path
 import pytest
 
 from uwb_relpose import Layout
-from uwb_relpose.fleet import fleet_from_parameters
-from uwb_relpose.layout import LayoutError
-from uwb_relpose.layout_io import parameters_from_yaml
+from uwb_relpose.core.layout import LayoutError
+from uwb_relpose.data.layout_io import parameters_from_yaml
+from uwb_relpose.tracking.fleet import fleet_from_parameters
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = Layout.regular(2.5, 2.5).to_parameters()

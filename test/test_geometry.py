@@ -1,4 +1,4 @@
-"""Rotation algebra and simplex geometry (uwb_relpose.geometry)."""
+"""Rotation algebra and simplex geometry (uwb_relpose.core.geometry)."""
 
 from itertools import combinations
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from uwb_relpose import geometry
+from uwb_relpose.core import geometry
 
 # Exact-arithmetic identities are checked to 1e-12: a few dozen rounding errors of 1e-16 on
 # O(1) quantities, with a wide margin.

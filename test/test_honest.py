@@ -8,9 +8,10 @@ half-space defects.
 import numpy as np
 import pytest
 
-from uwb_relpose import estimate_pose, geometry, Layout
-from uwb_relpose.model import predict_ranges
-from uwb_relpose.tracker import Tracker, TrackerConfig
+from uwb_relpose import estimate_pose, Layout
+from uwb_relpose.core import geometry
+from uwb_relpose.core.model import predict_ranges
+from uwb_relpose.tracking.tracker import Tracker, TrackerConfig
 
 from test_realdata import coplanar_layout, hexagon_layout, UP  # noqa: I100 (the test dir)
 
@@ -46,7 +47,7 @@ def test_link_bias_consider_term_makes_the_covariance_match_biased_errors():
 
 
 def test_calibration_replaces_the_default_bias_sigma_by_each_links_standard_error():
-    from uwb_relpose.calibration import LinkCalibration
+    from uwb_relpose.tracking.calibration import LinkCalibration
     layout = Layout.regular(2.5, 2.5)
     se = np.full((3, 4), 0.004)
     se[0, 0] = np.nan                                  # that link was not calibrated

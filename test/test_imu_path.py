@@ -5,9 +5,10 @@ import os
 import numpy as np
 import pytest
 
-from uwb_relpose import evaluate, Layout
-from uwb_relpose.recording import ImuRecording, RangeRecording
-from uwb_relpose.tracker import Tracker, TrackerConfig
+from uwb_relpose import Layout
+from uwb_relpose.data.recording import ImuRecording, RangeRecording
+from uwb_relpose.tools import evaluate
+from uwb_relpose.tracking.tracker import Tracker, TrackerConfig
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 LAYOUT = Layout.regular(2.5, 2.5)
@@ -32,7 +33,7 @@ SEQUENCE = [
 def imu_message(robot, orientation, acceleration, stamp):
     """Return the sensor_msgs/Imu a driver would send for one SEQUENCE entry."""
     from sensor_msgs.msg import Imu
-    from uwb_relpose import node_common as nc
+    from uwb_relpose.ros import node_common as nc
     msg = Imu()
     nc.from_nanoseconds(msg.header.stamp, stamp)
     msg.header.frame_id = robot
@@ -48,7 +49,7 @@ def imu_message(robot, orientation, acceleration, stamp):
 
 def test_the_node_and_the_offline_path_give_the_same_up_vectors(ros):
     from rclpy.parameter import Parameter
-    from uwb_relpose.estimator_node import EstimatorNode
+    from uwb_relpose.ros.estimator_node import EstimatorNode
 
     over = [Parameter(k, value=v) for k, v in LAYOUT.to_parameters().items()]
     over.append(Parameter('imu_lowpass', value=0.3))

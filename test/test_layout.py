@@ -1,10 +1,11 @@
-"""Layout construction and validation (uwb_relpose.layout, layout_io)."""
+"""Layout construction and validation (uwb_relpose.core.layout, layout_io)."""
 
 import numpy as np
 import pytest
 
-from uwb_relpose import estimate_pose, geometry, Layout, LayoutError, predict_ranges
-from uwb_relpose.layout_io import layout_from_parameters, load_layout, save_layout
+from uwb_relpose import estimate_pose, Layout, LayoutError, predict_ranges
+from uwb_relpose.core import geometry
+from uwb_relpose.data.layout_io import layout_from_parameters, load_layout, save_layout
 
 TAGS = geometry.regular_triangle(1.0).tolist()
 ANCHORS = geometry.regular_tetrahedron(2.0).tolist()

@@ -6,8 +6,10 @@ import zlib
 import numpy as np
 import pytest
 
-from uwb_relpose import geometry, Layout, lm_kernel, solver
-from uwb_relpose.model import predict_ranges, ranges_and_jacobian
+from uwb_relpose import Layout
+from uwb_relpose.core import geometry, solver
+from uwb_relpose.core.model import predict_ranges, ranges_and_jacobian
+from uwb_relpose.kernels import lm as lm_kernel
 
 import lm_reference  # noqa: I100 (the tests' own module, after the package's)
 
@@ -343,9 +345,11 @@ def test_warm_up_leaves_the_serial_kernel_compiled_for_the_two_signatures_calls_
     assert len(lm_kernel._lm_range.signatures) == 2
     # solver.warm_up readies every compiled function a node calls, each with one signature.
     solver.warm_up()
-    from uwb_relpose import covariance_kernel, geometry
+    from uwb_relpose.core import geometry
+    from uwb_relpose.kernels import covariance as covariance_kernel
     geometry.so3_log(geometry.so3_exp(np.ones((4, 2, 3))))
-    from uwb_relpose import epoch, twins
+    from uwb_relpose.core import twins
+    from uwb_relpose.tracking import epoch
     for fn in (lm_kernel._exp_batch, lm_kernel._log_batch, lm_kernel._rotation_checks,
                lm_kernel._curvature_batch, covariance_kernel._epoch_range,
                lm_kernel._start_checks, lm_kernel._prepare_ranges, lm_kernel._in_metres,

@@ -3,13 +3,14 @@
 import numpy as np
 import pytest
 
-from uwb_relpose import estimate_pose, geometry, Layout
+from uwb_relpose import estimate_pose, Layout
+from uwb_relpose.core import geometry
 
 pytest.importorskip('visualization_msgs')       # the message wheels (or a sourced ROS 2)
-from uwb_relpose.markers import (anchor_marker, ellipsoid_axes, marker_stamp,  # noqa: E402
-                                 robot_markers, TWIN_COLOR)
-from uwb_relpose.model import predict_ranges  # noqa: E402
-from uwb_relpose.tf_pose import pose_transform  # noqa: E402
+from uwb_relpose.core.model import predict_ranges  # noqa: E402
+from uwb_relpose.ros.markers import (anchor_marker, ellipsoid_axes, marker_stamp,  # noqa: E402
+                                     robot_markers, TWIN_COLOR)
+from uwb_relpose.ros.tf_pose import pose_transform  # noqa: E402
 from visualization_msgs.msg import Marker  # noqa: E402
 
 PAPER = Layout.regular(2.5, 2.5)

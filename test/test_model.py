@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from uwb_relpose import geometry, Layout, predict_ranges, ranges_and_jacobian
+from uwb_relpose import Layout, predict_ranges, ranges_and_jacobian
+from uwb_relpose.core import geometry
 
 # Central differences with step H: truncation error ~ H^2 |f'''| / 6 ~ 1e-12 (|f'''| is O(1)
 # per m^-2 at these lever arms), rounding ~ eps |f| / H ~ 2e-16 * 30 m / 1e-6 ~ 6e-9. The

@@ -1,4 +1,4 @@
-"""The monitor's summary line (uwb_relpose.monitor_node.summary_line)."""
+"""The monitor's summary line (uwb_relpose.ros.monitor_node.summary_line)."""
 
 import re
 
@@ -6,7 +6,7 @@ import numpy as np
 
 import ros_helpers  # noqa: F401 (first: the network-safe env, and a skip without rclpy)
 
-from uwb_relpose.monitor_node import summary_line  # noqa: I100
+from uwb_relpose.ros.monitor_node import summary_line  # noqa: I100
 
 
 def _figures(line: str) -> dict:

@@ -13,11 +13,12 @@ from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Range
 
-from uwb_relpose import crlb_covariance, estimate_pose, geometry, Layout
-from uwb_relpose import node_common as nc
-from uwb_relpose.estimator_node import EstimatorNode, TRACKER_PARAMETERS
-from uwb_relpose.model import predict_ranges
-from uwb_relpose.tracker import TrackerConfig
+from uwb_relpose import crlb_covariance, estimate_pose, Layout
+from uwb_relpose.core import geometry
+from uwb_relpose.core.model import predict_ranges
+from uwb_relpose.ros import node_common as nc
+from uwb_relpose.ros.estimator_node import EstimatorNode, TRACKER_PARAMETERS
+from uwb_relpose.tracking.tracker import TrackerConfig
 from visualization_msgs.msg import Marker, MarkerArray
 
 PAPER = Layout.regular(2.5, 2.5)

@@ -11,8 +11,8 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Range
 
 from uwb_relpose import estimate_pose, Layout
-from uwb_relpose import node_common as nc
-from uwb_relpose.estimator_node import EstimatorNode
+from uwb_relpose.ros import node_common as nc
+from uwb_relpose.ros.estimator_node import EstimatorNode
 
 LAYOUT = Layout.regular(2.5, 2.5)
 TRUE_POS = np.array([9.0, 3.0, 1.5])

@@ -1,4 +1,4 @@
-"""The executables' start: participant first (uwb_relpose.node_main), a lazy package namespace."""
+"""The executables' start: participant first (ros.node_main), a lazy package namespace."""
 
 from pathlib import Path
 import subprocess
@@ -9,7 +9,7 @@ import pytest
 import ros_helpers  # noqa: F401 (first: the network-safe env, and a skip without rclpy)
 
 import uwb_relpose  # noqa: I100
-from uwb_relpose import node_main
+from uwb_relpose.ros import node_main
 
 HEAVY = ('numpy', 'scipy', 'numba')
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,7 +27,7 @@ def _modules_after(statement: str) -> set:
 def test_the_entry_module_imports_no_numerics_before_the_participant_exists():
     # Everything node_main imports comes before the node, so before the DDS participant: a
     # numpy/scipy/numba import here would delay the participant by up to a second again.
-    assert _modules_after('import uwb_relpose.node_main') == set()
+    assert _modules_after('import uwb_relpose.ros.node_main') == set()
     assert _modules_after('import uwb_relpose') == set()
     # The check itself can see an import: the lazy names do load the numerics.
     assert _modules_after('from uwb_relpose import estimate_pose') == set(HEAVY)
@@ -38,7 +38,7 @@ def test_every_public_name_resolves_lazily_and_unknown_names_fail_as_usual():
         value = getattr(uwb_relpose, name)
         assert getattr(value, '__name__', name) == name
         assert name in dir(uwb_relpose)
-    from uwb_relpose import solver
+    from uwb_relpose.core import solver
     assert uwb_relpose.estimate_pose is solver.estimate_pose
     with pytest.raises(AttributeError, match='no_such_name'):
         uwb_relpose.no_such_name  # noqa: B018
@@ -54,7 +54,7 @@ def test_each_executable_runs_the_node_class_of_its_name_through_node_main(exe, 
     assert ran == [(node_main.NODES[exe], ['--ros-args'])]
     assert node_main.load_class(node_main.NODES[exe]).NODE_NAME == exe
     setup = (ROOT / 'setup.py').read_text()
-    assert f"'{exe} = uwb_relpose.node_main:{exe}'" in setup
+    assert f"'{exe} = uwb_relpose.ros.node_main:{exe}'" in setup
 
 
 def test_a_signal_during_a_long_start_up_ends_the_node_at_once_and_cleanly():
@@ -64,7 +64,7 @@ def test_a_signal_during_a_long_start_up_ends_the_node_at_once_and_cleanly():
     code = """if True:
         import os, signal, time
         from rclpy.node import Node
-        from uwb_relpose import node_main
+        from uwb_relpose.ros import node_main
         built = []
 
         class SlowStart(Node):

@@ -12,11 +12,12 @@ from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Range
 
-from uwb_relpose import geometry, Layout
-from uwb_relpose import node_common as nc
-from uwb_relpose.estimator_node import EstimatorNode
-from uwb_relpose.model import predict_ranges
-from uwb_relpose.sim_ranges_node import SimRangesNode
+from uwb_relpose import Layout
+from uwb_relpose.core import geometry
+from uwb_relpose.core.model import predict_ranges
+from uwb_relpose.ros import node_common as nc
+from uwb_relpose.ros.estimator_node import EstimatorNode
+from uwb_relpose.ros.sim_ranges_node import SimRangesNode
 
 LAYOUT = Layout.regular(2.5, 2.5)
 TRUE_POS = np.array([9.0, 3.0, 1.5])

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from uwb_relpose import Layout
-from uwb_relpose.layout_io import load_layout, parameters_from_yaml
+from uwb_relpose.data.layout_io import load_layout, parameters_from_yaml
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,7 +54,7 @@ def test_node_params_files_have_their_node_section(name, node):
 
 
 def test_estimator_params_file_matches_the_tracker_defaults():
-    from uwb_relpose.tracker import TrackerConfig
+    from uwb_relpose.tracking.tracker import TrackerConfig
     params = parameters_from_yaml(ROOT / 'config/estimator.yaml')
     defaults = TrackerConfig()
     for field in ('range_sigma', 'max_range_age', 'loss', 'gate_sigma', 'half_space',

@@ -7,8 +7,8 @@ import pytest
 
 from ros_helpers import DOMAIN_ID  # noqa: F401 (network-safe environment before rclpy starts)
 
-from uwb_relpose import node_common as nc  # noqa: I100
-from uwb_relpose.layout_io import parameters_from_yaml
+from uwb_relpose.data.layout_io import parameters_from_yaml
+from uwb_relpose.ros import node_common as nc  # noqa: I100
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location('param_docs', ROOT / 'tools' / 'param_docs.py')
@@ -48,7 +48,7 @@ def test_every_documented_node_has_its_parameters_and_descriptions(tables):
         assert not missing, f'{exe}: parameters without a description: {missing}'
     estimator = {r['name']: r for r in tables['estimator']}
     # Spot checks against the single source of the tracker defaults.
-    from uwb_relpose.tracker import TrackerConfig
+    from uwb_relpose.tracking.tracker import TrackerConfig
     defaults = TrackerConfig()
     for name in ('max_range_age', 'dof', 'link_bias_sigma', 'unobservable_variance'):
         assert estimator[name]['default'] == getattr(defaults, name), name

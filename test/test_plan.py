@@ -1,4 +1,4 @@
-"""Tests of the deployment planner: uwb_relpose.deploy (numerics) and uwb_relpose.plan (CLI)."""
+"""Tests of the deployment planner: tools.deploy (numerics) and tools.plan (its command line)."""
 
 import csv
 import json
@@ -12,9 +12,11 @@ from conftest import reference_crlb, reference_jacobian, reference_ranges, rodri
 import numpy as np
 import pytest
 
-from uwb_relpose import crlb_covariance, deploy, geometry, Layout, plan
-from uwb_relpose.crlb import crlb_errors
-from uwb_relpose.layout_io import load_layout, save_layout
+from uwb_relpose import crlb_covariance, Layout
+from uwb_relpose.core import geometry
+from uwb_relpose.core.crlb import crlb_errors
+from uwb_relpose.data.layout_io import load_layout, save_layout
+from uwb_relpose.tools import deploy, plan
 
 REPO = Path(__file__).resolve().parents[1]
 # A small pose set (3 azimuths x 2 altitudes x 4 level yaws = 24 poses) keeps the Monte Carlo
@@ -463,7 +465,7 @@ def test_help_says_sizes_are_edges_of_regular_simplices(capsys):
 def test_module_runs_as_a_program_without_traceback(tmp_path):
     layout_path = tmp_path / 'layout.yaml'
     save_layout(Layout.regular(2.0, 2.0), layout_path)
-    env_cmd = [sys.executable, '-m', 'uwb_relpose.plan', 'bound', '--layout']
+    env_cmd = [sys.executable, '-m', 'uwb_relpose.tools.plan', 'bound', '--layout']
     ok = subprocess.run(env_cmd + [str(layout_path), '--pose', '8', '0', '1'], cwd=REPO,
                         capture_output=True, text=True, timeout=60)
     assert ok.returncode == 0, ok.stderr

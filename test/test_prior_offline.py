@@ -5,13 +5,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uwb_relpose import evaluate, Layout
-from uwb_relpose.layout_io import save_layout
-from uwb_relpose.recording import (PriorRecording, RangeRecording, read_prior_csv,
-                                   RecordingError, UNKNOWN_VARIANCE, write_prior_csv,
-                                   write_ranges_csv)
-from uwb_relpose.sim import RangeSimulator, rpy_to_rotation
-from uwb_relpose.tracker import TrackerConfig
+from uwb_relpose import Layout
+from uwb_relpose.data.layout_io import save_layout
+from uwb_relpose.data.recording import (PriorRecording, RangeRecording, read_prior_csv,
+                                        RecordingError, UNKNOWN_VARIANCE, write_prior_csv,
+                                        write_ranges_csv)
+from uwb_relpose.data.sim import RangeSimulator, rpy_to_rotation
+from uwb_relpose.tools import evaluate
+from uwb_relpose.tracking.tracker import TrackerConfig
 
 HEADER = 't,x,y,z,qx,qy,qz,qw,var_x,var_y,var_z,var_rx,var_ry,var_rz\n'
 # Four anchors in one plane (z = 0): every pose has a mirror twin at -z with the same ranges.

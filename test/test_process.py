@@ -19,9 +19,8 @@ from ros_helpers import DOMAIN_ID, RosSession, stop_process
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped  # noqa: I100
 from scipy.stats import chi2
 
-from uwb_relpose import geometry
-from uwb_relpose import node_common as nc
-from uwb_relpose import node_main as nm
+from uwb_relpose.core import geometry
+from uwb_relpose.ros import node_common as nc, node_main as nm
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.skipif(shutil.which('colcon') is None, reason='colcon not installed')

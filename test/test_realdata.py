@@ -3,11 +3,12 @@
 import numpy as np
 import pytest
 
-from uwb_relpose import crlb_covariance, estimate_pose, fisher_information, geometry, Layout
-from uwb_relpose.model import predict_ranges
-from uwb_relpose.sim import RangeSimulator
-from uwb_relpose.solver import make_priors
-from uwb_relpose.tracker import Tracker, TrackerConfig
+from uwb_relpose import crlb_covariance, estimate_pose, fisher_information, Layout
+from uwb_relpose.core import geometry
+from uwb_relpose.core.model import predict_ranges
+from uwb_relpose.core.solver import make_priors
+from uwb_relpose.data.sim import RangeSimulator
+from uwb_relpose.tracking.tracker import Tracker, TrackerConfig
 
 UP = np.array([0.0, 0.0, 1.0])
 

@@ -11,16 +11,18 @@ import numpy as np
 from numpy.typing import ArrayLike
 import pytest
 
-from uwb_relpose import calibrate, evaluate, geometry, Layout
-from uwb_relpose.calibration import LinkCalibration
-from uwb_relpose.layout import LayoutError
-from uwb_relpose.layout_io import load_layout, parameters_from_yaml, save_layout
-from uwb_relpose.recording import (
-    constant_truth, interpolate_truth, read_gravity_csv, read_ranges_csv, read_truth_csv,
-    RecordingError, STANDARD_GRAVITY, TruthRecording, write_gravity_csv, write_ranges_csv,
-    write_truth_csv)
-from uwb_relpose.sim import gravity_up, Motion, MotionConfig, RangeSimulator
-from uwb_relpose.tracker import Tracker, TrackerConfig
+from uwb_relpose import Layout
+from uwb_relpose.core import geometry
+from uwb_relpose.core.layout import LayoutError
+from uwb_relpose.data.layout_io import load_layout, parameters_from_yaml, save_layout
+from uwb_relpose.data.recording import (constant_truth, interpolate_truth, read_gravity_csv,
+                                        read_ranges_csv, read_truth_csv, RecordingError,
+                                        STANDARD_GRAVITY, TruthRecording, write_gravity_csv,
+                                        write_ranges_csv, write_truth_csv)
+from uwb_relpose.data.sim import gravity_up, Motion, MotionConfig, RangeSimulator
+from uwb_relpose.tools import calibrate, evaluate
+from uwb_relpose.tracking.calibration import LinkCalibration
+from uwb_relpose.tracking.tracker import Tracker, TrackerConfig
 
 # doc/design.md network safety, before any test imports rclpy (ros_helpers sets it too).
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
@@ -442,7 +444,7 @@ def test_writers_round_trip_exact_stamps_and_values(tmp_path):
 
 def make_replay(ros, **params):
     from rclpy.parameter import Parameter
-    from uwb_relpose.replay_ranges_node import ReplayRangesNode
+    from uwb_relpose.ros.replay_ranges_node import ReplayRangesNode
     over = [Parameter(k, value=str(v) if isinstance(v, Path) else v) for k, v in params.items()]
     return ros.add(ReplayRangesNode(context=ros.context, parameter_overrides=over))
 
@@ -453,9 +455,9 @@ def test_replay_into_the_estimator_node_gives_the_offline_poses(tmp_path, ros):
     from rclpy.parameter import Parameter
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Imu
-    from uwb_relpose import node_common as nc
-    from uwb_relpose.estimator_node import EstimatorNode
-    from uwb_relpose.sim import rpy_to_rotation
+    from uwb_relpose.ros import node_common as nc
+    from uwb_relpose.ros.estimator_node import EstimatorNode
+    from uwb_relpose.data.sim import rpy_to_rotation
 
     # DDS does not order the IMU topics against uwb/ranges, so which gravity sample is the
     # latest at a solve depends on arrival order (a loaded machine once gave 3.7 mm). Made
@@ -534,7 +536,7 @@ def test_replay_publishes_ranges_and_gravity_restamped_at_the_file_pace(tmp_path
     from rclpy.node import Node
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Imu, Range
-    from uwb_relpose import node_common as nc
+    from uwb_relpose.ros import node_common as nc
 
     ranges, imu = tmp_path / 'R.csv', tmp_path / 'G.csv'
     ranges.write_text('t,tag_id,anchor_id,range,sigma\n50.0,t0,a0,10.0,0.1\n'
@@ -572,7 +574,7 @@ def test_replay_loops_with_increasing_stamps(tmp_path, ros):
     from rclpy.node import Node
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Range
-    from uwb_relpose import node_common as nc
+    from uwb_relpose.ros import node_common as nc
 
     ranges = tmp_path / 'R.csv'
     ranges.write_text('t,tag_id,anchor_id,range\n0.0,t0,a0,10.0\n0.1,t0,a0,10.1\n')
@@ -588,7 +590,7 @@ def test_replay_loops_with_increasing_stamps(tmp_path, ros):
 
 
 def test_replay_node_refuses_a_bad_file_at_startup_in_one_line(tmp_path, ros):
-    from uwb_relpose import node_common as nc
+    from uwb_relpose.ros import node_common as nc
     path = tmp_path / 'R.csv'
     path.write_text('0.0,t0,a0,10.0\n')
     with pytest.raises(nc.StartupError, match='R.csv:1: missing header'):
@@ -607,7 +609,7 @@ def test_replay_executable_exits_0_at_the_end_of_file_and_2_on_a_bad_file(tmp_pa
     env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID + 5),
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
                PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
-    cmd = [sys.executable, '-m', 'uwb_relpose.replay_ranges_node', '--ros-args', '-p']
+    cmd = [sys.executable, '-m', 'uwb_relpose.ros.replay_ranges_node', '--ros-args', '-p']
     t0 = time.monotonic()
     out = subprocess.run(cmd + [f'ranges_file:={ranges}'], env=env, capture_output=True,
                          text=True, timeout=30)
@@ -623,7 +625,7 @@ def test_replay_executable_exits_0_at_the_end_of_file_and_2_on_a_bad_file(tmp_pa
 
 
 def test_a_calibration_file_with_a_non_number_is_refused_in_one_line(tmp_path):
-    from uwb_relpose.calibration import load_calibration_file
+    from uwb_relpose.tracking.calibration import load_calibration_file
     bad = tmp_path / 'cal.yaml'
     bad.write_text("/**:\n  ros__parameters:\n    link_ids: ['t0:a0']\n"
                    '    link_biases: [abc]\n    link_sigmas: [0.1]\n')
@@ -635,7 +637,7 @@ def test_a_calibration_file_with_a_non_number_is_refused_in_one_line(tmp_path):
 def test_replay_publishes_the_prior_file_on_uwb_prior_in_the_host_frame(tmp_path, ros):
     from geometry_msgs.msg import PoseWithCovarianceStamped
     from rclpy.node import Node
-    from uwb_relpose import node_common as nc
+    from uwb_relpose.ros import node_common as nc
 
     ranges, prior = tmp_path / 'R.csv', tmp_path / 'P.csv'
     ranges.write_text('t,tag_id,anchor_id,range\n20.0,t0,a0,10.0\n20.1,t0,a1,10.0\n')

@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from uwb_relpose import (crlb_covariance, crlb_covariance_4dof, estimate_pose,
-                         estimate_pose_batch, geometry, Layout, lm_kernel, multilaterate,
-                         predict_ranges)
+from uwb_relpose import (crlb_covariance, crlb_covariance_4dof, estimate_pose, estimate_pose_batch,
+                         Layout, multilaterate, predict_ranges)
+from uwb_relpose.core import geometry
+from uwb_relpose.kernels import lm as lm_kernel
 
 SIGMA = 0.05
 # Noise-free ranges have an exact zero-cost solution; Gauss-Newton converges quadratically on a
@@ -453,7 +454,7 @@ def test_flat_tag_mirror_in_closed_form_is_the_fit_of_the_mirrored_tags():
     layout = Layout([f't{i}' for i in range(6)], hexa, [f'a{i}' for i in range(5)],
                     np.array([[0, 0, 0.2], [1, 0, 0.2], [0, 1, 0.2], [1, 1, 0.2], [2, 1, 0.2]]))
     pos, rot = _poses(40, 8)
-    from uwb_relpose.starts import _mirror_pose
+    from uwb_relpose.core.starts import _mirror_pose
     t_m, c_m = _mirror_pose(layout, pos, rot, lm_kernel.FREE_6DOF, None)
     normal, centroid = layout.anchor_plane()
     host = pos[:, None] + np.einsum('kab,mb->kma', rot, layout.tags)

@@ -69,10 +69,10 @@ twin (doc/design.md, twin policy).
 
 def node_classes() -> dict:
     """Return {executable: node class} for the documented nodes."""
-    from uwb_relpose.estimator_node import EstimatorNode
-    from uwb_relpose.monitor_node import MonitorNode
-    from uwb_relpose.replay_ranges_node import ReplayRangesNode
-    from uwb_relpose.sim_ranges_node import SimRangesNode
+    from uwb_relpose.ros.estimator_node import EstimatorNode
+    from uwb_relpose.ros.monitor_node import MonitorNode
+    from uwb_relpose.ros.replay_ranges_node import ReplayRangesNode
+    from uwb_relpose.ros.sim_ranges_node import SimRangesNode
     return {'estimator': EstimatorNode, 'sim_ranges': SimRangesNode,
             'replay_ranges': ReplayRangesNode, 'monitor': MonitorNode}
 

@@ -1,0 +1,1 @@
+"""The maths of one epoch: layout, range model, CRLB, priors, solver, covariance, twins."""

@@ -1,0 +1,1 @@
+"""Recorded sessions (CSV files, rosbag2) and the range simulator."""

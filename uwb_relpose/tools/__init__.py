@@ -1,0 +1,1 @@
+"""The offline command lines: evaluate, calibrate, plan, sim_bag, convert."""

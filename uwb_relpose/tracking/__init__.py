@@ -1,0 +1,1 @@
+"""Range intake and tracking over time: epochs, the Tracker, fleets, link calibration."""

@@ -1,0 +1,243 @@
+"""
+Range intake for the estimator: validation, rejection counting and epoch assembly (pure).
+
+The estimator node converts each sensor_msgs/Range into plain values and hands them here, so
+the whole policy (what is rejected and why, when an epoch is complete, what is stale) is
+testable without ROS.
+"""
+
+from collections import Counter
+from dataclasses import dataclass
+import math
+from typing import Optional
+
+import numpy as np
+
+from uwb_relpose.core.layout import Layout
+from uwb_relpose.kernels.lm import _jit
+from uwb_relpose.tracking.calibration import LinkCalibration
+
+_NEVER = np.iinfo(np.int64).min
+MIN_VARIANCE = 1e-8          # m^2: (0.1 mm)^2, the smallest range_sigma accepted too
+
+REJECT_REASONS = (
+    'malformed_frame_id', 'unknown_tag', 'unknown_anchor', 'nan_range', 'inf_range',
+    'negative_range', 'out_of_interval', 'bad_interval', 'bad_variance', 'future_stamp',
+    'stamp_backwards',
+)
+
+
+@_jit()
+def _take(rng, stamp, fresh, any_young, oldest, fresh_only, out):
+    """
+    Write the usable ranges into out (NaN elsewhere) and clear fresh; return their figures.
+
+    Usable: stored (finite), stamped at or after oldest (if any_young) and, with fresh_only,
+    new since the last take. Returns (usable, stored, oldest usable stamp, newest usable
+    stamp, sum of the usable stamps' offsets from the oldest).
+    """
+    m, n = rng.shape
+    n_ok = stored = 0
+    lo = hi = 0
+    for i in range(m):
+        for j in range(n):
+            r = rng[i, j]
+            ok = math.isfinite(r)
+            stored += 1 if ok else 0
+            ok = ok and any_young and stamp[i, j] >= oldest and (fresh[i, j] or not fresh_only)
+            out[i, j] = r if ok else math.nan
+            if ok:
+                st = stamp[i, j]
+                lo = st if n_ok == 0 or st < lo else lo
+                hi = st if n_ok == 0 or st > hi else hi
+                n_ok += 1
+            fresh[i, j] = False
+    total = 0
+    for i in range(m):
+        for j in range(n):
+            if out[i, j] == out[i, j]:
+                total += stamp[i, j] - lo
+    return n_ok, stored, lo, hi, total
+
+
+@dataclass
+class Epoch:
+    """One set of ranges ready to solve."""
+
+    ranges: np.ndarray      # (m, n) metres, NaN where missing or stale
+    sigma: np.ndarray       # (m, n) metres (filled with the default where missing)
+    stamp: int              # nanoseconds: mean measurement time of the used ranges
+    newest: int             # nanoseconds: the newest used range's measurement time
+    used: int               # number of usable pairs
+    stale: int              # pairs dropped because older than max_range_age
+
+
+class RangeBuffer:
+    """
+    Latest range per tag-anchor pair, with the rejection policy of doc/design.md.
+
+    Times are integer nanoseconds (as in builtin_interfaces/Time), so a stamp passes through
+    unchanged: float seconds since 1970 would round it by ~0.2 microseconds. Durations given
+    to the constructor are seconds.
+    """
+
+    def __init__(self, layout: Layout, default_sigma: float, max_range_age: float = 0.5,
+                 max_future: float = 1.0, clock_reset: float = 2.0,
+                 calibration: Optional[LinkCalibration] = None):
+        self.layout = layout
+        # Per-link calibration (calibration.LinkCalibration): the bias is subtracted from each
+        # accepted range and a calibrated sigma replaces the radio's reported one.
+        shape = (layout.m, layout.n)
+        self.bias = np.zeros(shape) if calibration is None else np.asarray(calibration.bias)
+        self.sigma_override = np.full(shape, np.nan) if calibration is None else \
+            np.asarray(calibration.sigma)
+        self.default_sigma = float(default_sigma)
+        self._pair_of = {}              # frame_id -> (tag, anchor) index, once parsed
+        self.max_range_age = int(max_range_age * 1e9)
+        self.max_future = int(max_future * 1e9)
+        self.clock_reset = int(clock_reset * 1e9)
+        self.rejected = Counter()
+        self.accepted = 0
+        self.clock_resets = 0
+        self.clear()
+
+    def clear(self) -> None:
+        """Forget every stored range (after a clock reset)."""
+        shape = (self.layout.m, self.layout.n)
+        self._range = np.full(shape, np.nan)
+        self._sigma = np.full(shape, self.default_sigma)
+        self._stamp = np.full(shape, _NEVER, dtype=np.int64)
+        self._fresh = np.zeros(shape, bool)   # updated since the last take()
+
+    def add(self, frame_id: str, value: float, variance: float, min_range: float,
+            max_range: float, stamp: int, now: int):
+        """Store one range (stamp, now in ns); return None if accepted, else the reason."""
+        reason, ij = self._validate(frame_id, value, variance, min_range, max_range, stamp, now)
+        last = int(self._stamp[ij]) if reason is None else _NEVER
+        if last != _NEVER and stamp <= last:
+            if last - stamp > self.clock_reset:
+                # A jump back of seconds is a restarted clock (a replayed log, a rebooted
+                # driver): keeping the old ranges would mix two timelines, so start over.
+                self.clock_resets += 1
+                self.clear()
+            else:
+                reason = 'stamp_backwards'
+        if reason is not None:
+            self.rejected[reason] += 1
+            return reason
+        self._range[ij] = value - self.bias[ij]
+        override = float(self.sigma_override[ij])
+        if math.isfinite(override):
+            self._sigma[ij] = override
+        else:
+            self._sigma[ij] = math.sqrt(variance) if variance > 0.0 else self.default_sigma
+        self._stamp[ij] = stamp
+        self._fresh[ij] = True
+        self.accepted += 1
+        return None
+
+    def _validate(self, frame_id, value, variance, min_range, max_range, stamp, now):
+        ij = self._pair_of.get(frame_id) if isinstance(frame_id, str) else None
+        if ij is None:
+            parts = frame_id.split(':') if isinstance(frame_id, str) else []
+            if len(parts) != 2 or not parts[0] or not parts[1]:
+                return 'malformed_frame_id', None
+            i = self.layout.tag_index(parts[0])
+            if i < 0:
+                return 'unknown_tag', None
+            j = self.layout.anchor_index(parts[1])
+            if j < 0:
+                return 'unknown_anchor', None
+            ij = self._pair_of[frame_id] = (i, j)      # at most m x n known frame ids
+        if math.isnan(value):
+            return 'nan_range', None
+        if math.isinf(value):
+            return 'inf_range', None
+        if value < 0.0:
+            return 'negative_range', None
+        if not (math.isfinite(min_range) and math.isfinite(max_range)) or max_range <= min_range:
+            return 'bad_interval', None
+        if not min_range <= value <= max_range:
+            return 'out_of_interval', None
+        # A positive variance below (0.1 mm)^2 claims a precision no UWB radio has; taken at
+        # face value it would make that one range dominate (or overflow) the whole fit.
+        if not math.isfinite(variance) or variance < 0.0 or 0.0 < variance < MIN_VARIANCE:
+            return 'bad_variance', None
+        if stamp > now + self.max_future:
+            return 'future_stamp', None
+        return None, ij
+
+    def complete(self) -> bool:
+        """Return True when every pair has a new range since the last take()."""
+        return bool(self._fresh.all())
+
+    def starts_new_burst(self, stamp: int) -> bool:
+        """
+        Return True if this stamp is newer than that of a burst still being filled.
+
+        A burst: two or more new ranges that share one stamp (burst ranging stamps every pair
+        of a cycle at one instant). A newer stamp then starts the next burst, even when the
+        ranges that went missing were those at the start of the cycle, which a repeated pair
+        (starts_new_cycle) cannot show. Spread ranging never gives two ranges one stamp.
+        """
+        fresh = self._fresh
+        if fresh.sum() < 2:
+            return False
+        st = self._stamp[fresh]
+        return bool(np.all(st == st[0]) and stamp > st[0])
+
+    def starts_new_cycle(self, frame_id: str, stamp: int) -> bool:
+        """
+        Return True if this range re-measures a pair already new in the current epoch.
+
+        Then the radio has started its next cycle before every pair of this one arrived (a
+        lost message): the epoch so far should be solved before this range joins the next.
+        """
+        parts = frame_id.split(':') if isinstance(frame_id, str) else []
+        if len(parts) != 2:
+            return False
+        i, j = self.layout.tag_index(parts[0]), self.layout.anchor_index(parts[1])
+        return i >= 0 and j >= 0 and bool(self._fresh[i, j]) and stamp > self._stamp[i, j]
+
+    def any_fresh(self) -> bool:
+        """Return True if some pair has a new range since the last take()."""
+        return bool(self._fresh.any())
+
+    def newest_stamp(self):
+        """Return the newest stored measurement time in ns (None if nothing is stored)."""
+        newest = int(self._stamp.max())
+        return None if newest == _NEVER else newest
+
+    def take(self, now: Optional[int] = None, fresh_only: bool = False) -> Epoch:
+        """
+        Return the current epoch: ranges younger than max_range_age (vs `now` or newest).
+
+        fresh_only keeps only the ranges new since the last take (one measurement cycle).
+        """
+        newest = self.newest_stamp()
+        ref = newest if now is None else now
+        # Young enough: ref - stamp <= max_range_age. A pair never set (stamp _NEVER) lies
+        # below any such bound; with nothing stored (ref None) nothing is young enough.
+        oldest = _NEVER if ref is None else max(ref - self.max_range_age, _NEVER + 1)
+        ranges = np.empty(self._range.shape)
+        n_ok, stored, base, last, total = _take(self._range, self._stamp, self._fresh,
+                                                ref is not None, oldest, bool(fresh_only),
+                                                ranges)
+        if n_ok:
+            # A pose fitted to ranges spread over the epoch is the pose at about their mean
+            # time (least squares averages them), so that is its stamp, not the newest
+            # range's: the mean offset from the oldest (an exact integer sum, one division).
+            stamp = base + int(round(total / n_ok))
+            newest = last
+        else:
+            stamp = newest = newest or 0
+        return Epoch(ranges, self._sigma.copy(), stamp, newest, n_ok, stored - n_ok)
+
+
+def warm_up() -> float:
+    """Compile (or load from the cache) the epoch buffer's kernel; return the seconds it took."""
+    import time
+    start = time.perf_counter()
+    _take(np.ones((1, 1)), np.zeros((1, 1), np.int64), np.ones((1, 1), bool), True, 0, False,
+          np.empty((1, 1)))
+    return time.perf_counter() - start

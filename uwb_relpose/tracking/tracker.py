@@ -1,0 +1,491 @@
+"""
+Epoch-by-epoch pose tracking: the estimator node's logic without ROS (pure).
+
+The estimator node feeds a Tracker from its subscriptions; the offline evaluator feeds the same
+Tracker from CSV files, so a recorded session gives the same poses offline as live.
+"""
+
+from bisect import bisect_left, insort
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from functools import lru_cache
+import math
+from typing import Optional, Sequence
+
+import numpy as np
+from scipy.stats import chi2
+
+from uwb_relpose.core import geometry
+from uwb_relpose.core.layout import Layout
+from uwb_relpose.core.solver import anchors_nearly_coplanar, estimate_pose, HALF_SPACES, PoseResult
+from uwb_relpose.tracking.calibration import LinkCalibration
+from uwb_relpose.tracking.epoch import Epoch, RangeBuffer
+
+LOSSES = ('linear', 'huber', 'cauchy')
+
+
+class RunningMedian:
+    """
+    The median of the last `window` floats (np.median's value), kept as the values arrive.
+
+    A sorted copy of the window is updated by bisection instead of sorted again every epoch;
+    NaNs are counted apart (np.median of a window with one is NaN).
+    """
+
+    def __init__(self, window: int):
+        self._values = deque(maxlen=max(int(window), 1))
+        self._sorted = []
+        self._nans = 0
+
+    def append(self, value: float) -> None:
+        """Add a value, dropping the oldest when the window is full."""
+        if len(self._values) == self._values.maxlen:
+            old = self._values[0]
+            if old != old:
+                self._nans -= 1
+            else:
+                del self._sorted[bisect_left(self._sorted, old)]
+        self._values.append(value)
+        if value != value:
+            self._nans += 1
+        else:
+            insort(self._sorted, value)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def __iter__(self):
+        return iter(self._values)
+
+    def median(self) -> float:
+        """Return the median of the window (NaN if it holds a NaN or nothing)."""
+        s = self._sorted
+        if self._nans or not s:
+            return math.nan
+        half = len(s) // 2
+        return float(s[half]) if len(s) % 2 else 0.5 * (s[half - 1] + s[half])
+
+
+@lru_cache(maxsize=None)
+def _chi2_median(dof: int) -> float:
+    """Return the chi-square median for dof degrees of freedom (cached: scipy's costs ~0.1 ms)."""
+    return float(chi2.median(dof))
+
+
+@dataclass
+class TrackerConfig:
+    """Estimator settings (the estimator node's parameters of the same names)."""
+
+    range_sigma: float = 0.05
+    max_range_age: float = 0.5
+    max_future: float = 1.0
+    warm_start_timeout: float = 1.0
+    dof: int = 6
+    # Huber by default: real links have one-sided NLOS outliers of metres (paper's Gaussian
+    # model does not), and at 1.345 sigma Huber keeps ~95% Gaussian efficiency.
+    loss: str = 'huber'
+    loss_scale: float = 1.345
+    max_residual_rms: float = 1.0
+    gate_sigma: float = 4.0           # |residual| / sigma beyond this: drop the range, re-solve
+    half_space: str = 'auto'          # auto | above | below (the anchors' plane, +z up)
+    gravity_sigma: float = 0.03       # rad, combined tilt noise of both robots' gravity
+    imu_timeout: float = 0.5          # s, older gravity is not used
+    prior_timeout: float = 1.0        # s, an older uwb/prior is not used
+    imu_lowpass: float = 0.1          # gain of the low-pass on an Imu's linear_acceleration
+    # Radios understate their noise (a public data set: reported 0.086 m, real 0.24 m). The
+    # fit costs of recent epochs measure the real scale; when it exceeds the stated sigma by
+    # more than the dead band, sigma is scaled up, so the chi-square tests, the gate and the
+    # published covariance stay honest. 0 disables it.
+    adaptive_sigma_window: int = 50
+    adaptive_sigma_threshold: float = 1.2
+    # Constant per-link offsets (antenna delays, cables) that the pose absorbs, so no residual
+    # shows them: a consider term in the published covariance. 0.12 m is the RMS offset of an
+    # uncalibrated radio in recorded data (mean +0.04 m, spread 0.11 m across links); a loaded
+    # calibration replaces it per link by that link's bias standard error.
+    link_bias_sigma: float = 0.12
+    # Epochs with an unobservable direction (e.g. two flat arrays at equal heights) are
+    # published with this variance (m^2, rad^2) along it, instead of being withheld.
+    publish_unobservable: bool = True
+    unobservable_variance: float = 1e6
+    # 4-DOF without fresh gravity assumes level robots: the std (rad) of that assumption.
+    level_sigma: float = 0.05
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first bad setting."""
+        if self.dof not in (4, 6):
+            raise ValueError(f'dof: must be 4 or 6, got {self.dof!r}')
+        if self.loss not in LOSSES:
+            raise ValueError(f'loss: must be one of {LOSSES}, got {self.loss!r}')
+        if self.half_space not in HALF_SPACES:
+            raise ValueError(f'half_space: must be one of {HALF_SPACES}, got '
+                             f'{self.half_space!r}')
+        for name in ('range_sigma', 'max_range_age', 'loss_scale', 'gate_sigma',
+                     'gravity_sigma', 'imu_timeout', 'prior_timeout', 'max_residual_rms',
+                     'unobservable_variance', 'level_sigma'):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0.0:
+                raise ValueError(f'{name}: must be a positive number, got {v!r}')
+        if not 0.0 < self.imu_lowpass <= 1.0:
+            raise ValueError(f'imu_lowpass: must be in (0, 1], got {self.imu_lowpass!r}')
+        if int(self.adaptive_sigma_window) != self.adaptive_sigma_window or \
+                self.adaptive_sigma_window < 0:
+            raise ValueError('adaptive_sigma_window: must be a whole number of epochs >= 0, '
+                             f'got {self.adaptive_sigma_window!r}')
+        if not (np.isfinite(self.link_bias_sigma) and self.link_bias_sigma >= 0.0):
+            raise ValueError('link_bias_sigma: must be a std in metres >= 0, got '
+                             f'{self.link_bias_sigma!r}')
+        if not self.adaptive_sigma_threshold >= 1.0:
+            raise ValueError('adaptive_sigma_threshold: must be >= 1 (a ratio of real to stated '
+                             f'noise), got {self.adaptive_sigma_threshold!r}')
+
+
+@dataclass
+class TrackOutput:
+    """What one solve produced: a result to publish, or the reason why not."""
+
+    stamp: int                          # ns, the epoch's stamp
+    result: Optional[PoseResult]        # None when nothing could be solved
+    publish: bool                       # True if the pose is fit to publish
+    reason: str = ''                    # why not, when publish is False
+    epoch: Optional[Epoch] = field(default=None, repr=False)
+    twin_unresolved: float = float('nan')   # s the mirror twin has been open (NaN: ruled out)
+
+
+@dataclass
+class SolveRequest:
+    """One epoch ready for estimate_pose: its arguments and what finish() needs besides."""
+
+    epoch: Epoch
+    kw: dict                            # estimate_pose keywords shared with the gate re-solve
+    need: int                           # fewest ranges the DOF needs
+    initial: Optional[tuple] = None     # warm start (position, rotation), None: uninformed
+    carry_resolution: bool = False
+
+    @property
+    def arguments(self) -> dict:
+        """Return estimate_pose's arguments for this epoch (all but the layout)."""
+        return dict(ranges=self.epoch.ranges, sigma=self.epoch.sigma, initial=self.initial,
+                    carry_resolution=self.carry_resolution, **self.kw)
+
+
+class Tracker:
+    """Range intake, epoch assembly, warm-started solving and the publish decision."""
+
+    def __init__(self, layout: Layout, config: Optional[TrackerConfig] = None,
+                 calibration: Optional[LinkCalibration] = None):
+        self.layout = layout
+        self.config = config or TrackerConfig()
+        self.config.validate()
+        self.warnings = layout.check(self.config.dof)
+        if self.config.half_space != 'auto' and not anchors_nearly_coplanar(layout):
+            raise ValueError(f'half_space: {self.config.half_space!r} needs (near-)coplanar '
+                             'anchors, whose mirror twin it rules out; these anchors span 3-D: '
+                             "use 'auto'")
+        c = self.config
+        self.buffer = RangeBuffer(layout, c.range_sigma, c.max_range_age, c.max_future,
+                                  calibration=calibration)
+        self.last = None          # (stamp ns, position, rotation) of the last published pose
+        self.stats = Counter()
+        self.skips = Counter()
+        self.last_result: Optional[PoseResult] = None
+        self.last_skip = ''
+        self.gravity = {}          # robot -> (stamp ns, unit up vector in its frame)
+        self.prior = None          # (stamp ns, position, rotation, covariance)
+        self.gated = Counter()     # link id -> ranges dropped by the residual gate
+        self.rejected_inputs = Counter()   # imu_* / prior_* rejections
+        self.last_priors = ''      # which priors the last solve used
+        self._scale_samples = RunningMedian(self.config.adaptive_sigma_window)
+        self.sigma_scale = 1.0     # factor applied to every range sigma (adaptive_sigma_*)
+        # Per-link std of the bias left in the ranges: the calibration's standard error where
+        # a link was calibrated, else the configured link_bias_sigma.
+        self.bias_sigma = np.full((layout.m, layout.n), self.config.link_bias_sigma)
+        if calibration is not None and calibration.bias_stderr is not None:
+            se = np.asarray(calibration.bias_stderr, float)
+            self.bias_sigma = np.where(np.isfinite(se), se, self.bias_sigma)
+        self.has_twin = layout.checked_coplanar()
+        self.twin_resolved = False         # the tracked pose's mirror twin was ruled out
+        self.twin_unresolved_since = None  # ns stamp since when it is not (None: resolved)
+        self._lowpass = {}         # robot -> low-passed linear_acceleration (add_imu)
+
+    def add_imu(self, robot: str, stamp: int, orientation_xyzw: Optional[Sequence[float]] = None,
+                acceleration: Optional[Sequence[float]] = None):
+        """
+        Store a robot's up direction from an Imu; return None or a reason.
+
+        orientation_xyzw: the Imu's orientation when it has one (orientation_covariance[0] >= 0
+        on the wire); else acceleration, the specific force, low-passed with gain imu_lowpass
+        (at rest an accelerometer reads +g along up). The IMU frame is the robot frame.
+        """
+        if orientation_xyzw is not None:
+            try:
+                rot = geometry.quaternion_to_rotation(np.asarray(orientation_xyzw, float))
+            except ValueError:
+                self.rejected_inputs['imu_bad_orientation'] += 1
+                return 'imu_bad_orientation'
+            up = rot[2, :]                                  # R^T e_z
+        else:
+            up = np.asarray(acceleration, float)
+            if up.shape == (3,) and np.all(np.isfinite(up)) and np.linalg.norm(up) > 1e-6:
+                prev = self._lowpass.get(robot)
+                k = self.config.imu_lowpass
+                up = up if prev is None else (1.0 - k) * prev + k * up
+                self._lowpass[robot] = up
+        return self.add_gravity(robot, up, stamp)
+
+    def add_gravity(self, robot: str, up, stamp: int):
+        """Store a robot's measured up direction (in its own frame); return None or a reason."""
+        up = np.asarray(up, float)
+        norm = float(np.linalg.norm(up)) if up.shape == (3,) else float('nan')
+        if robot not in ('host', 'tracked'):
+            reason = 'imu_unknown_robot'
+        elif not np.isfinite(norm):
+            reason = 'imu_nan'
+        elif norm < 1e-6:
+            reason = 'imu_zero_norm'
+        else:
+            self.gravity[robot] = (int(stamp), up / norm)
+            return None
+        self.rejected_inputs[reason] += 1
+        return reason
+
+    def add_prior(self, position, rotation, covariance, stamp: int):
+        """Store a pose prior (covariance in wire ordering); return None or a reason."""
+        cov = np.asarray(covariance, float).reshape(6, 6)
+        pos = np.asarray(position, float)
+        rot = np.asarray(rotation, float)
+        with np.errstate(over='ignore', invalid='ignore'):
+            sym = 0.5 * (cov + cov.T)
+        if not (np.all(np.isfinite(cov)) and np.all(np.isfinite(pos))
+                and np.all(np.isfinite(rot))):
+            reason = 'prior_nan'
+        elif not np.all(np.isfinite(sym)) or np.abs(sym).max() > 1e30:
+            # Beyond 1e30 the eigen-solver overflows; 1e9 already means "unknown".
+            reason = 'prior_bad_covariance'
+        elif np.linalg.eigvalsh(sym).min() <= 0.0:
+            reason = 'prior_not_positive_definite'
+        else:
+            self.prior = (int(stamp), pos, rot, sym)
+            return None
+        self.rejected_inputs[reason] += 1
+        return reason
+
+    def _priors_for(self, stamp: int):
+        """Return (prior, gravity) arguments fresh enough for an epoch at stamp."""
+        c = self.config
+        used = []
+        gravity = None
+        if 'host' in self.gravity and 'tracked' in self.gravity:
+            (th, uh), (tt, ut) = self.gravity['host'], self.gravity['tracked']
+            if max(abs(stamp - th), abs(stamp - tt)) <= c.imu_timeout * 1e9:
+                gravity = (uh, ut, c.gravity_sigma)
+                used.append('gravity')
+            else:
+                self.stats['gravity_stale'] += 1
+        prior = None
+        if self.prior is not None:
+            tp, pos, rot, cov = self.prior
+            if abs(stamp - tp) <= c.prior_timeout * 1e9:
+                prior = (pos, rot, cov)
+                used.append('prior')
+            else:
+                self.stats['prior_stale'] += 1
+        self.last_priors = '+'.join(used) or 'none'
+        return prior, gravity
+
+    def add_range(self, frame_id: str, value: float, variance: float, min_range: float,
+                  max_range: float, stamp: int, now: int):
+        """Store one range (stamps in ns); return None if accepted, else the reason."""
+        return self.buffer.add(frame_id, value, variance, min_range, max_range, stamp, now)
+
+    def add_range_all_pairs(self, frame_id: str, value: float, variance: float,
+                            min_range: float, max_range: float, stamp: int, now: int):
+        """
+        Add a range under the all_pairs epoch policy; return (reason, solved outputs).
+
+        An epoch is solved as soon as every pair has a new range, or, when a pair is measured
+        again before that or a burst of ranges with one stamp is followed by a newer stamp (a
+        message was lost, or the node started within a burst), just before the new cycle's
+        first range, so one lost message does not leave every later epoch straddling two
+        cycles.
+        """
+        outputs = []
+        new_cycle = self.buffer.starts_new_cycle(frame_id, stamp) or \
+            self.buffer.starts_new_burst(stamp)
+        if new_cycle and self.buffer.any_fresh():
+            outputs.append(self.solve(None, fresh_only=True))
+            self.stats['incomplete_epochs'] += 1
+        reason = self.add_range(frame_id, value, variance, min_range, max_range, stamp, now)
+        if reason is None and self.complete():
+            outputs.append(self.solve(None))
+        return reason, outputs
+
+    def complete(self) -> bool:
+        """Return True when every pair has a new range (the all_pairs epoch trigger)."""
+        return self.buffer.complete()
+
+    def _skip(self, stamp: int, why: str, res: Optional[PoseResult] = None,
+              epoch: Optional[Epoch] = None) -> TrackOutput:
+        self.skips[why] += 1
+        self.last_skip = why
+        return TrackOutput(stamp, res, False, why, epoch)
+
+    def solve(self, now: Optional[int] = None, fresh_only: bool = False) -> TrackOutput:
+        """
+        Solve the current epoch (ranges younger than max_range_age vs now or the newest).
+
+        fresh_only: only this cycle's ranges (an epoch cut short by a lost message), so the
+        pose is not a blend of two cycles.
+        """
+        request = self.prepare(now, fresh_only)
+        if isinstance(request, TrackOutput):
+            return request
+        try:
+            result = estimate_pose(self.layout, **request.arguments)
+        except ValueError:                    # defensive: the buffer only passes valid data
+            result = None
+        return self.finish(request, result)
+
+    def prepare(self, now: Optional[int] = None, fresh_only: bool = False):
+        """
+        Take the current epoch and return its SolveRequest, or a TrackOutput saying why not.
+
+        The request holds estimate_pose's arguments, so a caller may solve many trackers'
+        requests together (uwb_relpose.tracking.batch) and hand each result back to finish().
+        """
+        c = self.config
+        if now is not None and not self.buffer.any_fresh():
+            # A timer tick with nothing new: solving again would republish the same pose with
+            # the same stamp, so there is nothing to do (and nothing to count as skipped).
+            return TrackOutput(self.buffer.newest_stamp() or 0, None, False, 'no_new_ranges')
+        epoch = self.buffer.take(now, fresh_only)
+        need = 6 if c.dof == 6 else 4
+        if epoch.used < need:
+            return self._skip(epoch.stamp, 'too_few_fresh_ranges', epoch=epoch)
+        initial = None
+        if self.last is not None and 0 <= epoch.stamp - self.last[0] <= \
+                c.warm_start_timeout * 1e9:
+            initial = (self.last[1], self.last[2])
+        else:
+            self.stats['uninformed_starts'] += 1
+            # A lost track (a gap, a restarted clock) knows nothing of its twin any more.
+            self.twin_resolved = False
+            self.twin_unresolved_since = None
+        if self.sigma_scale != 1.0:
+            epoch.sigma = epoch.sigma * self.sigma_scale
+        prior, gravity = self._priors_for(epoch.stamp)
+        kw = {'dof': c.dof, 'loss': c.loss, 'loss_scale': c.loss_scale, 'prior': prior,
+              'gravity': gravity, 'half_space': c.half_space,
+              'link_bias_sigma': self.bias_sigma,
+              'unobservable_variance': c.unobservable_variance if c.publish_unobservable
+              else None}
+        if c.dof == 4:
+            # 4-DOF takes roll and pitch as known: from the gravity directions when fresh
+            # (the rotation taking the tracked robot's up onto the host's, the yaw turning
+            # about the host's up), else level; their error is carried into the covariance.
+            kw['gravity'] = None
+            if gravity is not None:
+                kw.update(tilt=geometry.align_vectors(gravity[1], gravity[0]), up=gravity[0],
+                          tilt_sigma=c.gravity_sigma)
+            else:
+                kw['tilt_sigma'] = c.level_sigma
+        return SolveRequest(epoch, kw, need, initial,
+                            initial is not None and self.twin_resolved)
+
+    def finish(self, request: 'SolveRequest', result: Optional[PoseResult]) -> TrackOutput:
+        """
+        Gate the request's result, decide whether to publish it and update the track.
+
+        result: estimate_pose's answer to request.arguments, or None if it refused them.
+        """
+        c = self.config
+        epoch = request.epoch
+        if result is None:
+            return self._skip(epoch.stamp, 'solver_input_error', epoch=epoch)
+        try:
+            res = self._gate(epoch, result, request.kw, request.need, request.carry_resolution)
+        except ValueError:                    # defensive: the buffer only passes valid data
+            return self._skip(epoch.stamp, 'solver_input_error', epoch=epoch)
+        self.stats['solves'] += 1
+        self.last_result = res
+        if not res.converged:
+            return self._skip(epoch.stamp, 'not_converged', res, epoch)
+        if res.covariance is None:
+            return self._skip(epoch.stamp, 'unobservable', res, epoch)
+        if res.residual_rms > c.max_residual_rms:
+            return self._skip(epoch.stamp, 'residual_too_large', res, epoch)
+        if res.ambiguous:
+            self.stats['ambiguous'] += 1
+        if res.unobservable:
+            self.stats['unobservable_published'] += 1
+        self.stats['published'] += 1
+        self.last = (epoch.stamp, res.position, res.rotation)
+        self._update_twin(res, epoch.stamp)
+        self._update_sigma_scale(res, epoch, c.dof)
+        open_ = self.has_twin and not self.twin_resolved
+        return TrackOutput(epoch.stamp, res, True, '', epoch,
+                           self.twin_unresolved_seconds(epoch.stamp) if open_ else float('nan'))
+
+    def _update_twin(self, res: PoseResult, stamp: int) -> None:
+        """Track whether the published pose's mirror twin is ruled out, and since when not."""
+        if not self.has_twin:
+            return
+        self.twin_resolved = res.resolution in ('half_space', 'prior', 'data', 'continuity')
+        if self.twin_resolved:
+            self.twin_unresolved_since = None
+        elif self.twin_unresolved_since is None:
+            self.twin_unresolved_since = stamp
+
+    def twin_unresolved_seconds(self, stamp: Optional[int] = None) -> float:
+        """Return how long (s, up to stamp or the last pose) the mirror twin is unresolved."""
+        if self.twin_unresolved_since is None:
+            return 0.0
+        ref = stamp if stamp is not None else (self.last[0] if self.last else 0)
+        return max(ref - self.twin_unresolved_since, 0) * 1e-9
+
+    def _update_sigma_scale(self, res: PoseResult, epoch: Epoch, dof: int) -> None:
+        """Track the ratio of real to stated range noise from recent fits."""
+        window = self.config.adaptive_sigma_window
+        free = res.used_ranges - (6 if dof == 6 else 4)
+        if window <= 0 or free < 1:
+            return
+        # Each epoch's sum of squared residuals in stated-sigma units (the current scale
+        # undone) over its chi-square median estimates the variance ratio; the median over
+        # the window ignores the epochs that outliers spoil.
+        stated = epoch.sigma / self.sigma_scale
+        z = res.residuals / stated
+        # The residuals hold the noise and the part of the link biases the pose did not
+        # absorb (about free/used of their energy): that part is in the covariance already
+        # (the consider term), so it is taken out here instead of inflating sigma for it.
+        used = np.isfinite(z)
+        bu = (self.bias_sigma / stated)[used]
+        bias = float(bu @ bu) * free / max(int(np.count_nonzero(used)), 1)
+        zu = z[~np.isnan(z)]                       # as a NaN-sum: an infinite residual counts
+        self._scale_samples.append(max(float(zu @ zu) - bias, 0.0) / _chi2_median(int(free)))
+        if len(self._scale_samples) < min(10, window):
+            return
+        ratio = math.sqrt(self._scale_samples.median())
+        self.sigma_scale = ratio if ratio > self.config.adaptive_sigma_threshold else 1.0
+
+    def _gate(self, epoch: Epoch, res: PoseResult, kw: dict, need: int,
+              carry: bool) -> PoseResult:
+        """
+        Drop ranges whose residual exceeds gate_sigma and re-solve from the estimate.
+
+        The robust loss already bounds an outlier's pull; removing it as well makes the fit
+        and its CRLB those of the clean ranges. Dropped ranges are counted per link.
+        """
+        z = np.abs(res.residuals) / epoch.sigma
+        bad = np.isfinite(z) & (z > self.config.gate_sigma)
+        if not bad.any() or int(np.isfinite(epoch.ranges).sum() - bad.sum()) < need:
+            return res
+        for i, j in zip(*np.nonzero(bad)):
+            self.gated[f'{self.layout.tag_ids[i]}:{self.layout.anchor_ids[j]}'] += 1
+        ranges = np.where(bad, np.nan, epoch.ranges)
+        # Warm from the estimate: if the outliers had pulled it into a wrong basin, the clean
+        # fit fails the chi-square test and estimate_pose retries from every hypothesis.
+        # The track's own resolution state carries over, not the first fit's: a twin that fit
+        # worse only because of the dropped ranges is judged again on the clean ones.
+        again = estimate_pose(self.layout, ranges, epoch.sigma,
+                              initial=(res.position, res.rotation), carry_resolution=carry, **kw)
+        self.stats['gated_resolves'] += 1
+        return again
