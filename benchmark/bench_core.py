@@ -94,8 +94,8 @@ def _unit(v):
 def first_start(layout, d):
     """Return the solver's first uninformed start (multilateration + Kabsch): (K,3), (K,3,3)."""
     w = np.full(d.shape, 1.0 / SIGMA ** 2)
-    t0, c0 = solver._kabsch_starts(layout, d, w, solver.FREE_6DOF,
-                                   np.broadcast_to(np.eye(3), (len(d), 3, 3)))
+    t0, c0 = solver.kabsch_starts(layout, d, w, solver.FREE_6DOF,
+                                  np.broadcast_to(np.eye(3), (len(d), 3, 3)))
     return t0[:, 0], c0[:, 0]
 
 

@@ -1,12 +1,11 @@
 """
 Reference covariance in numpy: what the compiled covariance kernel must reproduce.
 
-The solver computed its published covariance with these batched numpy operations before the
-kernel (uwb_relpose.kernels.covariance) replaced them; they stay here, in the tests only, as an
-independent statement of the same terms (the CRLB over the observable directions, the
-link-bias and tilt consider terms, the observed-information excess, the bound averaged over
-the estimate's sigma points and the orbit chart's bend), written with whole-array operations
-and eigen-decompositions instead of per-epoch loops and Cholesky factors.
+An independent statement of the published covariance's terms (the CRLB over the observable
+directions, the link-bias and tilt consider terms, the bound averaged over the estimate's sigma
+points and the orbit chart's second moment, the declared directions), written with whole-array
+numpy operations, LAPACK's eigen-decompositions and its own range Jacobian instead of the
+kernel's per-epoch loops and Cholesky factors (uwb_relpose.kernels.covariance).
 """
 
 from typing import Optional
@@ -15,10 +14,10 @@ import numpy as np
 
 from uwb_relpose.core import geometry
 from uwb_relpose.core.covariance import WEAK_ROTATION_VARIANCE
-from uwb_relpose.core.crlb import (AXIS_NAMES, describe_direction, UNOBSERVABLE_RCOND,
-                                   UnobservableError)
-from uwb_relpose.core.model import ranges_and_jacobian
-from uwb_relpose.kernels.covariance import ORBIT_MAX_TURN
+from uwb_relpose.core.crlb import AXIS_NAMES, describe_direction, UnobservableError
+from uwb_relpose.kernels.linalg import UNOBSERVABLE_RCOND
+
+from lm_reference import ranges_and_jacobian  # noqa: I100 (the tests' own module)
 
 
 def _reduce(h: np.ndarray, basis: np.ndarray) -> np.ndarray:
@@ -26,10 +25,15 @@ def _reduce(h: np.ndarray, basis: np.ndarray) -> np.ndarray:
     return np.swapaxes(basis, 1, 2) @ h @ basis
 
 
+def positive_part(x: np.ndarray) -> np.ndarray:
+    """Return the positive part of the symmetric part of x (..., 6, 6)."""
+    dv, dvec = np.linalg.eigh(0.5 * (x + np.swapaxes(x, -1, -2)))
+    return (dvec * np.maximum(dv, 0.0)[..., None, :]) @ np.swapaxes(dvec, -1, -2)
+
+
 def pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
                     bias_sd: Optional[np.ndarray] = None, tilt_sd: Optional[float] = None,
-                    unobs_var: Optional[float] = None, pose: Optional[tuple] = None,
-                    curvature: Optional[np.ndarray] = None):
+                    unobs_var: Optional[float] = None, pose: Optional[tuple] = None):
     """
     Return (pure CRLB (K, 6, 6), published covariance (K, 6, 6), direction texts per K).
 
@@ -40,10 +44,6 @@ def pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
     - in 4-DOF, the error of the roll/pitch taken as known (std tilt_sd about two axes
       perpendicular to the yaw axis): its own variance and what it drags into the estimated
       directions, G Sigma_t G^T with G = B_t - B H^-1 B^T I B_t;
-    - curvature (6-DOF): sum_ij r_ij Hess(f_ij) at the estimate. Where the observed
-      information (J^T W J - curvature + prior) is positive definite and its inverse exceeds
-      the CRLB, the excess is added (Efron and Hinkley: the observed information measures
-      the estimate's own spread better where the expected one, at a noisy estimate, is off);
     - pose = (positions, rotations, host array centre, tags, anchors): the bound averaged
       over the estimate's own uncertainty (see averaged_bound) and the bend of the
       likelihood's valley (see orbit_covariance), for the observable epochs;
@@ -82,16 +82,6 @@ def pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
         bt[:, 3:, 0], bt[:, 3:, 1] = e1, e2
         g = bt - gain @ info @ bt
         cov += tilt_sd ** 2 * (g @ np.swapaxes(g, 1, 2))
-    if curvature is not None and basis is None:
-        h_obs = info - curvature
-        with np.errstate(all='ignore'):
-            ev = np.linalg.eigvalsh(h_obs)
-        pd = np.all(np.isfinite(ev), -1) & (ev[:, 0] > UNOBSERVABLE_RCOND * ev[:, -1]) & \
-            ~bad.any(-1)
-        if pd.any():
-            extra = np.linalg.inv(h_obs[pd]) - gain[pd]
-            dv, dvec = np.linalg.eigh(0.5 * (extra + np.swapaxes(extra, 1, 2)))
-            cov[pd] += (dvec * np.maximum(dv, 0.0)[:, None, :]) @ np.swapaxes(dvec, 1, 2)
     if pose is not None:
         ok = ~bad.any(-1)
         if ok.any():
@@ -125,20 +115,25 @@ def pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
     return crlb, 0.5 * (cov + np.swapaxes(cov, 1, 2)), texts
 
 
+def sigma_points(cov: np.ndarray) -> np.ndarray:
+    """Return the 12 unscented sigma points (K, 12, 6) of covariances (K, 6, 6)."""
+    vals, vecs = np.linalg.eigh(cov)
+    root = vecs * np.sqrt(np.maximum(vals, 0.0) * 6.0)[:, None, :]
+    return np.concatenate([np.swapaxes(root, 1, 2), -np.swapaxes(root, 1, 2)], 1)
+
+
 def orbit_covariance(cov: np.ndarray, pos: np.ndarray, rot: np.ndarray,
                      center: np.ndarray) -> np.ndarray:
     """
-    Return the second moment about the estimate of an error Gaussian in the orbit chart.
+    Return cov plus what the orbit chart's second moment about the estimate exceeds it by.
 
-    Ranges between two small arrays fix the distance and the robots' relative bearings well,
-    not where on the circle about the host the tracked robot sits: the likelihood's valley is
-    an arc (a banana), the tracked robot turning with its bearing. A Cartesian covariance of
-    that arc's width says nothing of its bend, so an error along it looks like tens of sigma
-    radially. In the chart xi = (s, a1, a2, psi) with t = c + exp(a) (t_hat - c) (1 + s/rho)
-    and C = exp(a) exp(psi) C_hat (a about the two axes across the line of sight) the valley
-    is straight: the linear covariance is mapped into that chart, its unscented sigma points
-    are mapped back exactly, and what their second moment about the estimate adds to cov is
-    added (nothing where the bend is negligible).
+    In the chart xi = (s, a1, a2, psi) with t = c + exp(a) (t_hat - c) (1 + s/rho) and
+    C = exp(a) exp(psi) C_hat (a about the two axes across the line of sight) the arc of two
+    small arrays' likelihood is straight: cov is mapped into the chart (by the inverse of the
+    chart's differential, here by numpy's general inverse), its unscented sigma points are
+    mapped back exactly, and the positive part of their second moment less cov is added.
+    Nothing where the chart covariance is not positive semi-definite or a sigma point turns
+    by pi or more.
     """
     k = len(cov)
     v = pos - center
@@ -157,31 +152,19 @@ def orbit_covariance(cov: np.ndarray, pos: np.ndarray, rot: np.ndarray,
     minv = np.linalg.inv(m)
     p_xi = minv @ cov @ np.swapaxes(minv, 1, 2)
     p_xi = 0.5 * (p_xi + np.swapaxes(p_xi, 1, 2))
-    vals, vecs = np.linalg.eigh(p_xi)
-    use = np.all(vals > -1e-12 * np.abs(vals).max(-1, keepdims=True), -1)
-    if not use.any():
-        return cov
-    n = 6
-    root = vecs[use] * np.sqrt(np.maximum(vals[use], 0.0) * n)[:, None, :]
-    pts = np.concatenate([np.swapaxes(root, 1, 2), -np.swapaxes(root, 1, 2)], 1)  # (K, 12, 6)
+    vals = np.linalg.eigvalsh(p_xi)
+    pts = sigma_points(p_xi)
     s_, a, psi = pts[..., 0], pts[..., 1:3], pts[..., 3:]
-    # A bearing the data hardly hold (two flat arrays near equal heights) reaches at most a
-    # quarter turn: the arc's end, where the tracked robot would sit straight above the host.
-    norm_a = np.linalg.norm(a, axis=-1, keepdims=True)
-    a = a * np.minimum(1.0, ORBIT_MAX_TURN / np.maximum(norm_a, 1e-300))
-    turn_vec = np.einsum('kab,ksb->ksa', perp[use], a)
-    turn = geometry.so3_exp(turn_vec)                                   # (K, 12, 3, 3)
-    vu, rhou = v[use], rho[use]
-    scaled = vu[:, None, :] * (1.0 + s_ / rhou[:, None])[..., None]
-    t_pts = np.einsum('ksab,ksb->ksa', turn, scaled) - vu[:, None, :]     # t - t_hat
+    inside = (np.linalg.norm(a, axis=-1) < np.pi) & (np.linalg.norm(psi, axis=-1) < np.pi)
+    use = np.all(vals > -1e-12 * np.abs(vals).max(-1, keepdims=True), -1) & inside.all(-1)
+    turn = geometry.so3_exp(np.einsum('kab,ksb->ksa', perp, a))         # (K, 12, 3, 3)
+    scaled = v[:, None, :] * (1.0 + s_ / rho[:, None])[..., None]
+    t_pts = np.einsum('ksab,ksb->ksa', turn, scaled) - v[:, None, :]    # t - t_hat
     r_pts = turn @ geometry.so3_exp(psi)                                # C C_hat^T
     err = np.concatenate([t_pts, geometry.so3_log(r_pts)], -1)          # (K, 12, 6)
-    moment = np.einsum('ksi,ksj->kij', err, err) / (2 * n)
-    # Only what the bend adds is taken (the positive part of moment - cov): the sigma points'
-    # small losses elsewhere would otherwise claim better than the bound.
-    dv, dvec = np.linalg.eigh(moment - cov[use])
+    moment = np.einsum('ksi,ksj->kij', err, err) / 12.0
     out = cov.copy()
-    out[use] += (dvec * np.maximum(dv, 0.0)[:, None, :]) @ np.swapaxes(dvec, 1, 2)
+    out[use] += positive_part(moment[use] - cov[use])
     return out
 
 
@@ -189,18 +172,14 @@ def averaged_bound(cov: np.ndarray, crlb: np.ndarray, sw: np.ndarray,
                    info_prior: Optional[np.ndarray], pos: np.ndarray, rot: np.ndarray,
                    tags: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     """
-    Return cov plus what the CRLB averaged over the estimate's uncertainty exceeds it by.
+    Return cov plus the positive part of the CRLB's mean over cov's sigma points less the CRLB.
 
-    The bound is taken at the estimate, which is itself off by about one sigma: at 10 m the
-    bound's axes there turn with the rotation error, and the one point is optimistic along the
-    axis it happens to favour (mean NEES ~8 on the paper layout). Averaged over the 12
-    unscented sigma points of cov (rotations clipped at a radian), the bound is not.
+    Nothing where a sigma point's rotation reaches pi or the bound is not defined at every
+    sigma point.
     """
     k = len(cov)
-    vals, vecs = np.linalg.eigh(cov)
-    root = vecs * np.sqrt(np.maximum(vals, 0.0) * 6.0)[:, None, :]
-    pts = np.concatenate([np.swapaxes(root, 1, 2), -np.swapaxes(root, 1, 2)], 1)  # (K, 12, 6)
-    pts[..., 3:] = np.clip(pts[..., 3:], -1.0, 1.0)
+    pts = sigma_points(cov)
+    inside = (np.linalg.norm(pts[..., 3:], axis=-1) < np.pi).all(-1)
     t_p = (pos[:, None] + pts[..., :3]).reshape(-1, 3)
     r_p = (geometry.so3_exp(pts[..., 3:]) @ rot[:, None]).reshape(-1, 3, 3)
     _, jac = ranges_and_jacobian(tags, anchors, t_p, r_p)
@@ -209,10 +188,7 @@ def averaged_bound(cov: np.ndarray, crlb: np.ndarray, sw: np.ndarray,
     if info_prior is not None:
         info = info + np.repeat(info_prior, 12, 0)
     iv, ivec = np.linalg.eigh(info)
-    good = (iv[:, 0] > UNOBSERVABLE_RCOND * iv[:, -1]).reshape(k, 12).all(-1)
+    good = (iv[:, 0] > UNOBSERVABLE_RCOND * iv[:, -1]).reshape(k, 12).all(-1) & inside
     inv = (ivec / np.where(iv > 0.0, iv, 1.0)[:, None, :]) @ np.swapaxes(ivec, 1, 2)
     mean = inv.reshape(k, 12, 6, 6).mean(1)
-    extra = mean - crlb
-    dv, dvec = np.linalg.eigh(0.5 * (extra + np.swapaxes(extra, 1, 2)))
-    add = (dvec * np.maximum(dv, 0.0)[:, None, :]) @ np.swapaxes(dvec, 1, 2)
-    return np.where(good[:, None, None], cov + add, cov)
+    return np.where(good[:, None, None], cov + positive_part(mean - crlb), cov)

@@ -1,5 +1,5 @@
 """
-Reference Levenberg-Marquardt in numpy: what the compiled kernel (lm_kernel) must reproduce.
+Reference Levenberg-Marquardt in numpy: what the compiled kernel (kernels.lm) must reproduce.
 
 The solver used this batched numpy iteration before the kernel replaced it; it stays here, in
 the tests only, as an independent statement of the same algorithm (the same loss weights,
@@ -12,11 +12,41 @@ from typing import Optional
 import numpy as np
 
 from uwb_relpose.core import geometry
-from uwb_relpose.core.model import ranges_and_jacobian
-from uwb_relpose.core.solver import Priors
 from uwb_relpose.kernels.lm import (FTOL, GTOL, LAMBDA_INIT, LAMBDA_MAX, MAX_ITERATIONS,
                                     NEWTON_AFTER, ORBIT_MAX_STEP, STATUS_CONVERGED,
                                     STATUS_MAX_ITER, STATUS_STALLED, STEP_TOL)
+
+
+def ranges_and_jacobian(tags, anchors, position, rotation):
+    """Return the ranges (..., m, n) and Jacobian rows [u, C p x u] (..., m, n, 6), in numpy."""
+    q = np.einsum('...ab,mb->...ma', rotation, tags)                  # C p_i
+    diff = (position[..., None, :] + q)[..., :, None, :] - anchors     # (..., m, n, 3)
+    f = np.linalg.norm(diff, axis=-1)
+    u = diff / np.maximum(f, 1e-12)[..., None]
+    return f, np.concatenate([u, np.cross(np.broadcast_to(q[..., :, None, :], u.shape), u)], -1)
+
+
+def prior_terms(priors, t, c):
+    """Return the priors' (cost (K,), information (K, 6, 6), descent vector (K, 6)) at (t, c)."""
+    k = len(t)
+    cost = np.zeros(k)
+    h = np.zeros((k, 6, 6))
+    g = np.zeros((k, 6))
+    if priors.pose is not None:
+        t0, c0, info = priors.pose
+        e = np.concatenate([t - t0, geometry.so3_log(c @ np.swapaxes(c0, -1, -2))], -1)
+        cost += np.einsum('ki,kij,kj->k', e, info, e)
+        g -= np.einsum('kij,kj->ki', info, e)
+        h += info
+    if priors.gravity is not None:
+        up_g, up_b, w = priors.gravity
+        cu = np.einsum('kab,kb->ka', c, up_b)
+        res = (cu - up_g) * w[:, None]
+        jr = -geometry.skew(cu) * w[:, None, None]        # d res / d(left dtheta)
+        cost += np.sum(res * res, -1)
+        g[:, 3:] -= np.einsum('kai,ka->ki', jr, res)
+        h[:, 3:, 3:] += np.swapaxes(jr, 1, 2) @ jr
+    return cost, h, g
 
 
 def _retract(t, c, full, center, straight):
@@ -82,7 +112,7 @@ def _residual_curvature(tags, rot, f, jac, wres):
     Hess f = A^T (I - u u^T) A / f + [0, 0; 0, (u q^T + q u^T)/2 - (u.q) I]. Adding this
     curvature to J^T W J gives Newton's Hessian, which converges quadratically where the
     Gauss-Newton model is poor: the weakly observed rotation at long range (paper Remark 3).
-    The package computes it in the kernel (lm_kernel._curvature); this numpy form is the
+    The package computes it in the kernel (kernels.rangemodel.curvature); this numpy form is the
     reference the kernel is tested against.
     """
     k = len(rot)
@@ -109,7 +139,7 @@ def _residual_curvature(tags, rot, f, jac, wres):
 def levenberg_marquardt(tags: np.ndarray, anchors: np.ndarray, d: np.ndarray, sw: np.ndarray,
                         pos: np.ndarray, rot: np.ndarray, basis: Optional[np.ndarray] = None,
                         loss: str = 'linear', loss_scale: float = 1.345,
-                        prior: Optional['Priors'] = None,
+                        prior=None,
                         max_iterations: int = MAX_ITERATIONS):
     """
     Solve K problems of eq. 2-9 at once.
@@ -146,7 +176,7 @@ def levenberg_marquardt(tags: np.ndarray, anchors: np.ndarray, d: np.ndarray, sw
         cost = rho.reshape(len(t), -1).sum(-1)
         e = None
         if pk is not None:
-            pcost, ph, pg = pk.terms(t, c)
+            pcost, ph, pg = prior_terms(pk, t, c)
             cost = cost + pcost
             e = (ph, pg)
         return cost, r, wr, jac, e, f

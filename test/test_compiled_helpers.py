@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from uwb_relpose.core import geometry, twins
 from uwb_relpose.core.crlb import AXIS_NAMES, describe_direction
-from uwb_relpose.kernels import lm as lm_kernel
+from uwb_relpose.kernels import checks, twins as twin_kernels
 from uwb_relpose.tracking.tracker import RunningMedian
 
 
@@ -14,7 +14,7 @@ def test_prepare_ranges_splits_present_and_missing_pairs_and_counts_bad_values()
     rng = np.random.default_rng(3)
     d = rng.uniform(0.0, 20.0, (5, 3, 4))
     d[rng.random(d.shape) < 0.3] = np.nan
-    bad, fewest, d0, sw, used = lm_kernel.prepare_ranges(d)
+    bad, fewest, d0, sw, used = checks.prepare_ranges(d)
     valid = np.isfinite(d)
     assert bad == 0
     np.testing.assert_array_equal(d0, np.where(valid, d, 0.0))
@@ -22,7 +22,7 @@ def test_prepare_ranges_splits_present_and_missing_pairs_and_counts_bad_values()
     np.testing.assert_array_equal(used, valid.reshape(5, -1).sum(-1))
     assert fewest == used.min()
     d[0, 0, 0], d[1, 2, 3], d[4, 1, 1] = -0.1, np.inf, -np.inf
-    assert lm_kernel.prepare_ranges(d)[0] == 3
+    assert checks.prepare_ranges(d)[0] == 3
 
 
 def test_residuals_in_metres_are_nan_where_a_pair_is_missing():
@@ -31,23 +31,23 @@ def test_residuals_in_metres_are_nan_where_a_pair_is_missing():
     sw = np.where(rng.random((2, 3, 4)) < 0.3, 0.0, 20.0)
     with np.errstate(divide='ignore', invalid='ignore'):
         want = np.where(sw > 0.0, res / sw, np.nan)
-    np.testing.assert_array_equal(lm_kernel.residuals_in_metres(res, sw), want)
+    np.testing.assert_array_equal(checks.residuals_in_metres(res, sw), want)
 
 
 def test_start_checks_find_non_finite_starts_and_report_the_rotation_figures():
     rot = Rotation.random(4, random_state=5).as_matrix()
     pos = np.ones((4, 3))
-    finite, *figures = lm_kernel.start_checks(pos, rot)
+    finite, *figures = checks.start_checks(pos, rot)
     assert finite
-    assert figures == pytest.approx(list(lm_kernel.rotation_checks(rot)), abs=0.0)
+    assert figures == pytest.approx(list(checks.rotation_checks(rot)), abs=0.0)
     for arr in (pos, rot):
         bad = arr.copy()
         bad.reshape(-1)[-1] = np.nan
-        assert not lm_kernel.start_checks(*((bad, rot) if arr is pos else (pos, bad)))[0]
+        assert not checks.start_checks(*((bad, rot) if arr is pos else (pos, bad)))[0]
 
 
 def _twins_numpy(pos_s, rot_s, cost_s, best, jac_s, sw, strict=None):
-    """Return the masks of twins._twin_row for K epochs by numpy array operations."""
+    """Return the masks of kernels.twins.twin_row for K epochs by numpy array operations."""
     k, s = cost_s.shape
     ar = np.arange(k)
     dpos = np.linalg.norm(pos_s - pos_s[ar, best][:, None], axis=-1)
@@ -92,9 +92,9 @@ def test_twin_masks_match_the_numpy_form(strict):
     got = np.zeros((2, k, s), bool)
     ws = np.empty((4, 6, 6))
     for kk in range(k):
-        twins._twin_row(pos, rot, cost, kk, best[kk], jac[kk, best[kk]], sw[kk], strict, normal,
-                        centroid, got[0, kk], got[1, kk], ws[0], ws[1], ws[3, 0], ws[3, 1],
-                        ws[3, 2], ws[2])
+        twin_kernels.twin_row(pos, rot, cost, kk, best[kk], jac[kk, best[kk]], sw[kk], strict,
+                              normal, centroid, got[0, kk], got[1, kk], ws[0], ws[1], ws[3, 0],
+                              ws[3, 1], ws[3, 2], ws[2])
     want = _twins_numpy(pos, rot, cost, best, jac, sw, plane)
     for g, w in zip(got, want):
         assert 0 < w.sum() < w.size                 # not idle: both values occur
@@ -311,8 +311,8 @@ def test_mirror_image_apart_matches_the_numpy_form(with_prior):
     off = np.concatenate([pos_m - pos_b, geometry.so3_log(rot_m @ np.swapaxes(rot_b, 1, 2))], -1)
     q = np.sum((info @ off[..., None])[..., 0] * off, -1)
     got = np.empty(k, bool)
-    twins._apart_epochs(jac, sw, with_prior, prior if with_prior else np.zeros((1, 6, 6)),
-                        pos_m, pos_b, rot_m, rot_b, got)
+    twin_kernels.apart_epochs(jac, sw, with_prior, prior if with_prior else np.zeros((1, 6, 6)),
+                              pos_m, pos_b, rot_m, rot_b, got)
     # Another summation order moves q by a few roundings: compare away from the band's edge.
     clear = np.abs(q - twins.AMBIGUITY_CHI2) > 1e-9 * twins.AMBIGUITY_CHI2
     np.testing.assert_array_equal(got[clear], (q > twins.AMBIGUITY_CHI2)[clear])

@@ -7,12 +7,11 @@ import pytest
 
 from uwb_relpose import Layout
 from uwb_relpose.core import geometry, solver
-from uwb_relpose.core.covariance import _pose_covariance
+from uwb_relpose.core.covariance import published_covariance
 from uwb_relpose.core.model import ranges_and_jacobian
-from uwb_relpose.kernels import covariance as covariance_kernel, lm as lm_kernel
+from uwb_relpose.kernels import covariance as covariance_kernel, eigen, lm as lm_kernel
 
 import covariance_reference  # noqa: I100 (the tests' own modules, after the package's)
-import lm_reference
 from test_lm_kernel import LAYOUTS, priors_for, problems
 
 # The two differ in how they invert (Cholesky factors vs eigen-decompositions) and in the
@@ -46,13 +45,6 @@ def solved(layout, k, seed, dof, priors=None, loss='linear'):
     return out[0], out[1], out[5], out[6], d, sw, basis
 
 
-def reference_curvature(tags, rot, jac, res, d, sw):
-    """Return the residual curvature (K, 6, 6) by the numpy reference."""
-    with np.errstate(divide='ignore', invalid='ignore'):
-        f = np.where(sw > 0.0, d - res / np.where(sw > 0.0, sw, 1.0), 1.0)
-    return lm_reference._residual_curvature(tags, rot, f, jac, res * sw)
-
-
 @pytest.mark.parametrize('layout_name', ['paper', 'hexagon'])
 @pytest.mark.parametrize('dof', [6, 4])
 @pytest.mark.parametrize('with_priors', [False, True])
@@ -69,12 +61,9 @@ def test_kernel_matches_reference(layout_name, dof, with_priors, with_bias):
     tilt_sd = 0.02 if dof == 4 else None
     center = layout.anchors.mean(0)
     pose = (pos, rot, center, layout.tags, layout.anchors) if dof == 6 else None
-    curv = (layout.tags, res, d, rot) if dof == 6 else None
-    ours = _pose_covariance(jac, sw, basis, info_prior, bias, tilt_sd, pose=pose,
-                            curvature=curv)
-    ref = covariance_reference.pose_covariance(
-        jac, sw, basis, info_prior, bias, tilt_sd, pose=pose,
-        curvature=None if dof == 4 else reference_curvature(layout.tags, rot, jac, res, d, sw))
+    ours = published_covariance(jac, sw, basis, info_prior, bias, tilt_sd, pose=pose)
+    ref = covariance_reference.pose_covariance(jac, sw, basis, info_prior, bias, tilt_sd,
+                                               pose=pose)
     assert_cov_close(ours[0], ref[0], 'crlb')
     assert_cov_close(ours[1], ref[1], 'covariance')
     # The same epochs are unobservable (flat arrays at equal heights: a null space of several
@@ -82,8 +71,11 @@ def test_kernel_matches_reference(layout_name, dof, with_priors, with_bias):
     # test_unobservable_directions_match).
     assert [len(t) for t in ours[2]] == [len(t) for t in ref[2]]
     # The terms beyond the CRLB are not idle here: what they add is far above the tolerance
-    # in most epochs, so the comparison resolves them.
-    assert np.nanmedian(added(ours[1], ours[0])) > 100 * TOL
+    # in most epochs, so the comparison resolves them. (Without priors the hexagons' rotation
+    # at these ranges is weak, beyond the averaged bound's and the chart's reach, and
+    # without bias or tilt nothing else adds: those cases check the CRLB alone.)
+    if layout_name == 'paper' or with_priors or with_bias or dof == 4:
+        assert np.nanmedian(added(ours[1], ours[0])) > 100 * TOL
 
 
 def added(cov, crlb):
@@ -92,22 +84,26 @@ def added(cov, crlb):
     return (np.abs(cov - crlb) / (d[:, :, None] * d[:, None, :])).reshape(len(cov), -1).max(-1)
 
 
-def test_each_6dof_term_matches_alone():
-    """The observed information, averaged bound and orbit chart each agree on their own."""
+def test_each_6dof_term_matches_alone_and_adds_where_it_should():
+    """The averaged bound and the orbit chart each agree with the reference on their own."""
     layout = LAYOUTS['paper']
     k = 40
     pos, rot, jac, res, d, sw, _ = solved(layout, k, 5, 6)
     center = layout.anchors.mean(0)
-    pose = (pos, rot, center, layout.tags, layout.anchors)
-    curv = reference_curvature(layout.tags, rot, jac, res, d, sw)
-    for name, kw_ours, kw_ref in (
-            ('observed information', {'curvature': (layout.tags, res, d, rot)},
-             {'curvature': curv}),
-            ('averaged bound + orbit', {'pose': pose}, {'pose': pose})):
-        ours = _pose_covariance(jac, sw, None, **kw_ours)
-        ref = covariance_reference.pose_covariance(jac, sw, None, **kw_ref)
-        assert_cov_close(ours[1], ref[1], name)
-        assert np.nanmedian(added(ours[1], ours[0])) > 100 * TOL, f'{name}: added nothing'
+    crlb = published_covariance(jac, sw, None)[0]
+    ok = np.isfinite(crlb).all((1, 2))             # the observable epochs (most of them)
+    assert ok.mean() > 0.8
+    pos, rot, jac, sw, crlb = pos[ok], rot[ok], jac[ok], sw[ok], crlb[ok]
+    averaged = covariance_reference.averaged_bound(crlb, crlb, sw, None, pos, rot, layout.tags,
+                                                   layout.anchors)
+    both = covariance_reference.orbit_covariance(averaged, pos, rot, center)
+    ours = published_covariance(jac, sw, None, pose=(pos, rot, center, layout.tags,
+                                                     layout.anchors))
+    assert_cov_close(ours[1], both, 'averaged bound + orbit chart')
+    # Each of the two adds in most epochs (at 10 m the bound and the arc both matter), so the
+    # comparison resolves each of them.
+    assert np.median(added(averaged, crlb)) > 100 * TOL
+    assert np.median(added(both, averaged)) > 100 * TOL
 
 
 def collinear_case(k, seed):
@@ -124,7 +120,7 @@ def collinear_case(k, seed):
 @pytest.mark.parametrize('unobs_var', [None, 1e6])
 def test_unobservable_directions_match(unobs_var):
     jac, sw = collinear_case(12, 3)
-    ours = _pose_covariance(jac, sw, None, unobs_var=unobs_var)
+    ours = published_covariance(jac, sw, None, unobs_var=unobs_var)
     ref = covariance_reference.pose_covariance(jac, sw, None, unobs_var=unobs_var)
     assert all(t and 'unobservable' in t[0] for t in ours[2])
     assert ours[2] == ref[2]
@@ -141,7 +137,7 @@ def test_weak_rotation_is_declared_as_the_reference_does():
     rot = geometry.so3_exp(rng.normal(size=(10, 3)))
     _, jac = ranges_and_jacobian(tags, anchors, pos, rot)
     sw = np.full(jac.shape[:-1], 20.0)
-    ours = _pose_covariance(jac, sw, None, unobs_var=1e6)
+    ours = published_covariance(jac, sw, None, unobs_var=1e6)
     ref = covariance_reference.pose_covariance(jac, sw, None, unobs_var=1e6)
     assert any('weak rotation' in ' '.join(t) for t in ours[2])
     assert ours[2] == ref[2]
@@ -154,58 +150,12 @@ def test_symmetric_eigen_solver_matches_lapack():
     for t in range(3000):
         n = 6 if t % 3 else int(rng.integers(1, 7))
         a = hard_symmetric(rng, t % 4, n)
-        vals, vecs = covariance_kernel._eigh(a, n)
+        vals, vecs = eigen.eigh(a, n)
         scale = np.abs(np.linalg.eigvalsh(a)).max()
         # Backward-stable solvers: errors of a few float64 eps of the largest eigenvalue.
         assert np.abs(vals - np.linalg.eigvalsh(a)).max() <= 1e-13 * scale, t
         assert np.abs(vecs @ np.diag(vals) @ vecs.T - a).max() <= 1e-13 * scale, t
         assert np.abs(vecs.T @ vecs - np.eye(n)).max() <= 1e-13, t
-
-
-def test_sigma_lanes_match_the_model_and_the_one_matrix_inverse():
-    """Each lane's information is the model's; its inverse is _spd_inverse's, bit for bit."""
-    ck = covariance_kernel
-    rng = np.random.default_rng(9)
-    layout = LAYOUTS['paper']
-    tags, anchors = layout.tags, layout.anchors
-    n_lanes = ck.SIGMA_LANES
-    for trial in range(20):
-        lanes = np.zeros(ck._L_ROWS * n_lanes)
-        pos = rng.normal([10.0, 0.0, 1.0], 2.0, (n_lanes, 3))
-        rot = geometry.so3_exp(rng.normal(0.0, 1.0, (n_lanes, 3)))
-        sw = rng.uniform(5.0, 30.0, (len(tags), len(anchors)))
-        sw[rng.uniform(size=sw.shape) < 0.2] = 0.0           # missing ranges are skipped
-        prior = np.diag(rng.uniform(0.0, 1e2, 6)) if trial % 2 else np.zeros((6, 6))
-        lanes.reshape(ck._L_ROWS, n_lanes)[ck._L_POS:ck._L_POS + 3] = pos.T
-        lanes.reshape(ck._L_ROWS, n_lanes)[ck._L_ROT:ck._L_ROT + 9] = rot.reshape(-1, 9).T
-        ck._lane_information(tags, anchors, sw, lanes, prior, bool(trial % 2))
-        rows = lanes.reshape(ck._L_ROWS, n_lanes)
-        info = rows[ck._L_INFO:ck._L_INFO + 36].T.reshape(n_lanes, 6, 6)
-        _, jac = ranges_and_jacobian(tags, anchors, pos, rot)
-        jw = (jac * sw[..., None]).reshape(n_lanes, -1, 6)
-        ref = np.swapaxes(jw, 1, 2) @ jw + prior
-        # The numpy model's information (sums in another order): rounding of its largest
-        # entries, ~1e-16 relative, times the dozen terms of each sum.
-        scale = np.abs(ref).max(axis=(1, 2), keepdims=True)
-        assert (np.abs(info - ref) <= 1e-13 * scale).all(), trial
-        # The inverse on these and on harder matrices: near-singular (status 1 or 0 by the
-        # eigenvalues), indefinite (2), not finite (2).
-        hard = info.copy()
-        v = rng.standard_normal((n_lanes, 6))
-        hard[1] = np.outer(v[1], v[1]) * 1e6 + np.eye(6) * 1e-9
-        hard[2] = np.diag([1.0, 2.0, -1e-3, 4.0, 5.0, 6.0])
-        hard[3, 0, 0] = np.nan
-        hard[4] = np.diag(10.0 ** np.arange(0, 12, 2))
-        for m in (info, hard):
-            rows[ck._L_INFO:ck._L_INFO + 36] = m.reshape(n_lanes, 36).T
-            ck._lane_inverse(lanes)
-            inv = rows[ck._L_INV:ck._L_INV + 36].T.reshape(n_lanes, 6, 6)
-            for s in range(n_lanes):
-                low, out = np.empty((6, 6)), np.empty((6, 6))
-                status = ck._spd_inverse(m[s].copy(), 6, low, out)
-                assert rows[ck._L_STATUS, s] == status, (trial, s)
-                if status != 2:
-                    assert np.array_equal(inv[s], out), (trial, s)
 
 
 def hard_symmetric(rng, kind, n=6):
@@ -225,62 +175,19 @@ def hard_symmetric(rng, kind, n=6):
     return a
 
 
-def lane_eigh(mats):
-    """Run the eigen lanes on up to EIGEN_LANES (6, 6) matrices; return (vals, vecs) each."""
-    ck = covariance_kernel
-    eig = np.zeros(ck._E_ROWS * ck.EIGEN_LANES)
-    for s, a in enumerate(mats):
-        ck._eig_load(eig, s, a)
-    ck._lane_eigh(eig, len(mats))
-    rows = eig.reshape(ck._E_ROWS, ck.EIGEN_LANES)
-    vals = np.array([[rows[ck._E_A + 7 * i, s] for i in range(6)] for s in range(len(mats))])
-    vecs = rows[ck._E_V:ck._E_V + 36, :len(mats)].T.reshape(-1, 6, 6)
-    return vals, vecs
-
-
-def test_eigen_lanes_match_lapack():
-    """The Jacobi eigen lanes against numpy's LAPACK, 16 hard matrices at a time."""
-    rng = np.random.default_rng(5)
-    for t in range(200):
-        mats = [hard_symmetric(rng, (t + s) % 4) for s in range(16)]
-        vals, vecs = lane_eigh(mats)
-        for a, d, v in zip(mats, vals, vecs):
-            ref = np.linalg.eigvalsh(a)
-            scale = np.abs(ref).max()
-            # As for the QL solver: a few float64 eps of the largest eigenvalue (the worst
-            # seen is about 2e-14).
-            assert np.abs(np.sort(d) - ref).max() <= 1e-13 * scale, t
-            assert np.abs(v @ np.diag(d) @ v.T - a).max() <= 1e-13 * scale, t
-            assert np.abs(v.T @ v - np.eye(6)).max() <= 1e-13, t
-
-
-def test_an_eigen_lane_does_not_depend_on_the_other_lanes():
-    """A converged lane is frozen exactly, so its result is its own, whatever its block."""
-    rng = np.random.default_rng(6)
-    target = hard_symmetric(rng, 1)
-    alone = lane_eigh([target])
-    for ns in (2, 5, 16):
-        mats = [hard_symmetric(rng, s % 4) for s in range(ns)]
-        mats[ns // 2] = target
-        vals, vecs = lane_eigh(mats)
-        assert np.array_equal(vals[ns // 2], alone[0][0])
-        assert np.array_equal(vecs[ns // 2], alone[1][0])
-
-
-def test_epochs_alone_and_in_a_block_agree():
-    """Calls of fewer than EIGEN_LANES_MIN_EPOCHS use the QL solver, larger ones the lanes."""
+def test_an_epoch_alone_and_in_a_batch_get_the_same_bits():
+    """One implementation of every step: an epoch's covariance does not depend on its batch."""
     layout = LAYOUTS['paper']
-    k = covariance_kernel.EIGEN_LANES_MIN_EPOCHS + 4
+    k = 20
     pos, rot, jac, res, d, sw, _ = solved(layout, k, 14, 6)
     pose = (pos, rot, layout.anchors.mean(0), layout.tags, layout.anchors)
-    block = covariance_kernel.pose_covariance(jac, sw, None, None, None, None,
-                                              (layout.tags, res, d, rot), pose)
+    batch = covariance_kernel.pose_covariance(jac, sw, None, None, None, None, pose, 1e6)
     for kk in range(k):
         one = slice(kk, kk + 1)
-        alone = covariance_kernel.pose_covariance(
-            jac[one], sw[one], None, None, None, None, (layout.tags, res[one], d[one], rot[one]),
-            (pos[one], rot[one]) + pose[2:])
-        assert_cov_close(alone[1], block[1][one], f'epoch {kk}')
+        alone = covariance_kernel.pose_covariance(jac[one], sw[one], None, None, None, None,
+                                                  (pos[one], rot[one]) + pose[2:], 1e6)
+        assert np.array_equal(alone[0], batch[0][one]) and \
+            np.array_equal(alone[1], batch[1][one]), kk
 
 
 def test_parallel_kernel_gives_the_serial_answers():
@@ -289,10 +196,9 @@ def test_parallel_kernel_gives_the_serial_answers():
     k = 100
     pos, rot, jac, res, d, sw, _ = solved(layout, k, 12, 6)
     pose = (pos, rot, layout.anchors.mean(0), layout.tags, layout.anchors)
-    curv = (layout.tags, res, d, rot)
-    serial = covariance_kernel.pose_covariance(jac, sw, None, None, None, None, curv, pose,
+    serial = covariance_kernel.pose_covariance(jac, sw, None, None, None, None, pose,
                                                parallel=False)
-    threaded = covariance_kernel.pose_covariance(jac, sw, None, None, None, None, curv, pose,
+    threaded = covariance_kernel.pose_covariance(jac, sw, None, None, None, None, pose,
                                                  parallel=True)
     for a, b in zip(serial[:2], threaded[:2]):
         assert np.array_equal(a, b)
@@ -306,8 +212,9 @@ def test_a_pose_at_the_host_centre_gets_a_covariance_not_an_error():
     pos, rot = center[None].copy(), np.eye(3)[None]
     _, jac = ranges_and_jacobian(layout.tags, layout.anchors, pos, rot)
     sw = np.full(jac.shape[:-1], 20.0)
-    crlb, cov, texts = _pose_covariance(jac, sw, None, np.eye(6)[None] * 1e-2,
-                                        pose=(pos, rot, center, layout.tags, layout.anchors))
+    crlb, cov, texts = published_covariance(jac, sw, None, np.eye(6)[None] * 1e-2,
+                                            pose=(pos, rot, center, layout.tags,
+                                                  layout.anchors))
     assert np.all(np.isfinite(cov)) and np.all(np.linalg.eigvalsh(cov - crlb) > -1e-12)
 
 

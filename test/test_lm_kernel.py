@@ -9,7 +9,8 @@ import pytest
 from uwb_relpose import Layout
 from uwb_relpose.core import geometry, solver
 from uwb_relpose.core.model import predict_ranges, ranges_and_jacobian
-from uwb_relpose.kernels import lm as lm_kernel
+from uwb_relpose.kernels import compile as kernel_compile, lm as lm_kernel, rangemodel, so3
+from uwb_relpose.kernels.warmup import warm_up
 
 import lm_reference  # noqa: I100 (the tests' own module, after the package's)
 
@@ -220,28 +221,31 @@ def test_residual_curvature_matches_the_numpy_one():
     out, sq = np.empty((6, 6)), np.empty((3, 3))
     for k in range(5):
         q = rot0[k] @ layout.tags.T
-        lm_kernel._curvature(np.ascontiguousarray(q.T), f[k], jac[k], r[k], sw[k], wr[k], out,
+        rangemodel.curvature(np.ascontiguousarray(q.T), f[k], jac[k], r[k], sw[k], wr[k], out,
                              sq)
         err = np.abs(out - ref[k]).max() / np.abs(ref[k]).max()
         assert err < 1e-12, f'curvature off by {err:.2e} (relative)'
     # The batched entry point the covariance uses: the same sum, unit robust weights.
     ref1 = lm_reference._residual_curvature(layout.tags, rot0, f, jac, r * sw)
-    out1 = lm_kernel.residual_curvature(layout.tags, rot0, f, jac, r, sw)
+    out1 = rangemodel.residual_curvature(layout.tags, rot0, f, jac, r, sw)
     assert np.abs(out1 - ref1).max() <= 1e-12 * np.abs(ref1).max()
 
 
-def test_rotation_helpers_match_geometry():
+def test_so3_exp_and_log_match_scipy():
+    """The compiled exp and log against scipy's Rotation (an independent implementation)."""
+    from scipy.spatial.transform import Rotation
     rng = np.random.default_rng(4)
     out, vec = np.empty((3, 3)), np.empty(3)
     for scale in (1e-6, 1e-3, 0.5, 3.0):
         for _ in range(20):
             phi = rng.normal(size=3)
             phi *= scale / np.linalg.norm(phi)
-            c = geometry.so3_exp(rng.normal(size=3))
-            lm_kernel._exp_left(phi, c, out)
-            assert np.abs(out - geometry.so3_exp(phi) @ c).max() < 1e-15 * 10
-            lm_kernel._log(c, vec)
-            assert np.abs(vec - geometry.so3_log(c)).max() < 1e-14
+            c = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+            so3.exp_left(phi, c, out)
+            # The same quaternion route: a few float64 eps of a unit matrix.
+            assert np.abs(out - Rotation.from_rotvec(phi).as_matrix() @ c).max() < 1e-14
+            so3.log(c, vec)
+            assert np.abs(vec - Rotation.from_matrix(c).as_rotvec()).max() < 1e-14
 
 
 def test_yaw_basis_about_a_tilted_up_axis_finds_the_rotated_4dof_solution():
@@ -324,65 +328,34 @@ def test_private_cache_dir_is_made_private_and_refuses_one_others_can_write(tmp_
                                                                             monkeypatch):
     # Cached machine code is loaded and run, so the read-only-install fallback must never
     # adopt a directory another user could have filled.
-    monkeypatch.setattr(lm_kernel.tempfile, 'gettempdir', lambda: str(tmp_path))
-    path = lm_kernel._private_cache_dir()
+    monkeypatch.setattr(kernel_compile.tempfile, 'gettempdir', lambda: str(tmp_path))
+    path = kernel_compile.private_cache_dir()
     assert path is not None and (os.stat(path).st_mode & 0o777) == 0o700
     os.chmod(path, 0o777)
-    assert lm_kernel._private_cache_dir() is None
+    assert kernel_compile.private_cache_dir() is None
 
 
-def test_warm_up_leaves_the_serial_kernel_compiled_for_the_two_signatures_calls_use():
-    # No timing asserted (the cache may be cold or warm): the kernel must be ready after it,
-    # with one signature for 6-DOF and one for reduced problems, with and without priors.
-    lm_kernel.warm_up()
-    assert len(lm_kernel._lm_range.signatures) == 2
+def test_warm_up_leaves_each_kernel_compiled_once_for_every_call_a_solve_makes():
+    # No timing asserted (the cache may be cold or warm): every compiled function a solve
+    # calls must be ready after it, with one signature per problem kind, so that no call of
+    # the kinds readied compiles again.
+    warm_up((6, 4))
+    from uwb_relpose.kernels import buffer, checks, covariance, twins
+    kinds = {lm_kernel._lm_range: 2}          # 6-DOF and reduced by a basis
+    plain = (so3._exp_batch, so3._log_batch, so3._procrustes_batch, checks._rotation_checks,
+             checks._start_checks, checks._prepare_ranges, checks._in_metres,
+             rangemodel._curvature_batch, rangemodel._prior_information, covariance._epoch_range,
+             twins.decide_epochs, twins.twin_set, twins.mixture_epochs, twins.apart_epochs,
+             buffer.take)
+    before = {fn: len(fn.signatures) for fn in (*kinds, *plain)}
+    assert all(before[fn] == kinds.get(fn, 1) for fn in before), before
     layout = LAYOUTS['paper']
     for dof in (4, 6):
         d, sw, pos0, rot0, pos, rot = problems(layout, 2, 8, dof=dof)
         basis = lm_kernel.free_basis(solver.FREE_4DOF, 2) if dof == 4 else None
         lm_kernel.levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0, basis,
                                       'huber', 1.345, priors_for(2, pos, rot, 9))
-    assert len(lm_kernel._lm_range.signatures) == 2
-    # solver.warm_up readies every compiled function a node calls, each with one signature.
-    solver.warm_up()
-    from uwb_relpose.core import geometry
-    from uwb_relpose.kernels import covariance as covariance_kernel
+        solver.estimate_pose(layout, d[0], 1.0 / sw[0].max(), dof=dof, link_bias_sigma=0.1,
+                             gravity=(UP, UP, 0.03), unobservable_variance=1e6)
     geometry.so3_log(geometry.so3_exp(np.ones((4, 2, 3))))
-    from uwb_relpose.core import twins
-    from uwb_relpose.tracking import epoch
-    for fn in (lm_kernel._exp_batch, lm_kernel._log_batch, lm_kernel._rotation_checks,
-               lm_kernel._curvature_batch, covariance_kernel._epoch_range,
-               lm_kernel._start_checks, lm_kernel._prepare_ranges, lm_kernel._in_metres,
-               lm_kernel._procrustes_batch, twins._decide_epochs,
-               twins._twin_set, twins._mixture_epochs, twins._apart_epochs, epoch._take):
-        assert len(fn.signatures) == 1, fn
-
-
-def _borrow_probe(n):
-    """Write through a borrowed view of a local array while same-sized arrays come and go."""
-    owner = np.zeros(n)
-    view = lm_kernel._borrowed(owner)
-    junk = 0.0
-    for i in range(200):
-        other = np.full(n, -1.0)          # would take over the owner's block if it were freed
-        view[i % n] += 1.0
-        junk += other[0]
-    total = view.sum()
-    lm_kernel._keep_alive(owner)
-    return total, junk
-
-
-def test_a_borrowed_view_reads_and_writes_its_owner_and_keep_alive_holds_the_owner():
-    # The kernels' workspaces are borrowed views of local arrays kept alive by _keep_alive
-    # after their last use (numba frees a local after its last use, and a borrowed view is
-    # not one). Each of the 200 writes adds exactly 1 to the owner's memory, so the sum is
-    # exact. Without the _keep_alive line the owner is freed at once and the new arrays take
-    # its block: the same probe then read back -7 and -175 (numba 0.68), so this fails if
-    # _keep_alive stops holding its argument.
-    import numba
-    total, junk = numba.njit(_borrow_probe)(8)
-    assert total == 200.0 and junk == -200.0
-    # A compiled function's arguments outlive the call: a view of one is safe as it is.
-    a = np.zeros((3, 4))
-    numba.njit(lambda x: lm_kernel._borrowed(x)[1].fill(2.0))(a)
-    assert a.sum() == 8.0 and np.all(a[1] == 2.0)
+    assert {fn: len(fn.signatures) for fn in before} == before

@@ -47,7 +47,7 @@ def install(tmp_path_factory):
     # As tools/env.sh does after a build: compile the fresh install's kernels into their caches
     # once (20-60 s cold), so that no node here compiles them while a test waits.
     warm = subprocess.run(['bash', '-c', f'source {prefix}/setup.bash && cd / && exec python3 '
-                           '-c "from uwb_relpose import solver; solver.warm_up()"'],
+                           '-c "from uwb_relpose.core import solver; solver.warm_up()"'],
                           capture_output=True, text=True, timeout=300)
     assert warm.returncode == 0, warm.stderr
     return prefix

@@ -454,8 +454,8 @@ def test_flat_tag_mirror_in_closed_form_is_the_fit_of_the_mirrored_tags():
     layout = Layout([f't{i}' for i in range(6)], hexa, [f'a{i}' for i in range(5)],
                     np.array([[0, 0, 0.2], [1, 0, 0.2], [0, 1, 0.2], [1, 1, 0.2], [2, 1, 0.2]]))
     pos, rot = _poses(40, 8)
-    from uwb_relpose.core.starts import _mirror_pose
-    t_m, c_m = _mirror_pose(layout, pos, rot, lm_kernel.FREE_6DOF, None)
+    from uwb_relpose.core.starts import mirror_image
+    t_m, c_m = mirror_image(layout, pos, rot, lm_kernel.FREE_6DOF, None)
     normal, centroid = layout.anchor_plane()
     host = pos[:, None] + np.einsum('kab,mb->kma', rot, layout.tags)
     images = host - 2.0 * ((host - centroid) @ normal)[..., None] * normal

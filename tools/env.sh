@@ -81,9 +81,9 @@ if _uwb_setup && _uwb_build; then
   # Compile the kernels of the installed package once, now, into their caches (the nodes load
   # them from there; a cold compile takes 20-60 s). Skipped with the build.
   [ "${UWB_RELPOSE_SKIP_BUILD:-0}" = 1 ] || (cd / && python3 -c \
-    'from uwb_relpose import solver; solver.warm_up()') \
+    'from uwb_relpose.core import solver; solver.warm_up()') \
     || _uwb_fail "warning: the compiled kernels did not compile (python3 -c 'from uwb_relpose" \
-    "import solver; solver.warm_up()' shows why)"
+    ".core import solver; solver.warm_up()' shows why)"
   export UWB_RELPOSE_ENV_OK=1
 else
   export UWB_RELPOSE_ENV_OK=0

@@ -1,33 +1,28 @@
 """
-The published covariance: the CRLB at the estimate and what makes it honest.
+The published covariance: the CRLB at the estimate and the terms that make it cover the error.
 
-The pure bound (range + prior information)^-1 over the observable directions, plus:
+What each term models (doc/solver.md derives them and gives their references):
 
-- the consider term of constant link biases b ~ N(0, diag(bias_sd^2)): the estimate moves by
-  A b with A = B H^-1 B^T J^T W, so + A Sigma_b A^T;
-- in 4-DOF, the error of the roll/pitch taken as known (std tilt_sd about two axes
-  perpendicular to the yaw axis): its own variance and what it drags into the estimated
-  directions, G Sigma_t G^T with G = B_t - B H^-1 B^T I B_t;
-- the observed-information excess (6-DOF): with the residuals' curvature
-  sum_ij r_ij Hess(f_ij) at the estimate, where the observed information
-  (J^T W J - curvature + prior) is positive definite and its inverse exceeds the CRLB, the
-  excess is added (Efron and Hinkley: the observed information measures the estimate's own
-  spread better where the expected one, at a noisy estimate, is off);
-- the averaged bound (6-DOF): the bound is taken at the estimate, which is itself off by
-  about one sigma; at 10 m the bound's axes there turn with the rotation error, and the one
-  point is optimistic along the axis it happens to favour (mean NEES ~8 on the paper
-  layout). Averaged over the 12 unscented sigma points of the covariance (rotations clipped
-  at a radian), the bound is not: what the average exceeds the CRLB by is added;
-- the orbit chart (6-DOF): ranges between two small arrays fix the distance and the robots'
-  relative bearings well, not where on the circle about the host the tracked robot sits. The
-  likelihood's valley is an arc (a banana), the tracked robot turning with its bearing, and a
-  Cartesian covariance of that arc's width says nothing of its bend, so an error along it
-  looks like tens of sigma radially. In the chart xi = (s, a1, a2, psi) with
-  t = c + exp(a) (t_hat - c) (1 + s/rho) and C = exp(a) exp(psi) C_hat (a about the two axes
-  across the line of sight; at most a quarter turn) the valley is straight: the covariance is
-  mapped into that chart, its unscented sigma points are mapped back exactly, and what their
-  second moment about the estimate exceeds the covariance by is added;
-- declared variances for unobservable directions and for rotations weaker than a radian.
+- the CRLB (J^T W J + prior information)^-1 over the observable directions (eq. 2-6): the
+  error covariance of an efficient estimator, to first order;
+- constant link biases b ~ N(0, diag(bias_sd^2)), which the pose absorbs so that no residual
+  shows them: the estimate moves by A b with A = B H^-1 B^T J^T W, a consider term
+  + A Sigma_b A^T (Schmidt's consider covariance);
+- in 4-DOF, the roll and pitch taken as known (std tilt_sd about two axes across the yaw
+  axis): the same consider form, G Sigma_t G^T with G = B_t - B H^-1 B^T I B_t;
+- the bound averaged over the estimate's own uncertainty (6-DOF): the CRLB belongs to the
+  true pose, and the one taken at the noisy estimate is off with it; its mean over the
+  estimate's unscented sigma points estimates the bound at the truth, and the published
+  covariance is the larger of the two in every direction (the bound at the estimate plus the
+  positive part of the average's excess);
+- the orbit chart (6-DOF): two small arrays fix the distance and the relative bearings, not
+  where on the circle about the host the tracked robot sits, so the likelihood is an arc
+  (the "banana"); in the chart of a turn about the host it is straight, and the second moment
+  of the chart's sigma points mapped back exactly is the Gaussian that covers the arc, again
+  taken where it exceeds the covariance so far;
+- declared variances: unobs_var along directions without information and along rotations
+  weaker than kernels.covariance.WEAK_ROTATION_SIGMA, so that a consumer sees "unknown"
+  instead of a false certainty.
 
 The arithmetic is the compiled kernel uwb_relpose.kernels.covariance; this module adds the
 texts that name unobservable directions and the declared variances.
@@ -84,17 +79,16 @@ class EmptyLists(Sequence):
         return f'EmptyLists({list(self)!r})'
 
 
-def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
-                     bias_sd: Optional[np.ndarray] = None, tilt_sd: Optional[float] = None,
-                     unobs_var: Optional[float] = None, pose: Optional[tuple] = None,
-                     curvature: Optional[tuple] = None, want_texts: bool = True):
+def published_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
+                         bias_sd: Optional[np.ndarray] = None, tilt_sd: Optional[float] = None,
+                         unobs_var: Optional[float] = None, pose: Optional[tuple] = None,
+                         want_texts: bool = True):
     """
     Return (pure CRLB (K, 6, 6), published covariance (K, 6, 6), direction texts per K).
 
     jac (K, m, n, 6) and sw (K, m, n) at the estimates; basis None (6-DOF) or the 4-DOF
     basis (K, 6, 4); info_prior (K, 6, 6); bias_sd (K, m, n) link-bias stds; tilt_sd the held
-    tilt's std (4-DOF); curvature (tags, normalised residuals, ranges with 0 where missing,
-    rotations) for the observed information; pose (positions, rotations, host array centre,
+    tilt's std (4-DOF); pose (positions, rotations, host array centre,
     tags, anchors) for the averaged bound and the orbit chart (the module's text says what
     each term is). The CRLB is (B^T (J^T W J + prior) B)^-1 mapped back by B: a
     pseudo-inverse over the observable directions. With unobs_var, that variance is declared
@@ -104,7 +98,7 @@ def _pose_covariance(jac, sw, basis, info_prior: Optional[np.ndarray] = None,
     covariance is the same): for covariances only used as numbers, such as a twin's.
     """
     crlb, cov, bad, vecs, wvals, wvecs, flagged = pose_covariance(
-        jac, sw, basis, info_prior, bias_sd, tilt_sd, curvature, pose, unobs_var)
+        jac, sw, basis, info_prior, bias_sd, tilt_sd, pose, unobs_var)
     k = len(cov)
     texts = EmptyLists(k)
     if not flagged:

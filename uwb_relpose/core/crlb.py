@@ -8,12 +8,13 @@ from numpy.typing import ArrayLike
 
 from uwb_relpose.core.layout import Layout
 from uwb_relpose.core.model import ranges_and_jacobian
-from uwb_relpose.kernels.lm import grid_stats
+from uwb_relpose.kernels.checks import grid_stats
+from uwb_relpose.kernels.covariance import pose_covariance
+from uwb_relpose.kernels.linalg import UNOBSERVABLE_RCOND  # noqa: F401 (the test's threshold)
+from uwb_relpose.kernels.lm import yaw_basis
+from uwb_relpose.kernels.rangemodel import fisher_information as _information
 
 AXIS_NAMES = ('x', 'y', 'z', 'rot_x', 'rot_y', 'rot_z')
-# An FIM eigenvalue below this fraction of the largest is numerically zero: inverting it would
-# amplify rounding noise of about 1e-16 relative into the covariance.
-UNOBSERVABLE_RCOND = 1e-10
 
 
 class UnobservableError(ValueError):
@@ -67,28 +68,39 @@ def sigma_grid(sigma, shape) -> np.ndarray:
     return s
 
 
+def _weights(layout: Layout, shape, sigma, mask) -> np.ndarray:
+    """Return the weights 1/sigma (..., m, n), 0 where mask is False."""
+    w = 1.0 / sigma_grid(sigma, shape)
+    if mask is not None:
+        w = w * np.asarray(mask, bool)
+    return w
+
+
 def fisher_information(layout: Layout, position, rotation, sigma,
                        mask: Optional[ArrayLike] = None) -> np.ndarray:
     """Return the FIM J^T Sigma^-1 J (..., 6, 6) at pose(s); mask (m, n) marks usable pairs."""
-    position = np.asarray(position, float)
-    rotation = np.asarray(rotation, float)
     _, jac = ranges_and_jacobian(layout.tags, layout.anchors, position, rotation)
-    w = 1.0 / sigma_grid(sigma, jac.shape[:-1]) ** 2
-    if mask is not None:
-        w = w * np.asarray(mask, bool)
-    jw = jac * w[..., None]
-    return np.einsum('...mni,...mnj->...ij', jw, jac)
+    return _information(jac, _weights(layout, jac.shape[:-1], sigma, mask))
 
 
-def invert_information(info: np.ndarray, names=AXIS_NAMES) -> np.ndarray:
-    """Return info^-1 for one FIM; raise UnobservableError instead of inverting a singular one."""
-    vals, vecs = np.linalg.eigh(info)      # reads one triangle: symmetric by construction
-    bad = vals <= UNOBSERVABLE_RCOND * max(vals[-1], 0.0)
-    if bad.all() or not np.all(np.isfinite(vals)):
-        raise UnobservableError(np.eye(len(vals)), names)
+def _bound(layout, position, rotation, sigma, mask, prior_information, basis, names):
+    """Return the CRLB (..., 6, 6) over a basis (None: 6-DOF); raise UnobservableError."""
+    _, jac = ranges_and_jacobian(layout.tags, layout.anchors, position, rotation)
+    lead = jac.shape[:-3]
+    jk = jac.reshape((-1,) + jac.shape[-3:])
+    sw = np.broadcast_to(_weights(layout, jac.shape[:-1], sigma, mask), jac.shape[:-1])
+    sw = sw.reshape((-1,) + sw.shape[-2:])
+    k = len(jk)
+    prior = None if prior_information is None else \
+        np.broadcast_to(np.asarray(prior_information, float), (k, 6, 6))
+    b = None if basis is None else np.broadcast_to(basis, (k,) + basis.shape[-2:])
+    crlb, _, bad, vecs, _, _, _ = pose_covariance(jk, sw, b, prior)
     if bad.any():
-        raise UnobservableError(vecs[:, bad].T, names)
-    return (vecs / vals) @ vecs.T
+        kk = int(np.flatnonzero(bad.any(-1))[0])
+        p = 6 if b is None else b.shape[-1]
+        dirs = vecs[kk, :p, :p][:, bad[kk, :p]]
+        raise UnobservableError((dirs if b is None else b[kk] @ dirs).T, names)
+    return crlb.reshape(lead + (6, 6))
 
 
 def crlb_covariance(layout: Layout, position, rotation, sigma,
@@ -97,22 +109,23 @@ def crlb_covariance(layout: Layout, position, rotation, sigma,
     """
     Return the 6x6 CRLB (J^T Sigma^-1 J + prior)^-1 at a pose (eq. 2-6), wire ordering.
 
-    Raises UnobservableError (a ValueError naming the directions) for a singular FIM.
+    Batched poses ((K, 3), (K, 3, 3)) give (K, 6, 6). Raises UnobservableError (a ValueError
+    naming the directions) for a singular FIM.
     """
-    info = fisher_information(layout, position, rotation, sigma, mask)
-    if prior_information is not None:
-        info = info + np.asarray(prior_information, float)
-    if info.ndim == 3:
-        return np.stack([invert_information(i) for i in info])
-    return invert_information(info)
+    return _bound(layout, position, rotation, sigma, mask, prior_information, None, AXIS_NAMES)
 
 
 def crlb_covariance_4dof(layout: Layout, position, rotation, sigma,
-                         mask: Optional[ArrayLike] = None) -> np.ndarray:
-    """Return the 4x4 CRLB on (x, y, z, yaw) with roll and pitch known (section III.C end)."""
-    info = fisher_information(layout, position, rotation, sigma, mask)
-    sel = [0, 1, 2, 5]
-    return invert_information(info[np.ix_(sel, sel)], tuple(AXIS_NAMES[i] for i in sel))
+                         mask: Optional[ArrayLike] = None, up=None) -> np.ndarray:
+    """
+    Return the 4x4 CRLB on (x, y, z, yaw) with roll and pitch known (section III.C end).
+
+    The yaw turns about `up`, the host's up axis in FG (+z by default; the host's gravity
+    direction when the host is tilted), as the solver's 4-DOF mode does.
+    """
+    basis = yaw_basis([0.0, 0.0, 1.0] if up is None else up)[0]
+    full = _bound(layout, position, rotation, sigma, mask, None, basis, AXIS_NAMES)
+    return np.swapaxes(basis, -1, -2) @ full @ basis
 
 
 def smallest_singular_value(layout: Layout, position, rotation,
@@ -123,8 +136,7 @@ def smallest_singular_value(layout: Layout, position, rotation,
     Batched poses ((K, 3), (K, 3, 3)) give (K,) values, one per pose.
     """
     position = np.asarray(position, float)
-    _, jac = ranges_and_jacobian(layout.tags, layout.anchors, position,
-                                 np.asarray(rotation, float))
+    _, jac = ranges_and_jacobian(layout.tags, layout.anchors, position, rotation)
     rows = jac.reshape(position.shape[:-1] + (-1, 6))
     if mask is not None:
         rows = rows[..., np.asarray(mask, bool).ravel(), :]

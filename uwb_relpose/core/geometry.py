@@ -1,7 +1,7 @@
 """
 Rotation algebra and simplex geometry (numpy, vectorised over leading axes).
 
-The SO(3) exponential and logarithm run in the compiled kernel (lm_kernel), which follows
+The SO(3) exponential and logarithm run in the compiled kernel (kernels.so3), which follows
 scipy's Rotation route (quaternions) step for step: one call costs a microsecond instead of
 scipy's tens, and the solver calls them on every epoch.
 """
@@ -10,9 +10,8 @@ from itertools import combinations
 from typing import Optional
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from uwb_relpose.kernels import lm as lm_kernel
+from uwb_relpose.kernels import so3
 
 _EPS = 1e-12
 
@@ -32,20 +31,47 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 def so3_exp(phi: np.ndarray) -> np.ndarray:
     """Return exp([phi]x) for rotation vectors phi (..., 3) (Rodrigues, compiled)."""
-    return lm_kernel.so3_exp(phi)
+    return so3.so3_exp(phi)
 
 
 def so3_log(rot: np.ndarray) -> np.ndarray:
     """Return the rotation vector phi (..., 3) with exp([phi]x) = rot, |phi| <= pi."""
-    return lm_kernel.so3_log(rot)
+    return so3.so3_log(rot)
 
 
 def rotation_to_quaternion(rot: np.ndarray) -> np.ndarray:
-    """Return unit quaternions (..., 4), (x, y, z, w) with w >= 0, of rotation matrices."""
-    rot = np.asarray(rot, dtype=float)
-    q = Rotation.from_matrix(rot.reshape(-1, 3, 3)).as_quat()
+    """
+    Return unit quaternions (..., 4), (x, y, z, w) with w >= 0, of rotation matrices.
+
+    Shepperd's method: the quaternion component of largest magnitude is taken from the
+    diagonal (the best conditioned of the four square roots), the others from the
+    off-diagonal sums and differences; a matrix that is not quite orthonormal gives the
+    quaternion of a nearby rotation, normalised.
+    """
+    r = np.asarray(rot, dtype=float).reshape(-1, 3, 3)
+    tr = r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2]
+    cand = np.stack([r[:, 0, 0], r[:, 1, 1], r[:, 2, 2], tr], -1)
+    choice = np.argmax(cand, -1)
+    q = np.empty((len(r), 4))
+    for c in range(4):
+        k = choice == c
+        if not k.any():
+            continue
+        m = r[k]
+        if c == 3:
+            v = np.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0],
+                          m[:, 1, 0] - m[:, 0, 1], 1.0 + tr[k]], -1)
+        else:
+            i, j, h = c, (c + 1) % 3, (c + 2) % 3
+            v = np.empty((len(m), 4))
+            v[:, i] = 1.0 - tr[k] + 2.0 * m[:, i, i]
+            v[:, j] = m[:, j, i] + m[:, i, j]
+            v[:, h] = m[:, h, i] + m[:, i, h]
+            v[:, 3] = m[:, h, j] - m[:, j, h]
+        q[k] = v
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
     q *= np.where(q[:, 3:4] < 0.0, -1.0, 1.0)
-    return q.reshape(rot.shape[:-2] + (4,))
+    return q.reshape(np.shape(rot)[:-2] + (4,))
 
 
 def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
@@ -54,7 +80,12 @@ def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
     norm = np.linalg.norm(q, axis=-1)
     if not np.all(np.isfinite(norm)) or np.any(norm < 1e-9):
         raise ValueError('quaternion: must be finite and non-zero; send a unit (x, y, z, w)')
-    return Rotation.from_quat(q.reshape(-1, 4)).as_matrix().reshape(q.shape[:-1] + (3, 3))
+    x, y, z, w = np.moveaxis(q / norm[..., None], -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
 
 
 def align_vectors(a, b) -> np.ndarray:
@@ -101,7 +132,7 @@ def kabsch(body: np.ndarray, host: np.ndarray, weights: Optional[np.ndarray] = N
     cb = np.einsum('...i,...ij->...j', w, body)
     ch = np.einsum('...i,...ij->...j', w, host)
     cov = np.einsum('...i,...ij,...ik->...jk', w, host - ch[..., None, :], body - cb[..., None, :])
-    rot = lm_kernel.procrustes_rotations(cov)           # compiled (Horn's quaternion form)
+    rot = so3.procrustes_rotations(cov)           # compiled (Horn's quaternion form)
     t = ch - np.einsum('...ij,...j->...i', rot, cb)
     return t, rot
 

@@ -2,6 +2,8 @@
 
 import numpy as np
 
+from uwb_relpose.kernels import rangemodel
+
 
 def tag_positions_in_host(tags: np.ndarray, position: np.ndarray, rotation: np.ndarray):
     """Return t + C p_i for all tags: (..., m, 3)."""
@@ -25,18 +27,8 @@ def ranges_and_jacobian(tags: np.ndarray, anchors: np.ndarray, position: np.ndar
     Columns of J are [dt_x, dt_y, dt_z, dtheta_x, dtheta_y, dtheta_z] with the rotation error
     a left (host-frame) perturbation C = exp([dtheta]x) C_hat, as on the wire (doc/design.md).
     Row (i, j): [u_ij^T, (C p_i x u_ij)^T] with u_ij the unit vector of eq. 3-2; the rotation
-    part is eq. 3-11/3-12 written for the left perturbation.
+    part is eq. 3-11/3-12 written for the left perturbation. The compiled
+    kernels.rangemodel.range_row is the one implementation (the solver's LM and covariance
+    use it too).
     """
-    q = rotation @ tags.T                                          # (..., 3, m)
-    q = np.swapaxes(q, -1, -2)                                      # C p_i, (..., m, 3)
-    diff = (position[..., None, :] + q)[..., :, None, :] - anchors  # (..., m, n, 3)
-    f = np.sqrt(np.sum(diff * diff, axis=-1))
-    jac = np.empty(diff.shape[:-1] + (6,))
-    u = np.divide(diff, np.maximum(f, 1e-12)[..., None], out=jac[..., :3])
-    # q x u written out: np.cross costs more than the whole Jacobian at these sizes.
-    q0, q1, q2 = (q[..., :, None, k] for k in range(3))
-    u0, u1, u2 = u[..., 0], u[..., 1], u[..., 2]
-    jac[..., 3] = q1 * u2 - q2 * u1
-    jac[..., 4] = q2 * u0 - q0 * u2
-    jac[..., 5] = q0 * u1 - q1 * u0
-    return f, jac
+    return rangemodel.ranges_and_jacobian(tags, anchors, position, rotation)

@@ -1,12 +1,12 @@
 """Prior information on the relative pose (MAP): a pose prior and both robots' gravity."""
 
 from dataclasses import dataclass
-
 from typing import Optional
 
 import numpy as np
 
 from uwb_relpose.core import geometry
+from uwb_relpose.kernels.rangemodel import prior_information
 
 
 @dataclass
@@ -30,31 +30,8 @@ class Priors:
 
     def information(self, rot: np.ndarray) -> np.ndarray:
         """Return the prior's information matrices, (K, 6, 6), at the given rotations."""
-        return self.terms(np.zeros((len(rot), 3)), rot, cost_only=False, at_mean=True)[1]
-
-    def terms(self, t, c, cost_only=False, at_mean=False):
-        """Return (cost (K,), information (K, 6, 6), descent vector (K, 6)) at (t, c)."""
-        k = len(t)
-        cost = np.zeros(k)
-        h = np.zeros((k, 6, 6))
-        g = np.zeros((k, 6))
-        if self.pose is not None:
-            t0, c0, info = self.pose
-            if not at_mean:
-                e = np.concatenate([t - t0, geometry.so3_log(c @ np.swapaxes(c0, -1, -2))], -1)
-                cost += np.einsum('ki,kij,kj->k', e, info, e)
-                g -= np.einsum('kij,kj->ki', info, e)
-            h += info
-        if self.gravity is not None:
-            up_g, up_b, w = self.gravity
-            cu = np.einsum('kab,kb->ka', c, up_b)
-            res = (cu - up_g) * w[:, None]
-            jr = -geometry.skew(cu) * w[:, None, None]        # d res / d(left dtheta)
-            if not at_mean:
-                cost += np.sum(res * res, -1)
-                g[:, 3:] -= np.einsum('kai,ka->ki', jr, res)
-            h[:, 3:, 3:] += np.swapaxes(jr, 1, 2) @ jr
-        return cost, h, g
+        return prior_information(rot, None if self.pose is None else self.pose[2],
+                                 self.gravity)
 
 
 def make_priors(k: int, prior: Optional[tuple] = None, gravity: Optional[tuple] = None):

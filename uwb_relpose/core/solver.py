@@ -1,7 +1,7 @@
 """
 NLLS pose solver (eq. 2-9): the public API and the orchestration of one solve.
 
-Every public call goes through one LM, the compiled kernel `lm_kernel.levenberg_marquardt`: a
+Every public call goes through one LM, the compiled kernel `kernels.lm.levenberg_marquardt`: a
 single solve is a batch of one, and the uninformed start is a batch of hypotheses per epoch, so
 there is one implementation of the iteration and its convergence tests. The parts live in
 their own modules: start hypotheses (starts), priors (priors), the ambiguity / twin policy
@@ -16,19 +16,19 @@ from typing import Optional
 import numpy as np
 
 from uwb_relpose.core import geometry, twins
-from uwb_relpose.core.covariance import _pose_covariance, EmptyLists
+from uwb_relpose.core.covariance import EmptyLists, published_covariance
 from uwb_relpose.core.crlb import broadcast_grid, sigma_grid
 from uwb_relpose.core.layout import Layout
 from uwb_relpose.core.priors import make_priors, Priors  # noqa: F401
-from uwb_relpose.core.starts import (_kabsch_starts, _level_rotations, _mirror_pose,  # noqa: F401
-                                     _project_yaw, mirror_pose, multilaterate)
-from uwb_relpose.core.twins import (_half_space_mask, AMBIGUITY_CHI2,  # noqa: F401
-                                    anchors_nearly_coplanar, layout_twin_exact)
-from uwb_relpose.kernels import covariance as covariance_kernel, lm as lm_kernel
+from uwb_relpose.core.starts import (kabsch_starts, level_rotations, mirror_image,  # noqa: F401
+                                     mirror_pose, multilaterate, project_yaw)
+from uwb_relpose.core.twins import (AMBIGUITY_CHI2, anchors_nearly_coplanar,  # noqa: F401
+                                    half_space_mask, layout_twin_exact)
+from uwb_relpose.kernels import checks
 from uwb_relpose.kernels.lm import (FREE_4DOF, FREE_6DOF, levenberg_marquardt,  # noqa: F401
                                     MAX_ITERATIONS, STATUS_CONVERGED, STATUS_MAX_ITER,
                                     STATUS_TEXT as _LM_TEXT, STEP_TOL)
-from uwb_relpose.tracking import epoch
+from uwb_relpose.kernels.warmup import warm_up as _warm_up
 
 # Alternative start hypotheses get this many iterations before only the competitive ones are
 # finished. A start that ends on the global minimum is often still far above it after a few
@@ -110,7 +110,7 @@ _BAD_RANGES = ('ranges: contains negative or infinite values; ranges are metres 
                'for a missing pair)')
 
 
-def _check_ranges(layout: Layout, ranges, batched: bool, values: bool = True) -> np.ndarray:
+def check_ranges(layout: Layout, ranges, batched: bool, values: bool = True) -> np.ndarray:
     """
     Return ranges as a float array of the layout's shape; refuse a wrong shape or value.
 
@@ -123,7 +123,7 @@ def _check_ranges(layout: Layout, ranges, batched: bool, values: bool = True) ->
         shape = '(K, %d, %d)' % want if batched else '%r' % (want,)
         raise ValueError(f'ranges: must have shape {shape} (tags x anchors, NaN for a missing '
                          f'pair), got {d.shape}')
-    if values and lm_kernel.prepare_ranges(d.reshape((-1,) + want))[0]:
+    if values and checks.prepare_ranges(d.reshape((-1,) + want))[0]:
         raise ValueError(_BAD_RANGES)
     return d
 
@@ -141,7 +141,7 @@ def _check_initial(initial, k: int):
     except (TypeError, ValueError):
         raise ValueError('initial: must be None or (position (3,), rotation (3, 3)) (batched: '
                          '(K, 3), (K, 3, 3))') from None
-    finite, min_abs_det, min_det, deviation = lm_kernel.start_checks(pos, rot)
+    finite, min_abs_det, min_det, deviation = checks.start_checks(pos, rot)
     if not finite:
         raise ValueError('initial: contains NaN or infinite values')
     if min_abs_det < 0.5:
@@ -183,7 +183,7 @@ def estimate_pose_batch(layout: Layout, ranges, sigma=0.05, initial: Optional[tu
     initial, prior, gravity, tilt, up, link_bias_sigma, carry_resolution: as in estimate_pose,
     with an optional leading K.
     """
-    d = _check_ranges(layout, ranges, batched=True, values=False)
+    d = check_ranges(layout, ranges, batched=True, values=False)
     sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
                  half_space, max_iterations, False, link_bias_sigma, carry_resolution,
                  unobservable_variance, up, tilt_sigma)
@@ -225,7 +225,7 @@ def estimate_pose(layout: Layout, ranges, sigma=0.05, initial: Optional[tuple] =
     bias and tilt consider terms and, for an unresolved twin, covers every twin about the
     returned pose.
     """
-    d = _check_ranges(layout, ranges, batched=False, values=False)[None]
+    d = check_ranges(layout, ranges, batched=False, values=False)[None]
     sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
                  half_space, max_iterations, True, link_bias_sigma, carry_resolution,
                  unobservable_variance, up, tilt_sigma)
@@ -256,7 +256,7 @@ def _check_bias(link_bias_sigma, shape) -> Optional[np.ndarray]:
     except ValueError:
         raise ValueError(f'link_bias_sigma: must be a scalar or shaped {shape[-2:]} (tags x '
                          f'anchors), got shape {np.shape(link_bias_sigma)}') from None
-    finite, lowest, highest = lm_kernel.grid_stats(b)
+    finite, lowest, highest = checks.grid_stats(b)
     if not finite or lowest < 0.0:
         raise ValueError('link_bias_sigma: must be finite and >= 0 (metres)')
     return b if highest > 0.0 else None
@@ -269,7 +269,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     # One pass over the ranges: refused values (named before any other error), present pairs,
     # d0 (0 where missing) and sw, 1 where present and 0 where missing (the weights 1/sigma
     # once sigma is checked).
-    bad, fewest, d0, sw, used = lm_kernel.prepare_ranges(d)
+    bad, fewest, d0, sw, used = checks.prepare_ranges(d)
     if bad:
         raise ValueError(_BAD_RANGES)
     if dof not in (4, 6):
@@ -320,7 +320,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     basis = level = None
     if dof == 4:
         u = _check_up(up, k)
-        level = _level_rotations(u)
+        level = level_rotations(u)
         basis = np.zeros((k, 6, 4))
         basis[:, [0, 1, 2], [0, 1, 2]] = 1.0
         basis[:, 3:, 3] = u
@@ -348,7 +348,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     copy_twin = mirror_always and dof == 6 and priors is None and exact
     if not warm:
         # Stage 1: the multilateration start and, with coplanar anchors, its mirror twin.
-        t0, c0 = _kabsch_starts(layout, d0, sw ** 2, free, tilt_k, level)
+        t0, c0 = kabsch_starts(layout, d0, sw ** 2, free, tilt_k, level)
         first = 2 if mirror_always else 1
         solved = 1 if copy_twin else first
         sols = _run_hypotheses(run, ar, t0[:, :solved], c0[:, :solved])
@@ -358,10 +358,10 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         # ambiguity is examined every epoch); a lost start (fit outside the chi-square bulk)
         # is retried from every hypothesis.
         t0, c0 = _check_initial(initial, k)
-        c0 = _project_yaw(c0, tilt_k, level) if dof == 4 else c0
+        c0 = project_yaw(c0, tilt_k, level) if dof == 4 else c0
         t0, c0 = t0[:, None], c0[:, None]
         if mirror_always and not copy_twin:
-            tm, cm = _mirror_pose(layout, t0[:, 0], c0[:, 0], free, tilt_k, level)
+            tm, cm = mirror_image(layout, t0[:, 0], c0[:, 0], free, tilt_k, level)
             t0, c0 = np.concatenate([t0, tm[:, None]], 1), np.concatenate([c0, cm[:, None]], 1)
         sols = _run_hypotheses(run, ar, t0, c0)
     image = None
@@ -370,10 +370,9 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     if warm:
         retry = _lost(sols, used, len(free))
         if retry.size:
-            t_more, c_more = _kabsch_starts(layout, d0[retry], sw[retry] ** 2, free,
-                                            None if tilt_k is None else tilt_k[retry],
-                                            None if level is None else
-                                            level[retry])
+            t_more, c_more = kabsch_starts(layout, d0[retry], sw[retry] ** 2, free,
+                                           None if tilt_k is None else tilt_k[retry],
+                                           None if level is None else level[retry])
     # Stage 2: the other hypotheses, screened (see SCREEN_ITERATIONS).
     if retry.size and t_more.shape[1]:
         more = _screen_hypotheses(run, retry, t_more, c_more, _best_cost(sols)[retry])
@@ -390,7 +389,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     cost_s[np.isnan(cost_s)] = np.inf                          # a NaN fit never ranks first
     conv_s = stat_s == STATUS_CONVERGED
     # The allowed side of the anchor plane first, then converged solutions, then the cost.
-    allowed = _half_space_mask(layout, pos_s, half_space)
+    allowed = half_space_mask(layout, pos_s, half_space)
     best = np.zeros(k, int) if cost_s.shape[1] == 1 else \
         np.lexsort((cost_s, ~conv_s, ~allowed), axis=-1)[:, 0]
     if mirror_always:
@@ -414,7 +413,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
             pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s = sols
             cost_s = np.where(np.isfinite(cost_s), cost_s, np.inf)
             conv_s = stat_s == STATUS_CONVERGED
-            allowed = _half_space_mask(layout, pos_s, half_space)
+            allowed = half_space_mask(layout, pos_s, half_space)
             best = np.lexsort((cost_s, ~conv_s, ~allowed), axis=-1)[:, 0]
     apart = None
     if exact:
@@ -428,7 +427,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         pos_s, rot_s, cost_s, it_s, stat_s, jac_s, res_s = sols
         cost_s = np.where(np.isfinite(cost_s), cost_s, np.inf)
         conv_s = stat_s == STATUS_CONVERGED
-        allowed = _half_space_mask(layout, pos_s, half_space)
+        allowed = half_space_mask(layout, pos_s, half_space)
     best, cand, resolution = twins.decide(layout, pos_s, rot_s, cost_s, conv_s, jac_s, sw, best,
                                           allowed, apart, priors is not None,
                                           carry if warm else None)
@@ -449,11 +448,8 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
     # chart (in 4-DOF the pose stays on the given tilt).
     orbit = (lambda p_, r_: (p_, r_, center, tags, anchors)) if dof == 6 \
         else (lambda p_, r_: None)
-    # The residuals' own curvature at the estimate (the observed information's difference from
-    # the expected one), for the covariance below (6-DOF).
-    curv = (tags, pick(res_s), d0, rot) if dof == 6 else None
-    crlb, cov, unobs = _pose_covariance(pick(jac_s), sw, basis, info_prior,
-                                        pose=orbit(pos, rot), curvature=curv, **cov_args)
+    crlb, cov, unobs = published_covariance(pick(jac_s), sw, basis, info_prior,
+                                            pose=orbit(pos, rot), **cov_args)
     amb = cand.any(1)
     alts = EmptyLists(k)
     if cand.shape[1] > 1 and amb.any():
@@ -462,7 +458,7 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         kk_all, jj_all = np.nonzero(twins.twin_set(pos_s, rot_s, cand))
         tw_prior = None if priors is None else priors.select(kk_all).information(
             rot_s[kk_all, jj_all])
-        _, tw_cov, _ = _pose_covariance(
+        _, tw_cov, _ = published_covariance(
             jac_s[kk_all, jj_all], sw[kk_all], None if basis is None else basis[kk_all],
             tw_prior, pose=orbit(pos_s[kk_all, jj_all], rot_s[kk_all, jj_all]),
             bias_sd=None if bias_sd is None else bias_sd[kk_all], tilt_sd=cov_args['tilt_sd'],
@@ -474,21 +470,21 @@ def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravit
         twins.mixture_covariances(pos_s, rot_s, cost_s, best, kk_all, jj_all, cov, tw_cov)
     res = None
     if detail:
-        res = lm_kernel.residuals_in_metres(pick(res_s), sw)
+        res = checks.residuals_in_metres(pick(res_s), sw)
     return {'pos': pos, 'rot': rot, 'cost': cost, 'iters': iters, 'status': status,
             'ambiguous': amb, 'cov': cov, 'crlb': crlb, 'alts': alts, 'unobs': unobs,
             'used': used, 'res': res, 'resolution': resolution, 'exact': exact}
 
 
-def warm_up() -> float:
+def warm_up(dofs=(6, 4), parallel: bool = False) -> float:
     """
     Compile (or load from their caches) the compiled kernels; return the seconds it took.
 
     Run at start-up (the estimator does) or after installing, not inside the first epoch: a
-    cold compile takes tens of seconds, a warm cache well under one.
+    cold compile takes tens of seconds, a warm cache well under one. dofs: the problem kinds
+    to ready (6, 4); parallel: also the threaded versions for large batches.
     """
-    return lm_kernel.warm_up() + covariance_kernel.warm_up() + twins.warm_up() + \
-        epoch.warm_up()
+    return _warm_up(dofs, parallel)
 
 
 def _check_up(up, k: int) -> np.ndarray:
@@ -522,11 +518,11 @@ def _with_mirror_image(run, layout, sols, idx):
     Return one-hypothesis solutions (K, 1, ...) with the exact mirror image as a second.
 
     The image of each solution about the anchors' plane (flat tags: a rigid motion, see
-    starts._mirror_pose) fits the ranges exactly as well; a zero-iteration run evaluates its
+    starts.mirror_image) fits the ranges exactly as well; a zero-iteration run evaluates its
     Jacobian and residuals there. It keeps the solution's status, and no iterations of its own.
-    Also returns the image pose (positions, rotations) as _mirror_pose made it.
+    Also returns the image pose (positions, rotations) as mirror_image made it.
     """
-    tm, cm = _mirror_pose(layout, sols[0][:, 0], sols[1][:, 0], FREE_6DOF, None)
+    tm, cm = mirror_image(layout, sols[0][:, 0], sols[1][:, 0], FREE_6DOF, None)
     image = list(_run_hypotheses(run, idx, tm[:, None], cm[:, None], 0))
     image[3] = np.zeros_like(sols[3])
     image[4] = sols[4].copy()

@@ -69,8 +69,8 @@ def _tag_plane_turn(layout: Layout) -> np.ndarray:
     return geometry.so3_exp(np.pi * axes[j] / norms[j])
 
 
-def _kabsch_starts(layout: Layout, d: np.ndarray, w: np.ndarray, free, tilt: np.ndarray,
-                   level: Optional[np.ndarray] = None):
+def kabsch_starts(layout: Layout, d: np.ndarray, w: np.ndarray, free, tilt: np.ndarray,
+                  level: Optional[np.ndarray] = None):
     """
     Return start hypotheses (K, S, 3), (K, S, 3, 3) from multilateration + alignment.
 
@@ -135,13 +135,13 @@ def _yaw_align(tags, host, w, tilt, level: Optional[np.ndarray] = None):
     return np.einsum('kab,kb->ka', back, t), back @ rot
 
 
-def _level_rotations(up: np.ndarray) -> np.ndarray:
+def level_rotations(up: np.ndarray) -> np.ndarray:
     """Return (K, 3, 3) rotations L with L up = +z (the smallest such rotation)."""
     z = np.array([0.0, 0.0, 1.0])
     return np.stack([geometry.align_vectors(u, z) for u in up])
 
 
-def _project_yaw(rot, tilt, level: Optional[np.ndarray] = None):
+def project_yaw(rot, tilt, level: Optional[np.ndarray] = None):
     """Return R_up(yaw) tilt with the yaw (about the host's up axis) closest to rot's."""
     rel = rot @ np.swapaxes(tilt, -1, -2)
     if level is not None:
@@ -154,7 +154,7 @@ def mirror_pose(layout: Layout, position: np.ndarray, rotation: np.ndarray):
     """Return the mirror twin(s) (K, 3), (K, 3, 3) of poses about the anchors' plane."""
     position = np.atleast_2d(np.asarray(position, float))
     rotation = np.asarray(rotation, float).reshape(-1, 3, 3)
-    return _mirror_pose(layout, position, rotation, FREE_6DOF, None)
+    return mirror_image(layout, position, rotation, FREE_6DOF, None)
 
 
 def _flat_mirror(layout):
@@ -166,7 +166,7 @@ def _flat_mirror(layout):
     return refl, flip, p - flip @ p, 2.0 * float(centroid @ normal) * normal
 
 
-def _mirror_pose(layout, t, c, free, tilt, level: Optional[np.ndarray] = None):
+def mirror_image(layout, t, c, free, tilt, level: Optional[np.ndarray] = None):
     """Return the pose whose tags are the mirror images of (t, c)'s about the anchor plane."""
     normal, centroid = layout.anchor_plane()
     if len(free) == 6 and layout.checked_tags_coplanar():

@@ -14,7 +14,7 @@ from typing import List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from uwb_relpose.core.layout import Layout
-from uwb_relpose.core.solver import (_check_ranges, _solve, estimate_pose, layout_twin_exact,
+from uwb_relpose.core.solver import (_solve, check_ranges, estimate_pose, layout_twin_exact,
                                      MAX_ITERATIONS, PoseResult, STATUS_CONVERGED, STATUS_TEXT)
 from uwb_relpose.tracking.tracker import Tracker, TrackOutput
 
@@ -134,7 +134,7 @@ def estimate_pose_list(layout: Layout, requests: Sequence[dict],
     for idx, request in enumerate(requests):
         try:
             a = _arguments(request)
-            a['_d'] = _check_ranges(layout, a['ranges'], batched=False)
+            a['_d'] = check_ranges(layout, a['ranges'], batched=False)
             groups.setdefault(_group_key(a), []).append((idx, a))
         except (ValueError, TypeError) as exc:
             out[idx] = exc if isinstance(exc, ValueError) else ValueError(f'request: {exc}')

@@ -14,7 +14,7 @@ from typing import Optional
 import numpy as np
 
 from uwb_relpose.core.layout import Layout
-from uwb_relpose.kernels.lm import _jit
+from uwb_relpose.kernels.buffer import take as take_usable
 from uwb_relpose.tracking.calibration import LinkCalibration
 
 _NEVER = np.iinfo(np.int64).min
@@ -25,39 +25,6 @@ REJECT_REASONS = (
     'negative_range', 'out_of_interval', 'bad_interval', 'bad_variance', 'future_stamp',
     'stamp_backwards',
 )
-
-
-@_jit()
-def _take(rng, stamp, fresh, any_young, oldest, fresh_only, out):
-    """
-    Write the usable ranges into out (NaN elsewhere) and clear fresh; return their figures.
-
-    Usable: stored (finite), stamped at or after oldest (if any_young) and, with fresh_only,
-    new since the last take. Returns (usable, stored, oldest usable stamp, newest usable
-    stamp, sum of the usable stamps' offsets from the oldest).
-    """
-    m, n = rng.shape
-    n_ok = stored = 0
-    lo = hi = 0
-    for i in range(m):
-        for j in range(n):
-            r = rng[i, j]
-            ok = math.isfinite(r)
-            stored += 1 if ok else 0
-            ok = ok and any_young and stamp[i, j] >= oldest and (fresh[i, j] or not fresh_only)
-            out[i, j] = r if ok else math.nan
-            if ok:
-                st = stamp[i, j]
-                lo = st if n_ok == 0 or st < lo else lo
-                hi = st if n_ok == 0 or st > hi else hi
-                n_ok += 1
-            fresh[i, j] = False
-    total = 0
-    for i in range(m):
-        for j in range(n):
-            if out[i, j] == out[i, j]:
-                total += stamp[i, j] - lo
-    return n_ok, stored, lo, hi, total
 
 
 @dataclass
@@ -220,9 +187,9 @@ class RangeBuffer:
         # below any such bound; with nothing stored (ref None) nothing is young enough.
         oldest = _NEVER if ref is None else max(ref - self.max_range_age, _NEVER + 1)
         ranges = np.empty(self._range.shape)
-        n_ok, stored, base, last, total = _take(self._range, self._stamp, self._fresh,
-                                                ref is not None, oldest, bool(fresh_only),
-                                                ranges)
+        n_ok, stored, base, last, total = take_usable(self._range, self._stamp, self._fresh,
+                                                      ref is not None, oldest,
+                                                      bool(fresh_only), ranges)
         if n_ok:
             # A pose fitted to ranges spread over the epoch is the pose at about their mean
             # time (least squares averages them), so that is its stamp, not the newest
@@ -232,12 +199,3 @@ class RangeBuffer:
         else:
             stamp = newest = newest or 0
         return Epoch(ranges, self._sigma.copy(), stamp, newest, n_ok, stored - n_ok)
-
-
-def warm_up() -> float:
-    """Compile (or load from the cache) the epoch buffer's kernel; return the seconds it took."""
-    import time
-    start = time.perf_counter()
-    _take(np.ones((1, 1)), np.zeros((1, 1), np.int64), np.ones((1, 1), bool), True, 0, False,
-          np.empty((1, 1)))
-    return time.perf_counter() - start
