@@ -18,10 +18,10 @@ from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 import numpy as np
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from scipy.stats import chi2
 
 from uwb_relpose.core import geometry
 from uwb_relpose.core.crlb import crlb_errors
+from uwb_relpose.core.stats import chi2_quantile
 from uwb_relpose.ros import node_common as nc
 from uwb_relpose.tracking.fleet import check_robot_names
 
@@ -145,7 +145,7 @@ def summary_line(head: str, rows, poses: int, epochs: int) -> str:
     n = len(arr)
     # A consistent 6-DOF estimator's NEES sum over n independent epochs is chi-square
     # with 6n dof: its two-sided 99% band for the mean.
-    lo, hi = chi2.ppf([0.005, 0.995], 6 * n) / n
+    lo, hi = chi2_quantile([0.005, 0.995], 6 * n) / n
     declared = (arr[:, 2] > DECLARED_POSITION_M) | (arr[:, 3] > DECLARED_ROTATION_RAD)
     bound = arr[~declared]
 

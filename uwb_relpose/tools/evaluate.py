@@ -20,12 +20,12 @@ import sys
 from typing import List, Optional, TextIO, Union
 
 import numpy as np
-from scipy.stats import chi2
 
 from uwb_relpose.core import geometry
 from uwb_relpose.core.crlb import AXIS_NAMES, crlb_errors
 from uwb_relpose.core.layout import Layout, LayoutError
 from uwb_relpose.core.solver import mirror_pose
+from uwb_relpose.core.stats import chi2_quantile
 from uwb_relpose.data.layout_io import load_layout, parameters_from_yaml
 from uwb_relpose.data.recording import (event_order, format_time, gravity_as_imu, GravityRecording,
                                         ImuRecording, interpolate_truth, PriorRecording,
@@ -348,8 +348,8 @@ def statistics(evaluation: Evaluation, scores: Optional[Scores] = None) -> dict:
     nees, dof = scores.nees[s], scores.dof[s]
     out['nees_mean'] = float(np.mean(nees))
     out['nees_dof'] = int(np.max(dof))
-    out['nees_bound'] = float(chi2.ppf(NEES_LEVEL, out['nees_dof']))
-    out['nees_within'] = float(np.mean(nees <= chi2.ppf(NEES_LEVEL, dof)))
+    out['nees_bound'] = float(chi2_quantile(NEES_LEVEL, out['nees_dof']))
+    out['nees_within'] = float(np.mean(nees <= chi2_quantile(NEES_LEVEL, dof)))
     return out
 
 

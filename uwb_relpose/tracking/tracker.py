@@ -8,16 +8,15 @@ Tracker from CSV files, so a recorded session gives the same poses offline as li
 from bisect import bisect_left, insort
 from collections import Counter, deque
 from dataclasses import dataclass, field
-from functools import lru_cache
 import math
 from typing import Optional, Sequence
 
 import numpy as np
-from scipy.stats import chi2
 
 from uwb_relpose.core import geometry
 from uwb_relpose.core.layout import Layout
 from uwb_relpose.core.solver import anchors_nearly_coplanar, estimate_pose, HALF_SPACES, PoseResult
+from uwb_relpose.core.stats import chi2_median
 from uwb_relpose.tracking.calibration import LinkCalibration
 from uwb_relpose.tracking.epoch import Epoch, RangeBuffer
 
@@ -64,12 +63,6 @@ class RunningMedian:
             return math.nan
         half = len(s) // 2
         return float(s[half]) if len(s) % 2 else 0.5 * (s[half - 1] + s[half])
-
-
-@lru_cache(maxsize=None)
-def _chi2_median(dof: int) -> float:
-    """Return the chi-square median for dof degrees of freedom (cached: scipy's costs ~0.1 ms)."""
-    return float(chi2.median(dof))
 
 
 @dataclass
@@ -460,7 +453,7 @@ class Tracker:
         bu = (self.bias_sigma / stated)[used]
         bias = float(bu @ bu) * free / max(int(np.count_nonzero(used)), 1)
         zu = z[~np.isnan(z)]                       # as a NaN-sum: an infinite residual counts
-        self._scale_samples.append(max(float(zu @ zu) - bias, 0.0) / _chi2_median(int(free)))
+        self._scale_samples.append(max(float(zu @ zu) - bias, 0.0) / chi2_median(int(free)))
         if len(self._scale_samples) < min(10, window):
             return
         ratio = math.sqrt(self._scale_samples.median())
