@@ -2,13 +2,14 @@
 Recorded sessions as rosbag2 (sqlite3 or MCAP), read and written without ROS.
 
 The topics are the estimator's own: uwb/ranges (sensor_msgs/Range),
-uwb/ground_truth (PoseStamped), host/imu and tracked/imu (Imu) and uwb/prior
-(PoseWithCovarianceStamped). A bag is read into the recordings of uwb_relpose.data.recording, so
-the offline tools treat a bag and its CSV twin alike (doc/recorded_data.md). Messages keep
-what the live estimator sees: raw frame ids, each Range's min_range / max_range / variance,
-Imu orientations and accelerations, prior frames and full covariances; bad values are left
-for the Tracker to reject and count as it does live. Stamps are header stamps, in integer
-nanoseconds end to end.
+uwb/ground_truth (PoseStamped), host/imu and tracked/imu (Imu), uwb/prior
+(PoseWithCovarianceStamped), and host/odom and tracked/odom (nav_msgs/Odometry). A bag is
+read into the recordings of uwb_relpose.data.recording, so the offline tools treat a bag and
+its CSV twin alike (doc/recorded_data.md). Messages keep what the live estimator sees: raw
+frame ids, each Range's min_range / max_range / variance, Imu orientations and
+accelerations, prior frames and full covariances, odometry poses and covariances; bad values
+are left for the Tracker to reject and count as it does live. Stamps are header stamps, in
+integer nanoseconds end to end.
 
 Uses the pure-Python `rosbags` package, imported only when a bag is read or written, so the
 rest of uwb_relpose (and the nodes) does not need it.
@@ -21,8 +22,9 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from uwb_relpose.data.recording import (ImuRecording, PriorRecording, RangeRecording,
-                                        RecordingError, RowProblem, TruthRecording)
+from uwb_relpose.data.recording import (ImuRecording, OdometryRecording, PriorRecording,
+                                        RangeRecording, RecordingError, RowProblem,
+                                        TruthRecording)
 
 # role -> (default topic, message type)
 ROLES = {
@@ -31,8 +33,11 @@ ROLES = {
     'host_imu': ('host/imu', 'sensor_msgs/msg/Imu'),
     'tracked_imu': ('tracked/imu', 'sensor_msgs/msg/Imu'),
     'prior': ('uwb/prior', 'geometry_msgs/msg/PoseWithCovarianceStamped'),
+    'host_odom': ('host/odom', 'nav_msgs/msg/Odometry'),
+    'tracked_odom': ('tracked/odom', 'nav_msgs/msg/Odometry'),
 }
 IMU_ROLES = {'host_imu': 'host', 'tracked_imu': 'tracked'}
+ODOM_ROLES = {'host_odom': 'host', 'tracked_odom': 'tracked'}
 STORAGES = ('sqlite3', 'mcap')
 _NS = 10 ** 9
 
@@ -77,6 +82,8 @@ class BagSession:
     reordered: int = 0                           # messages whose stamp went backwards (sorted)
     interrupted: bool = False                    # Ctrl-C while reading: the messages so far
     problems: List[RowProblem] = field(default_factory=list)
+    # Last, so that positional construction as before still works.
+    odometry: Optional[OdometryRecording] = None  # host/odom and tracked/odom
 
 
 def _norm(topic: str) -> str:
@@ -139,10 +146,11 @@ def read_bag(path, topics: Optional[Dict[str, str]] = None, strict: bool = False
     Read a rosbag2 folder, .db3 or .mcap file into recordings (see the module docstring).
 
     topics: role -> topic name overrides (ROLES). A message that cannot be decoded, or a pose
-    with a zero quaternion on uwb/ground_truth, is a problem (skipped; strict: RecordingError).
-    Messages are put in header-stamp order per topic (the count of those that were not is
-    `reordered`). progress(done, total) is called per message; Ctrl-C stops the reading and
-    returns the messages read so far with interrupted set.
+    with a zero quaternion or a NaN on uwb/ground_truth, host/odom or tracked/odom, is a
+    problem (skipped; strict: RecordingError). Messages are put in header-stamp order per
+    topic (the count of those that were not is `reordered`). progress(done, total) is called
+    per message; Ctrl-C stops the reading and returns the messages read so far with
+    interrupted set.
     """
     Reader, _, _, typestore = require_rosbags()
     path = Path(path)
@@ -185,8 +193,9 @@ def read_bag(path, topics: Optional[Dict[str, str]] = None, strict: bool = False
     truth, n2 = _truth(name, used.get('truth'), rows['truth'], problems, strict)
     imu, n3 = _imu(name, used, rows)
     prior, n4 = _prior(name, used.get('prior'), rows['prior'])
-    return BagSession(name, ranges, truth, imu, prior, used, n1 + n2 + n3 + n4, interrupted,
-                      problems)
+    odometry, n5 = _odometry(name, used, rows, problems, strict)
+    return BagSession(name, ranges, truth, imu, prior, used, n1 + n2 + n3 + n4 + n5,
+                      interrupted, problems, odometry)
 
 
 def _order(stamps: List[int]):
@@ -294,22 +303,63 @@ def _prior(name: str, topic: Optional[str], rows):
                           np.array([k for k, _ in rows], int), []), back
 
 
+def _odometry(name: str, used: Dict[str, str], rows, problems, strict: bool):
+    items = []
+    for role, robot in ODOM_ROLES.items():
+        for number, msg in rows[role]:
+            items.append((_stamp(msg.header), robot, number, msg))
+    if not items:
+        return None, 0
+    back = sum(_order([i[0] for i in items if i[1] == r])[1] for r in ODOM_ROLES.values())
+    items.sort(key=lambda i: (i[0], i[2]))
+    keep = []
+    for ns, robot, number, msg in items:
+        p, o = msg.pose.pose.position, msg.pose.pose.orientation
+        q = np.array([o.x, o.y, o.z, o.w], float)
+        values = np.array([p.x, p.y, p.z, *q])
+        why = None
+        if not np.all(np.isfinite(values)):
+            why = 'a NaN or infinite value'
+        elif np.linalg.norm(q) < 1e-6:
+            why = 'a zero quaternion'
+        if why:
+            topic = used[f'{robot}_odom']
+            problem = RowProblem(name, number, f'{topic}: {why}; message skipped')
+            if strict:
+                raise RecordingError(f'{problem} (strict mode: bag refused)')
+            problems.append(problem)
+            continue
+        keep.append((ns, robot, values[:3], q / np.linalg.norm(q),
+                     np.asarray(msg.pose.covariance, float).reshape(6, 6)))
+    if not keep:
+        return None, back
+    cov = np.array([k[4] for k in keep])
+    topics = ' and '.join(used[r] for r in ODOM_ROLES if r in used)
+    return OdometryRecording(f'{name}:{topics}', np.array([k[0] for k in keep], np.int64),
+                             [k[1] for k in keep], np.array([k[2] for k in keep]),
+                             np.array([k[3] for k in keep]),
+                             cov if np.any(cov != 0.0) else None, []), back
+
+
 # ----------------------------------------------------------------------------- writing
-TRUTH, IMU, PRIOR, RANGE = 0, 1, 2, 3       # at equal stamps: the replay node's order
+TRUTH, IMU, ODOM, PRIOR, RANGE = 0, 1, 2, 3, 4     # at equal stamps: the replay node's order
 
 
 def write_bag(path, ranges: RangeRecording, truth: Optional[TruthRecording] = None,
               imu: Optional[ImuRecording] = None, prior: Optional[PriorRecording] = None,
               storage: str = 'sqlite3', min_range: float = 0.0, max_range: float = 100.0,
-              host_frame: str = 'host', tracked_frame: str = 'tracked') -> int:
+              host_frame: str = 'host', tracked_frame: str = 'tracked',
+              odometry: Optional[OdometryRecording] = None) -> int:
     """
     Write the recordings to a new rosbag2 folder as the replay node publishes them.
 
-    Each message's log time is its header stamp; at equal stamps truth, Imu and priors come
-    before the ranges. CSV ranges get Range.min_range / max_range from the arguments (the
-    offline tools' defaults) and variance = sigma^2 (0 where blank). Range fields are
-    float32 on the wire, so a range is rounded to float32 here as it is live. Return the
-    number of messages written.
+    Each message's log time is its header stamp; at equal stamps truth, Imu, odometry and
+    priors come before the ranges. CSV ranges get Range.min_range / max_range from the
+    arguments (the offline tools' defaults) and variance = sigma^2 (0 where blank). Range
+    fields are float32 on the wire, so a range is rounded to float32 here as it is live.
+    Odometry rows go on host/odom and tracked/odom (nav_msgs/Odometry: header.frame_id
+    '<frame>_odom', child_frame_id the robot's frame, the row's pose, its covariance or zeros,
+    a zero twist). Return the number of messages written.
     """
     _, Writer, StoragePlugin, ts = require_rosbags()
     if storage not in STORAGES:
@@ -387,6 +437,27 @@ def write_bag(path, ranges: RangeRecording, truth: Optional[TruthRecording] = No
                 header=header(ns, prior.frame_id[i] or host_frame),
                 pose=PoseCov(pose=pose(prior.position[i], prior.quaternion[i]),
                              covariance=np.asarray(prior.covariance[i], float).reshape(36)))))
+    if odometry is not None:
+        Odometry = T['nav_msgs/msg/Odometry']
+        PoseCov = T['geometry_msgs/msg/PoseWithCovariance']
+        TwistCov = T['geometry_msgs/msg/TwistWithCovariance']
+        Twist = T['geometry_msgs/msg/Twist']
+        for i in range(len(odometry)):
+            ns = int(odometry.t_ns[i])
+            robot = odometry.frame[i]
+            if robot not in ODOM_ROLES.values():
+                raise RecordingError(f'{odometry.path}: odometry row {i + 1}: frame {robot!r} '
+                                     'is not host or tracked')
+            child = host_frame if robot == 'host' else tracked_frame
+            cov = np.zeros(36) if odometry.covariance is None else \
+                np.asarray(odometry.covariance[i], float).reshape(36)
+            events.append((ns, ODOM, i, ROLES[f'{robot}_odom'], Odometry(
+                header=header(ns, f'{child}_odom'), child_frame_id=child,
+                pose=PoseCov(pose=pose(odometry.position[i], odometry.quaternion[i]),
+                             covariance=cov),
+                twist=TwistCov(twist=Twist(linear=Vector3(x=0.0, y=0.0, z=0.0),
+                                           angular=Vector3(x=0.0, y=0.0, z=0.0)),
+                               covariance=np.zeros(36)))))
     events.sort(key=lambda e: (e[0], e[1], e[2]))
     plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
     with Writer(path, version=9, storage_plugin=plugin) as writer:
@@ -400,7 +471,7 @@ def write_bag(path, ranges: RangeRecording, truth: Optional[TruthRecording] = No
 
 # ----------------------------------------------------------------------------- bag to CSV
 CSV_NAMES = {'ranges': 'ranges.csv', 'truth': 'truth.csv', 'imu': 'gravity.csv',
-             'prior': 'prior.csv'}
+             'prior': 'prior.csv', 'odometry': 'odometry.csv'}
 
 
 def write_csv(session: BagSession, out_dir, host_frame: str = 'host') -> List[str]:
@@ -409,19 +480,20 @@ def write_csv(session: BagSession, out_dir, host_frame: str = 'host') -> List[st
 
     What a CSV cannot hold is left out and said in a note: ranges with a malformed frame id,
     Imu messages without a usable direction, priors in another frame or with a non-positive
-    variance; the off-diagonal prior covariance and each message's min_range / max_range
-    (the tools' --min-range / --max-range give them) are not kept. An Imu becomes its up
-    direction: from the orientation when it has one, else the normalised acceleration.
+    variance; the off-diagonal prior covariance, the odometry covariance and each message's
+    min_range / max_range (the tools' --min-range / --max-range give them) are not kept. An
+    Imu becomes its up direction: from the orientation when it has one, else the normalised
+    acceleration.
     """
     from uwb_relpose.core import geometry
-    from uwb_relpose.data.recording import (write_gravity_csv, write_prior_csv,
-                                            write_ranges_csv, write_truth_csv)
+    from uwb_relpose.data.recording import (write_gravity_csv, write_odometry_csv,
+                                            write_prior_csv, write_ranges_csv, write_truth_csv)
     out = Path(out_dir)
     if not out.is_dir():
         raise RecordingError(f'{out}: not a directory (create it first)')
     targets = {k: out / v for k, v in CSV_NAMES.items()}
     recs = {'ranges': session.ranges, 'truth': session.truth, 'imu': session.imu,
-            'prior': session.prior}
+            'prior': session.prior, 'odometry': session.odometry}
     clash = [str(p) for k, p in targets.items() if p.exists() and recs[k] is not None]
     if clash:
         raise RecordingError(f'{clash[0]}: already exists; choose an empty --out-dir')
@@ -490,4 +562,11 @@ def write_csv(session: BagSession, out_dir, host_frame: str = 'host') -> List[st
             write_prior_csv(targets['prior'], [int(pr.stamp_ns[k]) for k in keep],
                             pr.position[keep], q / np.linalg.norm(q, axis=1, keepdims=True),
                             var[keep], comment=f'converted from {pr.path}')
+    if session.odometry is not None:
+        od = session.odometry
+        if od.covariance is not None:
+            notes.append(f'{int(np.sum(np.any(od.covariance != 0.0, axis=(1, 2))))} odometry '
+                         'messages have a covariance; the CSV does not keep it')
+        write_odometry_csv(targets['odometry'], [int(v) for v in od.t_ns], od.frame,
+                           od.position, od.quaternion, comment=f'converted from {od.path}')
     return notes

@@ -1,7 +1,7 @@
 """
-Recorded sessions as CSV files: ranges, truth, gravity, priors (pure; see recorded_data.md).
+Recorded sessions as CSV: ranges, truth, gravity, priors, odometry (pure; see recorded_data.md).
 
-Four plain CSV formats, each with a required header line, `#` comment lines and blank lines
+Five plain CSV formats, each with a required header line, `#` comment lines and blank lines
 allowed, no quoting (ids contain no commas or colons), times `t` in seconds of any epoch:
 
     t,tag_id,anchor_id,range[,sigma]    one tag-anchor range (m); blank or 0 sigma: range_sigma
@@ -11,6 +11,8 @@ allowed, no quoting (ids contain no commas or colons), times `t` in seconds of a
     t,x,y,z,qx,qy,qz,qw,var_x,var_y,var_z,var_rx,var_ry,var_rz
                                         a prior on the pose of FB in FG (uwb/prior): diagonal
                                         variances in m^2 / rad^2, >= 1e9 = that DOF unknown
+    t,frame,x,y,z,qx,qy,qz,qw           the `host` or `tracked` robot's own body pose in its
+                                        own odometry frame (rotation body -> odom)
 
 A bad row (wrong column count, a value that is not a number, an unknown id, a time before the
 previous row's) is skipped and reported as a RowProblem ('R.csv:17: ...'); with strict=True it
@@ -37,6 +39,8 @@ TRUTH_HEADER = ('t', 'x', 'y', 'z', 'qx', 'qy', 'qz', 'qw')
 GRAVITY_HEADER = ('t', 'frame', 'gx', 'gy', 'gz')
 GRAVITY_FRAMES = ('host', 'tracked')
 PRIOR_HEADER = TRUTH_HEADER + ('var_x', 'var_y', 'var_z', 'var_rx', 'var_ry', 'var_rz')
+ODOMETRY_HEADER = ('t', 'frame', 'x', 'y', 'z', 'qx', 'qy', 'qz', 'qw')
+ODOMETRY_FRAMES = GRAVITY_FRAMES
 UNKNOWN_VARIANCE = 1e9          # a prior variance at least this large: that DOF is unknown
 STANDARD_GRAVITY = 9.80665      # m/s^2: an accelerometer at rest reads this, pointing up
 
@@ -186,6 +190,46 @@ class PriorRecording:
     def variance(self) -> np.ndarray:
         """Return the diagonal variances (K, 6)."""
         return np.diagonal(self.covariance, axis1=-2, axis2=-1)
+
+
+@dataclass
+class OdometryRecording:
+    """
+    Both robots' odometry (nav_msgs/Odometry): each robot's pose in its own odometry frame.
+
+    Row k is the body pose of the `frame[k]` robot ('host' or 'tracked') in that robot's own
+    odometry frame: position in metres and the rotation body -> odom. Rows are in time order
+    per robot (t never decreases within one robot's rows; the two robots' rows may interleave).
+    """
+
+    path: str
+    t_ns: np.ndarray            # (N,) int64 nanoseconds, parsed exactly from the text of t
+    frame: List[str]            # 'host' or 'tracked' per row
+    position: np.ndarray        # (N, 3) metres, in that robot's odometry frame
+    quaternion: np.ndarray      # (N, 4) unit (x, y, z, w), body -> odom
+    # (N, 6, 6) pose covariance as sent (row-major nav_msgs order x, y, z, rot_x, rot_y,
+    # rot_z); None when none was given (a CSV, or a bag whose covariances are all zero).
+    covariance: Optional[np.ndarray]
+    problems: List[RowProblem] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        """Return the number of valid rows."""
+        return len(self.t_ns)
+
+    @property
+    def stamp_ns(self) -> np.ndarray:
+        """Return the stamps in int64 nanoseconds (t_ns, by the other recordings' name)."""
+        return self.t_ns
+
+    @property
+    def t(self) -> np.ndarray:
+        """Return the stamps in float seconds."""
+        return self.t_ns * 1e-9
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """Return the rotations body -> odom (N, 3, 3)."""
+        return geometry.quaternion_to_rotation(self.quaternion)
 
 
 class _BadRow(Exception):
@@ -394,6 +438,39 @@ def read_prior_csv(path, strict: bool = False) -> PriorRecording:
                           problems)
 
 
+def read_odometry_csv(path, strict: bool = False) -> OdometryRecording:
+    """
+    Read an odometry CSV: each robot's body pose in its own odometry frame per row.
+
+    Quaternions are normalised (a zero quaternion is a bad row); frame must be host or
+    tracked; t never decreases within one robot's rows. The CSV has no covariance (None).
+    """
+    last = {}                   # robot -> stamp of its previous valid row
+
+    def parse(cells, rows):
+        t, ns = _parse_time(cells[0])
+        frame = cells[1].lower()
+        if frame not in ODOMETRY_FRAMES:
+            raise _BadRow(f'frame: {cells[1]!r} is not one of {", ".join(ODOMETRY_FRAMES)}')
+        values = [_parse_float(n, c) for n, c in zip(ODOMETRY_HEADER[2:], cells[2:])]
+        q = np.array(values[3:])
+        norm = float(np.linalg.norm(q))
+        if norm < 1e-6:
+            raise _BadRow('qx,qy,qz,qw: zero quaternion; give a unit (x, y, z, w)')
+        if frame in last and ns < last[frame]:
+            raise _BadRow(f"t: {_format_ns(ns)} is before the previous {frame} row's "
+                          f'{_format_ns(last[frame])} (time going backwards; sort the file by '
+                          't)')
+        last[frame] = ns
+        return t, ns, frame, values[:3], q / norm
+
+    _, rows, problems = _read(path, (ODOMETRY_HEADER,), parse, strict)
+    cols = list(zip(*rows))
+    return OdometryRecording(str(path), np.array(cols[2], np.int64), list(cols[3]),
+                             np.array(cols[4], float).reshape(-1, 3),
+                             np.array(cols[5], float).reshape(-1, 4), None, problems)
+
+
 def gravity_as_imu(gravity: GravityRecording) -> ImuRecording:
     """Return gravity rows as the Imu messages replay_ranges publishes: 9.80665 * up."""
     k = len(gravity)
@@ -473,6 +550,19 @@ def write_prior_csv(path, t, positions, quaternions, variances, comment: str = '
         out.append(','.join([format_time(t[k])] + [_number(v) for v in pos[k]]
                             + [_number(v) for v in quat[k]] + [_number(v) for v in var[k]])
                    + '\n')
+    Path(path).write_text(''.join(out))
+
+
+def write_odometry_csv(path, t, frames: Sequence[str], positions, quaternions,
+                       comment: str = '') -> None:
+    """Write odometry rows: t, frame ('host' / 'tracked'), positions (K, 3), quaternions (K, 4)."""
+    pos = np.asarray(positions, float).reshape(-1, 3)
+    quat = np.asarray(quaternions, float).reshape(-1, 4)
+    out = [f'# {c}\n' for c in comment.splitlines()]
+    out.append(','.join(ODOMETRY_HEADER) + '\n')
+    for k in range(len(pos)):
+        out.append(','.join([format_time(t[k]), frames[k]] + [_number(v) for v in pos[k]]
+                            + [_number(v) for v in quat[k]]) + '\n')
     Path(path).write_text(''.join(out))
 
 

@@ -1,4 +1,11 @@
-"""Simulated relative motion and UWB ranging (pure numpy; sim_ranges is its thin ROS wrapper)."""
+"""
+Simulated relative motion, UWB ranging, gravity and odometry (pure numpy).
+
+sim_ranges is its thin ROS wrapper, sim_bag its offline twin. The relative motion is the
+pose T of FB in FG; with odometry the host also moves in a world frame (pose A, host_pose),
+the tracked robot's world pose is B = A T, and each robot's odometry is its own world motion
+seen from its first pose, with increment noise (noisy_odometry).
+"""
 
 from dataclasses import dataclass
 from typing import Optional
@@ -12,6 +19,12 @@ from uwb_relpose.core.model import predict_ranges
 
 MOTIONS = ('static', 'circle', 'helix', 'random_walk')
 SCHEDULES = ('burst', 'spread')
+HOST_MOTIONS = ('static', 'circle')
+# The sim_ranges parameters of the odometry simulation and their OdometryConfig fields.
+ODOMETRY_PARAMETERS = {'odom_rate': 'rate', 'odom_translation_noise': 'translation_noise',
+                       'odom_rotation_noise': 'rotation_noise', 'odom_yaw_drift': 'yaw_drift',
+                       'host_motion': 'host_motion', 'host_radius': 'host_radius',
+                       'host_speed': 'host_speed'}
 
 
 @dataclass
@@ -45,6 +58,133 @@ class MotionConfig:
                              f'{self.min_distance!r} vs {self.max_distance!r}')
         if len(self.position) != 3 or len(self.rpy) != 3:
             raise ValueError('position/rpy: each must have 3 numbers')
+
+
+@dataclass
+class OdometryConfig:
+    """
+    Parameters of the simulated odometry of both robots and of the host's world motion.
+
+    The relative motion (MotionConfig) is the same whatever the host does: the host's world
+    motion only changes what each robot's odometry sees.
+    """
+
+    rate: float = 0.0                       # Hz of odometry messages per robot (0: none)
+    # Std of each axis of an increment's position error (body frame), as a fraction of the
+    # distance travelled in that increment.
+    translation_noise: float = 0.02
+    # Std of each axis of an increment's rotation error (body frame) in rad per sqrt(s): a
+    # random walk, 0.0035 = 0.2 deg over a 1-s increment.
+    rotation_noise: float = 0.0035
+    yaw_drift: float = 0.0                  # rad/s: a constant yaw-rate error about body z
+    host_motion: str = 'static'             # 'static' (at the world origin) or 'circle'
+    host_radius: float = 5.0                # circle radius (m)
+    host_speed: float = 0.5                 # circle speed (m/s; negative: clockwise)
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first bad parameter."""
+        if self.host_motion not in HOST_MOTIONS:
+            raise ValueError(f'host_motion: must be one of {HOST_MOTIONS}, got '
+                             f'{self.host_motion!r}')
+        for name in ('rate', 'translation_noise', 'rotation_noise'):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0.0:
+                raise ValueError(f'{name}: must be a number >= 0, got {v!r}')
+        for name in ('yaw_drift', 'host_speed'):
+            v = getattr(self, name)
+            if not np.isfinite(v):
+                raise ValueError(f'{name}: must be a finite number, got {v!r}')
+        if not np.isfinite(self.host_radius) or self.host_radius <= 0.0:
+            raise ValueError(f'host_radius: must be a positive number, got {self.host_radius!r}')
+
+    @classmethod
+    def from_parameters(cls, params: dict) -> 'OdometryConfig':
+        """
+        Return the validated config of sim_ranges parameters (ODOMETRY_PARAMETERS).
+
+        Missing ones take the defaults; other keys are ignored. A ValueError names the
+        parameter (odom_rate, ...), not the field.
+        """
+        cfg = cls(**{f: params[k] for k, f in ODOMETRY_PARAMETERS.items() if k in params})
+        try:
+            cfg.validate()
+        except ValueError as exc:
+            name, _, rest = str(exc).partition(':')
+            param = {f: k for k, f in ODOMETRY_PARAMETERS.items()}.get(name, name)
+            raise ValueError(f'{param}:{rest}') from None
+        return cfg
+
+
+def host_pose(cfg: OdometryConfig, t):
+    """
+    Return the host's world pose (position (3,), rotation (3, 3)) at time t (s since start).
+
+    The world frame is the host's pose at t = 0. 'static': the identity at every time.
+    'circle': the host drives a level circle of host_radius at host_speed, starting at the
+    origin heading along +x (turning left for a positive speed), its yaw along its heading.
+    An array of times gives (K, 3) and (K, 3, 3).
+    """
+    t = np.asarray(t, float)
+    if cfg.host_motion == 'static':
+        return np.zeros(t.shape + (3,)), np.broadcast_to(np.eye(3), t.shape + (3, 3)).copy()
+    yaw = cfg.host_speed / cfg.host_radius * t
+    r = cfg.host_radius
+    pos = np.stack([r * np.sin(yaw), r * (1.0 - np.cos(yaw)), np.zeros_like(yaw)], -1)
+    phi = np.stack([np.zeros_like(yaw), np.zeros_like(yaw), yaw], -1)
+    return pos, geometry.so3_exp(phi)
+
+
+def _compose(p_a, r_a, p_b, r_b):
+    """Return the poses A B of stacked poses (positions (..., 3), rotations (..., 3, 3))."""
+    return p_a + np.einsum('...ij,...j->...i', r_a, p_b), r_a @ r_b
+
+
+def noisy_odometry(times, positions, rotations, cfg: OdometryConfig, rng):
+    """
+    Return one robot's odometry poses (K, 3), (K, 3, 3) from its true world poses.
+
+    times (K,) increasing seconds, positions (K, 3) and rotations (K, 3, 3) (body -> world).
+    The odometry frame is the robot's first pose, so pose 0 is the identity; each true
+    body-frame increment dA = A_k^-1 A_{k+1} is then composed with noise applied on the right
+    (in the body frame): a position error N(0, (translation_noise * |dp|)^2) per axis and a
+    rotation error exp(N(0, rotation_noise^2 dt) per axis + yaw_drift dt about z). The noise
+    is drawn from rng (both arrays in full, whatever the noise sizes, so the draws do not
+    depend on them). With zero noise, pose k is A_0^-1 A_k (to rounding).
+    """
+    t = np.asarray(times, float).reshape(-1)
+    pos = np.asarray(positions, float).reshape(-1, 3)
+    rot = np.asarray(rotations, float).reshape(-1, 3, 3)
+    k = len(t)
+    if len(pos) != k or len(rot) != k:
+        raise ValueError(f'noisy_odometry: {k} times, {len(pos)} positions and {len(rot)} '
+                         'rotations')
+    dt = np.diff(t)
+    if np.any(~np.isfinite(dt)) or np.any(dt < 0.0):
+        raise ValueError('noisy_odometry: times must be finite and increasing')
+    if k == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3, 3))
+    # The true increments in the body frame of their start.
+    r_t = np.swapaxes(rot[:-1], -1, -2)
+    d_pos = np.einsum('kij,kj->ki', r_t, pos[1:] - pos[:-1])
+    d_rot = r_t @ rot[1:]
+    e_pos = rng.normal(size=(k - 1, 3)) * (
+        cfg.translation_noise * np.linalg.norm(d_pos, axis=-1))[:, None]
+    e_rot = rng.normal(size=(k - 1, 3)) * (cfg.rotation_noise * np.sqrt(dt))[:, None]
+    e_rot[:, 2] += cfg.yaw_drift * dt
+    # Noise on the right: (d_rot, d_pos) composed with (exp(e_rot), e_pos).
+    inc_pos, inc_rot = _compose(d_pos, d_rot, e_pos, geometry.so3_exp(e_rot))
+    out_pos = np.concatenate([np.zeros((1, 3)), inc_pos])
+    out_rot = np.concatenate([np.eye(3)[None], inc_rot])
+    # Prefix products (pose k = increment 0 ... increment k-1) by doubling (Hillis-Steele):
+    # log2(K) vectorised passes, whose own rounding grows with log K, not K.
+    shift = 1
+    while shift < k:
+        p_new, r_new = _compose(out_pos[:-shift], out_rot[:-shift], out_pos[shift:],
+                                out_rot[shift:])
+        out_pos = np.concatenate([out_pos[:shift], p_new])
+        out_rot = np.concatenate([out_rot[:shift], r_new])
+        shift *= 2
+    return out_pos, out_rot
 
 
 def rpy_to_rotation(roll: float, pitch: float, yaw: float) -> np.ndarray:

@@ -1,15 +1,17 @@
 """
-replay_ranges: publish a recorded ranges CSV (and its truth and gravity) as live topics.
+replay_ranges: publish a recorded ranges CSV (and its truth, gravity, ...) as live topics.
 
     ros2 run uwb_relpose replay_ranges --ros-args -p ranges_file:=R.csv \
         [-p truth_file:=T.csv] [-p imu_file:=G.csv] [-p prior_file:=P.csv] \
-        [-p rate_scale:=2.0] [-p loop:=true] [-p restamp:=false]
+        [-p odom_file:=O.csv] [-p rate_scale:=2.0] [-p loop:=true] [-p restamp:=false]
 
 Each ranges row becomes one sensor_msgs/Range on uwb/ranges (doc/design.md conventions), each
 truth row a PoseStamped on uwb/ground_truth, each gravity row a sensor_msgs/Imu on host/imu
-or tracked/imu and each prior row a PoseWithCovarianceStamped on uwb/prior (frame host_frame,
-diagonal covariance), at the file's pace (scaled by rate_scale). The node exits with 0 at the
-end of the files unless `loop` is set. Formats: doc/recorded_data.md.
+or tracked/imu, each prior row a PoseWithCovarianceStamped on uwb/prior (frame host_frame,
+diagonal covariance) and each odometry row a nav_msgs/Odometry on host/odom or tracked/odom
+(frame '<robot frame>_odom', child the robot's frame), at the file's pace (scaled by
+rate_scale). The node exits with 0 at the end of the files unless `loop` is set. Formats:
+doc/recorded_data.md.
 """
 
 import copy
@@ -17,25 +19,27 @@ from typing import List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+from nav_msgs.msg import Odometry
 import numpy as np
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Imu, Range
 
-from uwb_relpose.data.recording import (event_order, read_gravity_csv, read_prior_csv,
-                                        read_ranges_csv, read_truth_csv, RecordingError,
-                                        STANDARD_GRAVITY)
+from uwb_relpose.data.recording import (event_order, read_gravity_csv, read_odometry_csv,
+                                        read_prior_csv, read_ranges_csv, read_truth_csv,
+                                        RecordingError, STANDARD_GRAVITY)
 from uwb_relpose.ros import node_common as nc
 
 TICK = 0.001            # s: publishing timer period; the stamps do not depend on it
 LINGER = 0.5            # s: keep spinning after the last message so DDS delivers it
 MAX_WARNINGS = 10       # bad rows logged per file (all are counted)
-TRUTH, IMU, PRIOR, RANGE = 0, 1, 2, 3   # at equal stamps: truth, gravity, priors, ranges
+TRUTH, IMU, PRIOR, RANGE, ODOM = 0, 1, 2, 3, 4   # event kinds (keys of ReplayRangesNode.sent)
+ORDER = (TRUTH, IMU, ODOM, PRIOR, RANGE)   # at equal stamps: truth, gravity, odometry, priors
 
 
 class ReplayRangesNode(Node):
-    """Replay recorded UWB ranges, ground truth and gravity with their recorded timing."""
+    """Replay recorded UWB ranges, ground truth, gravity, priors and odometry on time."""
 
     NODE_NAME = 'replay_ranges'
 
@@ -51,6 +55,9 @@ class ReplayRangesNode(Node):
                           'sensor_msgs/Imu on host/imu and tracked/imu (empty: none).'),
             'prior_file': d(self, 'prior_file', '', 'Prior CSV t,x,y,z,qx,qy,qz,qw,var_x,..,'
                             'var_rz published on uwb/prior in host_frame (empty: none).'),
+            'odom_file': d(self, 'odom_file', '', 'Odometry CSV t,frame,x,y,z,qx,qy,qz,qw '
+                           'published as nav_msgs/Odometry on host/odom and tracked/odom '
+                           '(empty: none).'),
             'rate_scale': d(self, 'rate_scale', 1.0, 'Playback speed: 2.0 = twice as fast as '
                             'recorded.', lo=0.01, hi=1000.0),
             'loop': d(self, 'loop', False, 'Start over at the end of the files instead of '
@@ -85,11 +92,13 @@ class ReplayRangesNode(Node):
                 if p['imu_file'] else None
             self.prior = read_prior_csv(p['prior_file'], strict=p['strict']) \
                 if p['prior_file'] else None
+            self.odometry = read_odometry_csv(p['odom_file'], strict=p['strict']) \
+                if p['odom_file'] else None
         except RecordingError as exc:
             raise nc.StartupError(str(exc)) from None
         self.p = p
         self.skipped_rows = 0
-        for rec in (self.ranges, self.truth, self.gravity, self.prior):
+        for rec in (self.ranges, self.truth, self.gravity, self.prior, self.odometry):
             if rec is not None:
                 self._warn_problems(rec.problems)
         self._schedule()
@@ -109,11 +118,18 @@ class ReplayRangesNode(Node):
             for frame in sorted(set(self.gravity.frame)):
                 self.pub_imu[frame] = self.create_publisher(Imu, f'{frame}/imu',
                                                             qos_profile_sensor_data)
+        self.pub_odom = {}
+        if self.odometry is not None:
+            for frame in sorted(set(self.odometry.frame)):
+                self.pub_odom[frame] = self.create_publisher(Odometry, f'{frame}/odom',
+                                                             qos_profile_sensor_data)
         # A prior is state, not a sensor stream: reliable, as the estimator subscribes.
         self.pub_prior = self.create_publisher(PoseWithCovarianceStamped, 'uwb/prior', 10) \
             if self.prior is not None else None
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.sent = {TRUTH: 0, IMU: 0, PRIOR: 0, RANGE: 0}
+        if self.odometry is not None:      # a key only with an odometry file
+            self.sent[ODOM] = 0
         self.loops = 0
         self.played = False
         self._finished_at = None
@@ -128,6 +144,7 @@ class ReplayRangesNode(Node):
             + (f', {len(self.truth)} truth poses' if self.truth is not None else '')
             + (f', {len(self.gravity)} gravity rows' if self.gravity is not None else '')
             + (f', {len(self.prior)} priors' if self.prior is not None else '')
+            + (f', {len(self.odometry)} odometry rows' if self.odometry is not None else '')
             + f' over {span:.1f} s at x{p["rate_scale"]:g}'
             + (' (restamped)' if p['restamp'] else ' (file stamps)')
             + (', looping' if p['loop'] else ''))
@@ -157,8 +174,9 @@ class ReplayRangesNode(Node):
 
     def _schedule(self) -> None:
         """Merge the files into one event list ordered by stamp (file order within a kind)."""
-        streams = {TRUTH: self.truth, IMU: self.gravity, PRIOR: self.prior, RANGE: self.ranges}
-        kinds = [k for k in (TRUTH, IMU, PRIOR, RANGE) if streams[k] is not None]
+        streams = {TRUTH: self.truth, IMU: self.gravity, PRIOR: self.prior, RANGE: self.ranges,
+                   ODOM: self.odometry}
+        kinds = [k for k in ORDER if streams[k] is not None]
         stream, self.index, self.stamps = event_order(*(streams[k].stamp_ns for k in kinds))
         self.kinds = np.array(kinds)[stream]
         self.frame_ids = self.ranges.frame_ids()
@@ -212,9 +230,10 @@ class ReplayRangesNode(Node):
         self.played = True
         self._finished_at = now
         self.timer.cancel()
+        odom = f', {self.sent[ODOM]} odometry messages' if ODOM in self.sent else ''
         self.get_logger().info(
             f'end of file: {self.sent[RANGE]} ranges, {self.sent[TRUTH]} truth poses, '
-            f'{self.sent[IMU]} gravity messages, {self.sent[PRIOR]} priors published')
+            f'{self.sent[IMU]} gravity messages, {self.sent[PRIOR]} priors{odom} published')
 
     def _publish(self, kind: int, i: int, stamp: int) -> None:
         if kind == RANGE:
@@ -246,6 +265,18 @@ class ReplayRangesNode(Node):
              pose.orientation.w) = (float(v) for v in q)
             msg.pose.covariance = [float(v) for v in self.prior.covariance[i].ravel()]
             pub = self.pub_prior
+        elif kind == ODOM:
+            robot = self.odometry.frame[i]
+            frame = self.p['host_frame' if robot == 'host' else 'tracked_frame']
+            msg = Odometry()
+            msg.header.frame_id = f'{frame}_odom'
+            msg.child_frame_id = frame
+            pos, q = self.odometry.position[i], self.odometry.quaternion[i]
+            pose = msg.pose.pose
+            pose.position.x, pose.position.y, pose.position.z = (float(v) for v in pos)
+            (pose.orientation.x, pose.orientation.y, pose.orientation.z,
+             pose.orientation.w) = (float(v) for v in q)
+            pub = self.pub_odom[robot]
         else:
             frame = self.gravity.frame[i]
             msg = Imu()
@@ -267,6 +298,7 @@ class ReplayRangesNode(Node):
         n = len(self.stamps)
         values = {'ranges_sent': self.sent[RANGE], 'truth_sent': self.sent[TRUTH],
                   'imu_sent': self.sent[IMU], 'prior_sent': self.sent[PRIOR],
+                  'odom_sent': self.sent.get(ODOM, 0),
                   'progress': self._next / n if n else 1.0,
                   'loops': self.loops, 'bad_rows_skipped': self.skipped_rows,
                   'rate_scale': self.p['rate_scale'], 'restamp': self.p['restamp']}

@@ -1,16 +1,24 @@
-"""sim_ranges: publish simulated UWB ranges (one sensor_msgs/Range per pair) and the true pose."""
+"""
+sim_ranges: publish simulated UWB ranges (one sensor_msgs/Range per pair) and the true pose.
+
+Optionally also both robots' gravity (host/imu, tracked/imu at imu_rate) and odometry
+(host/odom, tracked/odom at odom_rate: each robot's pose in its own odometry frame, the
+host moving in the world as host_motion says, the relative motion unchanged).
+"""
 
 from typing import List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
 import numpy as np
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Imu, Range
 
 from uwb_relpose.core import geometry
-from uwb_relpose.data.sim import (gravity_up, Motion, MotionConfig, MOTIONS, RangeSimulator,
+from uwb_relpose.data.sim import (gravity_up, HOST_MOTIONS, host_pose, Motion, MotionConfig,
+                                  MOTIONS, noisy_odometry, OdometryConfig, RangeSimulator,
                                   SCHEDULES)
 from uwb_relpose.ros import node_common as nc
 
@@ -59,6 +67,30 @@ class SimRangesNode(Node):
                                    'tracked/imu (0: none).', lo=0.0, hi=1000.0)
         p['imu_noise'] = nc.declare(self, 'imu_noise', 0.01, 'Tilt noise (rad) of each '
                                     'simulated gravity direction.', lo=0.0, hi=1.0)
+        oc = OdometryConfig()
+        p['odom_rate'] = nc.declare(self, 'odom_rate', oc.rate, 'Rate (Hz) of simulated '
+                                    'host/odom and tracked/odom (nav_msgs/Odometry: each '
+                                    "robot's pose in its own odometry frame; 0: none).",
+                                    lo=0.0, hi=1000.0)
+        p['odom_translation_noise'] = nc.declare(
+            self, 'odom_translation_noise', oc.translation_noise, 'Std of each axis of an '
+            "odometry increment's position error, as a fraction of the distance travelled in "
+            'it.', lo=0.0, hi=1.0)
+        p['odom_rotation_noise'] = nc.declare(
+            self, 'odom_rotation_noise', oc.rotation_noise, 'Std of each axis of an odometry '
+            "increment's rotation error (rad per sqrt(s): 0.0035 is 0.2 deg over 1 s).",
+            lo=0.0, hi=1.0)
+        p['odom_yaw_drift'] = nc.declare(self, 'odom_yaw_drift', oc.yaw_drift, 'Constant '
+                                         "yaw-rate error (rad/s) of each robot's odometry "
+                                         'about its body z axis.', lo=-1.0, hi=1.0)
+        p['host_motion'] = nc.declare(self, 'host_motion', oc.host_motion, 'World motion of '
+                                      f'the host seen by the odometry: {HOST_MOTIONS} (the '
+                                      'relative motion stays the same).')
+        p['host_radius'] = nc.declare(self, 'host_radius', oc.host_radius, 'Radius (m) of the '
+                                      "host's circle (host_motion circle).", lo=0.1, hi=1e4)
+        p['host_speed'] = nc.declare(self, 'host_speed', oc.host_speed, 'Speed (m/s) of the '
+                                     'host along its circle (negative: clockwise).', lo=-100.0,
+                                     hi=100.0)
         mc = MotionConfig()
         p['motion'] = nc.declare(self, 'motion', mc.motion, f'True relative motion: {MOTIONS}.')
         texts = {
@@ -89,6 +121,10 @@ class SimRangesNode(Node):
             raise nc.StartupError(f"schedule: must be one of {SCHEDULES}, got {p['schedule']!r}")
         if p['max_range'] <= p['min_range']:
             raise nc.StartupError('max_range: must exceed min_range')
+        try:
+            self.odom_cfg = OdometryConfig.from_parameters(p)
+        except ValueError as exc:
+            raise nc.StartupError(str(exc)) from None
         if p['calibration_file'] and not self.fleet.single:
             raise nc.StartupError('calibration_file: a link calibration is per robot and not '
                                   'supported with `robots` yet; leave it empty')
@@ -110,6 +146,13 @@ class SimRangesNode(Node):
         if p['imu_rate'] > 0.0:
             self.pub_host_imu = self.create_publisher(Imu, 'host/imu', qos_profile_sensor_data)
             self.imu_timer = self.create_timer(1.0 / p['imu_rate'], self._on_imu)
+        self.odom_sent = 0
+        if p['odom_rate'] > 0.0:
+            self.odom_rng = np.random.default_rng(p['seed'] + 4)
+            self.host_odom = OdometryTrack()
+            self.pub_host_odom = self.create_publisher(Odometry, 'host/odom',
+                                                       qos_profile_sensor_data)
+            self.odom_timer = self.create_timer(1.0 / p['odom_rate'], self._on_odom)
         # Spread schedule: the pairs of every robot one after another over the epoch, as one
         # two-way-ranging schedule shared by the robots would measure them.
         self.slots = [(r, k) for r in self.robots for k in range(len(r.pairs))]
@@ -125,9 +168,11 @@ class SimRangesNode(Node):
             self.timer = self.create_timer(period / len(self.slots), self._on_slot)
         self.diag_timer = self.create_timer(1.0, self._on_diagnostics)
         who = '' if self.fleet.single else f' for {n_robots} robots'
+        odom = '' if p['odom_rate'] <= 0.0 else (f", odometry at {p['odom_rate']:g} Hz (host "
+                                                 f"{p['host_motion']})")
         self.get_logger().info(
             f"publishing {len(self.slots)} ranges per epoch{who} at {p['rate']:g} Hz "
-            f"({p['schedule']}), motion {p['motion']}, sigma {p['range_sigma']:g} m")
+            f"({p['schedule']}), motion {p['motion']}, sigma {p['range_sigma']:g} m{odom}")
 
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
@@ -174,6 +219,28 @@ class SimRangesNode(Node):
         msg.linear_acceleration_covariance = [var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, var]
         pub.publish(msg)
 
+    def _on_odom(self) -> None:
+        # The host's world pose A, each tracked robot's B = A T: their odometry steps.
+        now = self._now()
+        t = now - self.t0
+        a_pos, a_rot = host_pose(self.odom_cfg, t)
+        pose = self.host_odom.step(t, a_pos, a_rot, self.odom_cfg, self.odom_rng)
+        self._publish_odom(self.pub_host_odom, self.p['host_frame'], pose, now)
+        for robot in self.robots:
+            pos, rot = robot.pose(t)
+            pose = robot.odom.step(t, a_pos + a_rot @ pos, a_rot @ rot, self.odom_cfg,
+                                   self.odom_rng)
+            self._publish_odom(robot.pub_odom, robot.robot.tracked_frame, pose, now)
+
+    def _publish_odom(self, pub, frame: str, pose, now: float) -> None:
+        msg = Odometry()
+        nc.from_seconds(msg.header.stamp, now)
+        msg.header.frame_id = f'{frame}_odom'
+        msg.child_frame_id = frame
+        nc.fill_pose(msg.pose.pose, *pose)
+        pub.publish(msg)
+        self.odom_sent += 1
+
     def _publish_range(self, robot: 'SimRobot', k: int, value: float, stamp: float) -> None:
         if not np.isfinite(value):
             self.dropped += 1
@@ -208,6 +275,8 @@ class SimRangesNode(Node):
                   'dropped': self.dropped,
                   'rate_hz': self.p['rate'], 'motion': self.p['motion'],
                   'range_sigma_m': self.p['range_sigma']}
+        if self.p['odom_rate'] > 0.0:
+            values['odom_sent'] = self.odom_sent
         self.pub_diag.publish(nc.diagnostic_array(
             self, f'{self.get_fully_qualified_name()}: simulation', nc.OK, 'simulating',
             values, hardware_id='uwb_relpose_sim'))
@@ -243,11 +312,37 @@ class SimRobot:
         if p['imu_rate'] > 0.0:
             self.pub_imu = node.create_publisher(Imu, robot.topic('tracked/imu'),
                                                  qos_profile_sensor_data)
+        self.odom = OdometryTrack()
+        self.pub_odom = None
+        if p['odom_rate'] > 0.0:
+            self.pub_odom = node.create_publisher(Odometry, robot.topic('tracked/odom'),
+                                                  qos_profile_sensor_data)
 
     def pose(self, t: float):
         """Return the true (position, rotation) of this robot in FG at time t."""
         pos, rot = self.motion.pose(t)
         return self.turn @ pos, self.turn @ rot
+
+
+class OdometryTrack:
+    """One robot's simulated odometry, step by step: its last true world pose and odometry."""
+
+    def __init__(self):
+        self.t = None
+        self.world = None               # (position, rotation) at t
+        self.pose = (np.zeros(3), np.eye(3))   # in the odometry frame (its first pose)
+
+    def step(self, t: float, position, rotation, cfg: OdometryConfig, rng):
+        """Advance to the true world pose at t; return the odometry pose (position, rotation)."""
+        if self.t is not None:
+            t = max(t, self.t)          # a clock that steps back: an increment of dt = 0
+            # Pose 1 of a two-pose odometry from the identity is the noisy increment.
+            d_pos, d_rot = noisy_odometry([self.t, t], [self.world[0], position],
+                                          [self.world[1], rotation], cfg, rng)
+            p, r = self.pose
+            self.pose = (p + r @ d_pos[1], r @ d_rot[1])
+        self.t, self.world = t, (np.asarray(position, float), np.asarray(rotation, float))
+        return self.pose
 
 
 def main(args: Optional[List[str]] = None) -> int:

@@ -2,7 +2,7 @@
 Convert a recorded session between CSV files and a rosbag2 (formats: doc/recorded_data.md).
 
     python -m uwb_relpose.tools.convert to-bag --ranges R.csv [--truth T.csv] [--imu G.csv]
-        [--prior P.csv] --out BAG [--storage sqlite3|mcap]
+        [--prior P.csv] [--odom O.csv] --out BAG [--storage sqlite3|mcap]
     python -m uwb_relpose.tools.convert to-csv --bag BAG --out-dir DIR [--topic ROLE=NAME]
 
 Needs the rosbags package (imported only by uwb_relpose.data.bag, only when a bag is touched).
@@ -13,9 +13,9 @@ from typing import Optional, Sequence
 
 from uwb_relpose.data.bag import (CSV_NAMES, parse_topics, read_bag, require_rosbags, STORAGES,
                                   write_bag, write_csv)
-from uwb_relpose.data.recording import (gravity_as_imu, read_gravity_csv, read_prior_csv,
-                                        read_ranges_csv, read_truth_csv, RecordingError,
-                                        report_problems)
+from uwb_relpose.data.recording import (gravity_as_imu, read_gravity_csv, read_odometry_csv,
+                                        read_prior_csv, read_ranges_csv, read_truth_csv,
+                                        RecordingError, report_problems)
 from uwb_relpose.tools.cli import nonnegative, OneLineParser, positive, run_main
 
 PROG = 'uwb_relpose convert'
@@ -31,6 +31,8 @@ def build_parser():
     b.add_argument('--truth', metavar='T.csv')
     b.add_argument('--imu', metavar='G.csv', help='gravity CSV: Imu without orientation')
     b.add_argument('--prior', metavar='P.csv')
+    b.add_argument('--odom', metavar='O.csv',
+                   help='odometry CSV: nav_msgs/Odometry on host/odom and tracked/odom')
     b.add_argument('--out', required=True, metavar='BAG', help='new rosbag2 folder')
     b.add_argument('--storage', choices=STORAGES, default='sqlite3')
     b.add_argument('--min-range', type=nonnegative, default=0.0, metavar='M',
@@ -58,15 +60,16 @@ def run(args) -> int:
         require_rosbags()                  # the one-line install hint before reading any file
         recs = []
         for reader, name in ((read_ranges_csv, args.ranges), (read_truth_csv, args.truth),
-                             (read_gravity_csv, args.imu), (read_prior_csv, args.prior)):
+                             (read_gravity_csv, args.imu), (read_prior_csv, args.prior),
+                             (read_odometry_csv, args.odom)):
             rec = reader(name, strict=args.strict) if name else None
             if rec is not None:
                 report_problems(rec.problems, sys.stderr)
             recs.append(rec)
-        ranges, truth, gravity, prior = recs
+        ranges, truth, gravity, prior, odometry = recs
         n = write_bag(args.out, ranges, truth, gravity_as_imu(gravity) if gravity else None,
                       prior, args.storage, args.min_range, args.max_range, args.host_frame,
-                      args.tracked_frame)
+                      args.tracked_frame, odometry)
         print(f'wrote {args.out} ({args.storage}): {n} messages')
         return 0
     session = read_bag(args.bag, parse_topics(args.topic), args.strict)
@@ -75,7 +78,7 @@ def run(args) -> int:
         print(f'{PROG}: note: {note}', file=sys.stderr)
     made = [f'{CSV_NAMES[k]} ({len(r)} rows from {r.path})' for k, r in
             (('ranges', session.ranges), ('truth', session.truth), ('imu', session.imu),
-             ('prior', session.prior)) if r is not None]
+             ('prior', session.prior), ('odometry', session.odometry)) if r is not None]
     print(f'wrote in {args.out_dir}: ' + '; '.join(made))
     return 0
 

@@ -1,30 +1,34 @@
 """
-Simulate a session straight into a rosbag2: ranges, ground truth and Imu, no ROS needed.
+Simulate a session straight into a rosbag2: ranges, ground truth, Imu, odometry, no ROS needed.
 
     python -m uwb_relpose.tools.sim_bag --layout config/layout.yaml --params config/sim_ranges.yaml
         --duration 60 --out sim_bag [--storage mcap] [--csv-dir DIR] [--start 100]
 
 The session is what the sim_ranges node publishes for the same params file (uwb_relpose.data.sim:
 motion, noise, NLOS outliers, dropouts, link biases, a calibration file's biases and sigmas,
-burst or spread schedule, simulated gravity at imu_rate), but written in seconds instead of
-played in real time, with exact integer-nanosecond stamps from --start on. Range values are
-float32, as in a sensor_msgs/Range. --csv-dir also writes the bag's CSV twin (ranges.csv,
-truth.csv, gravity.csv) by converting the bag, so both hold the same data.
+burst or spread schedule, simulated gravity at imu_rate, both robots' odometry at odom_rate),
+but written in seconds instead of played in real time, with exact integer-nanosecond stamps
+from --start on. Range values are float32, as in a sensor_msgs/Range. --csv-dir also writes
+the bag's CSV twin (ranges.csv, truth.csv, gravity.csv, odometry.csv) by converting the bag,
+so both hold the same data.
 """
 
 import argparse
+from dataclasses import dataclass
 from pathlib import Path
 import sys
-from typing import Optional, Sequence
+from typing import List, Optional, Sequence
 
 import numpy as np
 
 from uwb_relpose.core import geometry
 from uwb_relpose.core.layout import Layout, LayoutError
 from uwb_relpose.data.layout_io import load_layout, parameters_from_yaml
-from uwb_relpose.data.recording import (ImuRecording, RangeRecording, RecordingError,
-                                        STANDARD_GRAVITY, TruthRecording)
-from uwb_relpose.data.sim import gravity_up, Motion, MotionConfig, RangeSimulator, SCHEDULES
+from uwb_relpose.data.recording import (ImuRecording, OdometryRecording, RangeRecording,
+                                        RecordingError, STANDARD_GRAVITY, TruthRecording)
+from uwb_relpose.data.sim import (gravity_up, host_pose, Motion, MotionConfig, noisy_odometry,
+                                  ODOMETRY_PARAMETERS, OdometryConfig, RangeSimulator,
+                                  SCHEDULES)
 from uwb_relpose.tools.cli import finite, OneLineParser, positive, run_main, UsageError
 from uwb_relpose.tracking.calibration import load_calibration_file
 
@@ -36,18 +40,42 @@ DEFAULTS = {'rate': 10.0, 'schedule': 'spread', 'range_sigma': 0.05, 'min_range'
             'dropout_probability': 0.0, 'link_bias_sigma': 0.0, 'calibration_file': '',
             'imu_rate': 0.0, 'imu_noise': 0.01, 'host_frame': 'host',
             'tracked_frame': 'tracked'}
+DEFAULTS.update({k: getattr(OdometryConfig(), f) for k, f in ODOMETRY_PARAMETERS.items()})
 MOTION_KEYS = ('motion', 'position', 'rpy', 'radius', 'angular_speed', 'altitude',
                'z_amplitude', 'z_period', 'tilt_amplitude', 'walk_speed', 'walk_time_constant',
                'min_distance', 'max_distance')
 
 
+@dataclass
+class SimulatedSession:
+    """What simulate() returns: the recordings of a simulated session."""
+
+    ranges: RangeRecording
+    truth: TruthRecording                   # T, the pose of FB in FG, one per epoch
+    imu: Optional[ImuRecording]             # None without imu_rate
+    odometry: Optional[OdometryRecording]   # None without odom_rate
+    unknown: List[str]                      # params that are no sim_ranges parameters
+
+
 def simulate_session(layout: Layout, params: dict, duration: float, start_ns: int = 0):
+    """Return (ranges, truth, imu or None, unknown params) of simulate() (without odometry)."""
+    s = simulate(layout, params, duration, start_ns)
+    return s.ranges, s.truth, s.imu, s.unknown
+
+
+def simulate(layout: Layout, params: dict, duration: float,
+             start_ns: int = 0) -> SimulatedSession:
     """
-    Return (RangeRecording, TruthRecording, ImuRecording or None) of a simulated session.
+    Return the recordings of a simulated session (SimulatedSession).
 
     params: sim_ranges parameters (missing ones take the node's defaults). As the node: one
     truth pose per epoch (at its first slot), a lost range (dropout) or one beyond
     [min_range, max_range] is not sent, and each Range carries variance = range_sigma^2.
+    With odom_rate > 0 both robots' odometry is simulated at that rate from the first stamp:
+    the host's world pose A (host_motion), the tracked robot's B = A T with T the same
+    relative motion as without odometry, and each robot's noisy_odometry (its own random
+    stream, seed + 4: the ranges, truth and Imu do not change; a random walk does, as with
+    imu_rate, since it advances with the stamps it is asked for).
     """
     unknown = set(params) - set(DEFAULTS) - set(MOTION_KEYS)
     p = {**DEFAULTS, **{k: v for k, v in params.items() if k in DEFAULTS}}
@@ -57,6 +85,7 @@ def simulate_session(layout: Layout, params: dict, duration: float, start_ns: in
         raise ValueError('rate, imu_rate: must be positive (imu_rate 0: no Imu)')
     if p['max_range'] <= p['min_range']:
         raise ValueError('max_range: must exceed min_range')
+    odom = OdometryConfig.from_parameters(p)
     mc = {k: (tuple(params[k]) if isinstance(params[k], list) else params[k])
           for k in MOTION_KEYS if k in params}
     motion = Motion(MotionConfig(**mc), seed=int(p['seed']))
@@ -86,10 +115,17 @@ def simulate_session(layout: Layout, params: dict, duration: float, start_ns: in
         iperiod = int(round(_NS / p['imu_rate']))
         events += [(start_ns + k * iperiod, 0, 0)
                    for k in range(int(np.floor(duration * p['imu_rate'] + 1e-9)))]
+    if odom.rate > 0.0:
+        operiod = int(round(_NS / odom.rate))
+        events += [(start_ns + k * operiod, 2, 0)
+                   for k in range(int(np.floor(duration * odom.rate + 1e-9)))]
     events.sort()
-    rows, truth, imu_rows = [], [], []
+    rows, truth, imu_rows, odom_rows = [], [], [], []
     for ns, kind, s in events:
         pos, rot = motion.pose((ns - start_ns) / _NS)
+        if kind == 2:
+            odom_rows.append((ns, pos, rot))
+            continue
         if kind == 0:
             ups = gravity_up(rot, p['imu_noise'], imu_rng)
             # An accelerometer at rest reads +g along up.
@@ -127,7 +163,26 @@ def simulate_session(layout: Layout, params: dict, duration: float, start_ns: in
         imu = ImuRecording('simulated', np.array([r[0] for r in imu_rows], np.int64),
                            [r[1] for r in imu_rows], np.full((len(imu_rows), 4), np.nan),
                            np.array([r[2] for r in imu_rows]), np.arange(1, len(imu_rows) + 1))
-    return ranges, truth_rec, imu, sorted(unknown)
+    odometry = _odometry(odom_rows, odom, start_ns, int(p['seed'])) if odom_rows else None
+    return SimulatedSession(ranges, truth_rec, imu, odometry, sorted(unknown))
+
+
+def _odometry(rows, cfg: OdometryConfig, start_ns: int, seed: int) -> OdometryRecording:
+    """Return both robots' odometry at the stamps of rows ((ns, T position, T rotation))."""
+    ns = np.array([r[0] for r in rows], np.int64)
+    t = (ns - start_ns) / _NS
+    a_pos, a_rot = host_pose(cfg, t)
+    # The tracked robot's world pose B = A T.
+    b_pos = a_pos + np.einsum('kij,kj->ki', a_rot, np.array([r[1] for r in rows]))
+    b_rot = a_rot @ np.array([r[2] for r in rows])
+    rng = np.random.default_rng(seed + 4)
+    h_pos, h_rot = noisy_odometry(t, a_pos, a_rot, cfg, rng)
+    k_pos, k_rot = noisy_odometry(t, b_pos, b_rot, cfg, rng)
+    # Rows in time order, the host's before the tracked robot's at each stamp.
+    return OdometryRecording('simulated', np.repeat(ns, 2), ['host', 'tracked'] * len(ns),
+                             np.stack([h_pos, k_pos], 1).reshape(-1, 3),
+                             geometry.rotation_to_quaternion(
+                                 np.stack([h_rot, k_rot], 1).reshape(-1, 3, 3)), None)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -158,20 +213,22 @@ def run(args) -> int:
     if args.csv_dir and not Path(args.csv_dir).is_dir():
         raise UsageError(f'--csv-dir {args.csv_dir}: not a directory (create it first)')
     try:
-        ranges, truth, imu, unknown = simulate_session(layout, params, args.duration,
-                                                       int(round(args.start * _NS)))
+        session = simulate(layout, params, args.duration, int(round(args.start * _NS)))
     except (ValueError, TypeError) as exc:
         raise UsageError(f'--params {args.params}: {exc}') from None
-    for name in unknown:
+    ranges, truth, imu, odometry = session.ranges, session.truth, session.imu, session.odometry
+    for name in session.unknown:
         if name not in ('tag_ids', 'tag_positions', 'anchor_ids', 'anchor_positions'):
             print(f'{PROG}: warning: --params: {name} is not a sim_ranges parameter; ignored',
                   file=sys.stderr)
     host = params.get('host_frame', 'host')
     n = bagio.write_bag(args.out, ranges, truth, imu, None, args.storage, host_frame=host,
-                        tracked_frame=params.get('tracked_frame', 'tracked'))
+                        tracked_frame=params.get('tracked_frame', 'tracked'),
+                        odometry=odometry)
+    odom = '' if odometry is None else f', {len(odometry)} odometry messages'
     print(f'{PROG}: wrote {args.out} ({args.storage}): {len(ranges)} ranges, {len(truth)} '
-          f'truth poses, {0 if imu is None else len(imu)} Imu messages ({n} in all) over '
-          f'{args.duration:g} s')
+          f'truth poses, {0 if imu is None else len(imu)} Imu messages{odom} ({n} in all) '
+          f'over {args.duration:g} s')
     if args.csv_dir:
         session = bagio.read_bag(args.out)
         for note in bagio.write_csv(session, args.csv_dir, host):
