@@ -34,6 +34,7 @@ setup(
             'replay_ranges = uwb_relpose.ros.node_main:replay_ranges',
             'evaluate = uwb_relpose.tools.evaluate:main',
             'calibrate = uwb_relpose.tools.calibrate:main',
+            'compile = uwb_relpose.tools.compile_kernels:main',
         ],
     },
 )

@@ -101,6 +101,8 @@ def start_estimators(install: Path, layouts: dict, fleet: bool, tmp: Path,
         ns = [] if fleet and len(layouts) > 1 else ['-r', f'__ns:=/{next(iter(group))}']
         procs.append(subprocess.Popen(wrap + [str(exe), '--ros-args', '--params-file', str(f),
                                               '--params-file', str(share / 'estimator.yaml'),
+                                              '--params-file',
+                                              str(share / 'sim_estimator.yaml'),
                                               '--log-level', 'warn', *ns]))
     return procs
 

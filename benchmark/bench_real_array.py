@@ -118,7 +118,7 @@ def run_session(layout, pos, rot, d, rng, config, calibration, gravity, altitude
         for n, (i, j, link) in enumerate(links):
             t = stamp + n * 10**6                            # 36 ranges over 36 ms
             _, solved = tr.add_range_all_pairs(link, float(d[k, i, j]), STATED_SIGMA ** 2, 0.0,
-                                               100.0, t, t)
+                                               100.0, t, None)
             epoch_out.extend(solved)
         outs.append(epoch_out[-1] if epoch_out else None)
     return outs, tr

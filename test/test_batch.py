@@ -237,7 +237,8 @@ def test_one_timer_tick_solves_the_three_robots_in_one_batch(fleet, solve_sizes)
     sizes = solve_sizes
     # Ranges stay fresh for a minute, and the tick is called here (its timer stopped), so
     # the test does not depend on when the timer fires on a loaded machine.
-    est, feeder = mr.start(ros, epoch_mode='timer', rate=1.0, max_range_age=60.0)
+    est, feeder = mr.start(ros, epoch_mode='timer', rate=1.0, max_range_age=60.0,
+                           clock_reset=120.0)
     est.solve_timer.cancel()
     for r in mr.ROBOTS:
         feeder.send_epoch(r)

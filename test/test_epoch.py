@@ -58,14 +58,52 @@ def test_each_bad_range_is_rejected_with_its_reason_and_counted(buf, frame_id, v
     assert buf.accepted == 0
 
 
-def test_stamp_going_backwards_is_rejected_but_a_clock_reset_restarts(buf):
+def test_stamp_going_backwards_is_rejected_and_one_jump_back_never_resets(buf):
     fill(buf, 10.0)
     reason = buf.add('t0:a0', 10.0, 0.0, 0.0, 100.0, int(9.9 * S), int(10.0 * S))
     assert reason == 'stamp_backwards'
-    # A jump back of more than clock_reset seconds: a restarted publisher, start over.
-    assert buf.add('t0:a0', 10.0, 0.0, 0.0, 100.0, int(3.0 * S), int(10.0 * S)) is None
+    # A jump back of more than clock_reset seconds from one pair, even repeated: a vote for a
+    # new timeline, never enough alone; the stored ranges stay.
+    for _ in range(3):
+        assert buf.add('t0:a0', 10.0, 0.0, 0.0, 100.0, int(3.0 * S), None) == 'stamp_jump'
+    assert buf.clock_resets == 0 and buf.rejected['stamp_jump'] == 3
+    assert buf.take().used == 12
+
+
+def test_a_clock_reset_takes_more_than_half_of_the_pairs(buf):
+    fill(buf, 10.0)
+    pairs = [f'{t}:{a}' for t in buf.layout.tag_ids for a in buf.layout.anchor_ids]
+    need = buf.reset_votes_needed
+    assert need == 7                              # of 12 pairs
+    for k, pair in enumerate(pairs[:need - 1]):
+        assert buf.add(pair, 10.0, 0.0, 0.0, 100.0, int((3.0 + 0.01 * k) * S), None) == \
+            'stamp_jump'
+    # A pair that carries on in the old timeline withdraws its vote.
+    assert buf.add(pairs[0], 10.0, 0.0, 0.0, 100.0, int(10.1 * S), None) is None
+    assert buf.add(pairs[need - 1], 10.0, 0.0, 0.0, 100.0, int(3.1 * S), None) == 'stamp_jump'
+    assert buf.clock_resets == 0
+    # The vote that makes the majority starts the new timeline: the voting ranges are its
+    # first ones (pair 0 withdrew), counted accepted, no longer rejected.
+    rejected, accepted = buf.rejected['stamp_jump'], buf.accepted
+    assert buf.add(pairs[need], 10.0, 0.0, 0.0, 100.0, int(3.2 * S), None) is None
     assert buf.clock_resets == 1
-    assert buf.take().used == 1
+    assert buf.take().used == need and buf.newest_stamp() == int(3.2 * S)
+    assert buf.rejected['stamp_jump'] == rejected - (need - 1)
+    assert buf.accepted == accepted + need
+
+
+def test_the_node_clock_jumping_back_resets_at_once(buf):
+    fill(buf, 10.0)
+    assert buf.add('t0:a0', 10.0, 0.0, 0.0, 100.0, int(10.1 * S), int(10.2 * S)) is None
+    assert buf.add('t0:a1', 10.0, 0.0, 0.0, 100.0, int(3.0 * S), int(3.0 * S)) is None
+    assert buf.clock_resets == 1 and buf.take().used == 1
+
+
+def test_an_unset_stamp_is_rejected_with_its_own_reason_and_changes_nothing(buf):
+    fill(buf, 10.0)
+    before = buf.take(fresh_only=False)
+    assert buf.add('t0:a0', 10.0, 0.0, 0.0, 100.0, 0, int(10.0 * S)) == 'unset_stamp'
+    assert buf.clock_resets == 0 and buf.newest_stamp() == before.newest
 
 
 def test_stale_pairs_are_dropped_from_the_epoch(buf):

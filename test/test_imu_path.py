@@ -70,7 +70,7 @@ def test_the_node_and_the_offline_path_give_the_same_up_vectors(ros):
             assert node.tracker.gravity[r][0] == t
             assert np.array_equal(node.tracker.gravity[r][1], up)
     assert node.tracker.rejected_inputs == offline.rejected_inputs == {
-        'imu_bad_orientation': 1, 'imu_nan': 1, 'imu_zero_norm': 1}
+        'imu_bad_orientation': 1, 'imu_nan': 1, 'imu_not_gravity': 1}
     # The low-pass really acted (gain 0.3, not 1): the host's up is not its last sample's.
     last = np.array([0.2, 0.3, 9.0]) / np.linalg.norm([0.2, 0.3, 9.0])
     assert not np.allclose(offline.gravity['host'][1], last, atol=1e-3)

@@ -225,10 +225,6 @@ def test_residual_curvature_matches_the_numpy_one():
                              sq)
         err = np.abs(out - ref[k]).max() / np.abs(ref[k]).max()
         assert err < 1e-12, f'curvature off by {err:.2e} (relative)'
-    # The batched entry point the covariance uses: the same sum, unit robust weights.
-    ref1 = lm_reference._residual_curvature(layout.tags, rot0, f, jac, r * sw)
-    out1 = rangemodel.residual_curvature(layout.tags, rot0, f, jac, r, sw)
-    assert np.abs(out1 - ref1).max() <= 1e-12 * np.abs(ref1).max()
 
 
 def test_so3_exp_and_log_match_scipy():
@@ -344,7 +340,7 @@ def test_warm_up_leaves_each_kernel_compiled_once_for_every_call_a_solve_makes()
     kinds = {lm_kernel._lm_range: 2}          # 6-DOF and reduced by a basis
     plain = (so3._exp_batch, so3._log_batch, so3._procrustes_batch, checks._rotation_checks,
              checks._start_checks, checks._prepare_ranges, checks._in_metres,
-             rangemodel._curvature_batch, rangemodel._prior_information, covariance._epoch_range,
+             rangemodel._prior_information, covariance._epoch_range,
              twins.decide_epochs, twins.twin_set, twins.mixture_epochs, twins.apart_epochs,
              buffer.take)
     before = {fn: len(fn.signatures) for fn in (*kinds, *plain)}

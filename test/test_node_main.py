@@ -49,7 +49,8 @@ def test_each_executable_runs_the_node_class_of_its_name_through_node_main(exe, 
     # The class is named by a string, imported only at start-up: a typo would show only when
     # the node runs, so each entry point is followed here to the class it would start.
     ran = []
-    monkeypatch.setattr(node_main, 'run_node', lambda spec, args: ran.append((spec, args)) or 7)
+    monkeypatch.setattr(node_main, 'run_node',
+                        lambda spec, args, **kw: ran.append((spec, args)) or 7)
     assert getattr(node_main, exe)(['--ros-args']) == 7
     assert ran == [(node_main.NODES[exe], ['--ros-args'])]
     assert node_main.load_class(node_main.NODES[exe]).NODE_NAME == exe

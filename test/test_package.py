@@ -12,7 +12,7 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 EXECUTABLES = {'sim_ranges', 'estimator', 'plan', 'monitor', 'replay_ranges', 'evaluate',
-               'calibrate'}
+               'calibrate', 'compile'}
 
 
 def test_package_xml_is_a_valid_ament_python_format_3_manifest():
@@ -46,10 +46,13 @@ def test_default_layout_is_the_papers_regular_tetrahedron_and_triangle():
 
 
 @pytest.mark.parametrize('name, node', [('sim_ranges.yaml', 'sim_ranges'),
-                                        ('estimator.yaml', 'estimator')])
-def test_node_params_files_have_their_node_section(name, node):
+                                        ('estimator.yaml', 'estimator'),
+                                        ('sim_estimator.yaml', 'estimator')])
+def test_node_params_files_have_their_node_section_for_any_namespace(name, node):
+    # Keyed /**/<node>, so that a launch file's namespace:= does not drop the section (a
+    # plain `estimator:` key matches only the node in the root namespace).
     doc = yaml.safe_load((ROOT / 'config' / name).read_text())
-    assert list(doc) == [node] and 'ros__parameters' in doc[node]
+    assert list(doc) == [f'/**/{node}'] and 'ros__parameters' in doc[f'/**/{node}']
     assert parameters_from_yaml(ROOT / 'config' / name)
 
 

@@ -19,11 +19,12 @@ _spec.loader.exec_module(param_docs)
 # other value there must equal its default, so a default changed in the code cannot leave a
 # stale copy in a params file (which would silently override it).
 OVERRIDES = {
-    ('estimator.yaml', 'link_bias_sigma'): 'the simulator links are unbiased (sim_ranges '
-                                           'link_bias_sigma 0); 0.12 is for a real radio',
+    ('sim_estimator.yaml', 'link_bias_sigma'): 'the simulator links are unbiased (sim_ranges '
+                                               'link_bias_sigma 0); 0.12 is for a real radio',
     ('sim_ranges.yaml', 'motion'): 'the demo shows a helix (altitude changes too)',
 }
-NODE_FILES = {'estimator.yaml': 'estimator', 'sim_ranges.yaml': 'sim_ranges'}
+NODE_FILES = {'estimator.yaml': 'estimator', 'sim_estimator.yaml': 'estimator',
+              'sim_ranges.yaml': 'sim_ranges'}
 
 
 @pytest.fixture(scope='module')

@@ -40,14 +40,14 @@ def install(tmp_path_factory):
     for exe in ('sim_ranges', 'estimator', 'plan', 'monitor'):
         assert os.access(prefix / 'uwb_relpose/lib/uwb_relpose' / exe, os.X_OK), exe
     for f in ('package.xml', 'config/layout.yaml', 'config/sim_ranges.yaml',
-              'config/estimator.yaml', 'launch/demo_launch.py', 'config/multi_robot.yaml',
-              'config/sim_ranges_consistency.yaml', 'config/uwb_relpose.rviz',
-              'launch/multi_robot_launch.py'):
+              'config/estimator.yaml', 'config/sim_estimator.yaml', 'launch/demo_launch.py',
+              'config/multi_robot.yaml', 'config/sim_ranges_consistency.yaml',
+              'config/uwb_relpose.rviz', 'launch/multi_robot_launch.py'):
         assert (prefix / 'uwb_relpose/share/uwb_relpose' / f).exists(), f
     # As tools/env.sh does after a build: compile the fresh install's kernels into their caches
     # once (20-60 s cold), so that no node here compiles them while a test waits.
     warm = subprocess.run(['bash', '-c', f'source {prefix}/setup.bash && cd / && exec python3 '
-                           '-c "from uwb_relpose.core import solver; solver.warm_up()"'],
+                           '-m uwb_relpose.tools.compile_kernels'],
                           capture_output=True, text=True, timeout=300)
     assert warm.returncode == 0, warm.stderr
     return prefix
@@ -68,7 +68,8 @@ def start(install, exe, *params, domain=DOMAIN_ID + 1):
 
 def test_installed_nodes_expose_the_design_topics_with_their_types(install):
     procs = [start(install, 'sim_ranges', 'layout.yaml', 'sim_ranges.yaml', domain=DOMAIN_ID + 1),
-             start(install, 'estimator', 'layout.yaml', 'estimator.yaml', domain=DOMAIN_ID + 1)]
+             start(install, 'estimator', 'layout.yaml', 'estimator.yaml', 'sim_estimator.yaml',
+                   domain=DOMAIN_ID + 1)]
     ros = RosSession(domain_id=DOMAIN_ID + 1)
     try:
         probe = ros.add(nc_node(ros, 'graph_probe'))
@@ -114,7 +115,8 @@ def test_errors_agree_with_the_published_covariance_over_100_poses(install, tmp_
     domain = DOMAIN_ID + 2
     procs = [start(install, 'sim_ranges', 'layout.yaml', 'sim_ranges.yaml', override,
                    domain=domain),
-             start(install, 'estimator', 'layout.yaml', 'estimator.yaml', domain=domain)]
+             start(install, 'estimator', 'layout.yaml', 'estimator.yaml', 'sim_estimator.yaml',
+                   domain=domain)]
     ros = RosSession(domain_id=domain)
     truth, poses = {}, []
     try:
@@ -188,7 +190,8 @@ def test_three_robots_in_one_estimator_each_agree_with_their_published_covarianc
     domain = DOMAIN_ID + 4
     procs = [start(install, 'sim_ranges', 'multi_robot.yaml', 'sim_ranges.yaml',
                    'sim_ranges_consistency.yaml', domain=domain),
-             start(install, 'estimator', 'multi_robot.yaml', 'estimator.yaml', domain=domain)]
+             start(install, 'estimator', 'multi_robot.yaml', 'estimator.yaml',
+                   'sim_estimator.yaml', domain=domain)]
     robots = ('robot1', 'robot2', 'robot3')
     ros = RosSession(domain_id=domain)
     truth = {r: {} for r in robots}

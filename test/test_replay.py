@@ -105,7 +105,7 @@ def test_csv_round_trip_evaluation_equals_a_direct_tracker_and_meets_the_crlb(tm
         for i, tag in enumerate(LAYOUT.tag_ids):
             for j, anchor in enumerate(LAYOUT.anchor_ids):
                 assert tracker.add_range(f'{tag}:{anchor}', float(d[k, i, j]), SIGMA ** 2,
-                                         0.0, 100.0, ns, ns) is None
+                                         0.0, 100.0, ns, None) is None     # offline
                 if tracker.complete():
                     o = tracker.solve()
                     if o.publish:

@@ -37,7 +37,8 @@ echo "ROS_DOMAIN_ID=$ROS_DOMAIN_ID ROS_AUTOMATIC_DISCOVERY_RANGE=$ROS_AUTOMATIC_
 "$bin/sim_ranges" --ros-args --params-file "$share/$layout" \
   --params-file "$share/sim_ranges.yaml" "${sim_extra[@]}" --log-level warn & pids+=($!)
 "$bin/estimator" --ros-args --params-file "$share/$layout" \
-  --params-file "$share/estimator.yaml" --log-level warn & pids+=($!)
+  --params-file "$share/estimator.yaml" --params-file "$share/sim_estimator.yaml" \
+  --log-level warn & pids+=($!)
 "$bin/monitor" --ros-args --params-file "$share/$layout" -p duration:="$seconds.0"
 status=$?
 cleanup

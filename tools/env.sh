@@ -79,11 +79,11 @@ if _uwb_setup && _uwb_build; then
   # shellcheck disable=SC1091
   . "$_uwb_root/install/setup.bash"
   # Compile the kernels of the installed package once, now, into their caches (the nodes load
-  # them from there; a cold compile takes 20-60 s). Skipped with the build.
-  [ "${UWB_RELPOSE_SKIP_BUILD:-0}" = 1 ] || (cd / && python3 -c \
-    'from uwb_relpose.core import solver; solver.warm_up()') \
-    || _uwb_fail "warning: the compiled kernels did not compile (python3 -c 'from uwb_relpose" \
-    ".core import solver; solver.warm_up()' shows why)"
+  # them from there; a cold compile takes about a minute, nothing when cached). Skipped with
+  # the build.
+  [ "${UWB_RELPOSE_SKIP_BUILD:-0}" = 1 ] || (cd / && python3 -m uwb_relpose.tools.compile_kernels \
+    >"$_uwb_root/log/compile.txt" 2>&1) \
+    || _uwb_fail "warning: the compiled kernels did not compile (log/compile.txt says why)"
   export UWB_RELPOSE_ENV_OK=1
 else
   export UWB_RELPOSE_ENV_OK=0

@@ -17,8 +17,10 @@ import numpy as np
 
 from uwb_relpose.kernels.compile import chunks, jit, kernel_array, PARALLEL_LOCK, use_parallel
 from uwb_relpose.kernels.eigen import eigh
-from uwb_relpose.kernels.linalg import (add_positive_part, expand, finite, information_inverse,
-                                        pseudo_inverse, reduce, sandwich, symmetrize)
+from uwb_relpose.kernels.linalg import (add_positive_part, copy_block, expand, finite,
+                                        finite_block,
+                                        information_inverse, pseudo_inverse, reduce, sandwich,
+                                        symmetrize)
 from uwb_relpose.kernels.rangemodel import information, information_at
 from uwb_relpose.kernels.so3 import exp_left, log
 
@@ -70,27 +72,27 @@ def _consider_bias(gain, jac, sw, bias, sb, red, tmp, cov):
 
 
 @jit()
-def _consider_tilt(gain, info, up, tilt_sd, tmp, cov):
+def _consider_tilt(gain, info, up, tilt_sd, tmp, g, cov):
     """
     Add the held tilt's error G Sigma_t G^T (4-DOF), G = B_t - gain info B_t.
 
-    B_t: two rotation directions across the yaw axis up, each with variance tilt_sd^2.
+    B_t: two rotation directions across the yaw axis up, each with variance tilt_sd^2. g (6, 6)
+    is scratch (its first two columns are G).
     """
     up0, up1, up2 = up[0], up[1], up[2]
     if abs(up0) < 0.9:
-        e1 = np.array([0.0, up2, -up1])
+        a0, a1, a2 = 0.0, up2, -up1
     else:
-        e1 = np.array([-up2, 0.0, up0])
-    e1 /= math.sqrt(e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2])
-    e2 = np.array([up1 * e1[2] - up2 * e1[1], up2 * e1[0] - up0 * e1[2],
-                   up0 * e1[1] - up1 * e1[0]])
+        a0, a1, a2 = -up2, 0.0, up0
+    norm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    e1 = (a0 / norm, a1 / norm, a2 / norm)
+    e2 = (up1 * e1[2] - up2 * e1[1], up2 * e1[0] - up0 * e1[2], up0 * e1[1] - up1 * e1[0])
     for a in range(6):
         for c in range(6):
             s = 0.0
             for b in range(6):
                 s += gain[a, b] * info[b, c]
             tmp[a, c] = s
-    g = np.empty((6, 2))
     for a in range(6):
         g[a, 0] = -(tmp[a, 3] * e1[0] + tmp[a, 4] * e1[1] + tmp[a, 5] * e1[2])
         g[a, 1] = -(tmp[a, 3] * e2[0] + tmp[a, 4] * e2[1] + tmp[a, 5] * e2[2])
@@ -104,7 +106,7 @@ def _consider_tilt(gain, info, up, tilt_sd, tmp, cov):
 
 
 @jit()
-def _averaged_bound(cov, gain, tags, anchors, swk, pos, rot, has_prior, prior, ws6, q):
+def _averaged_bound(cov, gain, tags, anchors, swk, pos, rot, has_prior, prior, ws6, ws3, q):
     """
     Add what the CRLB averaged over cov's 12 sigma points exceeds the CRLB (gain) by.
 
@@ -112,9 +114,8 @@ def _averaged_bound(cov, gain, tags, anchors, swk, pos, rot, has_prior, prior, w
     represent the distribution on SO(3)) or where the bound is not defined at every point.
     """
     info, low, inv, mean, scratch = ws6[0], ws6[1], ws6[2], ws6[3], ws6[4]
-    pt, tp = ws6[5, 0], ws6[5, 1, :3]
-    rp = ws6[6, :3, :3]
-    vals, vecs = eigh(cov, 6)
+    pt, tp, rp = ws6[5, 0], ws3[0, 0], ws3[1]
+    vals, vecs = eigh(cov, cov.shape[0])
     for a in range(6):
         for b in range(6):
             mean[a, b] = 0.0
@@ -130,7 +131,7 @@ def _averaged_bound(cov, gain, tags, anchors, swk, pos, rot, has_prior, prior, w
             for a in range(6):
                 for b in range(6):
                     info[a, b] += prior[a, b]
-        if not (finite(info) and information_inverse(info, 6, low, inv)):
+        if not (finite(info) and information_inverse(info, info.shape[0], low, inv)):
             return
         for a in range(6):
             for b in range(6):
@@ -142,7 +143,7 @@ def _averaged_bound(cov, gain, tags, anchors, swk, pos, rot, has_prior, prior, w
 
 
 @jit()
-def _orbit_chart(cov, pos, center, ws6):
+def _orbit_chart(cov, pos, center, ws6, ws3):
     """
     Add what the orbit chart's unscented second moment about the estimate exceeds cov by.
 
@@ -156,8 +157,7 @@ def _orbit_chart(cov, pos, center, ws6):
     """
     minv, p_xi, moment, tmp, low = ws6[0], ws6[1], ws6[2], ws6[3], ws6[4]
     pt, err = ws6[5, 0], ws6[5, 1]
-    geo = ws6[6]
-    v, u, e1, e2, turn_vec = geo[0, :3], geo[1, :3], geo[2, :3], geo[3, :3], geo[4, :3]
+    v, u, e1, e2, turn_vec = ws3[0, 0], ws3[0, 1], ws3[0, 2], ws3[1, 0], ws3[1, 1]
     for a in range(3):
         v[a] = pos[a] - center[a]
     rho = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
@@ -186,17 +186,17 @@ def _orbit_chart(cov, pos, center, ws6):
         for c in range(3):
             minv[3 + c, b] = -(e1[c] * minv[1, b] + e2[c] * minv[2, b])
     sandwich(minv, cov, p_xi, tmp)
-    symmetrize(p_xi, 6)
+    symmetrize(p_xi, p_xi.shape[0])
     if not finite(p_xi):
         return
-    vals, vecs = eigh(p_xi, 6)
+    vals, vecs = eigh(p_xi, p_xi.shape[0])
     for k in range(6):
         if not vals[k] > -1e-12 * max(abs(vals[0]), abs(vals[5])):
             return
     for a in range(6):
         for b in range(6):
             moment[a, b] = 0.0
-    turn, psi_rot, rel, eye = ws6[7, :3, :3], ws6[7, 3:, :3], ws6[7, :3, 3:], ws6[7, 3:, 3:]
+    turn, psi_rot, rel, eye = ws3[2], ws3[3], ws3[4], ws3[5]
     for a in range(3):
         for b in range(3):
             eye[a, b] = 1.0 if a == b else 0.0
@@ -256,7 +256,7 @@ def _declare(cov, basis, use_basis, p, bad, vecs, unobs_var, wvals, wvecs, dirn)
             for b in range(6):
                 cov[a, b] += unobs_var * dirn[a] * dirn[b]
     if nbad:
-        symmetrize(cov, 6)
+        symmetrize(cov, cov.shape[0])
     # A rotation variance above WEAK_ROTATION_VARIANCE needs the block's trace above it, so
     # only those epochs need the eigenvalues; NaN counts as weak and declares nothing.
     if cov[3, 3] + cov[4, 4] + cov[5, 5] <= WEAK_ROTATION_VARIANCE:
@@ -267,7 +267,7 @@ def _declare(cov, basis, use_basis, p, bad, vecs, unobs_var, wvals, wvecs, dirn)
             block[a, b] = cov[3 + a, 3 + b]
     if not finite(block):
         return
-    rv, rvec = eigh(block, 3)
+    rv, rvec = eigh(block, block.shape[0])
     for j in range(3):
         if not WEAK_ROTATION_VARIANCE < rv[j] < 0.5 * unobs_var:
             continue                        # not weak, or already declared unobservable
@@ -280,7 +280,7 @@ def _declare(cov, basis, use_basis, p, bad, vecs, unobs_var, wvals, wvecs, dirn)
 
 # ----------------------------------------------------------------------------- one epoch
 @jit()
-def _epoch(kk, model, terms, out, ws6, q):
+def _epoch(kk, model, terms, out, ws6, ws3, q):
     """
     Write epoch kk's CRLB, observability and published covariance; return True if flagged.
 
@@ -308,22 +308,22 @@ def _epoch(kk, model, terms, out, ws6, q):
     bad = out_bad[kk]
     for i in range(6):
         bad[i] = False
-    observable = finite(red[:p, :p]) and information_inverse(red, p, low, red_inv)
+    observable = finite_block(red, p) and information_inverse(red, p, low, red_inv)
     if not observable:
         # The pseudo-inverse over the directions the eigenvalues hold.
         observable = pseudo_inverse(red, p, red_inv, bad, out_vecs[kk]) == 0
     expand(red_inv, bas, use_basis, p, gain, tmp)
-    out_crlb[kk] = gain
-    cov[:, :] = gain
+    copy_block(gain, out_crlb[kk], 6)
+    copy_block(gain, cov, 6)
     if has_bias:
         _consider_bias(gain, jac[kk], sw[kk], bias[kk], ws6[6], red, tmp, cov)
     if has_tilt and use_basis:
-        _consider_tilt(gain, info, bas[3:, 3], tilt_sd, tmp, cov)
+        _consider_tilt(gain, info, bas[3:, 3], tilt_sd, tmp, ws6[6], cov)
     if observable and has_pose and not use_basis and finite(cov):
         _averaged_bound(cov, gain, tags, anchors, sw[kk], pos[kk], rot[kk], has_prior,
-                        prior[kk if has_prior else 0], ws6[6:], q)
-        _orbit_chart(cov, pos[kk], center, ws6[6:])
-    symmetrize(cov, 6)
+                        prior[kk if has_prior else 0], ws6[6:], ws3, q)
+        _orbit_chart(cov, pos[kk], center, ws6[6:], ws3)
+    symmetrize(cov, cov.shape[0])
     if unobs_var > 0.0:
         _declare(cov, bas, use_basis, p, bad, out_vecs[kk], unobs_var, out_wvals[kk],
                  out_wvecs[kk], ws6[5, 0])
@@ -341,11 +341,11 @@ def _epoch(kk, model, terms, out, ws6, q):
 @jit()
 def _epoch_range(lo, hi, model, terms, out):
     """Write the covariances of epochs lo..hi-1; return how many are flagged."""
-    ws6 = np.zeros((15, 6, 6))
+    ws6, ws3 = np.zeros((15, 6, 6)), np.zeros((6, 3, 3))
     q = np.zeros((model[1].shape[1], 3))
     flagged = 0
     for kk in range(lo, hi):
-        flagged += 1 if _epoch(kk, model, terms, out, ws6, q) else 0
+        flagged += 1 if _epoch(kk, model, terms, out, ws6, ws3, q) else 0
     return flagged
 
 

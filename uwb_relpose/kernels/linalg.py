@@ -46,6 +46,16 @@ def finite(a):
 
 
 @jit()
+def finite_block(a, p):
+    """Return True if every entry of the leading p x p block of a is finite."""
+    for i in range(p):
+        for j in range(p):
+            if not math.isfinite(a[i, j]):
+                return False
+    return True
+
+
+@jit()
 def symmetrize(a, p):
     """Replace the leading p x p block of a by its symmetric part (a + a^T) / 2, in place."""
     for i in range(p):
@@ -76,7 +86,7 @@ def sandwich(a, m, out, tmp):
 def reduce(full, bas, use_basis, p, out, tmp):
     """Write B^T full B (p, p) into out (full itself without a basis); tmp (6, 6) is scratch."""
     if not use_basis:
-        copy_block(full, out, 6)
+        copy_block(full, out, full.shape[0])
         return
     for a in range(6):
         for k in range(p):
@@ -96,7 +106,7 @@ def reduce(full, bas, use_basis, p, out, tmp):
 def expand(red, bas, use_basis, p, out, tmp):
     """Write B red B^T (6, 6) into out (red itself without a basis); tmp (6, 6) is scratch."""
     if not use_basis:
-        copy_block(red, out, 6)
+        copy_block(red, out, red.shape[0])
         return
     for a in range(6):
         for c in range(p):
@@ -254,7 +264,7 @@ def pseudo_inverse(a, p, out, bad, vecs):
     eigenvectors as columns (the identity for a non-finite a). Returns how many are bad.
     """
     zero(out, p)
-    if not finite(a[:p, :p]):
+    if not finite_block(a, p):
         for c in range(p):
             bad[c] = True
             for i in range(p):
@@ -284,10 +294,11 @@ def add_positive_part(cov, extra, low, scratch):
     Cholesky factor decides each, without an eigen-decomposition); a non-finite one adds
     nothing. low and scratch (6, 6) are scratch.
     """
-    symmetrize(extra, 6)
+    n = extra.shape[0]
+    symmetrize(extra, n)
     if not finite(extra):
         return
-    if cholesky_ok(extra, 6, low):
+    if cholesky_ok(extra, n, low):
         for i in range(6):
             for j in range(6):
                 cov[i, j] += extra[i, j]
@@ -295,9 +306,9 @@ def add_positive_part(cov, extra, low, scratch):
     for i in range(6):
         for j in range(6):
             scratch[i, j] = -extra[i, j]
-    if cholesky_ok(scratch, 6, low):
+    if cholesky_ok(scratch, n, low):
         return
-    vals, vecs = eigh(extra, 6)
+    vals, vecs = eigh(extra, n)
     for k in range(6):
         if vals[k] > 0.0:
             for i in range(6):

@@ -107,11 +107,11 @@ def _normal_equations(jac, r, wr, wc, swk, bas, use_basis, p, own_curv, jb, g, h
     own_curv: also the Newton normal matrix with each residual's curvature weight wc (a
     robust loss in Newton steps; with the linear loss that weight is 1 and it is h itself).
     """
-    zero(h, 6)
+    zero(h, h.shape[0])
     for a in range(6):
         g[a] = 0.0
     if own_curv:
-        zero(h_curv, 6)
+        zero(h_curv, h_curv.shape[0])
     m, n = swk.shape
     for i in range(m):
         for j in range(n):

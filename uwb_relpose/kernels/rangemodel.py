@@ -101,7 +101,7 @@ def evaluate(tags, anchors, dk, swk, t, c, loss, scale, q, f, jac, r, wr, wc):
 @jit()
 def information(jac, sw, out):
     """Write J^T W J = sum_ij (sw_ij g_ij)(sw_ij g_ij)^T of one epoch (jac (m, n, 6)) into out."""
-    zero(out, 6)
+    zero(out, out.shape[0])
     for i in range(sw.shape[0]):
         for j in range(sw.shape[1]):
             w = sw[i, j]
@@ -137,7 +137,7 @@ def fisher_information(jac, sw) -> np.ndarray:
 @jit()
 def information_at(tags, anchors, sw, t, c, q, out):
     """Write the range information J^T W J at the pose (t, c) into out; q (m, 3) is scratch."""
-    zero(out, 6)
+    zero(out, out.shape[0])
     tag_offsets(tags, c, q)
     for i in range(sw.shape[0]):
         q0, q1, q2 = q[i, 0], q[i, 1], q[i, 2]
@@ -192,8 +192,9 @@ def prior_terms(t, c, has_pose, t0, c0, info, has_grav, up_g, up_b, gw, ph, pg, 
     (C u_B - u_G) / sigma with Jacobian -[C u_B]x / sigma (left perturbation). rel (3, 3),
     e (6,) and jr (3, 3) are scratch.
     """
-    ph[:, :] = 0.0
-    pg[:] = 0.0
+    zero(ph, ph.shape[0])
+    for a in range(6):
+        pg[a] = 0.0
     cost = 0.0
     if has_pose:
         for a in range(3):
@@ -214,7 +215,7 @@ def prior_terms(t, c, has_pose, t0, c0, info, has_grav, up_g, up_b, gw, ph, pg, 
         cu2 = c[2, 0] * up_b[0] + c[2, 1] * up_b[1] + c[2, 2] * up_b[2]
         res = ((cu0 - up_g[0]) * gw, (cu1 - up_g[1]) * gw, (cu2 - up_g[2]) * gw)
         cost += res[0] * res[0] + res[1] * res[1] + res[2] * res[2]
-        jr[:, :] = 0.0          # -[C u_B]x / sigma
+        zero(jr, jr.shape[0])   # -[C u_B]x / sigma
         jr[0, 1], jr[0, 2] = cu2 * gw, -cu1 * gw
         jr[1, 0], jr[1, 2] = -cu2 * gw, cu0 * gw
         jr[2, 0], jr[2, 1] = cu1 * gw, -cu0 * gw
@@ -240,7 +241,7 @@ def curvature(q, f, jac, r, swk, wr, out, sq):
     scratch.
     """
     m, n = f.shape
-    zero(out, 6)
+    zero(out, out.shape[0])
     for a in range(3):
         for b in range(3):
             sq[a, b] = 0.0
@@ -294,30 +295,6 @@ def curvature(q, f, jac, r, swk, wr, out, sq):
     for a in range(6):
         for b in range(a + 1, 6):
             out[b, a] = out[a, b]
-
-
-@jit()
-def _curvature_batch(tags, rot, f, jac, r, sw, out):
-    """Write curvature() of every problem k into out[k] (K, 6, 6)."""
-    sq = np.empty((3, 3))
-    q = np.empty((tags.shape[0], 3))
-    ones = np.ones(f.shape[1:])
-    for k in range(rot.shape[0]):
-        tag_offsets(tags, rot[k], q)
-        curvature(q, f[k], jac[k], r[k], sw[k], ones, out[k], sq)
-
-
-def residual_curvature(tags: np.ndarray, rot: np.ndarray, f: np.ndarray, jac: np.ndarray,
-                       r: np.ndarray, sw: np.ndarray) -> np.ndarray:
-    """
-    Return sum_ij r_ij sw_ij Hess(f_ij) (K, 6, 6) at K poses (the LM's own Newton term).
-
-    r: normalised residuals (K, m, n) (d - f) sw; sw: 1/sigma, 0 where a range is missing.
-    """
-    out = np.empty((len(rot), 6, 6))
-    _curvature_batch(kernel_array(tags), kernel_array(rot), kernel_array(f), kernel_array(jac),
-                     kernel_array(r), kernel_array(sw), out)
-    return out
 
 
 @jit()

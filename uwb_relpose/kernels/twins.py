@@ -61,7 +61,7 @@ def twin_row(pos_s, rot_s, cost_s, kk, b, jac_b, sw_k, strict, normal, centroid,
     information(jac_b, sw_k, info)
     lam = math.nan
     if finite(info):
-        eigh_into(info, 6, vals, scratch, vecs)
+        eigh_into(info, info.shape[0], vals, scratch, vecs)
         lam = vals[0]
     sig = 1.0 / math.sqrt(lam if lam != lam or lam > 1e-300 else 1e-300)
     lim_p0 = 5.0 * sig if not 5.0 * sig > 1.0 else 1.0

@@ -24,7 +24,6 @@ from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Imu, Range
 
-from uwb_relpose.core import solver
 from uwb_relpose.core.crlb import AXIS_NAMES
 from uwb_relpose.ros import markers, node_common as nc
 from uwb_relpose.ros.tf_pose import pose_transform
@@ -55,8 +54,11 @@ TRACKER_PARAMETERS = {
                     {'lo': 1e-4, 'hi': 10.0}),
     'max_range_age': ('Ranges older than this (s, vs the newest) are stale and not used.',
                       {'lo': 0.001, 'hi': 60.0}),
-    'max_future': ('Reject ranges stamped more than this (s) ahead of the node clock.',
-                   {'lo': 0.0, 'hi': 3600.0}),
+    'max_future': ('Reject ranges stamped more than this (s) ahead of the node clock (at '
+                   'most max_range_age).', {'lo': 0.0, 'hi': 60.0}),
+    'clock_reset': ('A range stamped this much (s) before the newest is a jump in time: a '
+                    'vote for a new timeline, taken once more than half of the pairs agree '
+                    '(or when the node clock jumps back).', {'lo': 0.002, 'hi': 3600.0}),
     'warm_start_timeout': ('Warm-start from the last pose if it is younger than this (s); '
                            'else solve uninformed.', {'lo': 0.0, 'hi': 3600.0}),
     'dof': ("6 (full pose) or 4 (x, y, z and yaw about the host's up; roll and pitch from "
@@ -92,6 +94,15 @@ TRACKER_PARAMETERS = {
                               {'lo': 1.0, 'hi': 1e12}),
     'level_sigma': ('4-DOF without fresh gravity: std (rad) of the level-robots assumption, '
                     'carried into the covariance.', {'lo': 1e-4, 'hi': 1.0}),
+    'imu_max_acceleration_error': ('An Imu acceleration whose magnitude differs from g by '
+                                   'more than this fraction of g is rejected (not gravity).',
+                                   {'lo': 0.01, 'hi': 0.99}),
+    'integrity_false_alarm': ('False-alarm probability of the integrity (chi-square) test of '
+                              'each fit; a failed fit has its worst range excluded, else it '
+                              'is not published.', {'lo': 1e-12, 'hi': 0.5}),
+    'min_redundancy': ('Spare ranges an epoch needs beyond its DOF to be solved (0: solve '
+                       'exactly determined epochs, which cannot be checked).',
+                       {'lo': 0, 'hi': 1000, 'integer': True}),
 }
 
 
@@ -121,6 +132,9 @@ def tracker_diagnostics(tracker: Tracker, pose_rate: float) -> tuple:
         values[f'rejected_{reason}'] = n
     for link, n in sorted(tracker.gated.items()):
         values[f'gated_{link}'] = n
+    for link, n in sorted(tracker.excluded.items()):
+        values[f'excluded_{link}'] = n
+    values['integrity'] = tracker.last_integrity or 'none yet'
     values['priors_used'] = tracker.last_priors or 'none'
     values['sigma_scale'] = tracker.sigma_scale
     values.update(sorted(tracker.stats.items()))
@@ -244,23 +258,31 @@ class EstimatorNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         # Ready the compiled LM before the first range arrives (a cold compile inside the first
         # epoch would hold the callbacks for seconds).
-        self.kernel_ready_s = solver.warm_up()
-        self.sub = self.create_subscription(Range, 'uwb/ranges', self._on_range,
+        self.kernel_ready_s = nc.ready_kernels(self, (config.dof,))
+        # Every callback is guarded: an exception in one is caught, counted and reported in
+        # /diagnostics (callback_errors), and the node keeps running.
+        guard = self.guard = nc.CallbackGuard(self)
+        self.sub = self.create_subscription(Range, 'uwb/ranges', guard(self._on_range),
                                             nc.ranges_qos(self.fleet))
-        self.create_subscription(Imu, 'host/imu', self._on_host_imu, qos_profile_sensor_data)
+        self.create_subscription(Imu, 'host/imu', guard(self._on_host_imu),
+                                 qos_profile_sensor_data)
         for track in self.tracks:
             self.create_subscription(Imu, track.robot.topic('tracked/imu'),
-                                     partial(self._on_tracked_imu, track),
+                                     guard(partial(self._on_tracked_imu, track), 'tracked_imu'),
                                      qos_profile_sensor_data)
+            # Best effort takes reliable publishers too (the reverse would not match).
             self.create_subscription(PoseWithCovarianceStamped, track.robot.topic('uwb/prior'),
-                                     partial(self._on_prior, track), 10)
+                                     guard(partial(self._on_prior, track), 'prior'),
+                                     qos_profile_sensor_data)
         if p['epoch_mode'] == 'timer':
-            self.solve_timer = self.create_timer(1.0 / p['rate'], self._on_timer)
-        self.diag_timer = self.create_timer(p['diagnostics_period'], self._on_diagnostics)
+            self.solve_timer = self.create_timer(1.0 / p['rate'], guard(self._on_timer))
+        self.diag_timer = self.create_timer(p['diagnostics_period'],
+                                            guard(self._on_diagnostics))
         self.pub_markers = None
         if p['publish_markers']:
             self.pub_markers = self.create_publisher(MarkerArray, 'uwb/markers', 10)
-            self.marker_timer = self.create_timer(1.0 / p['marker_rate'], self._on_markers)
+            self.marker_timer = self.create_timer(1.0 / p['marker_rate'],
+                                                  guard(self._on_markers))
         self.tf_broadcaster = make_tf_broadcaster(self) if p['publish_tf'] else None
         if p['publish_tf'] and self.tf_broadcaster is None:
             self.get_logger().warning(
@@ -464,6 +486,14 @@ class EstimatorNode(Node):
             name = f'{fqn}: estimator' + (f' {track.robot.name}' if track.robot.name else '')
             statuses.append(nc.diagnostic_status(name, level, message, values,
                                                  hardware_id='uwb_relpose'))
+        if self.guard.errors:
+            # Exceptions caught in callbacks: the node's own status says so, per callback.
+            values = {f'callback_errors_{k}': n for k, n in sorted(self.guard.errors.items())}
+            values['last_callback_error'] = self.guard.last_error
+            statuses.insert(0, nc.diagnostic_status(f'{fqn}: estimator callbacks', nc.ERROR,
+                                                    f'{sum(self.guard.errors.values())} '
+                                                    'exceptions caught in callbacks', values,
+                                                    hardware_id='uwb_relpose'))
         if not self.fleet.single:
             # The node's own status: the ranges that reached no robot, and the whole fleet's
             # in-node latency (the figure a benchmark compares with single-robot nodes).

@@ -1,6 +1,8 @@
 """rclpy glue shared by the nodes: layout parameters, message conversion, diagnostics, main()."""
 
+from collections import Counter
 import copy
+import time
 from typing import Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -28,6 +30,63 @@ DESCRIPTIONS = {
               '<name>.tag_positions and <name>.tracked_frame; empty: the single robot of '
               'tag_ids/tag_positions (topics without a robot prefix).',
 }
+
+
+class CallbackGuard:
+    """
+    Wrap a node's callbacks so that an exception is caught, counted and logged, never raised.
+
+    A callback that raises inside rclpy's executor would end the node; a robot's estimator must
+    outlive one bad message or one bug. errors counts them per callback (for /diagnostics),
+    last_error keeps the latest one's text; the log gets one line per error, at most one a
+    second per callback.
+    """
+
+    def __init__(self, node):
+        self.node = node
+        self.errors = Counter()
+        self.last_error = ''
+        self._logged = {}
+
+    def __call__(self, fn, name: Optional[str] = None):
+        """Return fn wrapped; name (default fn's) keys its count."""
+        key = name or getattr(fn, '__name__', 'callback').lstrip('_')
+
+        def guarded(*args):
+            try:
+                return fn(*args)
+            except Exception as exc:          # noqa: B902 (any bug in any callback)
+                self.errors[key] += 1
+                self.last_error = f'{key}: {type(exc).__name__}: {exc}'[:200]
+                now = time.monotonic()
+                if now - self._logged.get(key, -10.0) >= 1.0:
+                    self._logged[key] = now
+                    self.node.get_logger().error(f'callback {self.last_error} (caught; '
+                                                 f'{self.errors[key]} so far, see '
+                                                 '/diagnostics)')
+                return None
+        return guarded
+
+
+def ready_kernels(node, dofs=()) -> float:
+    """
+    Load the numerical kernels a node needs, compiling first what is not cached; return s.
+
+    A compile is announced in the log with its expected duration (it happens once after an
+    install that skipped `ros2 run uwb_relpose compile`), and is spread over the cores.
+    dofs: the DOFs the node solves (none: only the geometry helpers).
+    """
+    from uwb_relpose.kernels import warmup
+    cold = [g for g in warmup.groups_for(dofs) if not warmup.cached(g)]
+    if cold:
+        node.get_logger().warning(
+            f'compiling the numerical kernels {", ".join(cold)} (no compiled cache yet): about '
+            f'{warmup.expected_seconds(cold)} s on a 2-core machine, once; `ros2 run '
+            'uwb_relpose compile` does this ahead, after installing')
+        start = time.perf_counter()
+        warmup.compile_groups(cold)
+        node.get_logger().info(f'kernels compiled in {time.perf_counter() - start:.0f} s')
+    return warmup.warm_up(dofs)
 
 
 def descriptor(name: str, text: str, read_only: bool = True, lo: Optional[float] = None,
@@ -226,3 +285,5 @@ def _fmt(v) -> str:
 OK = DiagnosticStatus.OK[0] if isinstance(DiagnosticStatus.OK, bytes) else DiagnosticStatus.OK
 WARN = DiagnosticStatus.WARN[0] if isinstance(DiagnosticStatus.WARN, bytes) else \
     DiagnosticStatus.WARN
+ERROR = DiagnosticStatus.ERROR[0] if isinstance(DiagnosticStatus.ERROR, bytes) else \
+    DiagnosticStatus.ERROR

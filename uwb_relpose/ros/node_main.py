@@ -64,13 +64,17 @@ def load_class(spec: str):
     return getattr(importlib.import_module(module), name)
 
 
-def run_node(node_class: Union[type, str], args: Optional[List[str]] = None) -> int:
+def run_node(node_class: Union[type, str], args: Optional[List[str]] = None,
+             restore_signals: bool = True) -> int:
     """
     Run a node the Jazzy-demo way; a StartupError is one line on stderr and exit code 2.
 
     `node_class` is the class, or 'module:Class' to import once the participant exists.
     A node with a `finished()` method (a replay at its end, a timed monitor) ends the loop
     when it returns True; its `exit_code` attribute (default 0) is returned.
+    restore_signals=False (the executables) leaves SIGINT/SIGTERM ignored at the end: the
+    process is about to exit, and a second Ctrl-C there (a launch file's SIGINT arriving
+    while the interpreter shuts down) must not turn a clean exit into a KeyboardInterrupt.
     """
     # rclpy's own SIGINT handler shuts the context down at once, even in the middle of a
     # callback, which then fails to publish; a KeyboardInterrupt raised inside a callback is
@@ -130,25 +134,25 @@ def run_node(node_class: Union[type, str], args: Optional[List[str]] = None) -> 
                 n.destroy_node()
         rclpy.try_shutdown()
         for sig, handler in zip(signals, previous):
-            signal.signal(sig, handler)
+            signal.signal(sig, handler if restore_signals else signal.SIG_IGN)
     return getattr(node, 'exit_code', 0)
 
 
 def estimator(args: Optional[List[str]] = None) -> int:
     """Entry point of `ros2 run uwb_relpose estimator`."""
-    return run_node(NODES['estimator'], args)
+    return run_node(NODES['estimator'], args, restore_signals=False)
 
 
 def sim_ranges(args: Optional[List[str]] = None) -> int:
     """Entry point of `ros2 run uwb_relpose sim_ranges`."""
-    return run_node(NODES['sim_ranges'], args)
+    return run_node(NODES['sim_ranges'], args, restore_signals=False)
 
 
 def monitor(args: Optional[List[str]] = None) -> int:
     """Entry point of `ros2 run uwb_relpose monitor`."""
-    return run_node(NODES['monitor'], args)
+    return run_node(NODES['monitor'], args, restore_signals=False)
 
 
 def replay_ranges(args: Optional[List[str]] = None) -> int:
     """Entry point of `ros2 run uwb_relpose replay_ranges`."""
-    return run_node(NODES['replay_ranges'], args)
+    return run_node(NODES['replay_ranges'], args, restore_signals=False)

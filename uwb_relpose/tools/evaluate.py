@@ -228,8 +228,9 @@ def run_tracker(layout: Layout, ranges: RangeRecording, config: Optional[Tracker
                                     prior.quaternion[i], prior.covariance[i], ns, host_frame)
                 inputs['prior_rejected' if reason else 'prior_accepted'] += 1
                 continue
+            # now=None: a recording has no live clock (no future-stamp test, no node clock).
             args = (frame_ids[i], float(ranges.range[i]), float(variance[i]), float(lo[i]),
-                    float(hi[i]), ns, ns)
+                    float(hi[i]), ns, None)
             if timer:
                 tracker.add_range(*args)
             else:
@@ -485,8 +486,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="std (m) of the uncalibrated links' constant bias, carried into the "
                    'covariance (default: the params file, else 0.12; a calibration replaces it '
                    'per link)')
-    p.add_argument('--params', metavar='ESTIMATOR.yaml',
-                   help='estimator params file (as config/estimator.yaml); default: defaults')
+    p.add_argument('--params', metavar='ESTIMATOR.yaml', action='append', default=[],
+                   help='estimator params file (as config/estimator.yaml); repeat it to layer '
+                   'files, later ones winning as with --params-file (default: the defaults)')
     p.add_argument('--epoch-mode', choices=EPOCH_MODES, default=None,
                    help='override the params file (default all_pairs)')
     p.add_argument('--rate', type=positive, default=None, metavar='HZ',
@@ -504,8 +506,10 @@ def build_parser() -> argparse.ArgumentParser:
 def _setup(args):
     """Read the layout, the estimator settings and the calibration; return them."""
     layout = load_layout(args.layout)
-    params = parameters_from_yaml(args.params) if args.params else {}
-    where = f'--params {args.params}'
+    params = {}
+    for path in args.params:
+        params.update(parameters_from_yaml(path))
+    where = '--params ' + ' '.join(args.params)
     try:
         config = config_from_parameters(params)
     except ValueError as exc:

@@ -22,8 +22,8 @@ MIN_VARIANCE = 1e-8          # m^2: (0.1 mm)^2, the smallest range_sigma accepte
 
 REJECT_REASONS = (
     'malformed_frame_id', 'unknown_tag', 'unknown_anchor', 'nan_range', 'inf_range',
-    'negative_range', 'out_of_interval', 'bad_interval', 'bad_variance', 'future_stamp',
-    'stamp_backwards',
+    'negative_range', 'out_of_interval', 'bad_interval', 'bad_variance', 'unset_stamp',
+    'future_stamp', 'stamp_backwards', 'stamp_jump',
 )
 
 
@@ -43,13 +43,23 @@ class RangeBuffer:
     """
     Latest range per tag-anchor pair, with the rejection policy of doc/design.md.
 
-    Times are integer nanoseconds (as in builtin_interfaces/Time), so a stamp passes through
-    unchanged: float seconds since 1970 would round it by ~0.2 microseconds. Durations given
-    to the constructor are seconds.
+    Intake is two steps: check() decides whether a range is accepted and changes nothing;
+    commit() then stores it (or counts its rejection). A rejected range therefore never
+    touches the stored ranges, their stamps or the epoch in assembly. Times are integer
+    nanoseconds (as in builtin_interfaces/Time), so a stamp passes through unchanged: float
+    seconds since 1970 would round it by ~0.2 microseconds. Durations given to the
+    constructor are seconds.
+
+    Clock resets need agreement: a range stamped more than clock_reset before the newest
+    stored one is rejected ('stamp_jump') and kept as a vote for a new timeline; the buffer
+    starts over only once more than half of the pairs have voted (a replayed log looping, a
+    restarted driver: every pair jumps), with the voting ranges as its first ones, or when the
+    node's own clock jumps back (observe_clock). One message is never enough, and a pair that
+    carries on in the old timeline withdraws its vote.
     """
 
     def __init__(self, layout: Layout, default_sigma: float, max_range_age: float = 0.5,
-                 max_future: float = 1.0, clock_reset: float = 2.0,
+                 max_future: float = 0.2, clock_reset: float = 2.0,
                  calibration: Optional[LinkCalibration] = None):
         self.layout = layout
         # Per-link calibration (calibration.LinkCalibration): the bias is subtracted from each
@@ -63,9 +73,12 @@ class RangeBuffer:
         self.max_range_age = int(max_range_age * 1e9)
         self.max_future = int(max_future * 1e9)
         self.clock_reset = int(clock_reset * 1e9)
+        # Votes for a new timeline (see the class text): more than half of the pairs.
+        self.reset_votes_needed = max(2, layout.m * layout.n // 2 + 1)
         self.rejected = Counter()
         self.accepted = 0
         self.clock_resets = 0
+        self._last_now = None
         self.clear()
 
     def clear(self) -> None:
@@ -75,23 +88,68 @@ class RangeBuffer:
         self._sigma = np.full(shape, self.default_sigma)
         self._stamp = np.full(shape, _NEVER, dtype=np.int64)
         self._fresh = np.zeros(shape, bool)   # updated since the last take()
+        self._votes = {}                      # pair -> its range that voted for a reset
 
-    def add(self, frame_id: str, value: float, variance: float, min_range: float,
-            max_range: float, stamp: int, now: int):
-        """Store one range (stamp, now in ns); return None if accepted, else the reason."""
-        reason, ij = self._validate(frame_id, value, variance, min_range, max_range, stamp, now)
-        last = int(self._stamp[ij]) if reason is None else _NEVER
+    def observe_clock(self, now: Optional[int]) -> None:
+        """Start over if the node's clock jumped back by more than clock_reset (ns)."""
+        if now is None:
+            return
+        if self._last_now is not None and now < self._last_now - self.clock_reset:
+            self.clock_resets += 1
+            self.clear()
+        self._last_now = now
+
+    def check(self, frame_id: str, value: float, variance: float, min_range: float,
+              max_range: float, stamp: int, now: Optional[int]):
+        """
+        Return (None, (tag, anchor)) if the range is accepted, else (reason, pair or None).
+
+        Changes nothing. now: the node's clock (ns) for the live stamp tests (a stamp of 0, a
+        header nobody filled in; one in the future); None offline, where a recording's own
+        times (which may start at 0) are taken as they are.
+        """
+        reason, ij = self._validate(frame_id, value, variance, min_range, max_range)
+        if reason is not None:
+            return reason, ij
+        if now is not None:
+            if stamp == 0:
+                return 'unset_stamp', ij
+            if stamp > now + self.max_future:
+                return 'future_stamp', ij
+        newest = int(self._stamp.max())
+        if newest != _NEVER and stamp < newest - self.clock_reset:
+            return 'stamp_jump', ij
+        last = int(self._stamp[ij])
         if last != _NEVER and stamp <= last:
-            if last - stamp > self.clock_reset:
-                # A jump back of seconds is a restarted clock (a replayed log, a rebooted
-                # driver): keeping the old ranges would mix two timelines, so start over.
-                self.clock_resets += 1
-                self.clear()
-            else:
-                reason = 'stamp_backwards'
+            return 'stamp_backwards', ij
+        return None, ij
+
+    def commit(self, reason: Optional[str], ij, value: float, variance: float,
+               stamp: int) -> Optional[str]:
+        """Store an accepted range, or count a rejected one (a stamp jump votes); return why."""
+        if reason == 'stamp_jump':
+            self._votes[ij] = (value, variance, stamp)
+            if len(self._votes) < self.reset_votes_needed:
+                self.rejected[reason] += 1
+                return reason
+            # Agreement: the voting ranges were of the new timeline; they start it, this one
+            # last (and are counted accepted instead of rejected).
+            votes = self._votes
+            self.clock_resets += 1
+            self.clear()
+            self.rejected[reason] -= len(votes) - 1
+            for pair, (v, var, st) in votes.items():
+                if pair != ij:
+                    self._store(pair, v, var, st)
+            reason = None
         if reason is not None:
             self.rejected[reason] += 1
             return reason
+        self._votes.pop(ij, None)               # this pair carries on in the timeline
+        self._store(ij, value, variance, stamp)
+        return None
+
+    def _store(self, ij, value: float, variance: float, stamp: int) -> None:
         self._range[ij] = value - self.bias[ij]
         override = float(self.sigma_override[ij])
         if math.isfinite(override):
@@ -101,9 +159,20 @@ class RangeBuffer:
         self._stamp[ij] = stamp
         self._fresh[ij] = True
         self.accepted += 1
-        return None
 
-    def _validate(self, frame_id, value, variance, min_range, max_range, stamp, now):
+    def add(self, frame_id: str, value: float, variance: float, min_range: float,
+            max_range: float, stamp: int, now: Optional[int]):
+        """Check and store one range (stamp, now in ns); return None if accepted, else why."""
+        self.observe_clock(now)
+        reason, ij = self.check(frame_id, value, variance, min_range, max_range, stamp, now)
+        return self.commit(reason, ij, value, variance, stamp)
+
+    def pair(self, frame_id: str):
+        """Return the (tag, anchor) index of a known frame_id, else None."""
+        ij = self._pair_of.get(frame_id)
+        return ij if ij is not None else self._validate(frame_id, 0.0, 0.0, 0.0, 1.0)[1]
+
+    def _validate(self, frame_id, value, variance, min_range, max_range):
         ij = self._pair_of.get(frame_id) if isinstance(frame_id, str) else None
         if ij is None:
             parts = frame_id.split(':') if isinstance(frame_id, str) else []
@@ -117,21 +186,19 @@ class RangeBuffer:
                 return 'unknown_anchor', None
             ij = self._pair_of[frame_id] = (i, j)      # at most m x n known frame ids
         if math.isnan(value):
-            return 'nan_range', None
+            return 'nan_range', ij
         if math.isinf(value):
-            return 'inf_range', None
+            return 'inf_range', ij
         if value < 0.0:
-            return 'negative_range', None
+            return 'negative_range', ij
         if not (math.isfinite(min_range) and math.isfinite(max_range)) or max_range <= min_range:
-            return 'bad_interval', None
+            return 'bad_interval', ij
         if not min_range <= value <= max_range:
-            return 'out_of_interval', None
+            return 'out_of_interval', ij
         # A positive variance below (0.1 mm)^2 claims a precision no UWB radio has; taken at
         # face value it would make that one range dominate (or overflow) the whole fit.
         if not math.isfinite(variance) or variance < 0.0 or 0.0 < variance < MIN_VARIANCE:
-            return 'bad_variance', None
-        if stamp > now + self.max_future:
-            return 'future_stamp', None
+            return 'bad_variance', ij
         return None, ij
 
     def complete(self) -> bool:
@@ -153,18 +220,14 @@ class RangeBuffer:
         st = self._stamp[fresh]
         return bool(np.all(st == st[0]) and stamp > st[0])
 
-    def starts_new_cycle(self, frame_id: str, stamp: int) -> bool:
+    def starts_new_cycle(self, ij, stamp: int) -> bool:
         """
-        Return True if this range re-measures a pair already new in the current epoch.
+        Return True if a range of pair ij at stamp re-measures a pair new in this epoch.
 
         Then the radio has started its next cycle before every pair of this one arrived (a
         lost message): the epoch so far should be solved before this range joins the next.
         """
-        parts = frame_id.split(':') if isinstance(frame_id, str) else []
-        if len(parts) != 2:
-            return False
-        i, j = self.layout.tag_index(parts[0]), self.layout.anchor_index(parts[1])
-        return i >= 0 and j >= 0 and bool(self._fresh[i, j]) and stamp > self._stamp[i, j]
+        return bool(self._fresh[ij]) and stamp > self._stamp[ij]
 
     def any_fresh(self) -> bool:
         """Return True if some pair has a new range since the last take()."""

@@ -8,6 +8,7 @@ Tracker from CSV files, so a recorded session gives the same poses offline as li
 from bisect import bisect_left, insort
 from collections import Counter, deque
 from dataclasses import dataclass, field
+from functools import lru_cache
 import math
 from typing import Optional, Sequence
 
@@ -15,12 +16,14 @@ import numpy as np
 
 from uwb_relpose.core import geometry
 from uwb_relpose.core.layout import Layout
+from uwb_relpose.core.model import ranges_and_jacobian
 from uwb_relpose.core.solver import anchors_nearly_coplanar, estimate_pose, HALF_SPACES, PoseResult
-from uwb_relpose.core.stats import chi2_median
+from uwb_relpose.core.stats import chi2_median, chi2_quantile
 from uwb_relpose.tracking.calibration import LinkCalibration
 from uwb_relpose.tracking.epoch import Epoch, RangeBuffer
 
 LOSSES = ('linear', 'huber', 'cauchy')
+STANDARD_GRAVITY = 9.80665      # m/s^2 (CGPM 1901): what an accelerometer at rest reads
 
 
 class RunningMedian:
@@ -65,13 +68,25 @@ class RunningMedian:
         return float(s[half]) if len(s) % 2 else 0.5 * (s[half - 1] + s[half])
 
 
+@lru_cache(maxsize=None)
+def _chi2_limit(false_alarm: float, dof: int) -> float:
+    """Return the chi-square(dof) quantile at 1 - false_alarm (cached: one per redundancy)."""
+    return float(chi2_quantile(1.0 - false_alarm, dof))
+
+
 @dataclass
 class TrackerConfig:
     """Estimator settings (the estimator node's parameters of the same names)."""
 
     range_sigma: float = 0.05
     max_range_age: float = 0.5
-    max_future: float = 1.0
+    # A range stamped this much ahead of the node's clock is refused: clocks of one robot's
+    # computers agree to milliseconds under NTP/PTP, so 0.2 s is generous; it must not exceed
+    # max_range_age, or one such range would make every other one stale.
+    max_future: float = 0.2
+    # A range stamped this much before the newest is a jump in time: a vote for a new
+    # timeline (epoch.RangeBuffer), never enough alone.
+    clock_reset: float = 2.0
     warm_start_timeout: float = 1.0
     dof: int = 6
     # Huber by default: real links have one-sided NLOS outliers of metres (paper's Gaussian
@@ -102,6 +117,17 @@ class TrackerConfig:
     unobservable_variance: float = 1e6
     # 4-DOF without fresh gravity assumes level robots: the std (rad) of that assumption.
     level_sigma: float = 0.05
+    # An Imu's linear_acceleration is used as gravity only while its magnitude is within this
+    # fraction of g of g: beyond half a g (hard braking of a ground robot is 0.3-0.5 g) the
+    # specific force points where the robot accelerates, not up.
+    imu_max_acceleration_error: float = 0.5
+    # Integrity (receiver autonomous integrity monitoring): an epoch whose fit fails the
+    # chi-square test at this false-alarm probability has its single worst range (Baarda's
+    # w-test) excluded and is solved again; if it still fails it is not published.
+    integrity_false_alarm: float = 1e-3
+    # Spare ranges an epoch needs beyond its DOF: with none, no fault can be detected and an
+    # exactly determined set may have several exact solutions (a partial epoch).
+    min_redundancy: int = 1
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad setting."""
@@ -130,6 +156,25 @@ class TrackerConfig:
         if not self.adaptive_sigma_threshold >= 1.0:
             raise ValueError('adaptive_sigma_threshold: must be >= 1 (a ratio of real to stated '
                              f'noise), got {self.adaptive_sigma_threshold!r}')
+        if not (np.isfinite(self.max_future) and self.max_future >= 0.0):
+            raise ValueError(f'max_future: must be a duration >= 0 s, got {self.max_future!r}')
+        if self.max_future > self.max_range_age:
+            raise ValueError(f'max_future: {self.max_future!r} s exceeds max_range_age '
+                             f'{self.max_range_age!r} s, so one range stamped in the future '
+                             'would make every other range stale; lower max_future')
+        if not (np.isfinite(self.clock_reset) and self.clock_reset > self.max_range_age):
+            raise ValueError(f'clock_reset: must exceed max_range_age ({self.max_range_age!r} '
+                             f's): a smaller jump is an old range, not a new clock; got '
+                             f'{self.clock_reset!r}')
+        if not 0.0 < self.imu_max_acceleration_error < 1.0:
+            raise ValueError('imu_max_acceleration_error: must be a fraction of g in (0, 1), '
+                             f'got {self.imu_max_acceleration_error!r}')
+        if not 0.0 < self.integrity_false_alarm < 1.0:
+            raise ValueError('integrity_false_alarm: must be a probability in (0, 1), got '
+                             f'{self.integrity_false_alarm!r}')
+        if int(self.min_redundancy) != self.min_redundancy or self.min_redundancy < 0:
+            raise ValueError('min_redundancy: must be a whole number of ranges >= 0, got '
+                             f'{self.min_redundancy!r}')
 
 
 @dataclass
@@ -176,7 +221,7 @@ class Tracker:
                              "use 'auto'")
         c = self.config
         self.buffer = RangeBuffer(layout, c.range_sigma, c.max_range_age, c.max_future,
-                                  calibration=calibration)
+                                  c.clock_reset, calibration)
         self.last = None          # (stamp ns, position, rotation) of the last published pose
         self.stats = Counter()
         self.skips = Counter()
@@ -185,6 +230,8 @@ class Tracker:
         self.gravity = {}          # robot -> (stamp ns, unit up vector in its frame)
         self.prior = None          # (stamp ns, position, rotation, covariance)
         self.gated = Counter()     # link id -> ranges dropped by the residual gate
+        self.excluded = Counter()  # link id -> ranges excluded by the integrity test
+        self.last_integrity = ''   # the last solve's integrity verdict
         self.rejected_inputs = Counter()   # imu_* / prior_* rejections
         self.last_priors = ''      # which priors the last solve used
         self._scale_samples = RunningMedian(self.config.adaptive_sigma_window)
@@ -207,23 +254,38 @@ class Tracker:
 
         orientation_xyzw: the Imu's orientation when it has one (orientation_covariance[0] >= 0
         on the wire); else acceleration, the specific force, low-passed with gain imu_lowpass
-        (at rest an accelerometer reads +g along up). The IMU frame is the robot frame.
+        (at rest an accelerometer reads +g along up). The IMU frame is the robot frame. Every
+        check runs before the sample touches any state: a rejected sample leaves the low-pass
+        and the stored gravity as they were.
         """
-        if orientation_xyzw is not None:
+        if robot not in ('host', 'tracked'):
+            reason = 'imu_unknown_robot'
+        elif stamp == 0:
+            reason = 'imu_unset_stamp'
+        elif orientation_xyzw is not None:
             try:
                 rot = geometry.quaternion_to_rotation(np.asarray(orientation_xyzw, float))
             except ValueError:
-                self.rejected_inputs['imu_bad_orientation'] += 1
-                return 'imu_bad_orientation'
-            up = rot[2, :]                                  # R^T e_z
+                reason = 'imu_bad_orientation'
+            else:
+                return self.add_gravity(robot, rot[2, :], stamp)       # R^T e_z
         else:
             up = np.asarray(acceleration, float)
-            if up.shape == (3,) and np.all(np.isfinite(up)) and np.linalg.norm(up) > 1e-6:
+            with np.errstate(over='ignore', invalid='ignore'):
+                norm = float(np.linalg.norm(up)) if up.shape == (3,) else math.nan
+            if not math.isfinite(norm):
+                reason = 'imu_nan'
+            elif abs(norm - STANDARD_GRAVITY) > \
+                    self.config.imu_max_acceleration_error * STANDARD_GRAVITY:
+                reason = 'imu_not_gravity'
+            else:
                 prev = self._lowpass.get(robot)
                 k = self.config.imu_lowpass
                 up = up if prev is None else (1.0 - k) * prev + k * up
                 self._lowpass[robot] = up
-        return self.add_gravity(robot, up, stamp)
+                return self.add_gravity(robot, up, stamp)
+        self.rejected_inputs[reason] += 1
+        return reason
 
     def add_gravity(self, robot: str, up, stamp: int):
         """Store a robot's measured up direction (in its own frame); return None or a reason."""
@@ -286,12 +348,13 @@ class Tracker:
         return prior, gravity
 
     def add_range(self, frame_id: str, value: float, variance: float, min_range: float,
-                  max_range: float, stamp: int, now: int):
-        """Store one range (stamps in ns); return None if accepted, else the reason."""
+                  max_range: float, stamp: int, now: Optional[int]):
+        """Store one range (stamps in ns; now None offline); return None or the reason."""
         return self.buffer.add(frame_id, value, variance, min_range, max_range, stamp, now)
 
     def add_range_all_pairs(self, frame_id: str, value: float, variance: float,
-                            min_range: float, max_range: float, stamp: int, now: int):
+                            min_range: float, max_range: float, stamp: int,
+                            now: Optional[int]):
         """
         Add a range under the all_pairs epoch policy; return (reason, solved outputs).
 
@@ -299,16 +362,18 @@ class Tracker:
         again before that or a burst of ranges with one stamp is followed by a newer stamp (a
         message was lost, or the node started within a burst), just before the new cycle's
         first range, so one lost message does not leave every later epoch straddling two
-        cycles.
+        cycles. Only an accepted range can do either: the range is checked first.
         """
         outputs = []
-        new_cycle = self.buffer.starts_new_cycle(frame_id, stamp) or \
-            self.buffer.starts_new_burst(stamp)
-        if new_cycle and self.buffer.any_fresh():
+        buf = self.buffer
+        buf.observe_clock(now)
+        reason, ij = buf.check(frame_id, value, variance, min_range, max_range, stamp, now)
+        if reason is None and buf.any_fresh() and (buf.starts_new_cycle(ij, stamp)
+                                                   or buf.starts_new_burst(stamp)):
             outputs.append(self.solve(None, fresh_only=True))
             self.stats['incomplete_epochs'] += 1
-        reason = self.add_range(frame_id, value, variance, min_range, max_range, stamp, now)
-        if reason is None and self.complete():
+        reason = buf.commit(reason, ij, value, variance, stamp)
+        if reason is None and buf.complete():
             outputs.append(self.solve(None))
         return reason, outputs
 
@@ -351,7 +416,7 @@ class Tracker:
             # the same stamp, so there is nothing to do (and nothing to count as skipped).
             return TrackOutput(self.buffer.newest_stamp() or 0, None, False, 'no_new_ranges')
         epoch = self.buffer.take(now, fresh_only)
-        need = 6 if c.dof == 6 else 4
+        need = (6 if c.dof == 6 else 4) + c.min_redundancy
         if epoch.used < need:
             return self._skip(epoch.stamp, 'too_few_fresh_ranges', epoch=epoch)
         initial = None
@@ -402,6 +467,13 @@ class Tracker:
         self.last_result = res
         if not res.converged:
             return self._skip(epoch.stamp, 'not_converged', res, epoch)
+        # The noise scale learns from every converged fit, published or not: an epoch held
+        # back by the integrity test because the stated noise is too low must still teach it.
+        self._update_sigma_scale(res, epoch, c.dof)
+        res, integrity = self._integrity(epoch, res, request.kw, request.carry_resolution)
+        self.last_integrity = integrity
+        if integrity == 'failed':
+            return self._skip(epoch.stamp, 'integrity_failed', res, epoch)
         if res.covariance is None:
             return self._skip(epoch.stamp, 'unobservable', res, epoch)
         if res.residual_rms > c.max_residual_rms:
@@ -413,7 +485,6 @@ class Tracker:
         self.stats['published'] += 1
         self.last = (epoch.stamp, res.position, res.rotation)
         self._update_twin(res, epoch.stamp)
-        self._update_sigma_scale(res, epoch, c.dof)
         open_ = self.has_twin and not self.twin_resolved
         return TrackOutput(epoch.stamp, res, True, '', epoch,
                            self.twin_unresolved_seconds(epoch.stamp) if open_ else float('nan'))
@@ -458,6 +529,48 @@ class Tracker:
             return
         ratio = math.sqrt(self._scale_samples.median())
         self.sigma_scale = ratio if ratio > self.config.adaptive_sigma_threshold else 1.0
+
+    def _integrity(self, epoch: Epoch, res: PoseResult, kw: dict, carry: bool):
+        """
+        Test the fit for a faulty range (RAIM); return (result, 'ok' | 'excluded' | 'failed').
+
+        The global test: the squared residuals, each over its range's total error variance
+        (noise plus the link bias left in it), against the chi-square quantile of the
+        redundancy at integrity_false_alarm. A fit that fails it has its range with the
+        largest standardised residual w = r / (sigma sqrt(1 - h)) excluded (Baarda's data
+        snooping: h is the range's leverage, J P J^T W, so a range the pose absorbs is not
+        missed) and is solved again; it passes only if the new fit passes the test with one
+        redundancy less. 'unchecked': no spare range to test with.
+        """
+        c = self.config
+        p = 6 if c.dof == 6 else 4
+        for excluded in range(2):
+            used = np.isfinite(res.residuals)
+            redundancy = int(used.sum()) - p
+            if redundancy < 1:
+                return res, ('unchecked' if excluded == 0 else 'failed')
+            var = epoch.sigma ** 2 + self.bias_sigma ** 2
+            z2 = np.where(used, res.residuals ** 2 / var, 0.0)
+            if float(z2.sum()) <= _chi2_limit(c.integrity_false_alarm, redundancy):
+                if excluded:
+                    self.stats['integrity_exclusions'] += 1
+                return res, ('ok' if excluded == 0 else 'excluded')
+            if excluded or res.crlb is None or not np.all(np.isfinite(res.crlb)):
+                return res, 'failed'
+            _, jac = ranges_and_jacobian(self.layout.tags, self.layout.anchors, res.position,
+                                         res.rotation)
+            lever = np.einsum('mna,ab,mnb->mn', jac, res.crlb, jac) / epoch.sigma ** 2
+            w2 = np.where(used, z2 / np.maximum(1.0 - lever, 1e-12), -1.0)
+            i, j = np.unravel_index(int(np.argmax(w2)), w2.shape)
+            self.excluded[f'{self.layout.tag_ids[i]}:{self.layout.anchor_ids[j]}'] += 1
+            ranges = np.where(used, epoch.ranges, np.nan)
+            ranges[i, j] = np.nan
+            res = estimate_pose(self.layout, ranges, epoch.sigma,
+                                initial=(res.position, res.rotation), carry_resolution=carry,
+                                **kw)
+            if not res.converged:
+                return res, 'failed'
+        return res, 'failed'
 
     def _gate(self, epoch: Epoch, res: PoseResult, kw: dict, need: int,
               carry: bool) -> PoseResult:

@@ -1,0 +1,8 @@
+# The estimator's settings for the simulator (sim_ranges, sim_bag): loaded after
+# config/estimator.yaml by the demo launch files and tools/demo.sh. Only what the simulation
+# makes different from a real radio.
+/**/estimator:
+  ros__parameters:
+    # The simulated links are unbiased (sim_ranges link_bias_sigma 0): a real radio's 0.12 m
+    # consider term would widen the covariance about 2.5x at the paper's 10 m for nothing.
+    link_bias_sigma: 0.0
