@@ -6,3 +6,5 @@
     # The simulated links are unbiased (sim_ranges link_bias_sigma 0): a real radio's 0.12 m
     # consider term would widen the covariance about 2.5x at the paper's 10 m for nothing.
     link_bias_sigma: 0.0
+    # The simulated range noise is independent from epoch to epoch (no multipath memory).
+    range_correlation_time: 0.0

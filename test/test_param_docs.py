@@ -21,6 +21,7 @@ _spec.loader.exec_module(param_docs)
 OVERRIDES = {
     ('sim_estimator.yaml', 'link_bias_sigma'): 'the simulator links are unbiased (sim_ranges '
                                                'link_bias_sigma 0); 0.12 is for a real radio',
+    ('sim_estimator.yaml', 'range_correlation_time'): 'simulated range noise is white',
     ('sim_ranges.yaml', 'motion'): 'the demo shows a helix (altitude changes too)',
 }
 NODE_FILES = {'estimator.yaml': 'estimator', 'sim_estimator.yaml': 'estimator',

@@ -128,3 +128,9 @@ def chi2_quantile(p, dof):
 def chi2_median(dof: int) -> float:
     """Return the chi-square median for dof degrees of freedom (cached: one call per epoch)."""
     return _chi2_quantile(0.5, float(dof))
+
+
+@lru_cache(maxsize=None)
+def chi2_limit(false_alarm: float, dof: int) -> float:
+    """Return the chi-square(dof) quantile at 1 - false_alarm (cached: tests reuse a few)."""
+    return _chi2_quantile(1.0 - false_alarm, float(dof))

@@ -14,20 +14,24 @@ robots' gravity when it is fresh (a tilted host included), else level robots are
 from collections import Counter, deque
 from dataclasses import fields
 from functools import partial
+from pathlib import Path
 import time
 from typing import List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
+from nav_msgs.msg import Odometry
 import numpy as np
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Imu, Range
+from std_srvs.srv import Trigger
 
 from uwb_relpose.core.crlb import AXIS_NAMES
 from uwb_relpose.ros import markers, node_common as nc
 from uwb_relpose.ros.tf_pose import pose_transform
 from uwb_relpose.tracking.batch import solve_trackers
+from uwb_relpose.tracking.calibration import calibration_yaml
 from uwb_relpose.tracking.fleet import Robot
 from uwb_relpose.tracking.tracker import LOSSES, Tracker, TrackerConfig
 from visualization_msgs.msg import MarkerArray
@@ -45,6 +49,7 @@ NODE_DEFAULTS = {
     'publish_markers': True,
     'marker_rate': 2.0,
     'publish_tf': False,
+    'calibration_output': '',
 }
 
 # Every TrackerConfig field is a node parameter of the same name, shared by all robots:
@@ -103,6 +108,28 @@ TRACKER_PARAMETERS = {
     'min_redundancy': ('Spare ranges an epoch needs beyond its DOF to be solved (0: solve '
                        'exactly determined epochs, which cannot be checked).',
                        {'lo': 0, 'hi': 1000, 'integer': True}),
+    'fusion': ('"window": tie the last window_length epochs together with both robots\u2019 '
+               'odometry (host/odom, tracked/odom) and learn the link biases (per epoch while '
+               'the odometry is missing or stale); "epoch": every epoch alone.', {}),
+    'window_length': ('Epochs in the window; older ones are marginalised into a prior.',
+                      {'lo': 2, 'hi': 1000, 'integer': True}),
+    'odom_timeout': ('Odometry older than this (s) at an epoch is stale: that epoch is '
+                     'solved alone and the window starts over.', {'lo': 0.001, 'hi': 60.0}),
+    'window_max_gap': ('Epochs further apart than this (s) are not tied by odometry.',
+                       {'lo': 0.001, 'hi': 3600.0}),
+    'odom_translation_noise': ("Std of each axis of an odometry increment's position error, "
+                               'as a fraction of the distance travelled.',
+                               {'lo': 0.0, 'hi': 10.0}),
+    'odom_rotation_noise': ("Random walk of an odometry increment's rotation error (rad per "
+                            'sqrt(s), each axis).', {'lo': 0.0, 'hi': 10.0}),
+    'odom_yaw_drift': ('Slow yaw-rate error of each odometry (rad/s).', {'lo': 0.0, 'hi': 1.0}),
+    'odom_translation_floor': ("Random walk of an odometry increment's position error at "
+                               'rest (m per sqrt(s)).', {'lo': 0.0, 'hi': 10.0}),
+    'link_bias_walk': ('Random walk of the learnt link biases (m per sqrt(s)).',
+                       {'lo': 0.0, 'hi': 10.0}),
+    'range_correlation_time': ("Correlation time (s) of one link's range errors: each range "
+                               'is weighed by the long-run variance of such errors in the '
+                               'window (0: independent errors).', {'lo': 0.0, 'hi': 3600.0}),
 }
 
 
@@ -136,6 +163,14 @@ def tracker_diagnostics(tracker: Tracker, pose_rate: float) -> tuple:
         values[f'excluded_{link}'] = n
     values['integrity'] = tracker.last_integrity or 'none yet'
     values['priors_used'] = tracker.last_priors or 'none'
+    values['fusion'] = tracker.fusion_state
+    learned = tracker.learned_calibration()
+    if learned is not None:
+        # The biases the window learnt, with their standard errors (mm are plenty).
+        for i, tag in enumerate(tracker.layout.tag_ids):
+            for j, anc in enumerate(tracker.layout.anchor_ids):
+                values[f'bias_{tag}:{anc}'] = (f'{learned.bias[i, j]:+.3f} +- '
+                                               f'{learned.bias_stderr[i, j]:.3f} m')
     values['sigma_scale'] = tracker.sigma_scale
     values.update(sorted(tracker.stats.items()))
     level, message = nc.OK, 'tracking'
@@ -234,6 +269,10 @@ class EstimatorNode(Node):
                              hi=100.0),
             'publish_tf': d('publish_tf', 'Broadcast host_frame -> tracked_frame '
                             'on /tf at each pose (needs tf2_ros, from a system ROS 2).'),
+            'calibration_output': d('calibration_output', 'Where the link calibration the '
+                                    'window learnt is written: by the ~/save_calibration '
+                                    'service (std_srvs/Trigger) and when the node stops '
+                                    "('': nowhere; the service then refuses)."),
         })
         if p['epoch_mode'] not in EPOCH_MODES:
             raise nc.StartupError(f'epoch_mode: must be one of {EPOCH_MODES}, got '
@@ -274,6 +313,13 @@ class EstimatorNode(Node):
             self.create_subscription(PoseWithCovarianceStamped, track.robot.topic('uwb/prior'),
                                      guard(partial(self._on_prior, track), 'prior'),
                                      qos_profile_sensor_data)
+            self.create_subscription(Odometry, track.robot.topic('tracked/odom'),
+                                     guard(partial(self._on_odom, 'tracked', [track]),
+                                           'tracked_odom'), qos_profile_sensor_data)
+        self.create_subscription(Odometry, 'host/odom',
+                                 guard(partial(self._on_odom, 'host', self.tracks), 'host_odom'),
+                                 qos_profile_sensor_data)
+        self.create_service(Trigger, '~/save_calibration', guard(self._on_save_calibration))
         if p['epoch_mode'] == 'timer':
             self.solve_timer = self.create_timer(1.0 / p['rate'], guard(self._on_timer))
         self.diag_timer = self.create_timer(p['diagnostics_period'],
@@ -386,6 +432,45 @@ class EstimatorNode(Node):
     def _on_tracked_imu(self, track: RobotTrack, msg: Imu) -> None:
         track.tracker.add_imu('tracked', nc.to_nanoseconds(msg.header.stamp),
                               **self._imu_args(msg))
+
+    def _on_odom(self, robot: str, tracks, msg: Odometry) -> None:
+        o, q = msg.pose.pose.position, msg.pose.pose.orientation
+        stamp = nc.to_nanoseconds(msg.header.stamp)
+        for track in tracks:                     # the host's odometry serves every robot
+            track.tracker.add_odometry(robot, stamp, (o.x, o.y, o.z), (q.x, q.y, q.z, q.w))
+
+    def save_calibration(self) -> str:
+        """Write the learnt link calibration to calibration_output; return what was done."""
+        path = self.p['calibration_output']
+        if not path:
+            raise ValueError('calibration_output: not set; give the file to write')
+        if not self.fleet.single:
+            raise ValueError('a learnt calibration is per robot: only with the single-robot '
+                             'layout')
+        learned = self.tracker.learned_calibration()
+        if learned is None:
+            raise ValueError('nothing learnt yet: the window needs the odometry of both '
+                             'robots (fusion window)')
+        Path(path).write_text(calibration_yaml(self.layout, learned,
+                                               'learnt online by the uwb_relpose estimator'))
+        return f'wrote {path}'
+
+    def _on_save_calibration(self, request, response):
+        try:
+            response.message = self.save_calibration()
+            response.success = True
+        except (OSError, ValueError) as exc:
+            response.success, response.message = False, str(exc)
+        return response
+
+    def destroy_node(self):
+        """Write the learnt calibration (if calibration_output is set), then destroy."""
+        if self.p.get('calibration_output'):
+            try:
+                self.get_logger().info(self.save_calibration())
+            except (OSError, ValueError) as exc:
+                self.get_logger().warning(f'calibration_output: not written: {exc}')
+        return super().destroy_node()
 
     def _on_prior(self, track: RobotTrack, msg: PoseWithCovarianceStamped) -> None:
         # A prior is a relative pose of FB in FG: one in another frame (a map) is refused.

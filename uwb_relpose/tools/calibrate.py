@@ -27,9 +27,9 @@ from uwb_relpose.data.recording import (constant_truth, interpolate_truth, range
 from uwb_relpose.tools.cli import OneLineParser, run_main, UsageError
 from uwb_relpose.tools.evaluate import (add_input_arguments, check_output_path, EXIT_INTERRUPTED,
                                         read_inputs)
-from uwb_relpose.tracking.calibration import (estimate_calibration, layout_fingerprint,
-                                              LinkCalibration, MIN_SAMPLES_FOR_SIGMA)
-import yaml
+from uwb_relpose.tracking.calibration import (calibration_yaml, estimate_calibration,
+                                              layout_fingerprint, LinkCalibration,
+                                              MIN_SAMPLES_FOR_SIGMA)
 
 PROG = 'uwb_relpose calibrate'
 
@@ -54,17 +54,6 @@ def calibrate(layout: Layout, ranges: RangeRecording, truth: TruthRecording):
     if not ok.any():
         return None, counts
     return estimate_calibration(layout, d[ok], pos[ok], rot[ok]), counts
-
-
-def calibration_yaml(layout: Layout, cal: LinkCalibration, comment: str = '') -> str:
-    """Return the calibration as a params file text under `/**` (read by both nodes)."""
-    params = cal.to_parameters(layout)
-    # Micrometres: readable files, far below any UWB accuracy.
-    for key in ('link_biases', 'link_sigmas', 'link_bias_stderrs'):
-        params[key] = [round(v, 6) + 0.0 for v in params[key]]
-    head = ''.join(f'# {line}\n' for line in comment.splitlines())
-    return head + yaml.safe_dump({'/**': {'ros__parameters': params}}, default_flow_style=None,
-                                 sort_keys=False, width=99)
 
 
 def table(layout: Layout, cal: LinkCalibration) -> str:

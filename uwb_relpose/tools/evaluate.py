@@ -28,15 +28,16 @@ from uwb_relpose.core.solver import mirror_pose
 from uwb_relpose.core.stats import chi2_quantile
 from uwb_relpose.data.layout_io import load_layout, parameters_from_yaml
 from uwb_relpose.data.recording import (event_order, format_time, gravity_as_imu, GravityRecording,
-                                        ImuRecording, interpolate_truth, PriorRecording,
-                                        RangeRecording, read_gravity_csv, read_prior_csv,
-                                        read_ranges_csv, read_truth_csv, RecordingError,
-                                        report_problems, TruthRecording)
+                                        ImuRecording, interpolate_truth, OdometryRecording,
+                                        PriorRecording, RangeRecording, read_gravity_csv,
+                                        read_odometry_csv, read_prior_csv, read_ranges_csv,
+                                        read_truth_csv, RecordingError, report_problems,
+                                        TruthRecording)
 from uwb_relpose.tools.cli import (have_matplotlib, nonnegative, OneLineParser, positive, run_main,
                                    UsageError)
 from uwb_relpose.tools.plotting import plot_errors  # noqa: F401 (its home is the plotting module)
 from uwb_relpose.tools.progress import Progress
-from uwb_relpose.tracking.calibration import (LinkCalibration,
+from uwb_relpose.tracking.calibration import (calibration_yaml, LinkCalibration,
                                               load_calibration_file as load_calibration)
 from uwb_relpose.tracking.tracker import Tracker, TrackerConfig
 
@@ -46,7 +47,8 @@ EXIT_INTERRUPTED = 130  # Ctrl-C: the summary so far was printed (the shell's 12
 EPOCH_MODES = ('all_pairs', 'timer')
 DEFAULT_MIN_RANGE = 0.0     # the replay_ranges node's defaults: the same stream offline and live
 DEFAULT_MAX_RANGE = 100.0
-IMU, PRIOR, RANGE = 0, 1, 2     # event kinds; at equal stamps in this order (as replayed)
+# Event kinds; at equal stamps in this order (as replayed).
+IMU, ODOM, PRIOR, RANGE = 0, 1, 2, 3
 NEES_LEVEL = 0.95
 EPOCH_COLUMNS = (['t', 'x', 'y', 'z', 'qx', 'qy', 'qz', 'qw']
                  + [f'var_{a}' for a in AXIS_NAMES] + ['err_pos', 'err_rot', 'nees', 'ambiguous'])
@@ -160,7 +162,8 @@ def run_tracker(layout: Layout, ranges: RangeRecording, config: Optional[Tracker
                 max_range: float = DEFAULT_MAX_RANGE,
                 gravity: Optional[Union[GravityRecording, ImuRecording]] = None,
                 imu_lowpass: Optional[float] = None, prior: Optional[PriorRecording] = None,
-                host_frame: str = 'host', progress: Optional[Progress] = None) -> Evaluation:
+                host_frame: str = 'host', progress: Optional[Progress] = None,
+                odometry: Optional[OdometryRecording] = None) -> Evaluation:
     """
     Feed the rows to a Tracker as the estimator node does; return the published poses.
 
@@ -172,7 +175,8 @@ def run_tracker(layout: Layout, ranges: RangeRecording, config: Optional[Tracker
     row until its ranges are stale. gravity: a GravityRecording (each row what replay_ranges
     publishes, 9.80665 * up without orientation) or an ImuRecording (a bag's Imu messages);
     both go through Tracker.add_imu as the node's `_on_imu` does. imu_lowpass, when given,
-    overrides config.imu_lowpass. prior: uwb/prior messages, through feed_prior. A Range row
+    overrides config.imu_lowpass. prior: uwb/prior messages, through feed_prior. odometry:
+    both robots' odometry, through Tracker.add_odometry as host/odom and tracked/odom. A Range row
     from a bag carries its own min_range / max_range; CSV rows use the arguments.
     progress: called as progress(done, total) per event. Ctrl-C stops the run: the poses so
     far are returned with interrupted set.
@@ -195,8 +199,9 @@ def run_tracker(layout: Layout, ranges: RangeRecording, config: Optional[Tracker
                          (len(ranges),))
     hi = np.broadcast_to(max_range if ranges.max_range is None else ranges.max_range,
                          (len(ranges),))
-    kinds = [k for k, rec in ((IMU, gravity), (PRIOR, prior)) if rec is not None] + [RANGE]
-    recs = {IMU: gravity, PRIOR: prior, RANGE: ranges}
+    kinds = [k for k, rec in ((IMU, gravity), (ODOM, odometry), (PRIOR, prior))
+             if rec is not None] + [RANGE]
+    recs = {IMU: gravity, ODOM: odometry, PRIOR: prior, RANGE: ranges}
     stream, row, stamps = event_order(*(recs[k].stamp_ns for k in kinds))
     kind = np.array(kinds)[stream] if len(stamps) else np.zeros(0, int)
     inputs = Counter()
@@ -222,6 +227,11 @@ def run_tracker(layout: Layout, ranges: RangeRecording, config: Optional[Tracker
                                          None if np.isnan(quat).all() else quat,
                                          gravity.acceleration[i])
                 inputs['imu_rejected' if reason else 'imu_accepted'] += 1
+                continue
+            if kind[k] == ODOM:
+                reason = tracker.add_odometry(odometry.frame[i], ns, odometry.position[i],
+                                              odometry.quaternion[i])
+                inputs['odom_rejected' if reason else 'odom_accepted'] += 1
                 continue
             if kind[k] == PRIOR:
                 reason = feed_prior(tracker, prior.frame_id[i], prior.position[i],
@@ -415,12 +425,13 @@ class Inputs:
     truth: Optional[TruthRecording] = None
     gravity: Optional[object] = None        # GravityRecording (CSV) or ImuRecording (bag)
     prior: Optional[PriorRecording] = None
+    odometry: Optional[OdometryRecording] = None
     bag: Optional[object] = None            # the BagSession, when read from a bag
     interrupted: bool = False
 
     def skipped(self) -> int:
         """Return the number of bad rows / messages skipped while reading."""
-        recs = (self.ranges, self.truth, self.gravity, self.prior)
+        recs = (self.ranges, self.truth, self.gravity, self.prior, self.odometry)
         n = sum(len(r.problems) for r in recs if r is not None)
         return n + (len(self.bag.problems) if self.bag is not None else 0)
 
@@ -451,8 +462,8 @@ def read_inputs(prog: str, args, layout: Layout, truth: bool = True, imu: bool =
             print(f'{prog}: interrupted while reading {args.bag}: using the messages read so '
                   'far', file=sys.stderr)
         inp = Inputs(session.ranges, session.truth if truth else None,
-                     session.imu if imu else None, session.prior if prior else None, session,
-                     session.interrupted)
+                     session.imu if imu else None, session.prior if prior else None,
+                     session.odometry if imu else None, session, session.interrupted)
     else:
         inp = Inputs(read_recording(read_ranges_csv, args.ranges, args.strict,
                                     tag_ids=layout.tag_ids, anchor_ids=layout.anchor_ids))
@@ -462,6 +473,8 @@ def read_inputs(prog: str, args, layout: Layout, truth: bool = True, imu: bool =
         inp.gravity = read_recording(read_gravity_csv, args.imu, args.strict)
     if prior and getattr(args, 'prior', None):
         inp.prior = read_recording(read_prior_csv, args.prior, args.strict)
+    if imu and getattr(args, 'odom', None):
+        inp.odometry = read_recording(read_odometry_csv, args.odom, args.strict)
     return inp
 
 
@@ -479,9 +492,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--prior', metavar='P.csv', help='priors on the pose, as on uwb/prior: '
                    't,x,y,z,qx,qy,qz,qw,var_x,var_y,var_z,var_rx,var_ry,var_rz (>= 1e9: '
                    'unknown)')
+    p.add_argument('--odom', metavar='O.csv', help="both robots' odometry: "
+                   't,frame,x,y,z,qx,qy,qz,qw (frame host or tracked: its pose in its own '
+                   'odometry frame), as on host/odom and tracked/odom; fusion window ties the '
+                   'epochs with it')
     p.add_argument('--calibration', metavar='CAL.yaml',
                    help='per-link calibration made by `python -m uwb_relpose.tools.calibrate` '
                    "(default: the params file's calibration_file, if any)")
+    p.add_argument('--save-calibration', metavar='CAL.yaml',
+                   help='write the link calibration the window learnt (the biases and their '
+                   'standard errors) at the end, for the next session')
     p.add_argument('--link-bias-sigma', type=nonnegative, default=None, metavar='M',
                    help="std (m) of the uncalibrated links' constant bias, carried into the "
                    'covariance (default: the params file, else 0.12; a calibration replaces it '
@@ -599,6 +619,7 @@ def run(args) -> int:
     """Run the evaluation for parsed arguments; return the exit code."""
     check_output_path('--out', args.out)
     check_output_path('--plot', args.plot)
+    check_output_path('--save-calibration', args.save_calibration)
     if args.plot and not have_matplotlib():
         raise UsageError('--plot: matplotlib is not installed; pip install matplotlib or drop '
                          '--plot')
@@ -610,7 +631,7 @@ def run(args) -> int:
     try:
         ev = run_tracker(layout, inp.ranges, config, cal, mode, rate, args.min_range,
                          args.max_range, inp.gravity, prior=inp.prior, host_frame=host_frame,
-                         progress=progress)
+                         progress=progress, odometry=inp.odometry)
     finally:
         progress.close()
     scores = score(ev, inp.truth) if inp.truth is not None else None
@@ -622,6 +643,15 @@ def run(args) -> int:
     if args.plot and len(ev):
         plot_errors(args.plot, ev, scores)
         print(f'wrote {args.plot}')
+    if args.save_calibration:
+        learned = ev.tracker.learned_calibration()
+        if learned is None:
+            print(f'{PROG}: --save-calibration: nothing learnt (the window never ran: it needs '
+                  'the odometry of both robots and fusion window)', file=sys.stderr)
+        else:
+            Path(args.save_calibration).write_text(calibration_yaml(
+                layout, learned, f'learnt online by `{PROG}` from {inp.source()}'))
+            print(f'wrote {args.save_calibration}')
     if ev.interrupted or inp.interrupted:
         return EXIT_INTERRUPTED
     if not len(ev):

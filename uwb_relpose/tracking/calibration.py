@@ -14,6 +14,7 @@ import numpy as np
 
 from uwb_relpose.core.layout import Layout, LayoutError
 from uwb_relpose.core.model import predict_ranges
+import yaml
 
 # Below this many samples a link's sigma is not estimated (its bias still is).
 MIN_SAMPLES_FOR_SIGMA = 5
@@ -126,6 +127,17 @@ def estimate_calibration(layout: Layout, ranges: np.ndarray, positions: np.ndarr
     sigma = np.where(count >= MIN_SAMPLES_FOR_SIGMA, np.sqrt(var), np.nan)
     stderr = np.where(count > 1, np.sqrt(var / np.maximum(count, 1)), np.nan)
     return LinkCalibration(bias, sigma, count, stderr)
+
+
+def calibration_yaml(layout: Layout, cal: LinkCalibration, comment: str = '') -> str:
+    """Return the calibration as a params file text under `/**` (read by both nodes)."""
+    params = cal.to_parameters(layout)
+    # Micrometres: readable files, far below any UWB accuracy.
+    for key in ('link_biases', 'link_sigmas', 'link_bias_stderrs'):
+        params[key] = [round(v, 6) + 0.0 for v in params[key]]
+    head = ''.join(f'# {line}\n' for line in comment.splitlines())
+    return head + yaml.safe_dump({'/**': {'ros__parameters': params}}, default_flow_style=None,
+                                 sort_keys=False, width=99)
 
 
 def load_calibration_file(layout: Layout, path) -> LinkCalibration:

@@ -89,6 +89,12 @@ class RangeBuffer:
         self._stamp = np.full(shape, _NEVER, dtype=np.int64)
         self._fresh = np.zeros(shape, bool)   # updated since the last take()
         self._votes = {}                      # pair -> its range that voted for a reset
+        # Per-range bookkeeping in Python numbers (each range pays for it, so no numpy):
+        # the newest stored stamp, how many pairs are fresh, and the stamp they all share
+        # (None once two differ).
+        self._newest = _NEVER
+        self._fresh_count = 0
+        self._burst_stamp = None
 
     def observe_clock(self, now: Optional[int]) -> None:
         """Start over if the node's clock jumped back by more than clock_reset (ns)."""
@@ -116,8 +122,7 @@ class RangeBuffer:
                 return 'unset_stamp', ij
             if stamp > now + self.max_future:
                 return 'future_stamp', ij
-        newest = int(self._stamp.max())
-        if newest != _NEVER and stamp < newest - self.clock_reset:
+        if self._newest != _NEVER and stamp < self._newest - self.clock_reset:
             return 'stamp_jump', ij
         last = int(self._stamp[ij])
         if last != _NEVER and stamp <= last:
@@ -157,7 +162,15 @@ class RangeBuffer:
         else:
             self._sigma[ij] = math.sqrt(variance) if variance > 0.0 else self.default_sigma
         self._stamp[ij] = stamp
-        self._fresh[ij] = True
+        if not self._fresh[ij]:
+            self._fresh[ij] = True
+            self._fresh_count += 1
+            if self._fresh_count == 1:
+                self._burst_stamp = stamp
+        if self._burst_stamp is not None and stamp != self._burst_stamp:
+            self._burst_stamp = None
+        if stamp > self._newest:
+            self._newest = stamp
         self.accepted += 1
 
     def add(self, frame_id: str, value: float, variance: float, min_range: float,
@@ -203,7 +216,7 @@ class RangeBuffer:
 
     def complete(self) -> bool:
         """Return True when every pair has a new range since the last take()."""
-        return bool(self._fresh.all())
+        return self._fresh_count == self._fresh.size
 
     def starts_new_burst(self, stamp: int) -> bool:
         """
@@ -214,11 +227,8 @@ class RangeBuffer:
         ranges that went missing were those at the start of the cycle, which a repeated pair
         (starts_new_cycle) cannot show. Spread ranging never gives two ranges one stamp.
         """
-        fresh = self._fresh
-        if fresh.sum() < 2:
-            return False
-        st = self._stamp[fresh]
-        return bool(np.all(st == st[0]) and stamp > st[0])
+        return self._fresh_count >= 2 and self._burst_stamp is not None and \
+            stamp > self._burst_stamp
 
     def starts_new_cycle(self, ij, stamp: int) -> bool:
         """
@@ -231,12 +241,11 @@ class RangeBuffer:
 
     def any_fresh(self) -> bool:
         """Return True if some pair has a new range since the last take()."""
-        return bool(self._fresh.any())
+        return self._fresh_count > 0
 
     def newest_stamp(self):
         """Return the newest stored measurement time in ns (None if nothing is stored)."""
-        newest = int(self._stamp.max())
-        return None if newest == _NEVER else newest
+        return None if self._newest == _NEVER else int(self._newest)
 
     def take(self, now: Optional[int] = None, fresh_only: bool = False) -> Epoch:
         """
@@ -244,7 +253,8 @@ class RangeBuffer:
 
         fresh_only keeps only the ranges new since the last take (one measurement cycle).
         """
-        newest = self.newest_stamp()
+        newest = int(self._stamp.max())          # the array's, once an epoch
+        newest = None if newest == _NEVER else newest
         ref = newest if now is None else now
         # Young enough: ref - stamp <= max_range_age. A pair never set (stamp _NEVER) lies
         # below any such bound; with nothing stored (ref None) nothing is young enough.
@@ -253,6 +263,8 @@ class RangeBuffer:
         n_ok, stored, base, last, total = take_usable(self._range, self._stamp, self._fresh,
                                                       ref is not None, oldest,
                                                       bool(fresh_only), ranges)
+        self._fresh_count = 0                    # take_usable cleared every fresh flag
+        self._burst_stamp = None
         if n_ok:
             # A pose fitted to ranges spread over the epoch is the pose at about their mean
             # time (least squares averages them), so that is its stamp, not the newest

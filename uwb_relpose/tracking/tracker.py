@@ -8,7 +8,6 @@ Tracker from CSV files, so a recorded session gives the same poses offline as li
 from bisect import bisect_left, insort
 from collections import Counter, deque
 from dataclasses import dataclass, field
-from functools import lru_cache
 import math
 from typing import Optional, Sequence
 
@@ -17,12 +16,15 @@ import numpy as np
 from uwb_relpose.core import geometry
 from uwb_relpose.core.layout import Layout
 from uwb_relpose.core.model import ranges_and_jacobian
-from uwb_relpose.core.solver import anchors_nearly_coplanar, estimate_pose, HALF_SPACES, PoseResult
-from uwb_relpose.core.stats import chi2_median, chi2_quantile
+from uwb_relpose.core.solver import (anchors_nearly_coplanar, estimate_pose, HALF_SPACES,
+                                     layout_twin_exact, PoseResult)
+from uwb_relpose.core.stats import chi2_limit, chi2_median
 from uwb_relpose.tracking.calibration import LinkCalibration
 from uwb_relpose.tracking.epoch import Epoch, RangeBuffer
+from uwb_relpose.tracking.fusion import Fusion
 
 LOSSES = ('linear', 'huber', 'cauchy')
+FUSIONS = ('window', 'epoch')
 STANDARD_GRAVITY = 9.80665      # m/s^2 (CGPM 1901): what an accelerometer at rest reads
 
 
@@ -66,12 +68,6 @@ class RunningMedian:
             return math.nan
         half = len(s) // 2
         return float(s[half]) if len(s) % 2 else 0.5 * (s[half - 1] + s[half])
-
-
-@lru_cache(maxsize=None)
-def _chi2_limit(false_alarm: float, dof: int) -> float:
-    """Return the chi-square(dof) quantile at 1 - false_alarm (cached: one per redundancy)."""
-    return float(chi2_quantile(1.0 - false_alarm, dof))
 
 
 @dataclass
@@ -128,6 +124,30 @@ class TrackerConfig:
     # Spare ranges an epoch needs beyond its DOF: with none, no fault can be detected and an
     # exactly determined set may have several exact solutions (a partial epoch).
     min_redundancy: int = 1
+    # Fusion over time (tracking.window): 'window' ties the last window_length epochs together
+    # with both robots' odometry and estimates the link biases alongside (it runs per epoch,
+    # and says so, while either robot's odometry is missing or stale, and in 4-DOF); 'epoch'
+    # solves every epoch alone (the reference paper's estimator).
+    fusion: str = 'window'
+    window_length: int = 10
+    # Odometry older than this (s) at an epoch, or missing, is stale (per-epoch fallback).
+    odom_timeout: float = 0.5
+    # Epochs further apart than this (s) are not tied by odometry: the window starts over.
+    window_max_gap: float = 5.0
+    # The odometry's increment errors (tracking.odometry.OdometryNoise): wheel or VIO class.
+    odom_translation_noise: float = 0.02      # fraction of the distance travelled
+    odom_rotation_noise: float = 0.0035       # rad per sqrt(s): 0.2 deg over 1 s
+    odom_yaw_drift: float = 0.002             # rad/s of slow yaw-rate error
+    odom_translation_floor: float = 0.005     # m per sqrt(s): slip and vibration at rest
+    # The link biases' random walk (m per sqrt(s)): slow (antenna delays drift with
+    # temperature), so that a bias learnt minutes ago is trusted a little less.
+    link_bias_walk: float = 0.002
+    # Range errors of one link are correlated over time (multipath changes as the robots
+    # move): autocorrelation exp(-dt / range_correlation_time). Measured on recorded arrays:
+    # 0.52 at 1 s and 0.17 at 3 s, i.e. about 1.6 s. The window weighs each range by the
+    # long-run variance of such errors, (1 + rho) / (1 - rho) times its own (rho for the
+    # epochs' spacing); 0: independent errors (the simulator's).
+    range_correlation_time: float = 1.6
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad setting."""
@@ -175,6 +195,23 @@ class TrackerConfig:
         if int(self.min_redundancy) != self.min_redundancy or self.min_redundancy < 0:
             raise ValueError('min_redundancy: must be a whole number of ranges >= 0, got '
                              f'{self.min_redundancy!r}')
+        if self.fusion not in FUSIONS:
+            raise ValueError(f'fusion: must be one of {FUSIONS}, got {self.fusion!r}')
+        if int(self.window_length) != self.window_length or self.window_length < 2:
+            raise ValueError('window_length: must be a whole number of epochs >= 2, got '
+                             f'{self.window_length!r}')
+        for name in ('odom_timeout', 'window_max_gap'):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0.0):
+                raise ValueError(f'{name}: must be a positive duration in s, got {v!r}')
+        for name in ('odom_translation_noise', 'odom_rotation_noise', 'odom_yaw_drift',
+                     'odom_translation_floor', 'link_bias_walk', 'range_correlation_time'):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0.0):
+                raise ValueError(f'{name}: must be a number >= 0, got {v!r}')
+        if self.odom_translation_floor == 0.0 and self.odom_rotation_noise == 0.0:
+            raise ValueError('odom_translation_floor, odom_rotation_noise: not both 0 (a '
+                             'standing robot would claim perfect odometry)')
 
 
 @dataclass
@@ -242,6 +279,10 @@ class Tracker:
         if calibration is not None and calibration.bias_stderr is not None:
             se = np.asarray(calibration.bias_stderr, float)
             self.bias_sigma = np.where(np.isfinite(se), se, self.bias_sigma)
+        self.calibration = calibration
+        # The window estimates the full pose: a 4-DOF tracker runs per epoch (and says so).
+        self.fusion = Fusion(layout, c, self.bias_sigma) if c.fusion == 'window' and \
+            c.dof == 6 else None
         self.has_twin = layout.checked_coplanar()
         self.twin_resolved = False         # the tracked pose's mirror twin was ruled out
         self.twin_unresolved_since = None  # ns stamp since when it is not (None: resolved)
@@ -347,6 +388,23 @@ class Tracker:
         self.last_priors = '+'.join(used) or 'none'
         return prior, gravity
 
+    def add_odometry(self, robot: str, stamp: int, position, orientation_xyzw):
+        """Store a robot's odometry pose (its body in its own odometry frame); None or why."""
+        if self.fusion is None:
+            self.stats['odometry_unused'] += 1          # fusion 'epoch' does not use it
+            return None
+        reason = self.fusion.add_odometry(robot, stamp, position, orientation_xyzw)
+        if reason is not None:
+            self.rejected_inputs[reason] += 1
+        return reason
+
+    @property
+    def fusion_state(self) -> str:
+        """Return what the fusion does now ('epoch', 'window: 10 epochs', ...)."""
+        if self.fusion is None:
+            return 'epoch' if self.config.fusion == 'epoch' else 'epoch (the window needs dof 6)'
+        return self.fusion.state
+
     def add_range(self, frame_id: str, value: float, variance: float, min_range: float,
                   max_range: float, stamp: int, now: Optional[int]):
         """Store one range (stamps in ns; now None offline); return None or the reason."""
@@ -446,6 +504,10 @@ class Tracker:
                           tilt_sigma=c.gravity_sigma)
             else:
                 kw['tilt_sigma'] = c.level_sigma
+        if self.fusion is not None:
+            steps = self.fusion.increments(epoch.stamp)
+            if steps is not None:
+                return self._fused_output(epoch, kw, steps)
         return SolveRequest(epoch, kw, need, initial,
                             initial is not None and self.twin_resolved)
 
@@ -478,6 +540,8 @@ class Tracker:
             return self._skip(epoch.stamp, 'unobservable', res, epoch)
         if res.residual_rms > c.max_residual_rms:
             return self._skip(epoch.stamp, 'residual_too_large', res, epoch)
+        if self.fusion is not None:
+            self.fusion.start(epoch, request.kw, res)
         if res.ambiguous:
             self.stats['ambiguous'] += 1
         if res.unobservable:
@@ -489,11 +553,66 @@ class Tracker:
         return TrackOutput(epoch.stamp, res, True, '', epoch,
                            self.twin_unresolved_seconds(epoch.stamp) if open_ else float('nan'))
 
+    def _fused_output(self, epoch: Epoch, kw: dict, steps) -> TrackOutput:
+        """Solve an epoch in the window (the odometry covers its step) and publish its pose."""
+        c = self.config
+        fused = self.fusion.update(epoch, kw, steps)
+        for i, j in fused.gated:
+            self.gated[f'{self.layout.tag_ids[i]}:{self.layout.anchor_ids[j]}'] += 1
+        self.last_integrity = fused.integrity
+        self.stats['solves'] += 1
+        if fused.integrity == 'failed':
+            self.fusion.drop_newest()
+            return self._skip(epoch.stamp, 'integrity_failed', epoch=epoch)
+        used = np.isfinite(fused.residuals)
+        res = PoseResult(position=fused.position, rotation=fused.rotation,
+                         covariance=fused.covariance, converged=True,
+                         iterations=fused.iterations, cost=fused.cost,
+                         residuals=fused.residuals, used_ranges=int(used.sum()), dof=6,
+                         ambiguous=fused.ambiguous, alternatives=fused.alternatives,
+                         resolution='' if fused.ambiguous or not self.has_twin else 'window',
+                         crlb=fused.covariance, twin_exact=layout_twin_exact(self.layout))
+        self.last_result = res
+        # The noise scale from the window's residuals (the biases are estimated there).
+        self._scale_from(fused.residuals, epoch.sigma / self.sigma_scale,
+                         int(used.sum()) - 6, 0.0)
+        if res.residual_rms > c.max_residual_rms:
+            return self._skip(epoch.stamp, 'residual_too_large', res, epoch)
+        if res.ambiguous:
+            self.stats['ambiguous'] += 1
+        self.stats['published'] += 1
+        self.stats['fused'] += 1
+        self.last = (epoch.stamp, res.position, res.rotation)
+        self._update_twin(res, epoch.stamp)
+        open_ = self.has_twin and not self.twin_resolved
+        return TrackOutput(epoch.stamp, res, True, '', epoch,
+                           self.twin_unresolved_seconds(epoch.stamp) if open_ else float('nan'))
+
+    def learned_calibration(self) -> Optional[LinkCalibration]:
+        """
+        Return the link calibration the window has learnt (None before it has one).
+
+        Bias: the calibration in use (if any) plus the window's estimate; its standard error:
+        the window's marginal std; sigma: the calibration's, else the stated range_sigma
+        scaled by the measured noise scale.
+        """
+        learned = None if self.fusion is None else self.fusion.learned_biases()
+        if learned is None:
+            return None
+        shape = (self.layout.m, self.layout.n)
+        base = np.zeros(shape) if self.calibration is None else \
+            np.asarray(self.calibration.bias, float)
+        sigma = np.full(shape, self.config.range_sigma * self.sigma_scale)
+        if self.calibration is not None:
+            sigma = np.where(np.isfinite(self.calibration.sigma), self.calibration.sigma, sigma)
+        return LinkCalibration(base + learned[0], sigma, bias_stderr=learned[1])
+
     def _update_twin(self, res: PoseResult, stamp: int) -> None:
         """Track whether the published pose's mirror twin is ruled out, and since when not."""
         if not self.has_twin:
             return
-        self.twin_resolved = res.resolution in ('half_space', 'prior', 'data', 'continuity')
+        self.twin_resolved = res.resolution in ('half_space', 'prior', 'data', 'continuity',
+                                                'window')
         if self.twin_resolved:
             self.twin_unresolved_since = None
         elif self.twin_unresolved_since is None:
@@ -507,22 +626,33 @@ class Tracker:
         return max(ref - self.twin_unresolved_since, 0) * 1e-9
 
     def _update_sigma_scale(self, res: PoseResult, epoch: Epoch, dof: int) -> None:
-        """Track the ratio of real to stated range noise from recent fits."""
-        window = self.config.adaptive_sigma_window
+        """Track the ratio of real to stated range noise from an epoch's own fit."""
         free = res.used_ranges - (6 if dof == 6 else 4)
-        if window <= 0 or free < 1:
-            return
-        # Each epoch's sum of squared residuals in stated-sigma units (the current scale
-        # undone) over its chi-square median estimates the variance ratio; the median over
-        # the window ignores the epochs that outliers spoil.
-        stated = epoch.sigma / self.sigma_scale
-        z = res.residuals / stated
         # The residuals hold the noise and the part of the link biases the pose did not
         # absorb (about free/used of their energy): that part is in the covariance already
         # (the consider term), so it is taken out here instead of inflating sigma for it.
+        self._scale_from(res.residuals, epoch.sigma / self.sigma_scale, free, 1.0)
+
+    def _scale_from(self, residuals: np.ndarray, stated: np.ndarray, free: int,
+                    bias_share: float) -> None:
+        """
+        Add one fit's evidence on the noise scale and update sigma_scale.
+
+        Each epoch's sum of squared residuals in stated-sigma units over its chi-square
+        median estimates the variance ratio; the median over the window ignores the epochs
+        that outliers spoil. bias_share: how much of the link biases' energy (their consider
+        std) is left in the residuals, per spare range (1: an epoch's own fit; 0: a fit that
+        estimates them).
+        """
+        window = self.config.adaptive_sigma_window
+        if window <= 0 or free < 1:
+            return
+        z = residuals / stated
         used = np.isfinite(z)
-        bu = (self.bias_sigma / stated)[used]
-        bias = float(bu @ bu) * free / max(int(np.count_nonzero(used)), 1)
+        bias = 0.0
+        if bias_share:
+            bu = (self.bias_sigma / stated)[used]
+            bias = float(bu @ bu) * free / max(int(np.count_nonzero(used)), 1) * bias_share
         zu = z[~np.isnan(z)]                       # as a NaN-sum: an infinite residual counts
         self._scale_samples.append(max(float(zu @ zu) - bias, 0.0) / chi2_median(int(free)))
         if len(self._scale_samples) < min(10, window):
@@ -551,7 +681,7 @@ class Tracker:
                 return res, ('unchecked' if excluded == 0 else 'failed')
             var = epoch.sigma ** 2 + self.bias_sigma ** 2
             z2 = np.where(used, res.residuals ** 2 / var, 0.0)
-            if float(z2.sum()) <= _chi2_limit(c.integrity_false_alarm, redundancy):
+            if float(z2.sum()) <= chi2_limit(c.integrity_false_alarm, redundancy):
                 if excluded:
                     self.stats['integrity_exclusions'] += 1
                 return res, ('ok' if excluded == 0 else 'excluded')

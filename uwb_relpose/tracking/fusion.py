@@ -1,0 +1,243 @@
+"""
+Fusion over time for one tracked robot: odometry in, window hypotheses, the twin's evidence.
+
+The Tracker hands every epoch here while fusion is on. With both robots' odometry covering the
+step from the window's last epoch, the epoch joins the window (tracking.window), which is
+solved and gives the published pose; otherwise the epoch is solved alone by the Tracker and the
+window starts over from that solution (a first epoch, a gap, stale or missing odometry).
+
+The mirror twin. With coplanar anchors a pose's reflection through their plane may fit the
+ranges as well (exactly, for flat tags), and for robots moving in the plane it fits the
+odometry as well too. When an epoch's own fit leaves the twin open, a second window follows the
+twin from its mirror image; each hypothesis keeps the cost of all its evidence (the window's
+plus what it marginalised), and their difference is twice the log-likelihood ratio. It
+accumulates: a prior, a tilt or a change of relative height seen through the odometry makes it
+grow, and once it exceeds MIRROR_CHI2 (a likelihood ratio of about 90) the losing hypothesis
+is dropped. Until then the pose is flagged ambiguous and its covariance is the two
+hypotheses' mixture about the published pose.
+"""
+
+from dataclasses import dataclass
+import math
+from typing import List, Optional
+
+import numpy as np
+
+from uwb_relpose.core import geometry
+from uwb_relpose.core.priors import make_priors
+from uwb_relpose.core.stats import chi2_limit
+from uwb_relpose.core.twins import MIRROR_CHI2
+from uwb_relpose.tracking.odometry import OdometryBuffer, OdometryNoise, rotation_from_quaternion
+from uwb_relpose.tracking.window import EpochFactors, PoseWindow
+
+
+@dataclass
+class FusedEpoch:
+    """What the window made of an epoch (the newest pose of the leading hypothesis)."""
+
+    position: np.ndarray
+    rotation: np.ndarray
+    covariance: np.ndarray
+    residuals: np.ndarray             # (m, n) metres, NaN where not used
+    cost: float
+    iterations: int
+    ambiguous: bool
+    alternatives: list
+    integrity: str                    # 'ok', 'excluded' or 'failed'
+    gated: list                       # (i, j) of the ranges the window's gate dropped
+
+
+class Fusion:
+    """Both robots' odometry buffers and the window hypotheses of one tracked robot."""
+
+    def __init__(self, layout, config, bias_sigma: np.ndarray):
+        self.layout = layout
+        self.config = config
+        self.bias_sigma = np.asarray(bias_sigma, float)
+        self.odometry = {robot: OdometryBuffer(timeout=config.odom_timeout)
+                         for robot in ('host', 'tracked')}
+        self.noise = OdometryNoise(config.odom_translation_noise, config.odom_rotation_noise,
+                                   config.odom_yaw_drift, config.odom_translation_floor)
+        self.hypotheses: List[PoseWindow] = []
+        self.state = 'window: waiting for odometry'
+        self.restarts = 0
+
+    # ------------------------------------------------------------------ inputs
+    def add_odometry(self, robot: str, stamp: int, position, orientation_xyzw) -> Optional[str]:
+        """Store a robot's odometry pose; return None or why it was rejected."""
+        if robot not in self.odometry:
+            return 'odom_unknown_robot'
+        rot = rotation_from_quaternion(orientation_xyzw)
+        if rot is None:
+            return 'odom_bad_orientation'
+        return self.odometry[robot].add(int(stamp), position, rot)
+
+    def increments(self, stamp: int):
+        """Return (host, tracked) increments from the window's last epoch to stamp, or None."""
+        if not self.hypotheses:
+            return None
+        prev = self.hypotheses[0].epochs[-1].stamp
+        if not 0 < stamp - prev <= self.config.window_max_gap * 1e9:
+            return None
+        host = self.odometry['host'].increment(prev, stamp, self.noise)
+        tracked = self.odometry['tracked'].increment(prev, stamp, self.noise)
+        return None if host is None or tracked is None else (host, tracked)
+
+    def factors(self, epoch, kw: dict, used: np.ndarray, prev: Optional[int]) -> EpochFactors:
+        """
+        Return an epoch's window factors: its used ranges and priors.
+
+        Each range is weighed by the long-run variance of errors correlated over time
+        (TrackerConfig.range_correlation_time): (1 + rho) / (1 - rho) times its own, rho the
+        correlation at the epochs' spacing.
+        """
+        c = self.config
+        inflation = 1.0
+        if c.range_correlation_time > 0.0 and prev is not None:
+            rho = math.exp(-max(epoch.stamp - prev, 0) * 1e-9 / c.range_correlation_time)
+            inflation = math.sqrt((1.0 + rho) / (1.0 - rho)) if rho < 1.0 else 1e3
+        sw = np.where(used, 1.0 / (epoch.sigma * inflation), 0.0)
+        d0 = np.where(used, epoch.ranges, 0.0)
+        gravity = prior = None
+        priors = make_priors(1, kw.get('prior'), kw.get('gravity'))
+        if priors is not None and priors.gravity is not None:
+            gravity = tuple(a[0] for a in priors.gravity)
+        if priors is not None and priors.pose is not None:
+            prior = tuple(a[0] for a in priors.pose)
+        return EpochFactors(epoch.stamp, d0, sw, gravity, prior)
+
+    # ------------------------------------------------------------------ the window
+    def start(self, epoch, kw: dict, result) -> None:
+        """
+        Start the window over at an epoch from its own fit (the twin too, if left open).
+
+        The previous hypotheses are dropped: this is called when the window could not take
+        the epoch (no window yet, a gap, odometry missing or stale).
+        """
+        c = self.config
+        had = bool(self.hypotheses)
+        have = [r for r in ('host', 'tracked') if len(self.odometry[r])]
+        if len(have) < 2:
+            missing = ' and '.join(sorted({'host', 'tracked'} - set(have)))
+            self.state = f'epoch: no odometry of {missing}'
+            self.hypotheses = []
+            return
+        used = np.isfinite(result.residuals)
+        poses = [(result.position, result.rotation)]
+        if result.ambiguous and result.alternatives:
+            alt = result.alternatives[0]
+            poses.append((alt['position'], alt['rotation']))
+        self.hypotheses = []
+        for pos, rot in poses:
+            win = PoseWindow(self.layout.tags, self.layout.anchors, self.bias_sigma,
+                             c.window_length, c.link_bias_walk, c.loss_scale)
+            win.add(self.factors(epoch, kw, used, None), pos, rot)
+            self.hypotheses.append(win)
+        self.state = 'window: started' if not had else 'window: started over (odometry ' \
+            'stale or a gap)'
+        self.restarts += had
+
+    def update(self, epoch, kw: dict, steps) -> FusedEpoch:
+        """Add an epoch to every hypothesis, solve them, weigh the twin; return the result."""
+        c = self.config
+        host, tracked = steps
+        used = np.isfinite(epoch.ranges)
+        prev = self.hypotheses[0].epochs[-1].stamp
+        outs = []
+        for win in self.hypotheses:
+            f = self.factors(epoch, kw, used, prev)
+            f.host, f.tracked = host, tracked
+            win.add(f)
+            outs.append(self._solve(win, f))
+        # The twin's evidence: total costs (twice the negative log-likelihood, up to a shared
+        # constant); the lower one leads, a decisive difference drops the other.
+        costs = [w.total_cost() for w in self.hypotheses]
+        order = np.argsort(costs)
+        self.hypotheses = [self.hypotheses[i] for i in order]
+        outs = [outs[i] for i in order]
+        costs = [costs[i] for i in order]
+        if len(costs) > 1 and costs[1] - costs[0] > MIRROR_CHI2:
+            self.hypotheses, outs, costs = self.hypotheses[:1], outs[:1], costs[:1]
+        best = self.hypotheses[0]
+        # The newest pose's marginal is the same before and after the oldest epoch is folded
+        # in (an exact Schur complement): taken from the solve's own information.
+        cov = best.newest_covariance()
+        alternatives = []
+        if len(self.hypotheses) > 1:
+            twin = self.hypotheses[1]
+            alternatives = [{'position': twin.t[-1].copy(), 'rotation': twin.c[-1].copy(),
+                             'cost': costs[1]}]
+            cov = _mixture(best, twin, costs, cov)
+        residuals = best.newest_residuals()
+        for win in self.hypotheses:
+            if len(win) > c.window_length:
+                win.marginalize_oldest()
+        self.state = f'window: {len(best)} epochs' + (', twin open' if alternatives else '')
+        integrity, gated = outs[0]
+        return FusedEpoch(best.t[-1].copy(), best.c[-1].copy(), cov, residuals, costs[0],
+                          best.iterations, bool(alternatives), alternatives, integrity, gated)
+
+    def _solve(self, win: PoseWindow, f: EpochFactors):
+        """
+        Solve a hypothesis with its new epoch; gate and check that epoch (RAIM).
+
+        Ranges beyond gate_sigma in the window's fit are dropped; the epoch's squared
+        residuals are then tested against the chi-square quantile of its spare ranges at
+        integrity_false_alarm, and a failure excludes the worst range once. Returns
+        (integrity, gated ranges).
+        """
+        c = self.config
+        win.solve()
+        gated = []
+        for excluded in range(2):
+            r = win.newest_residuals()
+            z = np.abs(r) * f.sw
+            bad = np.isfinite(z) & (z > c.gate_sigma) if excluded == 0 else \
+                np.zeros(z.shape, bool)
+            if bad.any():
+                gated = [tuple(ij) for ij in np.argwhere(bad)]
+                f.sw = np.where(bad, 0.0, f.sw)
+                f.d0 = np.where(bad, 0.0, f.d0)
+                win.solve()
+                r = win.newest_residuals()
+                z = np.abs(r) * f.sw
+            spare = int(np.count_nonzero(f.sw)) - 6
+            if spare < 1:
+                return 'unchecked', gated
+            z2 = np.where(np.isfinite(z), z * z, 0.0)
+            if float(z2.sum()) <= chi2_limit(c.integrity_false_alarm, spare):
+                return ('ok' if excluded == 0 else 'excluded'), gated
+            if excluded:
+                return 'failed', gated
+            i, j = np.unravel_index(int(np.argmax(z2)), z2.shape)
+            gated.append((int(i), int(j)))
+            f.sw = f.sw.copy()
+            f.sw[i, j] = 0.0
+            win.solve()
+        return 'failed', gated
+
+    def drop_newest(self) -> None:
+        """Take the newest epoch back out of every hypothesis (it failed the integrity test)."""
+        for win in self.hypotheses:
+            win.drop_newest()
+
+    def learned_biases(self):
+        """Return (bias (m, n), std (m, n)) of the leading hypothesis, or None."""
+        if not self.hypotheses or len(self.hypotheses[0]) < 2:
+            return None
+        win = self.hypotheses[0]
+        return win.b.reshape(win.m, win.n).copy(), win.bias_sigma()
+
+
+def _mixture(best: PoseWindow, twin: PoseWindow, costs, cov_best) -> np.ndarray:
+    """
+    Return the two hypotheses' mixture covariance about the best's newest pose.
+
+    Weights exp(-cost / 2) (normalised); the twin's offset from the best (position, left
+    rotation) enters as w off off^T beside each hypothesis's own covariance.
+    """
+    w_twin = 1.0 / (1.0 + math.exp(0.5 * (costs[1] - costs[0])))
+    off = np.concatenate([twin.t[-1] - best.t[-1],
+                          geometry.so3_log(twin.c[-1] @ best.c[-1].T)])
+    cov = (1.0 - w_twin) * cov_best + w_twin * (twin.newest_covariance() + np.outer(off, off))
+    return 0.5 * (cov + cov.T)

@@ -1,0 +1,189 @@
+"""
+Both robots' odometry: each robot's pose in its own odometry frame, at any rate (pure).
+
+The relative pose T (tracked in host) of two epochs is tied by both robots' motion between
+them: with A, B each robot's pose in its own odometry frame, T = A^-1 W B for an unknown but
+fixed W between the two odometry frames, so T(k+1) = dA^-1 T(k) dB with the body-frame
+increments dA = A(k)^-1 A(k+1) and dB = B(k)^-1 B(k+1). The odometry frames themselves (and
+their drift) never enter. An OdometryBuffer holds one robot's poses and gives its pose at any
+stamp (linear in position, along the geodesic in rotation between samples, a constant-velocity
+extrapolation up to `timeout` past the last one); increment_noise gives the covariance of an
+increment from the noise parameters.
+"""
+
+from bisect import bisect_right
+from dataclasses import dataclass
+import math
+from typing import Optional, Tuple
+
+import numpy as np
+
+from uwb_relpose.core import geometry
+
+
+@dataclass
+class OdometryNoise:
+    """
+    The error of one robot's odometry increments (the estimator's odom_* parameters).
+
+    translation: std of each axis of an increment's position error as a fraction of the
+    distance travelled (0.02: 2 %, wheel or visual-inertial odometry); rotation: random walk
+    of its rotation error per axis (rad per sqrt(s); 0.0035 = 0.2 deg over 1 s); yaw_drift:
+    a slow yaw-rate error (rad/s) taken as a further std of yaw_drift * dt per increment;
+    floor: a random walk of the position error (m per sqrt(s)) that keeps a standing robot's
+    increment from claiming perfect knowledge (wheel slip, vibration).
+    """
+
+    translation: float = 0.02
+    rotation: float = 0.0035
+    yaw_drift: float = 0.002
+    floor: float = 0.005
+
+    def covariance(self, dp: np.ndarray, dt: float) -> np.ndarray:
+        """Return the (6, 6) covariance of an increment [dp, dtheta] over dt s (body frame)."""
+        dt = max(float(dt), 0.0)
+        var_t = (self.translation * float(np.linalg.norm(dp))) ** 2 + self.floor ** 2 * dt
+        var_r = self.rotation ** 2 * dt
+        cov = np.zeros((6, 6))
+        cov[0, 0] = cov[1, 1] = cov[2, 2] = var_t
+        cov[3, 3] = cov[4, 4] = var_r
+        cov[5, 5] = var_r + (self.yaw_drift * dt) ** 2
+        return cov
+
+
+@dataclass
+class Increment:
+    """A robot's motion between two epochs in the body frame of the first: A(k+1) = A(k) dA."""
+
+    dt_s: float
+    translation: np.ndarray          # (3,) metres, in the body frame at k
+    rotation: np.ndarray             # (3, 3)
+    covariance: np.ndarray           # (6, 6) of [dp, dtheta] (right, body-frame errors)
+
+
+class OdometryBuffer:
+    """One robot's odometry poses in time order (stamps in ns), kept for `horizon` seconds."""
+
+    def __init__(self, horizon: float = 60.0, timeout: float = 0.5):
+        self.horizon = int(horizon * 1e9)
+        self.timeout = int(timeout * 1e9)
+        self._t = []                  # lists, not deques: bisect indexes them
+        self._pos = []
+        self._rot = []
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def add(self, stamp: int, position, rotation) -> Optional[str]:
+        """Store one pose; return None or why it was rejected (the state is then unchanged)."""
+        pos = np.asarray(position, float)
+        rot = np.asarray(rotation, float)
+        if stamp == 0:
+            return 'odom_unset_stamp'
+        if pos.shape != (3,) or rot.shape != (3, 3) or not (np.all(np.isfinite(pos))
+                                                            and np.all(np.isfinite(rot))):
+            return 'odom_nan'
+        if abs(np.linalg.det(rot) - 1.0) > 1e-3 or np.abs(rot @ rot.T - np.eye(3)).max() > 1e-3:
+            return 'odom_bad_orientation'
+        if self._t and stamp <= self._t[-1]:
+            if self._t[-1] - stamp > self.horizon:      # a restarted clock: start over
+                self.clear()
+            else:
+                return 'odom_stamp_backwards'
+        self._t.append(int(stamp))
+        self._pos.append(pos.copy())
+        self._rot.append(rot.copy())
+        if self._t[-1] - self._t[0] > 2 * self.horizon:     # trim now and then, in one go
+            k = bisect_right(self._t, self._t[-1] - self.horizon)
+            del self._t[:k], self._pos[:k], self._rot[:k]
+        return None
+
+    def clear(self) -> None:
+        """Forget every pose."""
+        self._t.clear()
+        self._pos.clear()
+        self._rot.clear()
+
+    def newest_stamp(self) -> Optional[int]:
+        """Return the newest stored stamp in ns, or None."""
+        return self._t[-1] if self._t else None
+
+    def pose_at(self, stamp: int) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+        """
+        Return (position, rotation) at stamp, or None if the odometry does not cover it.
+
+        Between samples: linear in position, the geodesic in rotation. After the last one, for
+        at most `timeout`, the last interval's motion is continued (constant velocity); before
+        the first, or further after the last, there is no pose.
+        """
+        ts = self._t
+        if not ts or stamp < ts[0] or stamp > ts[-1] + self.timeout:
+            return None
+        if len(ts) == 1:                          # no motion known yet: the one pose
+            return self._pos[0].copy(), self._rot[0].copy()
+        i = min(bisect_right(ts, stamp) - 1, len(ts) - 2)
+        t0, t1 = ts[i], ts[i + 1]
+        s = (stamp - t0) / (t1 - t0)              # beyond 1: the last interval, continued
+        p0, p1, r0, r1 = self._pos[i], self._pos[i + 1], self._rot[i], self._rot[i + 1]
+        turn = geometry.so3_log(r0.T @ r1)
+        return p0 + s * (p1 - p0), r0 @ geometry.so3_exp(s * turn)
+
+    def increment(self, t0: int, t1: int, noise: OdometryNoise) -> Optional[Increment]:
+        """Return the body-frame motion from stamp t0 to t1 (None if not covered)."""
+        a = self.pose_at(t0)
+        b = self.pose_at(t1)
+        if a is None or b is None:
+            return None
+        dp = a[1].T @ (b[0] - a[0])
+        dt = (t1 - t0) * 1e-9
+        return Increment(dt, dp, a[1].T @ b[1], noise.covariance(dp, dt))
+
+
+def predict(t: np.ndarray, c: np.ndarray, host: Increment, tracked: Increment):
+    """Return T(k+1) = dA^-1 T(k) dB as (position, rotation) for T(k) = (t, c)."""
+    ra_t = host.rotation.T
+    return ra_t @ (t + c @ tracked.translation - host.translation), ra_t @ c @ tracked.rotation
+
+
+def between_jacobians(t_next: np.ndarray, c: np.ndarray, host: Increment,
+                      tracked: Increment):
+    """
+    Return (J_k (6, 6), covariance (6, 6)) of the odometry residual between two epochs.
+
+    The residual is e = [t(k+1) - t_pred, log(C(k+1) C_pred^T)] in the package's left
+    (host-frame) chart, t_pred, C_pred = predict(t(k), C(k), dA, dB); its Jacobian with respect
+    to epoch k+1's state is the identity (to first order), J_k the one with respect to epoch
+    k's. The covariance maps both increments' body-frame errors (host: position, rotation;
+    tracked: the same) into e: G_A = [[R_A^T, -[t_pred]x], [0, I]], G_B = [[-R_A^T C, 0],
+    [0, -C_pred]].
+    """
+    ra_t = host.rotation.T
+    cdb = c @ tracked.translation
+    jk = np.zeros((6, 6))
+    jk[:3, :3] = -ra_t
+    jk[:3, 3:] = ra_t @ geometry.skew(cdb)
+    jk[3:, 3:] = -ra_t
+    c_pred = ra_t @ c @ tracked.rotation
+    ga = np.zeros((6, 6))
+    ga[:3, :3] = ra_t
+    ga[:3, 3:] = -geometry.skew(t_next)
+    ga[3:, 3:] = np.eye(3)
+    gb = np.zeros((6, 6))
+    gb[:3, :3] = -ra_t @ c
+    gb[3:, 3:] = -c_pred
+    cov = ga @ host.covariance @ ga.T + gb @ tracked.covariance @ gb.T
+    return jk, 0.5 * (cov + cov.T)
+
+
+def relative_step_length(host: Increment, tracked: Increment) -> float:
+    """Return how far (m) the two robots moved between the epochs, together."""
+    return float(np.linalg.norm(host.translation) + np.linalg.norm(tracked.translation))
+
+
+def rotation_from_quaternion(q) -> Optional[np.ndarray]:
+    """Return the rotation of an (x, y, z, w) quaternion, or None if it is not usable."""
+    q = np.asarray(q, float)
+    if q.shape != (4,) or not np.all(np.isfinite(q)) or not math.isfinite(float(q @ q)) \
+            or float(q @ q) < 1e-12:
+        return None
+    return geometry.quaternion_to_rotation(q)
