@@ -25,6 +25,7 @@ and covariance kernels went from 52 s to 34 s with it.
 """
 
 import glob
+import hashlib
 import os
 import shutil
 import stat
@@ -93,9 +94,13 @@ def shipped_cache_dir():
     dest = os.path.join(root, Locator.get_suitable_cache_subpath(os.path.join(here, 'x.py')))
     try:
         os.makedirs(dest, exist_ok=True)
-        for src in glob.glob(os.path.join(tree, '*.nb[ic]')):
+        renew = _read(os.path.join(dest, DIGEST_FILE)) != _read(os.path.join(tree, DIGEST_FILE))
+        if renew:                    # the install changed since the copy: copy it all again
+            _remove_kernel_cache(dest)
+        for src in glob.glob(os.path.join(tree, '*.nb[ic]')) + \
+                glob.glob(os.path.join(tree, DIGEST_FILE)):
             target = os.path.join(dest, os.path.basename(src))
-            if not os.path.exists(target):
+            if renew or not os.path.exists(target):
                 shutil.copy2(src, target)
     except OSError:
         return None
@@ -103,7 +108,72 @@ def shipped_cache_dir():
     return root
 
 
-SHIPPED_CACHE = shipped_cache_dir()
+# numba checks a cached kernel against its own source file only, not the files whose
+# functions it calls (and compiles into itself): after an update that changed, say, linalg.py
+# but not lm.py, lm's cache would still load, with the old linear algebra inside. So the
+# cache directory carries a digest of all the kernels' sources, and a cache made from other
+# sources is dropped before numba reads it (then the kernels compile afresh, once).
+DIGEST_FILE = 'uwb_relpose_kernels.digest'
+
+
+def _read(path: str) -> Optional[str]:
+    """Return a small text file's content, or None if it cannot be read."""
+    try:
+        with open(path) as f:
+            return f.read()
+    except OSError:
+        return None
+
+
+def sources_digest() -> str:
+    """Return the SHA-256 of the kernel sources (every .py file of this folder)."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    h = hashlib.sha256()
+    for path in sorted(glob.glob(os.path.join(here, '*.py'))):
+        with open(path, 'rb') as f:
+            h.update(os.path.basename(path).encode() + b'\0' + f.read() + b'\0')
+    return h.hexdigest()
+
+
+def _remove_kernel_cache(path: str) -> None:
+    """Delete the kernels' cache files (index and code) in the directory path."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    stems = tuple(os.path.splitext(os.path.basename(f))[0] + '.'
+                  for f in glob.glob(os.path.join(here, '*.py')))
+    for f in glob.glob(os.path.join(path, '*.nb[ic]')):
+        if os.path.basename(f).startswith(stems):
+            try:
+                os.remove(f)
+            except OSError:
+                pass
+
+
+def _cache_probe():                   # a kernel never called: it only tells where the cache is
+    return 0
+
+
+def drop_stale_cache() -> Optional[str]:
+    """
+    Delete the kernels' cached code if other sources made it; return the cache directory.
+
+    None where there is no cache directory. The digest of the sources that made the cache is
+    kept in it (DIGEST_FILE); a cache without one predates it and is dropped too.
+    """
+    try:
+        path = jit()(_cache_probe)._cache._cache_path
+    except (AttributeError, RuntimeError):
+        return None
+    digest = sources_digest()
+    stamp = os.path.join(path, DIGEST_FILE)
+    if _read(stamp) != digest:
+        _remove_kernel_cache(path)
+        try:
+            os.makedirs(path, exist_ok=True)
+            with open(stamp, 'w') as f:
+                f.write(digest)
+        except OSError:
+            pass
+    return path
 
 
 def jit(**options):
@@ -179,3 +249,7 @@ def use_parallel(k: int, parallel: Optional[bool]) -> bool:
 def chunks() -> int:
     """Return how many contiguous blocks a threaded kernel splits its problems into."""
     return 4 * numba.get_num_threads()
+
+
+SHIPPED_CACHE = shipped_cache_dir()
+CACHE_DIR = drop_stale_cache()

@@ -1,5 +1,7 @@
 """
-Small dense linear algebra for the kernels: 6x6 (and smaller) symmetric matrices, one epoch each.
+Small dense linear algebra for the kernels: symmetric matrices of one epoch or one window.
+
+An epoch's are 6 x 6; the window estimator's normal equations have about 100 unknowns.
 
 One implementation of each operation: a Cholesky factor (which also tells positive
 definiteness), a linear solve by it with Gaussian elimination as the fallback, the inverse of
@@ -9,6 +11,8 @@ single solve and a batch give the same bits.
 """
 
 import math
+
+import numpy as np
 
 from uwb_relpose.kernels.compile import jit
 from uwb_relpose.kernels.eigen import eigh
@@ -173,17 +177,8 @@ def solve_linear(m, v, p, x):
 
 
 @jit()
-def solve_spd(m, v, p, x, low):
-    """
-    Solve m[:p, :p] x = v[:p] for a symmetric positive definite m by its Cholesky factor.
-
-    Half the arithmetic of elimination; where the factor fails (m not numerically positive
-    definite) Gaussian elimination solves instead. m and v are overwritten, low (6, 6) is
-    scratch.
-    """
-    if not cholesky_ok(m, p, low):
-        solve_linear(m, v, p, x)
-        return
+def cholesky_substitute(low, v, p, x):
+    """Solve (L L^T) x = v[:p] with the lower factor L in low[:p, :p] (x may be v)."""
     for i in range(p):                  # L y = v
         s = v[i]
         for k in range(i):
@@ -194,6 +189,48 @@ def solve_spd(m, v, p, x, low):
         for k in range(i + 1, p):
             s -= low[k, i] * x[k]
         x[i] = s / low[i, i]
+
+
+@jit()
+def solve_spd(m, v, p, x, low):
+    """
+    Solve m[:p, :p] x = v[:p] for a symmetric positive definite m by its Cholesky factor.
+
+    Half the arithmetic of elimination; where the factor fails (m not numerically positive
+    definite) Gaussian elimination solves instead. m and v are overwritten, low (at least
+    p x p) is scratch. Returns True where the Cholesky factor in low is valid.
+    """
+    if not cholesky_ok(m, p, low):
+        solve_linear(m, v, p, x)
+        return False
+    cholesky_substitute(low, v, p, x)
+    return True
+
+
+@jit()
+def spd_block(a, p, k0, size, low, out):
+    """
+    Write the (k0:k0+size) diagonal block of a[:p, :p]^-1 into out (False: a is not PD).
+
+    Solves for the block's `size` columns through a's Cholesky factor (in low): p^3/6 + size
+    p^2 operations, where the whole inverse would take p^3/2.
+    """
+    if not cholesky_ok(a, p, low):
+        return False
+    e = np.empty(p)
+    for col in range(size):
+        for i in range(p):
+            e[i] = 0.0
+        e[k0 + col] = 1.0
+        cholesky_substitute(low, e, p, e)
+        for r in range(size):
+            out[r, col] = e[k0 + r]
+    for r in range(size):
+        for col in range(r):
+            mean = 0.5 * (out[r, col] + out[col, r])
+            out[r, col] = mean
+            out[col, r] = mean
+    return True
 
 
 @jit()
@@ -315,3 +352,19 @@ def add_positive_part(cov, extra, low, scratch):
                 vi = vals[k] * vecs[i, k]
                 for j in range(6):
                     cov[i, j] += vi * vecs[j, k]
+
+
+# ----------------------------------------------------------------------------- bases
+def free_basis(free, k: int) -> np.ndarray:
+    """Return the (K, 6, p) basis of unit columns for an index tuple of free directions."""
+    return np.broadcast_to(np.eye(6)[:, list(free)], (k, 6, len(free))).copy()
+
+
+def yaw_basis(up) -> np.ndarray:
+    """Return the 4-DOF basis (K, 6, 4): e_x, e_y, e_z and a rotation about the unit axis up."""
+    up = np.atleast_2d(np.asarray(up, float))
+    up = up / np.linalg.norm(up, axis=-1, keepdims=True)
+    out = np.zeros((len(up), 6, 4))
+    out[:, 0, 0] = out[:, 1, 1] = out[:, 2, 2] = 1.0
+    out[:, 3:, 3] = up
+    return out

@@ -7,10 +7,10 @@ once, a group of kernels per child process; a node then only loads them (warm_up
 call of a kernel passes the same argument types (absent inputs as stand-in arrays), so one
 tiny call of each version readies it for all calls of that version.
 The groups are what a node's parameters choose between: a 6-DOF node never compiles the
-4-DOF LM, and no node compiles the threaded versions (batches of 64 problems or more).
+4-DOF LM, and no node compiles the threaded versions (batches of 64 problems or more); the
+window estimator's kernels come with the 6-DOF ones.
 """
 
-import os
 import subprocess
 import sys
 import time
@@ -18,13 +18,14 @@ from typing import Dict, Iterable, List
 
 import numpy as np
 
-from uwb_relpose.kernels import buffer, checks, covariance, lm, rangemodel, so3, twins
+from uwb_relpose.kernels import buffer, checks, covariance, linalg, lm, rangemodel, so3, twins
+from uwb_relpose.kernels import window
 from uwb_relpose.kernels.compile import kernel_flags
 
 # The cold compile of each group, measured on a 2-core x86-64 machine (seconds, rounded up);
 # what the node and the compile command announce before compiling.
 EXPECTED_SECONDS = {'helpers': 12, 'twins': 12, 'lm6': 14, 'lm4': 10, 'covariance': 22,
-                    'parallel6': 20, 'parallel4': 15}
+                    'parallel6': 20, 'parallel4': 15, 'window': 25}
 
 
 def _problem(k: int):
@@ -38,7 +39,7 @@ def _problem(k: int):
 
 def _lm(dof: int, parallel: bool = False):
     tags, anchors, d, sw, pos, rot = _problem(2 if parallel else 1)
-    basis = None if dof == 6 else lm.yaw_basis(np.tile([0.0, 0.0, 1.0], (len(pos), 1)))
+    basis = None if dof == 6 else linalg.yaw_basis(np.tile([0.0, 0.0, 1.0], (len(pos), 1)))
     return lm.levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis, parallel=parallel)
 
 
@@ -91,20 +92,20 @@ GROUPS = {
     'covariance': _covariance,
     'parallel6': lambda: (_lm(6, True), _covariance(True)),
     'parallel4': lambda: _lm(4, True),
+    'window': window.warm,
 }
 # Which groups hold the compiled functions each group's run touches, for the cache test.
 _ENTRY_POINTS = {
-    'helpers': lambda: (rangemodel._ranges_and_jacobian, rangemodel._prior_information,
-                        so3._exp_batch, so3._log_batch, so3._procrustes_batch,
-                        checks._rotation_checks, checks._start_checks, checks._prepare_ranges,
-                        checks._in_metres, checks._grid_stats, buffer.take),
+    'helpers': lambda: (*rangemodel.ENTRY_POINTS.values(), *so3.ENTRY_POINTS.values(),
+                        *checks.ENTRY_POINTS.values(), buffer.take),
     'twins': lambda: (twins.decide_epochs, twins.twin_set, twins.apart_epochs,
                       twins.mixture_epochs),
-    'lm6': lambda: (lm._lm_range,),
-    'lm4': lambda: (lm._lm_range,),
-    'covariance': lambda: (covariance._epoch_range,),
-    'parallel6': lambda: (lm._lm_parallel, covariance._epochs_parallel),
-    'parallel4': lambda: (lm._lm_parallel,),
+    'lm6': lambda: (lm.ENTRY_POINTS['serial'],),
+    'lm4': lambda: (lm.ENTRY_POINTS['serial'],),
+    'covariance': lambda: (covariance.ENTRY_POINTS['serial'],),
+    'parallel6': lambda: (lm.ENTRY_POINTS['parallel'], covariance.ENTRY_POINTS['parallel']),
+    'parallel4': lambda: (lm.ENTRY_POINTS['parallel'],),
+    'window': lambda: (window.window_lm, linalg.spd_block, linalg.spd_inverse),
 }
 
 
@@ -118,6 +119,8 @@ def groups_for(dofs: Iterable[int] = (6, 4), parallel: bool = False) -> List[str
         out.append(f'lm{dof}')
         if parallel:
             out.append(f'parallel{dof}')
+    if 6 in dofs:
+        out.append('window')              # fusion 'window' (the default) runs at 6 DOF
     return out
 
 
@@ -129,7 +132,7 @@ def cached(group: str) -> bool:
     6- and 4-DOF LMs are two versions of one function, told apart by the basis argument's
     number of dimensions in the signature: 2 for 6-DOF, 3 for reduced problems.)
     """
-    basis_at = {lm._lm_range: 3, lm._lm_parallel: 2}        # the basis argument's position
+    basis_at = {lm.ENTRY_POINTS['serial']: 3, lm.ENTRY_POINTS['parallel']: 2}   # basis arg
     try:
         for fn in _ENTRY_POINTS[group]():
             keys = fn._cache._cache_file._load_index()
@@ -143,10 +146,10 @@ def cached(group: str) -> bool:
         return False
 
 
-def expected_seconds(groups: Iterable[str]) -> int:
-    """Return the expected cold compile of these groups in parallel processes (seconds)."""
+def expected_seconds(groups: Iterable[str], processes: int = 1) -> int:
+    """Return the expected cold compile of these groups, `processes` at a time (seconds)."""
     times = sorted((EXPECTED_SECONDS[g] for g in groups), reverse=True)
-    lanes = [0] * max(1, min(len(times), os.cpu_count() or 1))
+    lanes = [0] * max(1, min(len(times), processes))
     for t in times:                       # longest first onto the least-loaded core
         lanes[lanes.index(min(lanes))] += t
     return max(lanes) if times else 0

@@ -1,18 +1,24 @@
 """
-The window estimator's factors in the kernels: ranges, priors and odometry of K epochs.
+The window estimator in the kernels: its factors, its normal equations and its LM.
 
-The arithmetic of uwb_relpose.tracking.window, which says what each factor is; each kernel
-accumulates its factors' contributions to the window's normal equations (information blocks and
-half-gradients J^T W r) and returns their cost, from the package's one range row
-(rangemodel.range_row) and prior terms (rangemodel.prior_terms). Pass size-0 output arrays for
-the cost alone.
+The arithmetic of uwb_relpose.tracking.window, which says what each factor is. The factor
+kernels (ranges, priors, odometry of K epochs) accumulate their contributions to the window's
+normal equations (information blocks and half-gradients J^T W r) and return their cost, from the
+package's one range row (rangemodel.range_row) and prior terms (rangemodel.prior_terms); pass
+size-0 output arrays for the cost alone. window_system assembles them with the marginal prior
+into the dense system of the unknowns [pose 0, ..., pose K-1, link biases]; window_lm runs the
+Levenberg-Marquardt iterations on it. Compiled, the window solves without Python or BLAS in its
+loop: a threaded BLAS on a busy 2-core computer can take 50 ms for one 96 x 96 solve.
 """
+
+import math
 
 import numpy as np
 
 from uwb_relpose.kernels.compile import jit
+from uwb_relpose.kernels.linalg import cholesky_substitute, solve_spd, spd_block, spd_inverse
 from uwb_relpose.kernels.rangemodel import prior_terms, range_row, tag_offsets
-from uwb_relpose.kernels.so3 import log
+from uwb_relpose.kernels.so3 import exp_left, log, times_transpose
 
 
 @jit()
@@ -158,3 +164,214 @@ def window_odometry(t, c, ra_t, ta, rb, tb, w, jk, err):
                 jk[i, a, 4] = ra_t[i, a, 2] * cdb[0] - ra_t[i, a, 0] * cdb[2]
                 jk[i, a, 5] = ra_t[i, a, 0] * cdb[1] - ra_t[i, a, 1] * cdb[0]
     return cost
+
+
+@jit()
+def window_system(tags, anchors, t, c, b, d0, sw, scale, grav, up_g, up_b, gw, pose, t0, c0,
+                  info, ra_t, ta, rb, tb, w_odo, marg_info, marg_grad, marg_t, marg_c, marg_b,
+                  has_marg, want, h, g):
+    """
+    Return the window's cost at (t, c, b); with want, its normal equations in h (N, N), g (N,).
+
+    N = 6 K + B: the K poses' [dt, dtheta] (left chart) then the B link biases. The factors:
+    ranges and priors of every epoch, odometry into epochs 1..K-1 (ra_t, ta, rb, tb, w_odo
+    (K-1, ...)), and the marginal prior on [pose 0, biases]: cost delta^T M delta + 2 m^T delta
+    with delta = [t_0 - marg_t, log(C_0 marg_c^T), b - marg_b] (its pose part zero without
+    has_marg), information M = marg_info and linear term m = marg_grad.
+    """
+    kk = t.shape[0]
+    nb = b.shape[0]
+    nb0 = 6 * kk
+    size = kk if want else 0
+    h_pp, h_pb = np.empty((size, 6, 6)), np.empty((size, 6, nb))
+    h_bb, g_p, g_b = np.empty(nb), np.empty((size, 6)), np.empty(nb)
+    cost = window_ranges(tags, anchors, t, c, b, d0, sw, scale, h_pp, h_pb, h_bb, g_p, g_b)
+    ph, pg = np.empty((size, 6, 6)), np.empty((size, 6))
+    cost += window_priors(t, c, grav, up_g, up_b, gw, pose, t0, c0, info, ph, pg)
+    nodo = max(kk - 1, 0)
+    jk, err = np.empty((nodo if want else 0, 6, 6)), np.empty((nodo, 6))
+    cost += window_odometry(t, c, ra_t, ta, rb, tb, w_odo, jk, err)
+    nm = 6 + nb
+    delta, md = np.empty(nm), np.empty(nm)
+    for a in range(6):
+        delta[a] = 0.0
+    if has_marg:
+        rel = np.empty((3, 3))
+        for a in range(3):
+            delta[a] = t[0, a] - marg_t[a]
+        times_transpose(c[0], marg_c, rel)
+        log(rel, delta[3:6])
+    for a in range(nb):
+        delta[6 + a] = b[a] - marg_b[a]
+    for a in range(nm):
+        s = 0.0
+        for q in range(nm):
+            s += marg_info[a, q] * delta[q]
+        md[a] = s
+        cost += delta[a] * (s + 2.0 * marg_grad[a])
+    if not want:
+        return cost
+    n = nb0 + nb
+    for i in range(n):
+        g[i] = 0.0
+        for j in range(n):
+            h[i, j] = 0.0
+    for k in range(kk):
+        o = 6 * k
+        for p in range(6):
+            g[o + p] = g_p[k, p] + pg[k, p]
+            for q in range(6):
+                h[o + p, o + q] = h_pp[k, p, q] + ph[k, p, q]
+            for link in range(nb):
+                h[o + p, nb0 + link] = h_pb[k, p, link]
+                h[nb0 + link, o + p] = h_pb[k, p, link]
+    jw = np.empty((6, 6))
+    for i in range(nodo):            # the factor between poses i and i + 1
+        o, o1 = 6 * i, 6 * (i + 1)
+        for p in range(6):
+            for q in range(6):
+                s = 0.0
+                for r in range(6):
+                    s += jk[i, r, p] * w_odo[i, r, q]
+                jw[p, q] = s                               # J^T W
+        for p in range(6):
+            sg, sg1 = 0.0, 0.0
+            for q in range(6):
+                s = 0.0
+                for r in range(6):
+                    s += jw[p, r] * jk[i, r, q]
+                h[o + p, o + q] += s
+                h[o1 + p, o1 + q] += w_odo[i, p, q]
+                h[o + p, o1 + q] += jw[p, q]
+                h[o1 + q, o + p] += jw[p, q]
+                sg += jw[p, q] * err[i, q]
+                sg1 += w_odo[i, p, q] * err[i, q]
+            g[o + p] += sg
+            g[o1 + p] += sg1
+    for link in range(nb):
+        h[nb0 + link, nb0 + link] += h_bb[link]
+        g[nb0 + link] += g_b[link]
+    for a in range(nm):
+        ia = a if a < 6 else nb0 + a - 6
+        g[ia] += md[a] + marg_grad[a]
+        for q in range(nm):
+            h[ia, q if q < 6 else nb0 + q - 6] += marg_info[a, q]
+    return cost
+
+
+@jit()
+def _quadratic(x, h, n):
+    """Return x^T h x over the leading n entries."""
+    total = 0.0
+    for i in range(n):
+        s = 0.0
+        for j in range(n):
+            s += h[i, j] * x[j]
+        total += x[i] * s
+    return total
+
+
+@jit()
+def window_lm(tags, anchors, t, c, b, d0, sw, scale, grav, up_g, up_b, gw, pose, t0, c0, info,
+              ra_t, ta, rb, tb, w_odo, marg_info, marg_grad, marg_t, marg_c, marg_b, has_marg,
+              max_iterations, lam, step_tol2, h, g):
+    """
+    Run Levenberg-Marquardt on the window from (t, c, b); return (cost, linearisations).
+
+    Marquardt's damping (H + lam diag(H)) step = -g, each accepted step dividing lam by 10, each
+    rejected one multiplying it by 10. Converged when a step's length in the window's
+    information (step^T H step) is below step_tol2, or when the next step, estimated with the
+    last factorisation (a chord step: one substitution, no new factor), is. t, c, b end at the
+    solution, h and g at its normal equations. With max_iterations 0: the cost, h and g at
+    (t, c, b), which stay as they are.
+    """
+    kk = t.shape[0]
+    nb = b.shape[0]
+    n = 6 * kk + nb
+    cost = window_system(tags, anchors, t, c, b, d0, sw, scale, grav, up_g, up_b, gw, pose,
+                         t0, c0, info, ra_t, ta, rb, tb, w_odo, marg_info, marg_grad, marg_t,
+                         marg_c, marg_b, has_marg, True, h, g)
+    a, low = np.empty((n, n)), np.empty((n, n))
+    v, step = np.empty(n), np.empty(n)
+    t1, c1, b1 = np.empty_like(t), np.empty_like(c), np.empty_like(b)
+    h1, g1 = np.empty_like(h), np.empty_like(g)
+    count = 0
+    while count < max_iterations:
+        count += 1
+        for i in range(n):
+            for j in range(n):
+                a[i, j] = h[i, j]
+            a[i, i] += lam * max(h[i, i], 1e-12)
+            v[i] = -g[i]
+        factored = solve_spd(a, v, n, step, low)
+        ok = True
+        for i in range(n):
+            if not math.isfinite(step[i]):
+                ok = False
+        if not ok:
+            lam *= 10.0
+            if lam > 1e8:
+                break
+            continue
+        small = _quadratic(step, h, n) < step_tol2
+        for k in range(kk):
+            for q in range(3):
+                t1[k, q] = t[k, q] + step[6 * k + q]
+            exp_left(step[6 * k + 3:6 * k + 6], c[k], c1[k])
+        for q in range(nb):
+            b1[q] = b[q] + step[6 * kk + q]
+        new_cost = window_system(tags, anchors, t1, c1, b1, d0, sw, scale, grav, up_g, up_b,
+                                 gw, pose, t0, c0, info, ra_t, ta, rb, tb, w_odo, marg_info,
+                                 marg_grad, marg_t, marg_c, marg_b, has_marg, True, h1, g1)
+        if new_cost <= cost:
+            t[:, :] = t1
+            c[:, :, :] = c1
+            b[:] = b1
+            h[:, :] = h1
+            g[:] = g1
+            cost = new_cost
+            lam = max(lam * 0.1, 1e-12)
+            if small:
+                break
+            if factored:
+                for i in range(n):
+                    v[i] = -g[i]
+                cholesky_substitute(low, v, n, step)
+                if _quadratic(step, h, n) < step_tol2:
+                    break
+        else:
+            lam *= 10.0
+            if lam > 1e8:
+                break
+    return cost, count
+
+
+def warm() -> None:
+    """
+    Run the window's kernels once on a two-epoch problem (readying their compiled code).
+
+    With the argument types the window estimator passes (uwb_relpose.tracking.window), so
+    that the versions compiled or loaded here are the ones it calls.
+    """
+    kk, m, n = 2, 3, 3
+    nb = m * n
+    tags = np.eye(3)
+    anchors = 2.0 * np.eye(3)
+    t = np.tile([5.0, 0.0, 0.0], (kk, 1))
+    c = np.tile(np.eye(3), (kk, 1, 1))
+    d0 = np.full((kk, m, n), 5.0)
+    flags = np.ones(kk, np.bool_)
+    priors = (flags, np.zeros((kk, 3)), np.zeros((kk, 3)), np.ones(kk), flags.copy(),
+              np.zeros((kk, 3)), c.copy(), np.tile(np.eye(6), (kk, 1, 1)))
+    odom = (np.tile(np.eye(3), (kk - 1, 1, 1)), np.zeros((kk - 1, 3)),
+            np.tile(np.eye(3), (kk - 1, 1, 1)), np.zeros((kk - 1, 3)),
+            np.tile(np.eye(6), (kk - 1, 1, 1)))
+    size = 6 * kk + nb
+    h, g = np.empty((size, size)), np.empty(size)
+    args = (tags, anchors, t, c, np.zeros(nb), d0, np.ones((kk, m, n)), 1.345, *priors,
+            *odom, np.eye(6 + nb), np.zeros(6 + nb), np.zeros(3), np.eye(3), np.zeros(nb),
+            True)
+    window_lm(*args, 10, 1e-4, 1e-4, h, g)
+    low, out = np.empty((size, size)), np.empty((6, 6))
+    spd_block(h, size, 6, 6, low, out)
+    spd_inverse(np.eye(nb), nb, np.empty((nb, nb)), np.empty((nb, nb)))

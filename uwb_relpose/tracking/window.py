@@ -28,7 +28,8 @@ import numpy as np
 from uwb_relpose.core import geometry
 from uwb_relpose.core.model import ranges_and_jacobian
 from uwb_relpose.kernels.compile import kernel_array
-from uwb_relpose.kernels.window import window_odometry, window_priors, window_ranges
+from uwb_relpose.kernels.linalg import spd_block, spd_inverse
+from uwb_relpose.kernels.window import window_lm
 from uwb_relpose.tracking.odometry import between_jacobians, Increment, predict
 
 # The LM on the window: Marquardt's damping schedule, as the epoch solver's; converged when
@@ -36,6 +37,8 @@ from uwb_relpose.tracking.odometry import between_jacobians, Increment, predict
 # STEP_TOL^2: a hundredth of a standard deviation changes nothing the consumer sees.
 LAMBDA_INIT = 1e-4
 STEP_TOL = 1e-2
+
+_ZERO3, _EYE3 = np.zeros(3), np.eye(3)     # stand-ins for the marginal prior's pose
 
 
 @dataclass
@@ -79,6 +82,7 @@ class PoseWindow:
         self.fixed_cost = 0.0
         self.iterations = 0
         self._info = None                 # the last linearisation's information (N, N)
+        self._newest = None               # (that information, its newest pose's marginal)
         self._cost = None                 # and its cost
         self._odom_w = {}                 # id(epoch) -> its odometry factor's information
         self._st = None                   # the stacked measurements (_stack)
@@ -137,42 +141,16 @@ class PoseWindow:
             if e.prior is not None:
                 t0[k], c0[k], info[k] = e.prior
         st['priors'] = (grav, up_g, up_b, gw, pose, t0, c0, info)
-        if kk > 1:
-            odo = ep[1:]
-            st['odom'] = (np.array([e.host.rotation.T for e in odo]),
-                          np.array([e.host.translation for e in odo]),
-                          np.array([e.tracked.rotation for e in odo]),
-                          np.array([e.tracked.translation for e in odo]),
-                          np.array([self._odom_information(k) for k in range(1, kk)]))
+        odo = ep[1:]
+        st['odom'] = (np.array([e.host.rotation.T for e in odo]).reshape(-1, 3, 3),
+                      np.array([e.host.translation for e in odo]).reshape(-1, 3),
+                      np.array([e.tracked.rotation for e in odo]).reshape(-1, 3, 3),
+                      np.array([e.tracked.translation for e in odo]).reshape(-1, 3),
+                      np.array([self.odometry_information(k) for k in range(1, kk)]
+                               ).reshape(-1, 6, 6))
         self._st = st
 
-    def _ranges(self, k0: int, k1: int, t, c, b, want_system: bool):
-        """Return the range factors of epochs k0..k1-1: cost and, if wanted, H and g parts."""
-        size = k1 - k0 if want_system else 0
-        out = (np.empty((size, 6, 6)), np.empty((size, 6, self.nb)), np.empty(self.nb),
-               np.empty((size, 6)), np.empty(self.nb))
-        cost = window_ranges(self.tags, self.anchors, t[k0:k1], c[k0:k1], b,
-                             self._st['d0'][k0:k1], self._st['sw'][k0:k1], self.loss_scale,
-                             *out)
-        return cost, (out if want_system else None)
-
-    def _priors(self, k0: int, k1: int, t, c, want_system: bool):
-        """Return the gravity and pose priors of epochs k0..k1-1: cost, H (K, 6, 6), g (K, 6)."""
-        size = k1 - k0 if want_system else 0
-        h, g = np.empty((size, 6, 6)), np.empty((size, 6))
-        cost = window_priors(t[k0:k1], c[k0:k1], *(a[k0:k1] for a in self._st['priors']),
-                             h, g)
-        return cost, h, g
-
-    def _odometry(self, k0: int, k1: int, t, c, want_system: bool):
-        """Return the odometry factors into epochs k0..k1-1 (k0 >= 1): cost, J (K, 6, 6), W, e."""
-        ra_t, ta, rb, tb, w = (a[k0 - 1:k1 - 1] for a in self._st['odom'])
-        jk = np.empty((k1 - k0 if want_system else 0, 6, 6))
-        err = np.empty((k1 - k0, 6))
-        cost = window_odometry(t[k0 - 1:k1], c[k0 - 1:k1], ra_t, ta, rb, tb, w, jk, err)
-        return cost, jk, w, err
-
-    def _odom_information(self, k: int) -> np.ndarray:
+    def odometry_information(self, k: int) -> np.ndarray:
         """Return the information of the odometry factor into epoch k (computed once)."""
         e = self.epochs[k]
         w = self._odom_w.get(id(e))
@@ -182,95 +160,35 @@ class PoseWindow:
             w = self._odom_w[id(e)] = np.linalg.inv(cov)
         return w
 
-    def _marginal(self, t, c, b):
-        """Return (cost, delta (6 + B,)) of the marginal prior at the current state."""
-        if self.marg_at is None:
-            delta = np.concatenate([np.zeros(6), b - self.marg_b])
-        else:
-            tm, cm = self.marg_at
-            delta = np.concatenate([t[0] - tm, geometry.so3_log(c[0] @ cm.T), b - self.marg_b])
-        cost = float(delta @ self.marg_info @ delta + 2.0 * self.marg_grad @ delta)
-        return cost, delta
+    def _arguments(self, st, t, c, b):
+        """Return the kernels' arguments before has_marg for a state and stacked factors."""
+        ma_t, ma_c = self.marg_at if self.marg_at is not None else (_ZERO3, _EYE3)
+        return (self.tags, self.anchors, t, c, b, st['d0'], st['sw'], self.loss_scale,
+                *st['priors'], *st['odom'], self.marg_info, self.marg_grad, ma_t, ma_c,
+                self.marg_b, self.marg_at is not None)
 
     def system(self, t=None, c=None, b=None, want_system: bool = True):
         """Return (cost, H (N, N), g (N,)) of the whole window at a state (default: current)."""
-        t = self.t if t is None else t
-        c = self.c if c is None else c
-        b = self.b if b is None else b
-        kk = len(self.epochs)
-        cost, parts = self._ranges(0, kk, t, c, b, want_system)
-        pc, ph, pg = self._priors(0, kk, t, c, want_system)
-        cost += pc
-        if kk > 1:
-            oc, jk, w, err = self._odometry(1, kk, t, c, want_system)
-            cost += oc
-        mc, delta = self._marginal(t, c, b)
-        cost += mc
-        if not want_system:
-            return cost, None, None
-        n = 6 * kk + self.nb
-        h_pp, h_pb, h_bb, g_p, g_b = parts
-        diag = h_pp + ph
-        gp = g_p + pg
-        if kk > 1:
-            jw = np.swapaxes(jk, 1, 2) @ w                     # J_k^T W, (K-1, 6, 6)
-            diag[:-1] += jw @ jk
-            diag[1:] += w
-            off = jw                                           # H[k-1, k]
-            gp[:-1] += np.einsum('kab,kb->ka', jw, err)
-            gp[1:] += np.einsum('kab,kb->ka', w, err)
-        h = np.zeros((n, n))
-        hp = h[:6 * kk, :6 * kk].reshape(kk, 6, kk, 6)
-        idx = np.arange(kk)
-        hp[idx, :, idx, :] = diag
-        if kk > 1:
-            hp[idx[:-1], :, idx[1:], :] = off
-            hp[idx[1:], :, idx[:-1], :] = np.swapaxes(off, 1, 2)
-        nb0 = 6 * kk
-        h[:nb0, nb0:] = h_pb.reshape(nb0, self.nb)
-        h[nb0:, :nb0] = h[:nb0, nb0:].T
-        h[nb0:, nb0:] += np.diag(h_bb)
-        g = np.concatenate([gp.reshape(-1), g_b])
-        sel = np.r_[0:6, nb0:n]
-        h[np.ix_(sel, sel)] += self.marg_info
-        g[sel] += self.marg_info @ delta + self.marg_grad
-        return cost, h, g
+        self._stack()
+        t = self.t if t is None else kernel_array(t)
+        c = self.c if c is None else kernel_array(c)
+        b = self.b if b is None else kernel_array(b)
+        n = 6 * len(self.epochs) + self.nb
+        h, g = np.empty((n, n)), np.empty(n)
+        # The LM kernel without iterations: one compiled entry point for both (a second one
+        # would compile the whole window's arithmetic again).
+        cost, _ = window_lm(*self._arguments(self._st, t, c, b), 0, LAMBDA_INIT, 0.0, h, g)
+        return (cost, h, g) if want_system else (cost, None, None)
 
     # ------------------------------------------------------------------ solving
-    def _retract(self, step):
-        kk = len(self.epochs)
-        d = step[:6 * kk].reshape(kk, 6)
-        return (self.t + d[:, :3], geometry.so3_exp(d[:, 3:]) @ self.c,
-                self.b + step[6 * kk:])
-
     def solve(self, max_iterations: int = 10) -> float:
         """Run LM from the current state; return the final cost (chi-square units)."""
         self._stack()
-        cost, h, g = self.system()
-        lam = LAMBDA_INIT
-        self.iterations = 0
-        for _ in range(max_iterations):
-            self.iterations += 1
-            diag = np.maximum(np.diag(h), 1e-12)
-            try:
-                step = np.linalg.solve(h + np.diag(lam * diag), -g)
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                continue
-            t, c, b = self._retract(step)
-            # The trial's whole system at once: nearly every step is accepted.
-            new_cost, new_h, new_g = self.system(t, c, b)
-            if new_cost <= cost:
-                small = float(step @ h @ step) < STEP_TOL ** 2
-                self.t, self.c, self.b = t, c, b
-                cost, h, g = new_cost, new_h, new_g
-                lam = max(lam * 0.1, 1e-12)
-                if small:
-                    break
-            else:
-                lam *= 10.0
-                if lam > 1e8:
-                    break
+        n = 6 * len(self.epochs) + self.nb
+        h, g = np.empty((n, n)), np.empty(n)
+        self.t, self.c = kernel_array(self.t), kernel_array(self.c)
+        cost, self.iterations = window_lm(*self._arguments(self._st, self.t, self.c, self.b),
+                                          max_iterations, LAMBDA_INIT, STEP_TOL ** 2, h, g)
         self._info = h
         self._cost = cost
         return cost
@@ -278,38 +196,37 @@ class PoseWindow:
     def total_cost(self) -> float:
         """Return the cost of the whole track so far: the window's plus what was marginalised."""
         if self._cost is None:
-            self._stack()
             self._cost = self.system(want_system=False)[0]
         return self._cost + self.fixed_cost
 
     def information(self) -> np.ndarray:
         """Return the window's information matrix at the current state (N, N)."""
         if self._info is None:
-            self._stack()
             self._info = self.system()[1]
         return self._info
 
-    def covariance(self) -> np.ndarray:
-        """Return the inverse of the window's information (N, N)."""
+    def _marginal_block(self, k0: int, size: int) -> np.ndarray:
+        """Return the (k0:k0+size) diagonal block of the window's covariance H^-1."""
         h = self.information()
-        return np.linalg.inv(0.5 * (h + h.T))
+        n = len(h)
+        out = np.empty((size, size))
+        if not spd_block(h, n, k0, size, np.empty((n, n)), out):
+            # Not positive definite (a direction the window cannot see): the pseudo-inverse
+            # states it as unknown rather than failing.
+            out = np.linalg.pinv(0.5 * (h + h.T))[k0:k0 + size, k0:k0 + size]
+        return out
 
     def newest_covariance(self) -> np.ndarray:
-        """Return the newest pose's marginal covariance (6, 6): six columns of H^-1."""
-        kk = len(self.epochs)
+        """Return the newest pose's marginal covariance (6, 6) (kept until the state moves)."""
         h = self.information()
-        e = np.zeros((len(h), 6))
-        e[6 * (kk - 1):6 * kk] = np.eye(6)
-        low = np.linalg.cholesky(0.5 * (h + h.T))
-        cols = np.linalg.solve(low.T, np.linalg.solve(low, e))
-        blk = cols[6 * (kk - 1):6 * kk]
-        return 0.5 * (blk + blk.T)
+        if self._newest is None or self._newest[0] is not h:
+            self._newest = (h, self._marginal_block(6 * (len(self.epochs) - 1), 6))
+        return self._newest[1].copy()
 
     def bias_sigma(self) -> np.ndarray:
         """Return the link biases' marginal stds (m, n)."""
-        kk = len(self.epochs)
-        return np.sqrt(np.maximum(np.diag(self.covariance())[6 * kk:], 0.0)).reshape(
-            self.m, self.n)
+        cov = self._marginal_block(6 * len(self.epochs), self.nb)
+        return np.sqrt(np.maximum(np.diag(cov), 0.0)).reshape(self.m, self.n)
 
     def newest_residuals(self) -> np.ndarray:
         """Return the newest epoch's range residuals in metres (m, n), NaN where not used."""
@@ -338,36 +255,19 @@ class PoseWindow:
         t, c, b = self.t, self.c, self.b
         nb = self.nb
         self._stack()
-        # The folded factors on x = [pose 0, pose 1, biases].
+        # The folded factors on x = [pose 0, pose 1, biases]: the system of the first two
+        # epochs with the second one's own ranges and priors left out.
+        sw = self._st['sw'][:2].copy()
+        sw[1] = 0.0
+        grav, up_g, up_b, gw, pose, t0, c0, info = (a[:2] for a in self._st['priors'])
+        first = np.array([True, False])
+        st = {'d0': self._st['d0'][:2], 'sw': sw,
+              'priors': (grav & first, up_g, up_b, gw, pose & first, t0, c0, info),
+              'odom': tuple(a[:1] for a in self._st['odom'])}
         n = 12 + nb
-        h = np.zeros((n, n))
-        g = np.zeros(n)
-        cost, parts = self._ranges(0, 1, t, c, b, True)
-        h_pp, h_pb, h_bb, g_p, g_b = parts
-        h[:6, :6] += h_pp[0]
-        h[:6, 12:] += h_pb[0]
-        h[12:, :6] += h_pb[0].T
-        h[12:, 12:] += np.diag(h_bb)
-        g[:6] += g_p[0]
-        g[12:] += g_b
-        pc, ph, pg = self._priors(0, 1, t, c, True)
-        cost += pc
-        h[:6, :6] += ph[0]
-        g[:6] += pg[0]
-        oc, jk, w, err = self._odometry(1, 2, t, c, True)
-        cost += oc
-        jw = jk[0].T @ w[0]
-        h[:6, :6] += jw @ jk[0]
-        h[:6, 6:12] += jw
-        h[6:12, :6] += jw.T
-        h[6:12, 6:12] += w[0]
-        g[:6] += jw @ err[0]
-        g[6:12] += w[0] @ err[0]
-        mc, delta = self._marginal(t, c, b)
-        cost += mc
-        idx = np.r_[0:6, 12:n]
-        h[np.ix_(idx, idx)] += self.marg_info
-        g[idx] += self.marg_info @ delta + self.marg_grad
+        h, g = np.empty((n, n)), np.empty(n)
+        cost, _ = window_lm(*self._arguments(st, t[:2].copy(), c[:2].copy(), b.copy()), 0,
+                            LAMBDA_INIT, 0.0, h, g)
         # Schur complement of pose 0.
         h00 = h[:6, :6]
         h0r = h[:6, 6:]
@@ -384,7 +284,10 @@ class PoseWindow:
         if q > 0.0:
             le = info[:, 6:]
             inner = np.eye(nb) / q + info[6:, 6:]
-            k_gain = le @ np.linalg.inv(inner)
+            inverse = np.empty((nb, nb))
+            if spd_inverse(inner, nb, np.empty((nb, nb)), inverse) == 2:
+                inverse = np.linalg.inv(inner)      # not reached: inner >= I / q
+            k_gain = le @ inverse
             info = info - k_gain @ le.T
             grad = grad - k_gain @ grad[6:]
         self.marg_info = 0.5 * (info + info.T)
