@@ -121,15 +121,15 @@ def test_solve_trackers_gives_what_separate_tracker_solves_give():
 
 @pytest.fixture
 def solve_sizes(monkeypatch):
-    """Return the list of batch sizes that every batched _solve call appends to."""
+    """Return the list of batch sizes that every batched solve_arrays call appends to."""
     sizes = []
-    solve = batch._solve
+    solve = batch.solve_arrays
 
     def counting(layout, d, *args):
         sizes.append(len(d))
         return solve(layout, d, *args)
 
-    monkeypatch.setattr(batch, '_solve', counting)
+    monkeypatch.setattr(batch, 'solve_arrays', counting)
     return sizes
 
 

@@ -9,7 +9,7 @@ from uwb_relpose import Layout
 from uwb_relpose.core import geometry, solver
 from uwb_relpose.core.covariance import published_covariance
 from uwb_relpose.core.model import ranges_and_jacobian
-from uwb_relpose.kernels import covariance as covariance_kernel, eigen, lm as lm_kernel
+from uwb_relpose.kernels import covariance as covariance_kernel, eigen, linalg, lm as lm_kernel
 
 import covariance_reference  # noqa: I100 (the tests' own modules, after the package's)
 from test_lm_kernel import LAYOUTS, priors_for, problems
@@ -39,7 +39,7 @@ def assert_cov_close(ours, ref, what):
 def solved(layout, k, seed, dof, priors=None, loss='linear'):
     """Return LM solutions (pos, rot, jac, res) of K warm problems, and d, sw, basis."""
     d, sw, pos0, rot0, pos, rot = problems(layout, k, seed, dof, missing=0.1)
-    basis = None if dof == 6 else lm_kernel.free_basis(solver.FREE_4DOF, k)
+    basis = None if dof == 6 else linalg.free_basis(solver.FREE_4DOF, k)
     out = lm_kernel.levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0, basis,
                                         loss, 1.345, priors)
     return out[0], out[1], out[5], out[6], d, sw, basis

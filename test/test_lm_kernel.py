@@ -9,7 +9,8 @@ import pytest
 from uwb_relpose import Layout
 from uwb_relpose.core import geometry, solver
 from uwb_relpose.core.model import predict_ranges, ranges_and_jacobian
-from uwb_relpose.kernels import compile as kernel_compile, lm as lm_kernel, rangemodel, so3
+from uwb_relpose.kernels import compile as kernel_compile, linalg, lm as lm_kernel, rangemodel
+from uwb_relpose.kernels import so3
 from uwb_relpose.kernels.warmup import warm_up
 
 import lm_reference  # noqa: I100 (the tests' own module, after the package's)
@@ -37,8 +38,8 @@ def problems(layout, k, seed, dof=6, missing=0.0, outliers=0.0):
     """
     Return K warm-start problems at 3-12 m: d, sw, starts 0.3 m / 0.1 rad off, truth.
 
-    missing: share of pairs dropped (weight 0, range 0, as _solve passes them); outliers: share
-    of ranges made 1-3 m too long (so a robust loss has work to do).
+    missing: share of pairs dropped (weight 0, range 0, as solve_arrays passes them);
+    outliers: share of ranges made 1-3 m too long (so a robust loss has work to do).
     """
     rng = np.random.default_rng(seed)
     dist = rng.uniform(3.0, 12.0, k)
@@ -140,7 +141,7 @@ def test_kernel_matches_numpy_lm(layout_name, dof, loss, with_priors):
     seed = zlib.crc32(f'{layout_name} {dof} {loss} {with_priors}'.encode())
     d, sw, pos0, rot0, pos, rot = problems(layout, k, seed, dof, missing=0.1, outliers=0.05)
     pri = priors_for(k, pos, rot, seed + 1) if with_priors else None
-    basis = None if dof == 6 else lm_kernel.free_basis(solver.FREE_4DOF, k)
+    basis = None if dof == 6 else linalg.free_basis(solver.FREE_4DOF, k)
     ref = lm_reference.levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0, basis,
                                            loss, 1.345, pri)
     for parallel in (False, True):
@@ -253,11 +254,11 @@ def test_yaw_basis_about_a_tilted_up_axis_finds_the_rotated_4dof_solution():
     k = 30
     d, sw, pos0, rot0, _, _ = problems(layout, k, 21, dof=4)
     ref = lm_reference.levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0,
-                                           lm_kernel.free_basis(solver.FREE_4DOF, k))
+                                           linalg.free_basis(solver.FREE_4DOF, k))
     turn = geometry.so3_exp(np.array([0.4, -0.3, 0.2]))
     ours = lm_kernel.levenberg_marquardt(
         layout.tags, layout.anchors @ turn.T, d, sw, pos0 @ turn.T, turn @ rot0,
-        lm_kernel.yaw_basis(np.tile(turn @ UP, (k, 1))))
+        linalg.yaw_basis(np.tile(turn @ UP, (k, 1))))
     assert np.all(ours[4] == solver.STATUS_CONVERGED)
     assert np.abs(ours[0] - ref[0] @ turn.T).max() < 1e-5
     assert np.abs(ours[1] - turn @ ref[1]).max() < 1e-5
@@ -265,8 +266,8 @@ def test_yaw_basis_about_a_tilted_up_axis_finds_the_rotated_4dof_solution():
 
 
 def test_yaw_basis_about_z_is_the_free_index_basis():
-    assert np.array_equal(lm_kernel.yaw_basis(np.tile(UP, (3, 1))),
-                          lm_kernel.free_basis(solver.FREE_4DOF, 3))
+    assert np.array_equal(linalg.yaw_basis(np.tile(UP, (3, 1))),
+                          linalg.free_basis(solver.FREE_4DOF, 3))
 
 
 @pytest.mark.parametrize('loss', ['linear', 'huber'])
@@ -348,7 +349,7 @@ def test_warm_up_leaves_each_kernel_compiled_once_for_every_call_a_solve_makes()
     layout = LAYOUTS['paper']
     for dof in (4, 6):
         d, sw, pos0, rot0, pos, rot = problems(layout, 2, 8, dof=dof)
-        basis = lm_kernel.free_basis(solver.FREE_4DOF, 2) if dof == 4 else None
+        basis = linalg.free_basis(solver.FREE_4DOF, 2) if dof == 4 else None
         lm_kernel.levenberg_marquardt(layout.tags, layout.anchors, d, sw, pos0, rot0, basis,
                                       'huber', 1.345, priors_for(2, pos, rot, 9))
         solver.estimate_pose(layout, d[0], 1.0 / sw[0].max(), dof=dof, link_bias_sigma=0.1,

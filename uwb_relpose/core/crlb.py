@@ -11,7 +11,7 @@ from uwb_relpose.core.model import ranges_and_jacobian
 from uwb_relpose.kernels.checks import grid_stats
 from uwb_relpose.kernels.covariance import pose_covariance
 from uwb_relpose.kernels.linalg import UNOBSERVABLE_RCOND  # noqa: F401 (the test's threshold)
-from uwb_relpose.kernels.lm import yaw_basis
+from uwb_relpose.kernels.linalg import yaw_basis
 from uwb_relpose.kernels.rangemodel import fisher_information as _information
 
 AXIS_NAMES = ('x', 'y', 'z', 'rot_x', 'rot_y', 'rot_z')

@@ -1,6 +1,7 @@
 """Tags on the tracked robot (frame FB) and anchors on the host robot (frame FG)."""
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
@@ -14,6 +15,27 @@ DEFAULT_FLAT_TOLERANCE = 1e-3
 
 class LayoutError(ValueError):
     """A layout that cannot be used; the message names the parameter and the fix."""
+
+
+def parameters_from_yaml(path) -> dict:
+    """Return the merged `ros__parameters` of every node section in a params file."""
+    import yaml                       # here: a Layout alone needs no YAML reader
+    path = Path(path)
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise LayoutError(f'{path}: cannot read the layout file ({exc.strerror})') from None
+    except yaml.YAMLError as exc:
+        raise LayoutError(f'{path}: not valid YAML ({str(exc).splitlines()[0]})') from None
+    if not isinstance(doc, dict):
+        raise LayoutError(f'{path}: expected a ROS 2 params file (`/**: ros__parameters: ...`)')
+    params = {}
+    for section in doc.values():
+        if isinstance(section, dict) and isinstance(section.get('ros__parameters'), dict):
+            params.update(section['ros__parameters'])
+    if not params:
+        raise LayoutError(f'{path}: no `ros__parameters` section; see config/layout.yaml')
+    return params
 
 
 # eq=False: the generated __eq__/__hash__ would compare and hash the position arrays as

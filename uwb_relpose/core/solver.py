@@ -114,8 +114,8 @@ def check_ranges(layout: Layout, ranges, batched: bool, values: bool = True) -> 
     """
     Return ranges as a float array of the layout's shape; refuse a wrong shape or value.
 
-    values=False leaves the values to _solve, which refuses them first, in its one pass over
-    the ranges (the public calls; batch.py checks each request's values on intake).
+    values=False leaves the values to solve_arrays, which refuses them first, in its one pass
+    over the ranges (the public calls; batch.py checks each request's values on intake).
     """
     d = np.array(ranges, dtype=float)
     want = (layout.m, layout.n)
@@ -184,9 +184,9 @@ def estimate_pose_batch(layout: Layout, ranges, sigma=0.05, initial: Optional[tu
     with an optional leading K.
     """
     d = check_ranges(layout, ranges, batched=True, values=False)
-    sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
-                 half_space, max_iterations, False, link_bias_sigma, carry_resolution,
-                 unobservable_variance, up, tilt_sigma)
+    sol = solve_arrays(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
+                       half_space, max_iterations, False, link_bias_sigma, carry_resolution,
+                       unobservable_variance, up, tilt_sigma)
     return BatchResult(sol['pos'], sol['rot'], sol['cov'], sol['status'] == STATUS_CONVERGED,
                        sol['iters'], sol['cost'], sol['ambiguous'], sol['crlb'])
 
@@ -226,9 +226,9 @@ def estimate_pose(layout: Layout, ranges, sigma=0.05, initial: Optional[tuple] =
     returned pose.
     """
     d = check_ranges(layout, ranges, batched=False, values=False)[None]
-    sol = _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
-                 half_space, max_iterations, True, link_bias_sigma, carry_resolution,
-                 unobservable_variance, up, tilt_sigma)
+    sol = solve_arrays(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
+                       half_space, max_iterations, True, link_bias_sigma, carry_resolution,
+                       unobservable_variance, up, tilt_sigma)
     status = int(sol['status'][0])
     unobs = sol['unobs'][0]
     missing = bool(unobs) and unobservable_variance is None
@@ -262,10 +262,16 @@ def _check_bias(link_bias_sigma, shape) -> Optional[np.ndarray]:
     return b if highest > 0.0 else None
 
 
-def _solve(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity, half_space,
-           max_iterations, detail=False, link_bias_sigma=0.0, carry_resolution=False,
-           unobservable_variance: Optional[float] = None, up: Optional[np.ndarray] = None,
-           tilt_sigma=0.0):
+def solve_arrays(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, gravity,
+                 half_space, max_iterations, detail=False, link_bias_sigma=0.0,
+                 carry_resolution=False, unobservable_variance: Optional[float] = None,
+                 up: Optional[np.ndarray] = None, tilt_sigma=0.0):
+    """
+    Solve K epochs given as arrays (d (K, m, n)); return the solution's arrays as a dict.
+
+    What estimate_pose and estimate_pose_batch do after checking their arguments, and what
+    tracking.batch calls for the epochs of many trackers at once; the arguments are theirs.
+    """
     # One pass over the ranges: refused values (named before any other error), present pairs,
     # d0 (0 where missing) and sw, 1 where present and 0 where missing (the weights 1/sigma
     # once sigma is checked).

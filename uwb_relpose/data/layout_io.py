@@ -2,30 +2,11 @@
 
 from pathlib import Path
 
-from uwb_relpose.core.layout import Layout, LayoutError
+# parameters_from_yaml lives with Layout (core.layout): calibration files are params files too.
+from uwb_relpose.core.layout import Layout, LayoutError, parameters_from_yaml  # noqa: F401
 import yaml
 
 LAYOUT_KEYS = ('tag_ids', 'tag_positions', 'anchor_ids', 'anchor_positions')
-
-
-def parameters_from_yaml(path) -> dict:
-    """Return the merged `ros__parameters` of every node section in a params file."""
-    path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise LayoutError(f'{path}: cannot read the layout file ({exc.strerror})') from None
-    except yaml.YAMLError as exc:
-        raise LayoutError(f'{path}: not valid YAML ({str(exc).splitlines()[0]})') from None
-    if not isinstance(doc, dict):
-        raise LayoutError(f'{path}: expected a ROS 2 params file (`/**: ros__parameters: ...`)')
-    params = {}
-    for section in doc.values():
-        if isinstance(section, dict) and isinstance(section.get('ros__parameters'), dict):
-            params.update(section['ros__parameters'])
-    if not params:
-        raise LayoutError(f'{path}: no `ros__parameters` section; see config/layout.yaml')
-    return params
 
 
 def layout_from_parameters(params: dict, source: str = 'parameters') -> Layout:

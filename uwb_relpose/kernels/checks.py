@@ -140,3 +140,10 @@ def residuals_in_metres(res: np.ndarray, sw: np.ndarray) -> np.ndarray:
     out = np.empty(res.shape)
     _in_metres(res, sw, out)
     return out
+
+
+# The compiled functions the Python wrappers above call: what the cache must hold for this
+# module (kernels.warmup checks them).
+ENTRY_POINTS = {'rotation_checks': _rotation_checks, 'start_checks': _start_checks,
+                'prepare_ranges': _prepare_ranges, 'grid_stats': _grid_stats,
+                'in_metres': _in_metres}

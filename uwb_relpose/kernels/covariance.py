@@ -407,3 +407,8 @@ def pose_covariance(jac, sw, basis: Optional[np.ndarray] = None,
     else:
         flagged = _epoch_range(0, k, model, terms, out)
     return out + (flagged,)
+
+
+# The compiled functions the Python wrappers above call: what the cache must hold for this
+# module (kernels.warmup checks them).
+ENTRY_POINTS = {'serial': _epoch_range, 'parallel': _epochs_parallel}

@@ -426,16 +426,6 @@ def levenberg_marquardt(tags, anchors, d, sw, pos, rot, basis: Optional[np.ndarr
     return out
 
 
-def free_basis(free, k: int) -> np.ndarray:
-    """Return the (K, 6, p) basis of unit columns for an index tuple of free directions."""
-    return np.broadcast_to(np.eye(6)[:, list(free)], (k, 6, len(free))).copy()
-
-
-def yaw_basis(up) -> np.ndarray:
-    """Return the 4-DOF basis (K, 6, 4): e_x, e_y, e_z and a rotation about the unit axis up."""
-    up = np.atleast_2d(np.asarray(up, float))
-    up = up / np.linalg.norm(up, axis=-1, keepdims=True)
-    out = np.zeros((len(up), 6, 4))
-    out[:, 0, 0] = out[:, 1, 1] = out[:, 2, 2] = 1.0
-    out[:, 3:, 3] = up
-    return out
+# The compiled functions the Python wrappers above call: what the cache must hold for this
+# module (kernels.warmup checks them).
+ENTRY_POINTS = {'serial': _lm_range, 'parallel': _lm_parallel}

@@ -330,3 +330,9 @@ def prior_information(rot, pose_information=None, gravity=None) -> np.ndarray:
 
 
 _NO_INFO, _NO_UP, _NO_WEIGHT = np.zeros((1, 6, 6)), np.zeros((1, 3)), np.zeros(1)
+
+
+# The compiled functions the Python wrappers above call: what the cache must hold for this
+# module (kernels.warmup checks them).
+ENTRY_POINTS = {'ranges_and_jacobian': _ranges_and_jacobian,
+                'prior_information': _prior_information}

@@ -161,3 +161,8 @@ def so3_log(rot) -> np.ndarray:
     out = np.empty(rot.shape[:-2] + (3,))
     _log_batch(kernel_array(rot.reshape(-1, 3, 3)), out.reshape(-1, 3))
     return out
+
+
+# The compiled functions the Python wrappers above call: what the cache must hold for this
+# module (kernels.warmup checks them).
+ENTRY_POINTS = {'exp': _exp_batch, 'log': _log_batch, 'procrustes': _procrustes_batch}

@@ -28,7 +28,7 @@ MIRROR_CHI2 = 9.0
 
 
 # A minimum within this many metres of the anchors' plane sits on it (the solver lifts a
-# start off the plane when its best lands this close, see solver._solve).
+# start off the plane when its best lands this close, see solver.solve_arrays).
 ON_PLANE = 1e-3
 
 

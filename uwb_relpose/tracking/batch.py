@@ -14,8 +14,9 @@ from typing import List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from uwb_relpose.core.layout import Layout
-from uwb_relpose.core.solver import (_solve, check_ranges, estimate_pose, layout_twin_exact,
-                                     MAX_ITERATIONS, PoseResult, STATUS_CONVERGED, STATUS_TEXT)
+from uwb_relpose.core.solver import (check_ranges, estimate_pose, layout_twin_exact,
+                                     MAX_ITERATIONS, PoseResult, solve_arrays,
+                                     STATUS_CONVERGED, STATUS_TEXT)
 from uwb_relpose.tracking.tracker import Tracker, TrackOutput
 
 # estimate_pose's arguments after the layout, with its defaults.
@@ -41,7 +42,7 @@ def _arguments(request: dict) -> dict:
 def _group_key(a: dict) -> tuple:
     """Return what must be equal for two epochs to share one batched solve."""
     bias = a['link_bias_sigma']
-    # _solve drops an all-zero bias term entirely (None), so "some bias" is a kind of its own.
+    # solve_arrays drops an all-zero bias term entirely (None): "some bias" is a kind of its own.
     has_bias = bias is not None and bool(np.any(np.asarray(bias, float) != 0.0))
     return (a['dof'], a['loss'], float(a['loss_scale']), a['half_space'],
             int(a['max_iterations']), a['unobservable_variance'], float(a['tilt_sigma']),
@@ -50,7 +51,7 @@ def _group_key(a: dict) -> tuple:
 
 
 def _stack(args: Sequence[dict], shape: tuple) -> dict:
-    """Return one _solve argument set with every per-epoch array stacked on a leading K."""
+    """Return one solve_arrays argument set, every per-epoch array stacked on a leading K."""
     first = args[0]
 
     def grid(name):
@@ -81,7 +82,7 @@ def _stack(args: Sequence[dict], shape: tuple) -> dict:
 
 def _result(layout: Layout, sol: dict, k: int, dof: int,
             unobservable_variance: Optional[float]) -> PoseResult:
-    """Return epoch k of _solve's answer as the PoseResult estimate_pose builds for it."""
+    """Return epoch k of solve_arrays' answer as the PoseResult estimate_pose builds for it."""
     status = int(sol['status'][k])
     unobs = sol['unobs'][k]
     missing = bool(unobs) and unobservable_variance is None
@@ -99,10 +100,10 @@ def _result(layout: Layout, sol: dict, k: int, dof: int,
 def _solve_group(layout: Layout, args: Sequence[dict]) -> List[PoseResult]:
     """Solve epochs of one group in a single batched call."""
     s = _stack(args, (layout.m, layout.n))
-    sol = _solve(layout, s['d'], s['sigma'], s['initial'], s['dof'], s['tilt'], s['loss'],
-                 s['loss_scale'], s['prior'], s['gravity'], s['half_space'],
-                 s['max_iterations'], True, s['link_bias_sigma'], s['carry_resolution'],
-                 s['unobservable_variance'], s['up'], s['tilt_sigma'])
+    sol = solve_arrays(layout, s['d'], s['sigma'], s['initial'], s['dof'], s['tilt'],
+                       s['loss'], s['loss_scale'], s['prior'], s['gravity'], s['half_space'],
+                       s['max_iterations'], True, s['link_bias_sigma'], s['carry_resolution'],
+                       s['unobservable_variance'], s['up'], s['tilt_sigma'])
     return [_result(layout, sol, k, s['dof'], s['unobservable_variance'])
             for k in range(len(args))]
 

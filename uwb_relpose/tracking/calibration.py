@@ -12,7 +12,7 @@ import hashlib
 
 import numpy as np
 
-from uwb_relpose.core.layout import Layout, LayoutError
+from uwb_relpose.core.layout import Layout, LayoutError, parameters_from_yaml
 from uwb_relpose.core.model import predict_ranges
 import yaml
 
@@ -142,7 +142,6 @@ def calibration_yaml(layout: Layout, cal: LinkCalibration, comment: str = '') ->
 
 def load_calibration_file(layout: Layout, path) -> LinkCalibration:
     """Read a calibration params file made by `uwb_relpose.tools.calibrate` for this layout."""
-    from uwb_relpose.data.layout_io import parameters_from_yaml
     params = parameters_from_yaml(path)
     if 'link_ids' not in params:
         raise LayoutError(f'{path}: no link_ids parameter, not a calibration file; make one '
