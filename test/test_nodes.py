@@ -221,3 +221,47 @@ def test_prior_in_another_frame_is_rejected_and_counted(ros):
         pub.publish(msg)
     assert ros.spin_until(lambda: est.tracker.prior is not None, 5.0)
     assert est.tracker.rejected_inputs['prior_wrong_frame'] == 1
+
+
+def test_odometry_makes_the_window_and_the_service_saves_the_learnt_calibration(ros, tmp_path):
+    """host/odom and tracked/odom in: fused poses; ~/save_calibration writes a loadable file."""
+    from nav_msgs.msg import Odometry
+    from std_srvs.srv import Trigger
+    from uwb_relpose.tracking.calibration import load_calibration_file
+    out = tmp_path / 'learnt.yaml'
+    est = make_estimator(ros, calibration_output=str(out))
+    feeder = Feeder(ros)
+    odom = {r: feeder.node.create_publisher(Odometry, f'{r}/odom', 10)
+            for r in ('host', 'tracked')}
+    client = feeder.node.create_client(Trigger, '/estimator/save_calibration')
+    wait_connected(ros, feeder, est)
+    assert ros.spin_until(lambda: all(p.get_subscription_count() for p in odom.values())
+                          and client.service_is_ready(), 10.0)
+    t = feeder.now()
+    for k in range(6):
+        stamp = t + 0.1 * k
+        # Both robots at rest at their odometry origins: the relative pose holds still.
+        for pub in odom.values():
+            msg = Odometry()
+            nc.from_seconds(msg.header.stamp, stamp)
+            msg.pose.pose.orientation.w = 1.0
+            pub.publish(msg)
+        # The odometry before the epoch's ranges, whatever the order topics arrive in: the
+        # next epoch is only sent once this one has its pose.
+        assert ros.spin_until(lambda: est.tracker.fusion.odometry['tracked'].newest_stamp()
+                              == nc.to_nanoseconds(msg.header.stamp), 5.0)
+        feeder.send_epoch(stamp=stamp)
+        assert ros.spin_until(lambda: len(feeder.poses) == k + 1, 5.0), k
+    assert est.tracker.stats['fused'] == 5            # the first epoch starts the window
+    assert est.tracker.fusion_state.startswith('window: 6 epochs')
+    for msg in feeder.poses:
+        assert np.allclose(nc.pose_arrays(msg.pose.pose)[0], TRUE_POS, atol=1e-4)
+    future = client.call_async(Trigger.Request())
+    assert ros.spin_until(future.done, 10.0)
+    assert future.result().success, future.result().message
+    learnt = load_calibration_file(LAYOUT, out)
+    # Noise-free ranges: nothing to learn, the biases stay at their prior's zero.
+    assert np.abs(learnt.bias).max() < 1e-3
+    assert ros.spin_until(lambda: any(
+        kv.key == 'fusion' and kv.value.startswith('window') for d in feeder.diags
+        for s in d.status for kv in s.values), 5.0)

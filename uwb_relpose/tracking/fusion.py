@@ -14,10 +14,12 @@ plus what it marginalised), and their difference is twice the log-likelihood rat
 accumulates: a prior, a tilt or a change of relative height seen through the odometry makes it
 grow, and once it exceeds MIRROR_CHI2 (a likelihood ratio of about 90) the losing hypothesis
 is dropped. Until then the pose is flagged ambiguous and its covariance is the two
-hypotheses' mixture about the published pose.
+hypotheses' mixture about the published pose. With one hypothesis left, a pose estimated so
+close to the plane that its covariance does not establish the side is flagged ambiguous too,
+and is solved again from its mirror image (a distinct minimum there reopens the twin).
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 from typing import List, Optional
 
@@ -25,6 +27,7 @@ import numpy as np
 
 from uwb_relpose.core import geometry
 from uwb_relpose.core.priors import make_priors
+from uwb_relpose.core.starts import mirror_pose
 from uwb_relpose.core.stats import chi2_limit
 from uwb_relpose.core.twins import MIRROR_CHI2
 from uwb_relpose.tracking.odometry import OdometryBuffer, OdometryNoise, rotation_from_quaternion
@@ -59,8 +62,14 @@ class Fusion:
         self.noise = OdometryNoise(config.odom_translation_noise, config.odom_rotation_noise,
                                    config.odom_yaw_drift, config.odom_translation_floor)
         self.hypotheses: List[PoseWindow] = []
+        # The window's loss is Huber's (a redescending Cauchy loss would make its LM's cost
+        # non-convex in the biases); 'linear' is the Gaussian likelihood, no knee at all.
+        self.loss_scale = math.inf if config.loss == 'linear' else config.loss_scale
+        self.has_twin = layout.checked_coplanar()
         self.state = 'window: waiting for odometry'
         self.restarts = 0
+        self.reopened = 0             # times the twin was found again near the plane
+        self.merged = 0               # times both hypotheses ran into one minimum
 
     # ------------------------------------------------------------------ inputs
     def add_odometry(self, robot: str, stamp: int, position, orientation_xyzw) -> Optional[str]:
@@ -122,6 +131,17 @@ class Fusion:
             self.state = f'epoch: no odometry of {missing}'
             self.hypotheses = []
             return
+        stale = [r for r in ('host', 'tracked')
+                 if self.odometry[r].pose_at(epoch.stamp) is None]
+        if stale:
+            # A window started here could not take the next epoch either: the odometry
+            # must cover both ends of a step.
+            ages = ', '.join(
+                f'{r} {(epoch.stamp - self.odometry[r].newest_stamp()) * 1e-9:.1f} s'
+                for r in stale)
+            self.state = f'epoch: odometry stale (newest before the epoch: {ages})'
+            self.hypotheses = []
+            return
         used = np.isfinite(result.residuals)
         poses = [(result.position, result.rotation)]
         if result.ambiguous and result.alternatives:
@@ -130,7 +150,7 @@ class Fusion:
         self.hypotheses = []
         for pos, rot in poses:
             win = PoseWindow(self.layout.tags, self.layout.anchors, self.bias_sigma,
-                             c.window_length, c.link_bias_walk, c.loss_scale)
+                             c.window_length, c.link_bias_walk, self.loss_scale)
             win.add(self.factors(epoch, kw, used, None), pos, rot)
             self.hypotheses.append(win)
         self.state = 'window: started' if not had else 'window: started over (odometry ' \
@@ -149,6 +169,13 @@ class Fusion:
             f.host, f.tracked = host, tracked
             win.add(f)
             outs.append(self._solve(win, f))
+        if len(self.hypotheses) == 2 and not self._apart(*self.hypotheses):
+            # Both starts have run into one minimum: there is no second hypothesis left.
+            keep = int(self.hypotheses[1].total_cost() < self.hypotheses[0].total_cost())
+            self.hypotheses, outs = [self.hypotheses[keep]], [outs[keep]]
+            self.merged += 1
+        if len(self.hypotheses) == 1 and self.has_twin:
+            self._reopen_twin(outs)
         # The twin's evidence: total costs (twice the negative log-likelihood, up to a shared
         # constant); the lower one leads, a decisive difference drops the other.
         costs = [w.total_cost() for w in self.hypotheses]
@@ -168,53 +195,128 @@ class Fusion:
             alternatives = [{'position': twin.t[-1].copy(), 'rotation': twin.c[-1].copy(),
                              'cost': costs[1]}]
             cov = _mixture(best, twin, costs, cov)
+        elif self.has_twin:
+            alternatives = self._mirror_in_reach(best, cov)
         residuals = best.newest_residuals()
         for win in self.hypotheses:
             if len(win) > c.window_length:
                 win.marginalize_oldest()
-        self.state = f'window: {len(best)} epochs' + (', twin open' if alternatives else '')
+        self.state = f'window: {len(best)} epochs' + (', twin open' if len(
+            self.hypotheses) > 1 else ', near the mirror plane' if alternatives else '')
         integrity, gated = outs[0]
         return FusedEpoch(best.t[-1].copy(), best.c[-1].copy(), cov, residuals, costs[0],
                           best.iterations, bool(alternatives), alternatives, integrity, gated)
+
+    def _side_evidence(self, win: PoseWindow, cov: np.ndarray) -> float:
+        """
+        Return (h / sigma_h)^2 of the newest position's height h above the anchors' plane.
+
+        Below MIRROR_CHI2 the published position does not establish which side of the plane
+        the robot is on, at the level that rules a twin out.
+        """
+        normal, centroid = self.layout.anchor_plane()
+        h = float(normal @ (win.t[-1] - centroid))
+        var = float(normal @ cov[:3, :3] @ normal)
+        return h * h / var if var > 0.0 else math.inf
+
+    @staticmethod
+    def _apart(a: PoseWindow, b: PoseWindow, cov: Optional[np.ndarray] = None) -> bool:
+        """Return whether two hypotheses' newest poses are distinct: over 1 sigma apart."""
+        cov = a.newest_covariance() if cov is None else cov
+        off = np.concatenate([b.t[-1] - a.t[-1], geometry.so3_log(b.c[-1] @ a.c[-1].T)])
+        try:
+            return float(off @ np.linalg.solve(cov, off)) > 1.0
+        except np.linalg.LinAlgError:
+            return False
+
+    def _reopen_twin(self, outs: list) -> None:
+        """
+        Look for the twin again while the one hypothesis left is near the anchors' plane.
+
+        Near the plane a track and its mirror image nearly coincide, so the estimate may cross
+        to the other side, or the truth may, and the twin ruled out long ago is a question
+        again. The newest pose is solved once more from its mirror image; a minimum distinct
+        from the first (more than 1 sigma apart) and within MIRROR_CHI2 of its total cost
+        becomes the second hypothesis. The search runs while the pose's height above the
+        plane is within 2 sqrt(MIRROR_CHI2) of its sigma (twice the height that flags it):
+        farther out the twin cannot have come within reach since the last epoch, and the
+        extra solve is saved.
+        """
+        best = self.hypotheses[0]
+        cov = best.newest_covariance()
+        if self._side_evidence(best, cov) >= 4.0 * MIRROR_CHI2:
+            return
+        pos, rot = mirror_pose(self.layout, best.t[-1], best.c[-1])
+        alt = best.copy()
+        f = replace(alt.epochs[-1])
+        alt.epochs[-1] = f
+        alt.t[-1], alt.c[-1] = pos[0], rot[0]
+        out = self._solve(alt, f)
+        if self._apart(best, alt, cov) and alt.total_cost() - best.total_cost() <= MIRROR_CHI2:
+            self.hypotheses.append(alt)
+            outs.append(out)
+            self.reopened += 1
+
+    def _mirror_in_reach(self, best: PoseWindow, cov: np.ndarray) -> list:
+        """
+        Return the newest pose's mirror image as an alternative when its covariance reaches it.
+
+        Once one hypothesis is left, the mirrored track is ruled out; but a pose estimated
+        close to the anchors' plane may still sit on the wrong side of it. Where its height
+        above the plane is within sqrt(MIRROR_CHI2) of its own sigma, the published
+        covariance does not establish the side, and the pose is flagged ambiguous.
+        """
+        if self._side_evidence(best, cov) >= MIRROR_CHI2:
+            return []
+        pos, rot = mirror_pose(self.layout, best.t[-1], best.c[-1])
+        return [{'position': pos[0], 'rotation': rot[0], 'cost': math.nan}]
 
     def _solve(self, win: PoseWindow, f: EpochFactors):
         """
         Solve a hypothesis with its new epoch; gate and check that epoch (RAIM).
 
-        Ranges beyond gate_sigma in the window's fit are dropped; the epoch's squared
-        residuals are then tested against the chi-square quantile of its spare ranges at
-        integrity_false_alarm, and a failure excludes the worst range once. Returns
-        (integrity, gated ranges).
+        Ranges beyond gate_sigma in the window's fit are dropped one at a time, the worst
+        first, re-solving after each (as the epoch fit's gate: one gross range must not make
+        good ones look bad and go with it). The epoch's squared residuals are then tested
+        against the chi-square quantile of its spare ranges at integrity_false_alarm, and a
+        failure excludes the worst range once. Returns (integrity, gated ranges).
         """
         c = self.config
+        need = 6 + c.min_redundancy
         win.solve()
         gated = []
+        while int(np.count_nonzero(f.sw)) > need:
+            z = np.abs(win.newest_residuals()) * f.sw
+            z = np.where(np.isfinite(z), z, -1.0)
+            i, j = np.unravel_index(int(np.argmax(z)), z.shape)
+            if not z[i, j] > c.gate_sigma:
+                break
+            gated.append((int(i), int(j)))
+            self._drop(f, i, j)
+            win.solve()
+        spare = int(np.count_nonzero(f.sw)) - 6
+        if spare < 1:
+            return 'unchecked', gated
         for excluded in range(2):
-            r = win.newest_residuals()
-            z = np.abs(r) * f.sw
-            bad = np.isfinite(z) & (z > c.gate_sigma) if excluded == 0 else \
-                np.zeros(z.shape, bool)
-            if bad.any():
-                gated = [tuple(ij) for ij in np.argwhere(bad)]
-                f.sw = np.where(bad, 0.0, f.sw)
-                f.d0 = np.where(bad, 0.0, f.d0)
-                win.solve()
-                r = win.newest_residuals()
-                z = np.abs(r) * f.sw
-            spare = int(np.count_nonzero(f.sw)) - 6
-            if spare < 1:
-                return 'unchecked', gated
+            z = np.abs(win.newest_residuals()) * f.sw
             z2 = np.where(np.isfinite(z), z * z, 0.0)
-            if float(z2.sum()) <= chi2_limit(c.integrity_false_alarm, spare):
+            if float(z2.sum()) <= chi2_limit(c.integrity_false_alarm, spare - excluded):
                 return ('ok' if excluded == 0 else 'excluded'), gated
-            if excluded:
-                return 'failed', gated
+            if excluded or spare < 2:
+                break
             i, j = np.unravel_index(int(np.argmax(z2)), z2.shape)
             gated.append((int(i), int(j)))
-            f.sw = f.sw.copy()
-            f.sw[i, j] = 0.0
+            self._drop(f, i, j)
             win.solve()
         return 'failed', gated
+
+    @staticmethod
+    def _drop(f: EpochFactors, i: int, j: int) -> None:
+        """Take range (i, j) out of an epoch's factors (new arrays: hypotheses share none)."""
+        f.sw = f.sw.copy()
+        f.d0 = f.d0.copy()
+        f.sw[i, j] = 0.0
+        f.d0[i, j] = 0.0
 
     def drop_newest(self) -> None:
         """Take the newest epoch back out of every hypothesis (it failed the integrity test)."""

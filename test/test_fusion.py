@@ -1,0 +1,255 @@
+"""
+Fusion over time through the Tracker: odometry in, the window's poses, the twin, the biases.
+
+Sessions are simulated: two robots with flat hexagons of six radios (the arrays whose single
+epoch is weakest), both driving, with odometry from the package's simulator.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from uwb_relpose import Layout
+from uwb_relpose.core import geometry
+from uwb_relpose.core.model import predict_ranges
+from uwb_relpose.data.sim import noisy_odometry, OdometryConfig
+from uwb_relpose.tools.evaluate import on_wrong_twin
+from uwb_relpose.tracking.batch import solve_trackers
+from uwb_relpose.tracking.calibration import calibration_yaml, load_calibration_file
+from uwb_relpose.tracking.odometry import OdometryBuffer
+from uwb_relpose.tracking.tracker import Tracker, TrackerConfig
+
+S = 10**9
+SIGMA = 0.05
+ODOMETRY = OdometryConfig(translation_noise=0.02, rotation_noise=0.0035)
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def hexagon_layout() -> Layout:
+    """Return both robots' flat hexagons (0.32 m radius): 36 links."""
+    ang = np.arange(6) * np.pi / 3
+    h = np.stack([0.32 * np.cos(ang), 0.32 * np.sin(ang), 0 * ang], -1)
+    return Layout([f't{i}' for i in range(6)], h, [f'a{i}' for i in range(6)], h)
+
+
+LAYOUT = hexagon_layout()
+
+
+def session(k: int, seed: int, height=lambda t: 1.0 + 0 * t):
+    """Return a session: relative poses, both robots' odometry, 1 s apart."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(k, dtype=float)
+    az = rng.uniform(0, 2 * np.pi) + 0.3 * np.sin(t / 15.0)
+    dist = 6.0 + 2.0 * np.sin(t / 23.0)
+    pos = np.stack([dist * np.cos(az), dist * np.sin(az), height(t)], -1)
+    rot = geometry.so3_exp(np.stack([0 * t, 0 * t, rng.uniform(0, 6) + 0.1 * t], -1))
+    yaw = np.cumsum(rng.normal(0.0, 0.2, k))
+    h_pos = np.cumsum(np.stack([0.5 * np.cos(yaw), 0.5 * np.sin(yaw), 0 * yaw], -1), 0)
+    h_rot = geometry.so3_exp(np.stack([0 * yaw, 0 * yaw, yaw], -1))
+    odom = {'host': noisy_odometry(t, h_pos, h_rot, ODOMETRY, rng),
+            'tracked': noisy_odometry(t, h_pos + np.einsum('kij,kj->ki', h_rot, pos),
+                                      h_rot @ rot, ODOMETRY, rng)}
+    return pos, rot, odom, rng
+
+
+def run(tracker: Tracker, pos, rot, odom, rng, bias=0.0, gravity=True, altitude=True,
+        odom_until=math.inf):
+    """Feed a session epoch by epoch; return the published outputs (None where none)."""
+    outs = []
+    for k in range(len(pos)):
+        stamp = (k + 1) * S
+        if gravity:
+            tracker.add_gravity('host', UP, stamp)
+            tracker.add_gravity('tracked', rot[k].T @ UP, stamp)
+        if altitude:
+            tracker.add_prior([0.0, 0.0, pos[k, 2] + rng.normal() * 0.04], np.eye(3),
+                              np.diag([1e12, 1e12, 0.04 ** 2, 1e12, 1e12, 1e12]), stamp)
+        if k < odom_until:
+            for robot, (p, r) in odom.items():
+                tracker.add_odometry(robot, stamp, p[k], geometry.rotation_to_quaternion(r[k]))
+        d = predict_ranges(LAYOUT.tags, LAYOUT.anchors, pos[k], rot[k]) + bias + \
+            rng.normal(0.0, SIGMA, (LAYOUT.m, LAYOUT.n))
+        for i, tag in enumerate(LAYOUT.tag_ids):
+            for j, anc in enumerate(LAYOUT.anchor_ids):
+                tracker.add_range(f'{tag}:{anc}', float(d[i, j]), 0.0, 0.0, 100.0, stamp, None)
+        out = tracker.solve()
+        outs.append(out if out.publish else None)
+    return outs
+
+
+def config(**kw) -> TrackerConfig:
+    """Return the config of these sessions: white noise, unbiased links unless told."""
+    kw.setdefault('link_bias_sigma', 0.0)
+    return TrackerConfig(range_sigma=SIGMA, range_correlation_time=0.0, **kw)
+
+
+def errors(outs, pos, rot, skip: int = 5):
+    """Return the published poses' position error in metres and NEES, after `skip` epochs."""
+    err, nees = [], []
+    for k, o in enumerate(outs):
+        if o is None or k < skip:
+            continue
+        e = np.concatenate([o.result.position - pos[k],
+                            geometry.so3_log(o.result.rotation @ rot[k].T)])
+        err.append(np.linalg.norm(e[:3]))
+        nees.append(float(e @ np.linalg.solve(o.result.covariance, e)))
+    return np.array(err), np.array(nees)
+
+
+def test_the_window_is_more_accurate_than_the_epoch_and_honest_both_sides():
+    """Window vs epoch on the same sessions: smaller errors, NEES shaped like chi-square(6)."""
+    err = {'epoch': [], 'window': []}
+    nees = []
+    for seed in range(3):
+        pos, rot, odom, _ = session(80, seed)
+        for fusion in err:
+            outs = run(Tracker(LAYOUT, config(fusion=fusion)), pos, rot, odom,
+                       np.random.default_rng(seed + 10))
+            assert sum(o is not None for o in outs) == 80, fusion
+            e, n = errors(outs, pos, rot)
+            err[fusion].extend(e)
+            if fusion == 'window':
+                nees.extend(n)
+    rms = {f: float(np.sqrt(np.mean(np.square(e)))) for f, e in err.items()}
+    # The window averages ~10 epochs tied by odometry: measured 0.4x; 0.7x leaves room for
+    # the seeds' spread without letting a window no better than an epoch pass.
+    assert rms['window'] < 0.7 * rms['epoch'], rms
+    nees = np.array(nees)
+    inside = float(np.mean(nees <= chi2.ppf(0.95, 6)))
+    ratio = float(np.median(nees) / chi2.median(6))
+    # 225 poses, correlated over a window (~10 epochs): ~25 independent looks. The bands
+    # are the issue's two-sided targets, widened by 2 binomial standard errors of 25 looks
+    # on the share (0.04 each side) so that a calibrated window passes with 95% confidence.
+    assert 0.86 <= inside <= 1.0, inside
+    assert 0.5 <= ratio <= 1.5, ratio
+
+
+def test_stale_odometry_falls_back_to_epochs_and_says_so():
+    """Odometry stopping: every epoch still published, solved alone, the state says why."""
+    pos, rot, odom, rng = session(30, 3)
+    tr = Tracker(LAYOUT, config())
+    outs = run(tr, pos, rot, odom, rng, odom_until=15)
+    assert all(o is not None for o in outs)
+    fused = tr.stats['fused']
+    # Epoch 1 starts the window, 2..15 are fused; 16.. have no odometry after them.
+    assert fused == 14, fused
+    assert tr.fusion_state.startswith('epoch: odometry stale'), tr.fusion_state
+    assert 'host' in tr.fusion_state and 'tracked' in tr.fusion_state
+
+
+def test_without_any_odometry_the_tracker_runs_per_epoch_and_says_so():
+    """No odometry at all: the epoch estimator, named in the state."""
+    pos, rot, odom, rng = session(5, 4)
+    tr = Tracker(LAYOUT, config())
+    run(tr, pos, rot, {}, rng)
+    assert tr.stats['fused'] == 0 and tr.stats['published'] == 5
+    assert tr.fusion_state == 'epoch: no odometry of host and tracked'
+
+
+def test_a_change_of_relative_height_seen_through_odometry_settles_the_twin():
+    """Flat arrays, ranges and gravity only: the twin stays open until the height changes."""
+    flat = session(40, 5, height=lambda t: 1.0 + 0 * t)
+    climb = session(40, 5, height=lambda t: 1.0 + 1.5 * np.clip((t - 10) / 20, 0, 1))
+    verdict = {}
+    for name, (pos, rot, odom, rng) in {'flat': flat, 'climb': climb}.items():
+        tr = Tracker(LAYOUT, config())
+        outs = run(tr, pos, rot, odom, rng, altitude=False)
+        est = np.array([o.result.position for o in outs])
+        wrong = on_wrong_twin(LAYOUT, est, pos, rot)
+        flagged = np.array([o.result.ambiguous for o in outs])
+        assert not np.any(wrong & ~flagged), name         # never the wrong twin unflagged
+        verdict[name] = flagged
+    # Level robots driving at one relative height: the mirrored track fits the ranges and
+    # the odometry alike, so the twin stays open.
+    assert verdict['flat'][-10:].all()
+    # Climbing 1.5 m (the mirror image would have to descend): settled, and on the truth.
+    assert not verdict['climb'][-10:].any()
+
+
+def test_the_learnt_link_biases_match_the_truth_and_round_trip_as_a_calibration(tmp_path):
+    """Biased links, a moving pair: the window learns each link's bias online, honestly."""
+    pos, rot, odom, rng = session(120, 6)
+    bias = np.random.default_rng(7).normal(0.0, 0.1, (LAYOUT.m, LAYOUT.n))
+    tr = Tracker(LAYOUT, config(link_bias_sigma=0.15, link_bias_walk=0.0))
+    run(tr, pos, rot, odom, rng, bias=bias)
+    cal = tr.learned_calibration()
+    err = cal.bias - bias
+    stderr = np.asarray(cal.bias_stderr)
+    # The links' differences are seen by every epoch's geometry: measured 0.005 m RMS
+    # against the 0.1 m spread of the biases; 0.01 fails a window that did not learn them.
+    assert np.sqrt(np.mean((err - err.mean()) ** 2)) < 0.01
+    # Their common part trades against the distance and is seen only through the pair's
+    # turning: it is as uncertain as the window says. The mean's std is at most the mean of
+    # the links' stds (Cauchy-Schwarz), so 3 of those bound it at 3 sigma or more.
+    assert abs(err.mean()) < 3.0 * stderr.mean(), (err.mean(), stderr.mean())
+    assert np.all((stderr > 0.0) & (stderr < 0.15 / 3))     # learnt: well below the prior
+    path = tmp_path / 'cal.yaml'
+    path.write_text(calibration_yaml(LAYOUT, cal, 'learnt online'))
+    back = load_calibration_file(LAYOUT, path)
+    # The file keeps micrometres.
+    assert np.allclose(back.bias, cal.bias, atol=1e-6)
+    assert np.allclose(back.bias_stderr, cal.bias_stderr, atol=1e-6)
+
+
+def test_a_batch_of_window_trackers_gives_what_each_tracker_gives_alone():
+    """solve_trackers with window trackers: the same poses as each tracker's own solve."""
+    sessions = [session(12, 20 + r) for r in range(3)]
+    outs = {}
+    for mode in ('alone', 'batch'):
+        trackers = [Tracker(LAYOUT, config()) for _ in sessions]
+        outs[mode] = []
+        for k in range(12):
+            stamp = (k + 1) * S
+            for tr, (pos, rot, odom, _) in zip(trackers, sessions):
+                for robot, (p, r) in odom.items():
+                    tr.add_odometry(robot, stamp, p[k], geometry.rotation_to_quaternion(r[k]))
+                d = predict_ranges(LAYOUT.tags, LAYOUT.anchors, pos[k], rot[k])
+                for i, tag in enumerate(LAYOUT.tag_ids):
+                    for j, anc in enumerate(LAYOUT.anchor_ids):
+                        tr.add_range(f'{tag}:{anc}', float(d[i, j]), 0.0, 0.0, 100.0, stamp,
+                                     None)
+            tick = [tr.solve() for tr in trackers] if mode == 'alone' else \
+                solve_trackers([(tr, None) for tr in trackers])
+            outs[mode].append(tick)
+        assert all(tr.stats['fused'] == 11 for tr in trackers), mode
+    for a_tick, b_tick in zip(outs['alone'], outs['batch']):
+        for a, b in zip(a_tick, b_tick):
+            assert a.publish and b.publish
+            assert np.array_equal(a.result.position, b.result.position)
+            assert np.array_equal(a.result.covariance, b.result.covariance)
+
+
+@pytest.mark.parametrize('position, orientation, reason', [
+    ([np.nan, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0], 'odom_nan'),
+    ([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], 'odom_bad_orientation'),
+    ([0.0, 0.0, 0.0], [np.inf, 0.0, 0.0, 1.0], 'odom_bad_orientation'),
+    ([0.0, 0.0, 1e308 * 10], [0.0, 0.0, 0.0, 1.0], 'odom_nan'),
+])
+def test_a_bad_odometry_message_is_rejected_counted_and_changes_nothing(
+        position, orientation, reason):
+    """NaN, zero or infinite quaternions: rejected with a reason, the buffer unchanged."""
+    tr = Tracker(LAYOUT, config())
+    assert tr.add_odometry('host', S, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]) is None
+    buf = tr.fusion.odometry['host']
+    assert tr.add_odometry('host', 2 * S, position, orientation) == reason
+    assert tr.rejected_inputs[reason] == 1 and len(buf) == 1
+    assert tr.add_odometry('host', 0, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]) == \
+        'odom_unset_stamp'
+    assert tr.add_odometry('elsewhere', S, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]) == \
+        'odom_unknown_robot'
+
+
+def test_odometry_is_interpolated_between_samples_and_extrapolated_up_to_the_timeout():
+    """A constant turn and speed: interpolated and extrapolated poses are exact."""
+    buf = OdometryBuffer(timeout=0.5)
+    for k in range(5):
+        yaw = 0.1 * k
+        buf.add(k * S, [0.5 * k, 0.0, 0.0], geometry.so3_exp(np.array([0.0, 0.0, yaw])))
+    for when in (1.25, 3.5, 4.0, 4.4):
+        p, r = buf.pose_at(int(when * S))
+        assert np.allclose(p, [0.5 * when, 0.0, 0.0], atol=1e-12)
+        assert np.allclose(r, geometry.so3_exp(np.array([0.0, 0.0, 0.1 * when])), atol=1e-12)
+    assert buf.pose_at(int(4.6 * S)) is None and buf.pose_at(-1) is None
+    assert buf.add(3 * S, [0.0, 0.0, 0.0], np.eye(3)) == 'odom_stamp_backwards'
