@@ -19,6 +19,9 @@ Layouts: `paper` (4 anchors x 3 tags: 12 ranges per epoch) and `hexagon` (the fl
 hexagon of radius 0.32 m of a public data set: 36 ranges). With --robots N the N robots are
 tracked by one estimator node (the multi-robot layout); --compare also runs N single-robot
 nodes (one per robot, each in its own namespace) on the same feed and prints both CPU figures.
+--odometry adds both robots' odometry, so the estimators run the window over time:
+
+    python benchmark/bench_estimator_node.py --layout hexagon --rate 10 --robots 3 --odometry
 """
 
 import argparse
@@ -39,6 +42,7 @@ os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 50))
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402, I100
 from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
 import rclpy  # noqa: E402
 from sensor_msgs.msg import Range  # noqa: E402
 
@@ -132,6 +136,15 @@ def run(args, install: Path, fleet: bool) -> dict:
     else:
         pubs = {name: node.create_publisher(Range, f'{name}/uwb/ranges', qos)
                 for name in names}
+    odom_pubs = {}                  # (name, 'host' | 'tracked') -> publisher
+    if args.odometry:
+        for name in names:
+            host = 'host/odom' if one_topic else f'{name}/host/odom'
+            odom_pubs[(name, 'host')] = node.create_publisher(Odometry, host, 10)
+            odom_pubs[(name, 'tracked')] = node.create_publisher(Odometry,
+                                                                 f'{name}/tracked/odom', 10)
+    odom_msg = Odometry()
+    first = {}                      # name -> the relative pose at the first epoch
     sent_at, latencies, received = {}, [], {name: 0 for name in names}
     first_pose = []
 
@@ -173,10 +186,11 @@ def run(args, install: Path, fleet: bool) -> dict:
     figures = {}
     try:
         deadline = time.monotonic() + 20.0
+        every = list(pubs.values()) + list(odom_pubs.values())
         while time.monotonic() < deadline and not all(
-                p.get_subscription_count() > 0 for p in pubs.values()):
+                p.get_subscription_count() > 0 for p in every):
             ex.spin_once(timeout_sec=0.05)
-        if not all(p.get_subscription_count() > 0 for p in pubs.values()):
+        if not all(p.get_subscription_count() > 0 for p in every):
             raise RuntimeError('the estimator(s) did not subscribe within 20 s')
         t_ready = time.perf_counter() - t_start
         period = 1.0 / args.rate
@@ -195,6 +209,19 @@ def run(args, install: Path, fleet: bool) -> dict:
                 ang = 0.1 * k * period + 2.0 * np.pi * n / args.robots
                 pos = np.array([radius * np.cos(ang), radius * np.sin(ang), 1.0])
                 rot = geometry.so3_exp(np.array([0.0, 0.0, ang + 1.5]))
+                if args.odometry:
+                    # The host stands at its odometry origin, the tracked robot's odometry
+                    # is its motion since the first epoch: exactly the relative motion.
+                    p0, r0 = first.setdefault(name, (pos, rot))
+                    for robot, (p, r) in (('host', (np.zeros(3), np.eye(3))),
+                                          ('tracked', (r0.T @ (pos - p0), r0.T @ rot))):
+                        nc.from_nanoseconds(odom_msg.header.stamp, stamp)
+                        q = geometry.rotation_to_quaternion(r)
+                        o = odom_msg.pose.pose
+                        o.position.x, o.position.y, o.position.z = (float(v) for v in p)
+                        (o.orientation.x, o.orientation.y, o.orientation.z,
+                         o.orientation.w) = (float(v) for v in q)
+                        odom_pubs[(name, robot)].publish(odom_msg)
                 d = predict_ranges(lay.tags, lay.anchors, pos, rot).ravel()
                 d = np.abs(d + rng.normal(size=d.shape) * 0.05)
                 for m, v in zip(msgs[name], d):
@@ -231,6 +258,8 @@ def run(args, install: Path, fleet: bool) -> dict:
                    'ranges_accepted': accepted, 'skipped': skipped,
                    'latency_ms': np.array(latencies) * 1e3, 'in_node_p99': in_node,
                    'processes': len(procs), 'ready_s': t_ready,
+                   'fused': sum(int(v.get('fused', 0)) for v in robot_status),
+                   'fusion': sorted({v.get('fusion', '?') for v in robot_status}),
                    'first_pose_s': first_pose[0] if first_pose else float('nan')}
     finally:
         node.destroy_node()
@@ -262,6 +291,7 @@ def report(label: str, f: dict, args) -> None:
               'published, /diagnostics; worst node)')
     print(f'  estimator CPU  : {100.0 * f["cpu"] / f["wall"]:.1f} % of one core (all '
           'estimator processes)')
+    print(f'  fusion         : {", ".join(f["fusion"])}; {f["fused"]} poses from the window')
     print(f'  start-up       : subscribed {f["ready_s"]:.2f} s, first pose '
           f'{f["first_pose_s"]:.2f} s after the process was started (target: first pose '
           'within 3 s on a warm cache)')
@@ -273,6 +303,9 @@ def main() -> int:
     ap.add_argument('--seconds', type=float, default=20.0)
     ap.add_argument('--rate', type=float, default=100.0, help='epochs/s per robot')
     ap.add_argument('--layout', choices=sorted(LAYOUTS), default='paper')
+    ap.add_argument('--odometry', action='store_true', help="also publish both robots' "
+                    'odometry before each epoch: the estimators then run their window '
+                    '(fusion: window, the default) instead of solving every epoch alone')
     ap.add_argument('--robots', type=int, default=1)
     ap.add_argument('--compare', action='store_true', help='also run one single-robot node '
                     'per robot and compare the CPU')

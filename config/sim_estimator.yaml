@@ -8,3 +8,5 @@
     link_bias_sigma: 0.0
     # The simulated range noise is independent from epoch to epoch (no multipath memory).
     range_correlation_time: 0.0
+    # The simulated links stay unbiased: no bias random walk for the window to follow.
+    link_bias_walk: 0.0

@@ -327,6 +327,15 @@ def test_the_sim_bag_tool_writes_mcap_with_exact_stamps_and_refuses_bad_params(
     code, out, err = run_cli(capsys, sim_bag, '--layout', LAYOUT_FILE, '--params',
                              sim_params(tmp_path, schedule='zigzag'), '--out', tmp_path / 'z')
     assert code == 2 and 'schedule' in err and not (tmp_path / 'z').exists()
+    # --params repeats; a later file overrides an earlier one, key by key.
+    first = sim_params(tmp_path, schedule='burst', rate=5.0).rename(tmp_path / 'first.yaml')
+    second = tmp_path / 'second.yaml'
+    second.write_text('/**/sim_ranges:\n  ros__parameters:\n    rate: 2.0\n')
+    code, out, err = run_cli(capsys, sim_bag, '--layout', LAYOUT_FILE, '--params', first,
+                             '--params', second, '--duration', '2', '--out', tmp_path / 'two')
+    assert code == 0, err
+    s = bag.read_bag(tmp_path / 'two')
+    assert len(s.truth) == 4 and len(np.unique(s.ranges.stamp_ns)) == 4   # burst at 2 Hz
 
 
 def test_gravity_rows_become_the_imu_messages_replay_publishes(tmp_path):

@@ -22,6 +22,7 @@ OVERRIDES = {
     ('sim_estimator.yaml', 'link_bias_sigma'): 'the simulator links are unbiased (sim_ranges '
                                                'link_bias_sigma 0); 0.12 is for a real radio',
     ('sim_estimator.yaml', 'range_correlation_time'): 'simulated range noise is white',
+    ('sim_estimator.yaml', 'link_bias_walk'): 'simulated links have no bias to drift',
     ('sim_ranges.yaml', 'motion'): 'the demo shows a helix (altitude changes too)',
 }
 NODE_FILES = {'estimator.yaml': 'estimator', 'sim_estimator.yaml': 'estimator',
@@ -84,7 +85,8 @@ def test_config_file_values_are_the_declared_defaults_or_listed_overrides(name, 
                                       f'{default!r}; change one, or list it in OVERRIDES')
 
 
-def test_consistency_override_file_sets_only_sim_ranges_parameters(tables):
+@pytest.mark.parametrize('name', ['sim_ranges_consistency.yaml', 'sim_ranges_odometry.yaml'])
+def test_demo_override_files_set_only_sim_ranges_parameters(tables, name):
     declared = {r['name'] for r in tables['sim_ranges']}
-    params = parameters_from_yaml(ROOT / 'config' / 'sim_ranges_consistency.yaml')
+    params = parameters_from_yaml(ROOT / 'config' / name)
     assert set(params) <= declared

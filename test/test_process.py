@@ -42,6 +42,7 @@ def install(tmp_path_factory):
     for f in ('package.xml', 'config/layout.yaml', 'config/sim_ranges.yaml',
               'config/estimator.yaml', 'config/sim_estimator.yaml', 'launch/demo_launch.py',
               'config/multi_robot.yaml', 'config/sim_ranges_consistency.yaml',
+              'config/sim_ranges_odometry.yaml',
               'config/uwb_relpose.rviz', 'launch/multi_robot_launch.py'):
         assert (prefix / 'uwb_relpose/share/uwb_relpose' / f).exists(), f
     # As tools/env.sh does after a build: compile the fresh install's kernels into their caches
@@ -172,12 +173,13 @@ def test_installed_executable_exits_with_one_line_on_a_bad_layout(install, tmp_p
         assert len(lines) == 1 and 'tag_positions' in lines[0] and 'multiple of 3' in lines[0]
 
 
-def test_demo_tool_runs_and_prints_errors_beside_the_crlb():
+@pytest.mark.parametrize('options', [[], ['--odometry']], ids=['epoch', 'odometry'])
+def test_demo_tool_runs_and_prints_errors_beside_the_crlb(options):
     env = dict(os.environ, UWB_RELPOSE_SKIP_BUILD='1', ROS_DOMAIN_ID=str(DOMAIN_ID + 3))
     if not (ROOT / 'install/setup.bash').exists():
         pytest.skip('tools/demo.sh needs the in-tree build made by tools/env.sh')
     t0 = time.monotonic()
-    out = subprocess.run(['bash', str(ROOT / 'tools/demo.sh'), '4'], env=env,
+    out = subprocess.run(['bash', str(ROOT / 'tools/demo.sh'), *options, '4'], env=env,
                          capture_output=True, text=True, timeout=90)
     assert out.returncode == 0, out.stdout + out.stderr
     assert 'crlb_pos[m]' in out.stdout and 'summary:' in out.stdout

@@ -612,6 +612,7 @@ def _print_summary(ev: Evaluation, inp: Inputs, stats: dict, mode: str) -> None:
     if tr.stats['gravity_stale']:
         print(f'epochs with stale gravity: {tr.stats["gravity_stale"]}')
     print(f'skipped epochs: {counts_text(tr.skips)}')
+    print(f'fusion: {tr.fusion_state} at the end; {tr.stats["fused"]} poses from the window')
     print(f'bad rows skipped: {inp.skipped() or "none"}')
 
 

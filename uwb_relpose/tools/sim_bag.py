@@ -190,8 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog=PROG, description='Simulate a session (as the sim_ranges node) '
                       'straight into a rosbag2 for evaluate and calibrate --bag.')
     p.add_argument('--layout', required=True, metavar='LAYOUT.yaml', help='layout params file')
-    p.add_argument('--params', metavar='SIM.yaml',
-                   help='sim_ranges params file (as config/sim_ranges.yaml); default: defaults')
+    p.add_argument('--params', metavar='SIM.yaml', action='append', default=[],
+                   help='sim_ranges params file (as config/sim_ranges.yaml; repeatable, later '
+                   'files override earlier ones); default: defaults')
     p.add_argument('--duration', type=positive, default=60.0, metavar='S',
                    help='seconds of session (default 60)')
     p.add_argument('--start', type=finite, default=100.0, metavar='S',
@@ -207,7 +208,9 @@ def run(args) -> int:
     from uwb_relpose.data import bag as bagio
     bagio.require_rosbags()                # the one-line install hint before any work
     layout = load_layout(args.layout)
-    params = parameters_from_yaml(args.params) if args.params else {}
+    params = {}
+    for path in args.params:
+        params.update(parameters_from_yaml(path))
     if args.start < 0:
         raise UsageError('--start: ROS stamps cannot be negative')
     if args.csv_dir and not Path(args.csv_dir).is_dir():
@@ -215,7 +218,7 @@ def run(args) -> int:
     try:
         session = simulate(layout, params, args.duration, int(round(args.start * _NS)))
     except (ValueError, TypeError) as exc:
-        raise UsageError(f'--params {args.params}: {exc}') from None
+        raise UsageError(f'--params {" ".join(args.params)}: {exc}') from None
     ranges, truth, imu, odometry = session.ranges, session.truth, session.imu, session.odometry
     for name in session.unknown:
         if name not in ('tag_ids', 'tag_positions', 'anchor_ids', 'anchor_positions'):
