@@ -237,9 +237,8 @@ def test_odometry_makes_the_window_and_the_service_saves_the_learnt_calibration(
     wait_connected(ros, feeder, est)
     assert ros.spin_until(lambda: all(p.get_subscription_count() for p in odom.values())
                           and client.service_is_ready(), 10.0)
-    t = feeder.now()
     for k in range(6):
-        stamp = t + 0.1 * k
+        stamp = feeder.now()        # the node's clock: never ahead of it (max_future)
         # Both robots at rest at their odometry origins: the relative pose holds still.
         for pub in odom.values():
             msg = Odometry()
