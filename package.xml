@@ -2,7 +2,7 @@
 <?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
 <package format="3">
   <name>uwb_relpose</name>
-  <version>0.1.0</version>
+  <version>0.2.0</version>
   <description>
     Relative 6-DOF pose of two robots from UWB tag-anchor ranges, without GNSS or fixed anchors:
     nonlinear least squares (Levenberg-Marquardt on SE(3)) with the Cramer-Rao lower bound as
