@@ -245,3 +245,14 @@ def test_take_matches_the_numpy_form(buf, fresh_only):
         assert not buf._fresh.any()
         kinds.add((ep.used > 0, ep.stale > 0))
     assert {(True, True), (False, True)} <= kinds                    # not idle
+
+
+def test_votes_for_two_different_timelines_do_not_reset_the_clock(buf):
+    """Half the pairs 5 s back and half 60 s back: no one timeline has a majority."""
+    fill(buf, 100.0)
+    pairs = [f'{t}:{a}' for t in buf.layout.tag_ids for a in buf.layout.anchor_ids]
+    for k, pair in enumerate(pairs):
+        back = 5.0 if k % 2 else 60.0
+        assert buf.add(pair, 10.0, 0.0, 0.0, 100.0, int((100.0 - back) * S), None) == \
+            'stamp_jump'
+    assert buf.clock_resets == 0 and buf.take(fresh_only=False).used == 12

@@ -349,3 +349,29 @@ def test_a_timer_tick_within_a_cycle_publishes_only_covered_poses(paper_layout, 
     if out.publish:
         n = nees(out.result, *at(out.stamp))
         assert n <= NEES_3SIGMA, (tick, n, tr.last_integrity)
+
+
+def test_a_prior_50_m_off_is_left_out_and_counted_the_epoch_still_published(paper_layout):
+    """Fault: a pose prior 50 m from the truth. Must hold: the pose from the ranges, counted."""
+    tr = Tracker(paper_layout)
+    pos, rot = truth(0)
+    assert tr.add_prior(pos + [50.0, 0.0, 0.0], rot, np.eye(6) * 0.01, T0) is None
+    d = predict_ranges(paper_layout.tags, paper_layout.anchors, pos, rot)
+    for i, j, frame in pairs(paper_layout):
+        tr.add_range(frame, float(d[i, j]), 0.0, 0.0, 100.0, T0, T0)
+    out = tr.solve()
+    assert out.publish and tr.rejected_inputs['prior_inconsistent'] == 1
+    assert np.abs(out.result.position - pos).max() < EXACT
+    assert sum(tr.skips.values()) == 0 and 'prior' not in tr.last_priors
+
+
+@pytest.mark.parametrize('cov, reason', [(np.eye(6) * 1e-300, 'prior_bad_covariance'),
+                                         (np.eye(6) * 1e-14, 'prior_bad_covariance')])
+def test_a_prior_claiming_sub_micrometre_certainty_is_refused(cov, reason):
+    """Fault: a covariance scaled by 1e-300. Must hold: refused, the stored prior kept."""
+    tr = Tracker(Layout.regular(2.5, 2.5))
+    assert tr.add_prior(np.zeros(3), np.eye(3), np.eye(6), T0) is None
+    kept = tr.prior
+    assert tr.add_prior(np.zeros(3), np.eye(3), cov, T0) == reason
+    assert tr.add_prior([1e30, 0.0, 0.0], np.eye(3), np.eye(6), T0) == 'prior_out_of_range'
+    assert tr.prior is kept

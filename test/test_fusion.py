@@ -253,3 +253,48 @@ def test_odometry_is_interpolated_between_samples_and_extrapolated_up_to_the_tim
         assert np.allclose(r, geometry.so3_exp(np.array([0.0, 0.0, 0.1 * when])), atol=1e-12)
     assert buf.pose_at(int(4.6 * S)) is None and buf.pose_at(-1) is None
     assert buf.add(3 * S, [0.0, 0.0, 0.0], np.eye(3)) == 'odom_stamp_backwards'
+
+
+def test_one_odometry_jump_is_refused_by_the_window_and_the_epoch_still_published():
+    """Fault: one tracked/odom 5 m off. Must hold: that epoch solved alone, counted."""
+    pos, rot, odom, rng = session(20, 8)
+    p, r = odom['tracked']
+    p = p.copy()
+    p[12] += [5.0, 0.0, 0.0]                         # one message, a plausible value
+    tr = Tracker(LAYOUT, config())
+    outs = run(tr, pos, rot, {'host': odom['host'], 'tracked': (p, r)}, rng)
+    assert all(o is not None for o in outs)
+    assert tr.rejected_inputs['odom_inconsistent'] >= 1
+    err = [np.linalg.norm(o.result.position - pos[k]) for k, o in enumerate(outs)]
+    # The epochs around the jump are solved alone (an epoch's own error, ~0.3 m here), never
+    # pulled 5 m by the window.
+    assert max(err) < 1.0, max(err)
+
+
+def test_odometry_refuses_absurd_future_and_backward_stamps_without_clearing():
+    """Odometry x = 1e30, 0.9 s ahead of the clock, or 90 s back: refused; history kept."""
+    tr = Tracker(LAYOUT, config())
+    q = [0.0, 0.0, 0.0, 1.0]
+    assert tr.add_odometry('host', 100 * S, [0.0, 0.0, 0.0], q, now=100 * S) is None
+    assert tr.add_odometry('host', 101 * S, [1e30, 0.0, 0.0], q) == 'odom_out_of_range'
+    assert tr.add_odometry('host', int(101.9 * S), [0.0, 0.0, 0.0], q, now=101 * S) == \
+        'odom_future_stamp'
+    assert tr.add_odometry('host', 10 * S, [0.0, 0.0, 0.0], q) == 'odom_stamp_backwards'
+    assert len(tr.fusion.odometry['host']) == 1
+    assert tr.add_odometry('host', 101 * S, [0.5, 0.0, 0.0], q, now=101 * S) is None
+
+
+def test_a_clock_reset_of_the_ranges_starts_the_odometry_over():
+    """The ranges' timeline restarts (every pair jumps back): the odometry's history goes."""
+    pos, rot, odom, rng = session(6, 9)
+    tr = Tracker(LAYOUT, config())
+    run(tr, pos, rot, odom, rng)
+    assert tr.stats['fused'] == 5
+    d = predict_ranges(LAYOUT.tags, LAYOUT.anchors, pos[0], rot[0])
+    for i, tag in enumerate(LAYOUT.tag_ids):
+        for j, anc in enumerate(LAYOUT.anchor_ids):
+            tr.add_range(f'{tag}:{anc}', float(d[i, j]), 0.0, 0.0, 100.0, S // 2, None)
+    assert tr.buffer.clock_resets == 1
+    out = tr.solve()
+    assert out.publish and tr.stats['fused'] == 5          # solved alone, not in the window
+    assert all(len(b) == 0 for b in tr.fusion.odometry.values())

@@ -50,7 +50,10 @@ descriptors `ros2 param describe /<node> <name>` prints); `test/test_param_docs.
 this file and the code disagree. Do not edit by hand: change the declaration and regenerate.
 
 Every parameter is read-only at run time (`ros2 param set` is refused with the reason); set
-them with `--ros-args -p name:=value` or a params file. "required": the node refuses to start
+them with `--ros-args -p name:=value` or a params file. Beside a params file keyed with a
+wildcard (`/**` or `/**/estimator`, as the shipped ones are, so that a namespace keeps them),
+rclpy lets the file win over `-p`: give such overrides in a later params file instead (it wins
+over the earlier one). "required": the node refuses to start
 without it (the layout comes from `config/layout.yaml` or `config/multi_robot.yaml`); "unset":
 no default, optional. The shipped `config/*.yaml` files repeat some defaults for reading;
 `test/test_param_docs.py` checks that every value there equals the default below, except the

@@ -436,8 +436,10 @@ class EstimatorNode(Node):
     def _on_odom(self, robot: str, tracks, msg: Odometry) -> None:
         o, q = msg.pose.pose.position, msg.pose.pose.orientation
         stamp = nc.to_nanoseconds(msg.header.stamp)
+        now = self.get_clock().now().nanoseconds
         for track in tracks:                     # the host's odometry serves every robot
-            track.tracker.add_odometry(robot, stamp, (o.x, o.y, o.z), (q.x, q.y, q.z, q.w))
+            track.tracker.add_odometry(robot, stamp, (o.x, o.y, o.z), (q.x, q.y, q.z, q.w),
+                                       now)
 
     def save_calibration(self) -> str:
         """Write the learnt link calibration to calibration_output; return what was done."""

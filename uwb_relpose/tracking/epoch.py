@@ -52,10 +52,11 @@ class RangeBuffer:
 
     Clock resets need agreement: a range stamped more than clock_reset before the newest
     stored one is rejected ('stamp_jump') and kept as a vote for a new timeline; the buffer
-    starts over only once more than half of the pairs have voted (a replayed log looping, a
-    restarted driver: every pair jumps), with the voting ranges as its first ones, or when the
-    node's own clock jumps back (observe_clock). One message is never enough, and a pair that
-    carries on in the old timeline withdraws its vote.
+    starts over only once more than half of the pairs have voted for one timeline, their
+    stamps within clock_reset of each other (a replayed log looping, a restarted driver:
+    every pair jumps), with the voting ranges as its first ones, or when the node's own clock
+    jumps back (observe_clock). One message is never enough, and a pair that carries on in
+    the old timeline withdraws its vote.
     """
 
     def __init__(self, layout: Layout, default_sigma: float, max_range_age: float = 0.5,
@@ -134,12 +135,15 @@ class RangeBuffer:
         """Store an accepted range, or count a rejected one (a stamp jump votes); return why."""
         if reason == 'stamp_jump':
             self._votes[ij] = (value, variance, stamp)
-            if len(self._votes) < self.reset_votes_needed:
+            # Agreement on one new timeline: only the votes within clock_reset of this one
+            # count (two faulty sources jumping back by different amounts are no timeline).
+            votes = {p: v for p, v in self._votes.items()
+                     if abs(v[2] - stamp) <= self.clock_reset}
+            if len(votes) < self.reset_votes_needed:
                 self.rejected[reason] += 1
                 return reason
-            # Agreement: the voting ranges were of the new timeline; they start it, this one
-            # last (and are counted accepted instead of rejected).
-            votes = self._votes
+            # The voting ranges were of the new timeline; they start it, this one last (and
+            # are counted accepted instead of rejected).
             self.clock_resets += 1
             self.clear()
             self.rejected[reason] -= len(votes) - 1

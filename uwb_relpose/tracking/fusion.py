@@ -30,7 +30,8 @@ from uwb_relpose.core.priors import make_priors
 from uwb_relpose.core.starts import mirror_pose
 from uwb_relpose.core.stats import chi2_limit
 from uwb_relpose.core.twins import MIRROR_CHI2
-from uwb_relpose.tracking.odometry import OdometryBuffer, OdometryNoise, rotation_from_quaternion
+from uwb_relpose.tracking.odometry import (OdometryBuffer, OdometryNoise, predict,
+                                           rotation_from_quaternion)
 from uwb_relpose.tracking.window import EpochFactors, PoseWindow
 
 
@@ -69,6 +70,8 @@ class Fusion:
         self.state = 'window: waiting for odometry'
         self.restarts = 0
         self.reopened = 0             # times the twin was found again near the plane
+        self.odometry_rejected = 0    # odometry steps that disagreed with the ranges
+        self.priors_dropped = 0       # epochs whose pose prior disagreed with their ranges
         self.merged = 0               # times both hypotheses ran into one minimum
 
     # ------------------------------------------------------------------ inputs
@@ -154,11 +157,23 @@ class Fusion:
             win.add(self.factors(epoch, kw, used, None), pos, rot)
             self.hypotheses.append(win)
         self.state = 'window: started' if not had else 'window: started over (odometry ' \
-            'stale or a gap)'
+            'stale, a gap, or an epoch the window could not take)'
         self.restarts += had
 
-    def update(self, epoch, kw: dict, steps) -> FusedEpoch:
-        """Add an epoch to every hypothesis, solve them, weigh the twin; return the result."""
+    def reset(self) -> None:
+        """Forget the odometry and the window (the ranges' clock went back: a new timeline)."""
+        for buf in self.odometry.values():
+            buf.clear()
+        self.hypotheses = []
+        self.state = 'window: waiting for odometry (the clock went back)'
+
+    def update(self, epoch, kw: dict, steps) -> Optional[FusedEpoch]:
+        """
+        Add an epoch to every hypothesis, solve them, weigh the twin; return the result.
+
+        None where the odometry's step disagrees with the ranges (_odometry_agrees): the epoch
+        is then taken back out, for the Tracker to solve alone and start the window over.
+        """
         c = self.config
         host, tracked = steps
         used = np.isfinite(epoch.ranges)
@@ -169,6 +184,10 @@ class Fusion:
             f.host, f.tracked = host, tracked
             win.add(f)
             outs.append(self._solve(win, f))
+        if not any(self._odometry_agrees(win) for win in self.hypotheses):
+            self.drop_newest()
+            self.odometry_rejected += 1
+            return None
         if len(self.hypotheses) == 2 and not self._apart(*self.hypotheses):
             # Both starts have run into one minimum: there is no second hypothesis left.
             keep = int(self.hypotheses[1].total_cost() < self.hypotheses[0].total_cost())
@@ -218,6 +237,22 @@ class Fusion:
         h = float(normal @ (win.t[-1] - centroid))
         var = float(normal @ cov[:3, :3] @ normal)
         return h * h / var if var > 0.0 else math.inf
+
+    def _odometry_agrees(self, win: PoseWindow) -> bool:
+        """
+        Return whether the newest odometry step fits the solved window (a chi-square test).
+
+        The step's residual at the solution, e^T W e with W its information, against the
+        chi-square(6) quantile at integrity_false_alarm: one faulty odometry message (a jump,
+        a wrong stamp) fails it, as one faulty range fails the ranges' test.
+        """
+        if len(win) < 2:
+            return True
+        e = win.epochs[-1]
+        t_pred, c_pred = predict(win.t[-2], win.c[-2], e.host, e.tracked)
+        err = np.concatenate([win.t[-1] - t_pred, geometry.so3_log(win.c[-1] @ c_pred.T)])
+        chi2 = float(err @ win.odometry_information(len(win) - 1) @ err)
+        return chi2 <= chi2_limit(self.config.integrity_false_alarm, 6)
 
     @staticmethod
     def _apart(a: PoseWindow, b: PoseWindow, cov: Optional[np.ndarray] = None) -> bool:
@@ -272,6 +307,26 @@ class Fusion:
         return [{'position': pos[0], 'rotation': rot[0], 'cost': math.nan}]
 
     def _solve(self, win: PoseWindow, f: EpochFactors):
+        """
+        Solve a hypothesis with its new epoch and check it; without its pose prior if need be.
+
+        An epoch that fails the integrity test with a pose prior and passes without it had a
+        faulty prior (a single bad message, as a faulty range is): the prior is dropped for
+        that epoch and counted.
+        """
+        sw, d0 = f.sw, f.d0
+        state = win.t.copy(), win.c.copy(), win.b.copy()
+        integrity, gated = self._solve_checked(win, f)
+        if integrity == 'failed' and f.prior is not None:
+            # Again from where this epoch's solve started, not where the prior pulled it.
+            f.prior, f.sw, f.d0 = None, sw, d0
+            win.t, win.c, win.b = state
+            integrity, gated = self._solve_checked(win, f)
+            if integrity != 'failed':
+                self.priors_dropped += 1
+        return integrity, gated
+
+    def _solve_checked(self, win: PoseWindow, f: EpochFactors):
         """
         Solve a hypothesis with its new epoch; gate and check that epoch (RAIM).
 

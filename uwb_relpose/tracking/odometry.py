@@ -21,6 +21,12 @@ import numpy as np
 from uwb_relpose.core import geometry
 
 
+# Positions beyond 1000 km are no pose of a robot in its odometry frame, nor a relative pose
+# of two robots (and their squares would overflow a cost): an odometry pose or a prior out
+# there is refused.
+MAX_POSITION = 1e6
+
+
 @dataclass
 class OdometryNoise:
     """
@@ -83,13 +89,14 @@ class OdometryBuffer:
         if pos.shape != (3,) or rot.shape != (3, 3) or not (np.all(np.isfinite(pos))
                                                             and np.all(np.isfinite(rot))):
             return 'odom_nan'
+        if np.abs(pos).max() > MAX_POSITION:
+            return 'odom_out_of_range'
         if abs(np.linalg.det(rot) - 1.0) > 1e-3 or np.abs(rot @ rot.T - np.eye(3)).max() > 1e-3:
             return 'odom_bad_orientation'
+        # Never started over by one message: a clock that really went back restarts the
+        # ranges' timeline too, and the Tracker then clears the odometry (Fusion.reset).
         if self._t and stamp <= self._t[-1]:
-            if self._t[-1] - stamp > self.horizon:      # a restarted clock: start over
-                self.clear()
-            else:
-                return 'odom_stamp_backwards'
+            return 'odom_stamp_backwards'
         self._t.append(int(stamp))
         self._pos.append(pos.copy())
         self._rot.append(rot.copy())

@@ -7,7 +7,7 @@ Tracker from CSV files, so a recorded session gives the same poses offline as li
 
 from bisect import bisect_left, insort
 from collections import Counter, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import math
 from typing import Optional, Sequence
 
@@ -23,8 +23,12 @@ from uwb_relpose.tracking.calibration import LinkCalibration
 from uwb_relpose.tracking.config import FUSIONS, LOSSES, TrackerConfig  # noqa: F401 (public)
 from uwb_relpose.tracking.epoch import Epoch, RangeBuffer
 from uwb_relpose.tracking.fusion import Fusion
+from uwb_relpose.tracking.odometry import MAX_POSITION
 
 STANDARD_GRAVITY = 9.80665      # m/s^2 (CGPM 1901): what an accelerometer at rest reads
+# A prior claiming a standard deviation below a micrometre (or microradian) in any direction
+# is no measurement a robot has: refused, so that one such message cannot pin a pose.
+MIN_PRIOR_VARIANCE = 1e-12
 
 
 def _norm(v: np.ndarray) -> float:
@@ -151,6 +155,7 @@ class Tracker:
         self.twin_resolved = False         # the tracked pose's mirror twin was ruled out
         self.twin_unresolved_since = None  # ns stamp since when it is not (None: resolved)
         self._lowpass = {}         # robot -> low-passed linear_acceleration (add_imu)
+        self._clock_resets = 0     # the range buffer's clock resets the fusion has seen
 
     def add_imu(self, robot: str, stamp: int, orientation_xyzw: Optional[Sequence[float]] = None,
                 acceleration: Optional[Sequence[float]] = None):
@@ -216,11 +221,15 @@ class Tracker:
         if not (np.all(np.isfinite(cov)) and np.all(np.isfinite(pos))
                 and np.all(np.isfinite(rot))):
             reason = 'prior_nan'
+        elif np.abs(pos).max() > MAX_POSITION:
+            reason = 'prior_out_of_range'
         elif not np.all(np.isfinite(sym)) or np.abs(sym).max() > 1e30:
             # Beyond 1e30 the eigen-solver overflows; 1e9 already means "unknown".
             reason = 'prior_bad_covariance'
-        elif np.linalg.eigvalsh(sym).min() <= 0.0:
+        elif (low := float(np.linalg.eigvalsh(sym).min())) <= 0.0:
             reason = 'prior_not_positive_definite'
+        elif low < MIN_PRIOR_VARIANCE:
+            reason = 'prior_bad_covariance'
         else:
             self.prior = (int(stamp), pos, rot, sym)
             return None
@@ -250,12 +259,21 @@ class Tracker:
         self.last_priors = '+'.join(used) or 'none'
         return prior, gravity
 
-    def add_odometry(self, robot: str, stamp: int, position, orientation_xyzw):
-        """Store a robot's odometry pose (its body in its own odometry frame); None or why."""
+    def add_odometry(self, robot: str, stamp: int, position, orientation_xyzw,
+                     now: Optional[int] = None):
+        """
+        Store a robot's odometry pose (its body in its own odometry frame); None or why.
+
+        now: the node's clock (ns; None offline): a pose stamped more than max_future ahead
+        of it is refused, as a range would be.
+        """
         if self.fusion is None:
             self.stats['odometry_unused'] += 1          # fusion 'epoch' does not use it
             return None
-        reason = self.fusion.add_odometry(robot, stamp, position, orientation_xyzw)
+        if stamp != 0 and now is not None and stamp > now + self.config.max_future * 1e9:
+            reason = 'odom_future_stamp'
+        else:
+            reason = self.fusion.add_odometry(robot, stamp, position, orientation_xyzw)
         if reason is not None:
             self.rejected_inputs[reason] += 1
         return reason
@@ -367,9 +385,14 @@ class Tracker:
             else:
                 kw['tilt_sigma'] = c.level_sigma
         if self.fusion is not None:
+            if self.buffer.clock_resets != self._clock_resets:
+                self._clock_resets = self.buffer.clock_resets
+                self.fusion.reset()               # a new timeline: the odometry's too
             steps = self.fusion.increments(epoch.stamp)
             if steps is not None:
-                return self._fused_output(epoch, kw, steps)
+                out = self._fused_output(epoch, kw, steps)
+                if out is not None:
+                    return out
         return SolveRequest(epoch, kw, need, initial,
                             initial is not None and self.twin_resolved)
 
@@ -390,18 +413,21 @@ class Tracker:
         self.stats['solves'] += 1
         self.last_result = res
         if not res.converged:
-            return self._skip(epoch.stamp, 'not_converged', res, epoch)
+            return self._without_prior(request) or \
+                self._skip(epoch.stamp, 'not_converged', res, epoch)
         # The noise scale learns from every converged fit, published or not: an epoch held
         # back by the integrity test because the stated noise is too low must still teach it.
         self._update_sigma_scale(res, epoch, c.dof)
         res, integrity = self._integrity(epoch, res, request.kw, request.carry_resolution)
         self.last_integrity = integrity
         if integrity == 'failed':
-            return self._skip(epoch.stamp, 'integrity_failed', res, epoch)
+            return self._without_prior(request) or \
+                self._skip(epoch.stamp, 'integrity_failed', res, epoch)
         if res.covariance is None:
             return self._skip(epoch.stamp, 'unobservable', res, epoch)
         if res.residual_rms > c.max_residual_rms:
-            return self._skip(epoch.stamp, 'residual_too_large', res, epoch)
+            return self._without_prior(request) or \
+                self._skip(epoch.stamp, 'residual_too_large', res, epoch)
         if self.fusion is not None:
             self.fusion.start(epoch, request.kw, res)
         if res.ambiguous:
@@ -415,17 +441,56 @@ class Tracker:
         return TrackOutput(epoch.stamp, res, True, '', epoch,
                            self.twin_unresolved_seconds(epoch.stamp) if open_ else float('nan'))
 
-    def _fused_output(self, epoch: Epoch, kw: dict, steps) -> TrackOutput:
-        """Solve an epoch in the window (the odometry covers its step) and publish its pose."""
+    def _without_prior(self, request: 'SolveRequest') -> Optional[TrackOutput]:
+        """
+        Solve a failed epoch again without its pose prior; its output if it then publishes.
+
+        An epoch that fails with a prior and passes without it had a faulty prior (one bad
+        message, as a faulty range is): the prior is left out of that epoch and counted
+        ('prior_inconsistent'). None where there was no prior or the epoch fails anyway.
+        """
+        if request.kw.get('prior') is None:
+            return None
+        retry = replace(request, kw=dict(request.kw, prior=None))
+        try:
+            result = estimate_pose(self.layout, **retry.arguments)
+        except ValueError:
+            return None
+        out = self.finish(retry, result)
+        if not out.publish:
+            self.skips[out.reason] -= 1           # the caller counts the epoch's one skip
+            return None
+        self.rejected_inputs['prior_inconsistent'] += 1
+        self.last_priors = self.last_priors.replace('+prior', '').replace('prior', '') or 'none'
+        return out
+
+    def _fused_output(self, epoch: Epoch, kw: dict, steps) -> Optional[TrackOutput]:
+        """
+        Solve an epoch in the window (the odometry covers its step) and publish its pose.
+
+        None where the odometry's step disagreed with the ranges, or the epoch failed the
+        integrity test in the window: the epoch is to be solved alone (and the window starts
+        over from it if it passes).
+        """
         c = self.config
+        dropped = self.fusion.priors_dropped
         fused = self.fusion.update(epoch, kw, steps)
+        if self.fusion.priors_dropped != dropped:
+            self.rejected_inputs['prior_inconsistent'] += 1
+        if fused is None:
+            self.rejected_inputs['odom_inconsistent'] += 1
+            return None
         for i, j in fused.gated:
             self.gated[f'{self.layout.tag_ids[i]}:{self.layout.anchor_ids[j]}'] += 1
-        self.last_integrity = fused.integrity
         self.stats['solves'] += 1
         if fused.integrity == 'failed':
+            # The window cannot take this epoch: a faulty range it could not exclude, or a
+            # faulty odometry step it could not tell apart. Solved alone, the epoch is tested
+            # again on its own ranges, and if it passes the window starts over from it.
             self.fusion.drop_newest()
-            return self._skip(epoch.stamp, 'integrity_failed', epoch=epoch)
+            self.stats['window_integrity_failed'] += 1
+            return None
+        self.last_integrity = fused.integrity
         used = np.isfinite(fused.residuals)
         res = PoseResult(position=fused.position, rotation=fused.rotation,
                          covariance=fused.covariance, converged=True,
