@@ -152,8 +152,10 @@ def test_a_change_of_relative_height_seen_through_odometry_settles_the_twin():
     """Flat arrays, ranges and gravity only: the twin stays open until the height changes."""
     flat = session(40, 5, height=lambda t: 1.0 + 0 * t)
     climb = session(40, 5, height=lambda t: 1.0 + 1.5 * np.clip((t - 10) / 20, 0, 1))
+    # Through the plane: from 1 m above to 1 m below (the mirror image would climb instead).
+    cross = session(40, 5, height=lambda t: 1.0 - 2.0 * np.clip((t - 10) / 20, 0, 1))
     verdict = {}
-    for name, (pos, rot, odom, rng) in {'flat': flat, 'climb': climb}.items():
+    for name, (pos, rot, odom, rng) in {'flat': flat, 'climb': climb, 'cross': cross}.items():
         tr = Tracker(LAYOUT, config())
         outs = run(tr, pos, rot, odom, rng, altitude=False)
         est = np.array([o.result.position for o in outs])

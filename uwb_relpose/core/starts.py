@@ -157,6 +157,21 @@ def mirror_pose(layout: Layout, position: np.ndarray, rotation: np.ndarray):
     return mirror_image(layout, position, rotation, FREE_6DOF, None)
 
 
+def flat_mirror_jacobian(layout: Layout, rotation: np.ndarray) -> np.ndarray:
+    """
+    Return d(mirror image) / d(pose) (6, 6) at a pose of flat tags, in the left chart.
+
+    For t' = R t + R C l + s, C' = R C S (mirror_image): dt' = R dt - R [C l]x dtheta and,
+    as R is a reflection (R [v]x R^T = -[R v]x), dtheta' = -R dtheta.
+    """
+    refl, _, lever, _ = layout._once('flat_mirror', lambda: _flat_mirror(layout))
+    jac = np.zeros((6, 6))
+    jac[:3, :3] = refl
+    jac[:3, 3:] = -refl @ geometry.skew(np.asarray(rotation, float) @ lever)
+    jac[3:, 3:] = -refl
+    return jac
+
+
 def _flat_mirror(layout):
     """Return the flat-tag mirror's constants: R, S, p - S p and 2 (centroid . n) n."""
     normal, centroid = layout.anchor_plane()

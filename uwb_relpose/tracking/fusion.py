@@ -27,7 +27,7 @@ import numpy as np
 
 from uwb_relpose.core import geometry
 from uwb_relpose.core.priors import make_priors
-from uwb_relpose.core.starts import mirror_pose
+from uwb_relpose.core.starts import flat_mirror_jacobian, mirror_pose
 from uwb_relpose.core.stats import chi2_limit
 from uwb_relpose.core.twins import MIRROR_CHI2
 from uwb_relpose.tracking.odometry import (OdometryBuffer, OdometryNoise, predict,
@@ -270,9 +270,9 @@ class Fusion:
 
         Near the plane a track and its mirror image nearly coincide, so the estimate may cross
         to the other side, or the truth may, and the twin ruled out long ago is a question
-        again. The newest pose is solved once more from its mirror image; a minimum distinct
-        from the first (more than 1 sigma apart) and within MIRROR_CHI2 of its total cost
-        becomes the second hypothesis. The search runs while the pose's height above the
+        again. The hypothesis is solved once more from its mirror image (_mirrored); a minimum
+        distinct from the first (more than 1 sigma apart) and within MIRROR_CHI2 of its total
+        cost becomes the second hypothesis. The search runs while the pose's height above the
         plane is within 2 sqrt(MIRROR_CHI2) of its sigma (twice the height that flags it):
         farther out the twin cannot have come within reach since the last epoch, and the
         extra solve is saved.
@@ -281,16 +281,41 @@ class Fusion:
         cov = best.newest_covariance()
         if self._side_evidence(best, cov) >= 4.0 * MIRROR_CHI2:
             return
-        pos, rot = mirror_pose(self.layout, best.t[-1], best.c[-1])
-        alt = best.copy()
+        alt = self._mirrored(best)
         f = replace(alt.epochs[-1])
         alt.epochs[-1] = f
-        alt.t[-1], alt.c[-1] = pos[0], rot[0]
         out = self._solve(alt, f)
         if self._apart(best, alt, cov) and alt.total_cost() - best.total_cost() <= MIRROR_CHI2:
             self.hypotheses.append(alt)
             outs.append(out)
             self.reopened += 1
+
+    def _mirrored(self, win: PoseWindow) -> PoseWindow:
+        """
+        Return a copy of a hypothesis mirrored through the anchors' plane.
+
+        With flat tags the whole track is mirrored: every pose, and the marginal prior moved
+        with it (its information and linear term through the mirror's Jacobian), as if the
+        epochs that left the window had seen the mirror image alike. That holds for their
+        ranges (an exact twin) and for level motion, so the reopened twin is judged again on
+        the evidence from here on. Otherwise only the newest pose starts from its image.
+        """
+        alt = win.copy()
+        if not self.layout.checked_tags_coplanar():
+            pos, rot = mirror_pose(self.layout, win.t[-1], win.c[-1])
+            alt.t[-1], alt.c[-1] = pos[0], rot[0]
+            return alt
+        alt.t, alt.c = (np.ascontiguousarray(a) for a in mirror_pose(self.layout, win.t, win.c))
+        if alt.marg_at is not None:
+            tm, cm = alt.marg_at
+            jac = flat_mirror_jacobian(self.layout, cm)
+            pos, rot = mirror_pose(self.layout, tm, cm)
+            alt.marg_at = (pos[0], rot[0])
+            full = np.eye(len(alt.marg_info))
+            full[:6, :6] = np.linalg.inv(jac)
+            alt.marg_info = full.T @ alt.marg_info @ full
+            alt.marg_grad = full.T @ alt.marg_grad
+        return alt
 
     def _mirror_in_reach(self, best: PoseWindow, cov: np.ndarray) -> list:
         """
