@@ -86,6 +86,7 @@ class PoseWindow:
         self._cost = None                 # and its cost
         self._odom_w = {}                 # id(epoch) -> its odometry factor's information
         self._st = None                   # the stacked measurements (_stack)
+        self._st_src = []                 # what they were stacked from
 
     # ------------------------------------------------------------------ building
     def __len__(self) -> int:
@@ -126,9 +127,15 @@ class PoseWindow:
 
         The odometry factors' information is taken when first needed (at the epoch's first
         linearisation) and kept: it depends on the state only through the rotations, which the
-        window moves by a fraction of a degree.
+        window moves by a fraction of a degree. Kept while the epochs and their measurement
+        objects are the same ones (compared by identity; held, so no id is reused).
         """
         ep = self.epochs
+        src = [(e, e.d0, e.sw, e.gravity, e.prior) for e in ep]
+        if self._st is not None and len(src) == len(self._st_src) and all(
+                a is b for new, old in zip(src, self._st_src) for a, b in zip(new, old)):
+            return
+        self._st_src = src
         kk = len(ep)
         st = {'d0': np.stack([e.d0 for e in ep]), 'sw': np.stack([e.sw for e in ep])}
         grav = np.array([e.gravity is not None for e in ep])
