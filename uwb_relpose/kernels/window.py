@@ -274,14 +274,15 @@ def _quadratic(x, h, n):
 @jit()
 def window_lm(tags, anchors, t, c, b, d0, sw, scale, grav, up_g, up_b, gw, pose, t0, c0, info,
               ra_t, ta, rb, tb, w_odo, marg_info, marg_grad, marg_t, marg_c, marg_b, has_marg,
-              max_iterations, lam, step_tol2, h, g):
+              max_iterations, lam, step_tol2, cost_tol, h, g):
     """
     Run Levenberg-Marquardt on the window from (t, c, b); return (cost, linearisations).
 
     Marquardt's damping (H + lam diag(H)) step = -g, each accepted step dividing lam by 10, each
     rejected one multiplying it by 10. Converged when a step's length in the window's
     information (step^T H step) is below step_tol2, or when the next step, estimated with the
-    last factorisation (a chord step: one substitution, no new factor), is. t, c, b end at the
+    last factorisation (a chord step: one substitution, no new factor), is, or when an
+    accepted step lowered the cost (chi-square units) by less than cost_tol. t, c, b end at the
     solution, h and g at its normal equations. With max_iterations 0: the cost, h and g at
     (t, c, b), which stay as they are.
     """
@@ -329,9 +330,10 @@ def window_lm(tags, anchors, t, c, b, d0, sw, scale, grav, up_g, up_b, gw, pose,
             b[:] = b1
             h[:, :] = h1
             g[:] = g1
+            gain = cost - new_cost
             cost = new_cost
             lam = max(lam * 0.1, 1e-12)
-            if small:
+            if small or gain < cost_tol:
                 break
             if factored:
                 for i in range(n):
@@ -371,7 +373,7 @@ def warm() -> None:
     args = (tags, anchors, t, c, np.zeros(nb), d0, np.ones((kk, m, n)), 1.345, *priors,
             *odom, np.eye(6 + nb), np.zeros(6 + nb), np.zeros(3), np.eye(3), np.zeros(nb),
             True)
-    window_lm(*args, 10, 1e-4, 1e-4, h, g)
+    window_lm(*args, 10, 1e-4, 1e-4, 1e-3, h, g)
     low, out = np.empty((size, size)), np.empty((6, 6))
     spd_block(h, size, 6, 6, low, out)
     spd_inverse(np.eye(nb), nb, np.empty((nb, nb)), np.empty((nb, nb)))

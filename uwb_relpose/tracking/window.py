@@ -37,6 +37,14 @@ from uwb_relpose.tracking.odometry import between_jacobians, Increment, predict
 # STEP_TOL^2: a hundredth of a standard deviation changes nothing the consumer sees.
 LAMBDA_INIT = 1e-4
 STEP_TOL = 1e-2
+# Or when a step lowers the cost by less than COST_TOL in chi-square units: a likelihood ratio
+# of e^(0.0005), which no decision (the twin's, the gate's, the integrity test's) can feel.
+COST_TOL = 1e-3
+# Iterations per solve. The window is solved again at every epoch from where the last solve
+# ended, so a budget bounds an epoch's time without ending the convergence: a full window
+# converges in 1-3 iterations; a young one (2-4 epochs, the biases barely determined) may
+# take 10-25, spread over its first epochs.
+MAX_ITERATIONS = 10
 
 _ZERO3, _EYE3 = np.zeros(3), np.eye(3)     # stand-ins for the marginal prior's pose
 
@@ -184,18 +192,20 @@ class PoseWindow:
         h, g = np.empty((n, n)), np.empty(n)
         # The LM kernel without iterations: one compiled entry point for both (a second one
         # would compile the whole window's arithmetic again).
-        cost, _ = window_lm(*self._arguments(self._st, t, c, b), 0, LAMBDA_INIT, 0.0, h, g)
+        cost, _ = window_lm(*self._arguments(self._st, t, c, b), 0, LAMBDA_INIT, 0.0, 0.0, h,
+                            g)
         return (cost, h, g) if want_system else (cost, None, None)
 
     # ------------------------------------------------------------------ solving
-    def solve(self, max_iterations: int = 10) -> float:
+    def solve(self, max_iterations: int = MAX_ITERATIONS) -> float:
         """Run LM from the current state; return the final cost (chi-square units)."""
         self._stack()
         n = 6 * len(self.epochs) + self.nb
         h, g = np.empty((n, n)), np.empty(n)
         self.t, self.c = kernel_array(self.t), kernel_array(self.c)
         cost, self.iterations = window_lm(*self._arguments(self._st, self.t, self.c, self.b),
-                                          max_iterations, LAMBDA_INIT, STEP_TOL ** 2, h, g)
+                                          max_iterations, LAMBDA_INIT, STEP_TOL ** 2,
+                                          COST_TOL, h, g)
         self._info = h
         self._cost = cost
         return cost
@@ -274,7 +284,7 @@ class PoseWindow:
         n = 12 + nb
         h, g = np.empty((n, n)), np.empty(n)
         cost, _ = window_lm(*self._arguments(st, t[:2].copy(), c[:2].copy(), b.copy()), 0,
-                            LAMBDA_INIT, 0.0, h, g)
+                            LAMBDA_INIT, 0.0, 0.0, h, g)
         # Schur complement of pose 0.
         h00 = h[:6, :6]
         h0r = h[:6, 6:]
