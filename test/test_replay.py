@@ -14,6 +14,7 @@ import pytest
 from uwb_relpose import Layout
 from uwb_relpose.core import geometry
 from uwb_relpose.core.layout import LayoutError
+from uwb_relpose.core.model import predict_ranges
 from uwb_relpose.data.layout_io import load_layout, parameters_from_yaml, save_layout
 from uwb_relpose.data.recording import (constant_truth, interpolate_truth, read_gravity_csv,
                                         read_ranges_csv, read_truth_csv, RecordingError,
@@ -277,11 +278,13 @@ def test_calibration_recovers_injected_biases_and_round_trips(tmp_path, capsys, 
     assert code == 0, err
     assert 't0:a1' in text and 'std err' in text
     cal = LinkCalibration.from_parameters(LAYOUT, parameters_from_yaml(out))
-    stderr = SIGMA / np.sqrt(epochs)
-    # 4 standard errors per link: a false failure over 12 links has probability ~1e-3.
+    # The bias is a sample median: standard error SIGMA sqrt(pi / (2 N)). 4 of them per link:
+    # a false failure over 12 links has probability ~1e-3.
+    stderr = SIGMA * np.sqrt(np.pi / (2 * epochs))
     assert np.all(np.abs(cal.bias - BIAS) < 4 * stderr), cal.bias - BIAS
-    # The sample std of 200 draws has a relative std of 1 / sqrt(2 * 199) = 5 %: 4 sigma.
-    assert np.all(np.abs(cal.sigma / SIGMA - 1.0) < 0.2)
+    # sigma = 1.4826 MAD of 200 draws has a relative std of 1.1664 / sqrt(200) = 8.2% (the
+    # MAD's efficiency is 37% of the std's): 4 of them.
+    assert np.all(np.abs(cal.sigma / SIGMA - 1.0) < 0.33)
     # The file holds what the estimate was (to the micrometre it is rounded to).
     direct, _ = calibrate.calibrate(LAYOUT, read_ranges_csv(ranges),
                                     constant_truth(pos[0], geometry.rotation_to_quaternion(
@@ -312,6 +315,29 @@ def test_calibration_recovers_injected_biases_and_round_trips(tmp_path, capsys, 
     assert abs(fixed['nees_mean'] - 6.0) < 4.0 * np.sqrt(12.0 / fixed['scored'])
     assert fixed['pos_rmse'] < 0.6 * raw['pos_rmse']
     assert fixed['crlb_pos_rms'] < 0.6 * raw['crlb_pos_rms']
+
+
+def test_calibration_describes_the_gaussian_part_of_links_with_nlos_excesses():
+    # Links of 0.09 m noise with 3% one-sided excesses of mean 0.6 m (non-line-of-sight):
+    # the std of such errors is about 0.17 m and their mean 2 cm high. The estimator's robust
+    # loss down-weights the excesses, so the calibration must give the Gaussian part.
+    from uwb_relpose.tracking.calibration import estimate_calibration
+    rng = np.random.default_rng(3)
+    n, sigma = 2000, 0.09
+    pos = np.tile([6.0, 2.0, 1.0], (n, 1))
+    rot = np.tile(np.eye(3), (n, 1, 1))
+    true = predict_ranges(LAYOUT.tags, LAYOUT.anchors, pos, rot)
+    excess = (rng.random(true.shape) < 0.03) * rng.exponential(0.6, true.shape)
+    ranges = true + BIAS + sigma * rng.standard_normal(true.shape) + excess
+    cal = estimate_calibration(LAYOUT, ranges, pos, rot)
+    # The excesses shift the median by about 0.03 / (2 x 0.40) sigma = 3 mm (0.40: the
+    # normal density at 0); its standard error sigma sqrt(pi / 2N) is 2.5 mm. 4 of them plus
+    # the shift bound each link; the mean would be 18 mm high.
+    assert np.all(np.abs(cal.bias - BIAS) < 0.004 + 4 * sigma * np.sqrt(np.pi / (2 * n)))
+    # MAD-based sigma: relative standard error 1.1664 / sqrt(N) = 2.6% (4 of them 10%), and
+    # the excesses widen it by a few percent; the sample std would read about 0.17 m (+90%).
+    assert np.all(np.abs(cal.sigma / sigma - 1.0) < 0.15), cal.sigma
+    assert np.allclose(cal.bias_stderr, cal.sigma * np.sqrt(np.pi / (2 * n)))
 
 
 def test_a_layout_file_is_not_taken_for_a_calibration(tmp_path, capsys):

@@ -18,6 +18,8 @@ import yaml
 
 # Below this many samples a link's sigma is not estimated (its bias still is).
 MIN_SAMPLES_FOR_SIGMA = 5
+# The median absolute deviation of a Gaussian is 0.6745 sigma: sigma = 1.4826 MAD.
+MAD_TO_SIGMA = 1.4826
 
 
 def layout_fingerprint(layout: Layout) -> str:
@@ -108,8 +110,14 @@ def estimate_calibration(layout: Layout, ranges: np.ndarray, positions: np.ndarr
     """
     Estimate per-link bias and sigma from ranges (K, m, n; NaN missing) at known poses.
 
-    bias = mean of (measured - true range); sigma = its sample std; the bias' standard error
-    is sigma / sqrt(samples). Links with no sample keep bias 0 and no sigma.
+    A link's errors (measured - true range) are Gaussian noise about a constant bias plus
+    rare one-sided excesses (non-line-of-sight paths). The estimator's robust loss
+    down-weights the excesses, so the calibration describes the Gaussian part, by robust
+    statistics: bias = the median error; sigma = MAD_TO_SIGMA x the median absolute deviation
+    from it (from MIN_SAMPLES_FOR_SIGMA samples on); the bias' standard error is the sample
+    median's, sigma sqrt(pi / (2 samples)). A mean and a std would carry the excesses: 3% of
+    0.6 m excesses on 0.09 m noise double the std and move the mean by 2 cm. Links with no
+    sample keep bias 0 and no sigma.
     """
     ranges = np.asarray(ranges, float)
     if ranges.ndim != 3 or ranges.shape[1:] != (layout.m, layout.n):
@@ -118,14 +126,17 @@ def estimate_calibration(layout: Layout, ranges: np.ndarray, positions: np.ndarr
     true = predict_ranges(layout.tags, layout.anchors, np.asarray(positions, float),
                           np.asarray(rotations, float))
     err = ranges - true
-    ok = np.isfinite(err)
-    count = ok.sum(0)
+    count = np.isfinite(err).sum(0)
+    seen = count > 0
+    bias = np.zeros(count.shape)
+    mad = np.full(count.shape, np.nan)
+    if seen.any():
+        bias[seen] = np.nanmedian(err[:, seen], 0)
+        mad[seen] = np.nanmedian(np.abs(err[:, seen] - bias[seen]), 0)
+    sigma = np.where(count >= MIN_SAMPLES_FOR_SIGMA, MAD_TO_SIGMA * mad, np.nan)
     with np.errstate(invalid='ignore', divide='ignore'):
-        bias = np.where(count > 0, np.nansum(err, 0) / np.maximum(count, 1), 0.0)
-        dev = np.where(ok, err - bias, 0.0)
-        var = (dev * dev).sum(0) / np.maximum(count - 1, 1)
-    sigma = np.where(count >= MIN_SAMPLES_FOR_SIGMA, np.sqrt(var), np.nan)
-    stderr = np.where(count > 1, np.sqrt(var / np.maximum(count, 1)), np.nan)
+        stderr = np.where(count > 1, MAD_TO_SIGMA * mad * np.sqrt(np.pi / (2.0 * count)),
+                          np.nan)
     return LinkCalibration(bias, sigma, count, stderr)
 
 
