@@ -81,11 +81,19 @@ def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(norm)) or np.any(norm < 1e-9):
         raise ValueError('quaternion: must be finite and non-zero; send a unit (x, y, z, w)')
     x, y, z, w = np.moveaxis(q / norm[..., None], -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    # Filled entry by entry: for one quaternion these are scalar operations, where nested
+    # np.stack calls cost ten times the arithmetic.
+    r = np.empty(np.shape(q)[:-1] + (3, 3))
+    r[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    r[..., 0, 1] = 2 * (x * y - z * w)
+    r[..., 0, 2] = 2 * (x * z + y * w)
+    r[..., 1, 0] = 2 * (x * y + z * w)
+    r[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    r[..., 1, 2] = 2 * (y * z - x * w)
+    r[..., 2, 0] = 2 * (x * z - y * w)
+    r[..., 2, 1] = 2 * (y * z + x * w)
+    r[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return r
 
 
 def align_vectors(a, b) -> np.ndarray:
