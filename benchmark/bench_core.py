@@ -17,12 +17,9 @@ the same warm start, one Pose3 with RangeFactorWithTransform3D per range (tag of
 body-to-sensor transform, anchors held fixed), Levenberg-Marquardt with GTSAM's defaults.
 Without the wheel that section is skipped with a note.
 
-The solver's arithmetic runs in two compiled kernels (numba: uwb_relpose.kernels.lm and
-covariance_kernel). The LM is measured alone too (one problem, a batch serial and parallel),
-and both kernels' start-up in fresh processes: JIT compile on an empty cache, load from a warm
-cache, and a read-only install (the package on a read-only mount with no writable home, where
-the kernels fall back to a private temporary cache; needs `unshare`, i.e. root, else skipped
-with a note).
+The solver's arithmetic runs in compiled kernels (numba: uwb_relpose.kernels). The LM is
+measured alone too (one problem, a batch serial and parallel), and the kernels' start-up in a
+fresh process from the warm cache. Cold and read-only starts are bench_faults.py's.
 
     python benchmark/bench_core.py            # default run (about 2-4 minutes)
     python benchmark/bench_core.py --quick    # small sizes, a smoke test
@@ -45,11 +42,13 @@ import scipy
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+import uwb_relpose
 from uwb_relpose import (crlb_covariance, estimate_pose, estimate_pose_batch, Layout,
                          predict_ranges, ranges_and_jacobian)
 from uwb_relpose.core import geometry, solver
 from uwb_relpose.data.sim import Motion, MotionConfig, RangeSimulator
 from uwb_relpose.kernels import lm as lm_kernel
+from uwb_relpose.kernels.compile import PARALLEL_MIN_PROBLEMS
 from uwb_relpose.tracking.tracker import Tracker
 
 try:                      # optional baseline: pip install gtsam (not a package dependency)
@@ -340,7 +339,7 @@ def child_env(**extra) -> dict:
     in / with the measured copy's directory first on PYTHONPATH.
     """
     env = dict(os.environ, **extra)
-    here = os.path.dirname(os.path.dirname(os.path.abspath(lm_kernel.__file__)))
+    here = os.path.dirname(os.path.dirname(os.path.abspath(uwb_relpose.__file__)))
     env['PYTHONPATH'] = here + os.pathsep + env.get('PYTHONPATH', '')
     return env
 
@@ -374,66 +373,23 @@ print(t1 - t0, t2 - t1, time.perf_counter() - t2)
 """
 
 
-def kernel_startup(cache_dir, parallel=True):
+def kernel_startup(parallel=True):
     """
     Return (import s, both kernels' serial warm-up s, their first parallel batch s).
 
-    Fresh process; the serial warm-up is solver.warm_up (what the estimator runs at start),
-    the parallel one a batch of 64 epochs (both kernels' threaded versions).
+    Fresh process, the measured copy's own cache; the serial warm-up is solver.warm_up (what
+    the estimator runs at start), the parallel one a batch of 64 epochs (both kernels'
+    threaded versions).
     """
     out = subprocess.run([sys.executable, '-c', KERNEL_STARTUP,
                           'parallel' if parallel else 'serial'], capture_output=True,
-                         text=True, check=True, env=child_env(NUMBA_CACHE_DIR=cache_dir),
-                         cwd='/')
+                         text=True, check=True, env=child_env(), cwd='/')
     return tuple(float(v) for v in out.stdout.split())
-
-
-def readonly_startup():
-    """
-    Return ((import, first call) s cold, the same warm) from a read-only copy, or a reason.
-
-    The package is copied to a temporary directory that a private mount namespace remounts
-    read-only, HOME points into it (no writable ~/.cache) and NUMBA_CACHE_DIR is unset: numba
-    then finds no cache location and the kernel falls back to a private directory under
-    TMPDIR (a fresh one, so the first run compiles and the second loads).
-    """
-    import shutil
-    import tempfile
-    src = os.path.dirname(os.path.abspath(lm_kernel.__file__))
-    with tempfile.TemporaryDirectory() as top:
-        ro = os.path.join(top, 'ro')
-        shutil.copytree(src, os.path.join(ro, 'uwb_relpose'),
-                        ignore=shutil.ignore_patterns('__pycache__'))
-        tmp = os.path.join(top, 'tmp')
-        os.makedirs(tmp)
-        env = {k: v for k, v in os.environ.items() if k != 'NUMBA_CACHE_DIR'}
-        # (An empty XDG_CACHE_HOME would make numba cache in ./numba: point it into ro.)
-        env.update(HOME=os.path.join(ro, 'home'), TMPDIR=tmp,
-                   XDG_CACHE_HOME=os.path.join(ro, 'cache'),
-                   PYTHONPATH=ro + os.pathsep + env.get('PYTHONPATH', ''))
-        script = ('mount --bind "$0" "$0" && mount -o remount,bind,ro "$0" && cd / && '
-                  'exec "$1" -c "$2" serial')
-        runs = []
-        for _ in range(2):
-            out = subprocess.run(['unshare', '-m', 'sh', '-c', script, ro, sys.executable,
-                                  KERNEL_STARTUP], capture_output=True, text=True, env=env)
-            if out.returncode != 0:
-                return f'skipped: {(out.stderr.strip().splitlines() or ["unshare failed"])[-1]}'
-            runs.append(tuple(float(v) for v in out.stdout.split()[:2]))
-        cached = os.listdir(tmp)
-    if not cached:
-        return 'no private cache was made (the fallback did not run)'
-    return runs
 
 
 def kernel_figures(layout, prob, sizes):
     """Measure the kernel alone (one problem, a batch) and its start-up in fresh processes."""
-    import tempfile
-    out = {}
-    with tempfile.TemporaryDirectory() as cache:
-        out['cold'] = kernel_startup(cache)
-        out['warm_cache'] = kernel_startup(cache)
-    out['readonly'] = readonly_startup()
+    out = {'warm_cache': kernel_startup()}
     d, (wp, wr) = prob['d'], prob['warm']
     sw = np.full(d.shape, 1.0 / SIGMA)
     args = (layout.tags, layout.anchors)
@@ -474,20 +430,11 @@ def report_kernel(kf, single_warm):
     k = kf['k']
     print(f'  K = {k:,} batch: serial {k / kf["kb_serial"]:10,.0f} solves/s   parallel '
           f'{k / kf["kb_parallel"]:10,.0f}/s ({kf["threads"]})')
-    c, w = kf['cold'], kf['warm_cache']
-    print('  start-up of both compiled kernels (LM and covariance; solver.warm_up, then a first '
-          'batch of 64 on the threads):')
-    print(f'  fresh process, empty NUMBA_CACHE_DIR: import {c[0]:.2f} s, JIT compile serial '
-          f'{c[1]:.2f} s, parallel (batches >= 64) {c[2]:.2f} s')
-    print(f'  fresh process, warm cache:            import {w[0]:.2f} s, load serial '
-          f'{w[1]:.2f} s, parallel {w[2]:.2f} s')
-    ro = kf['readonly']
-    if isinstance(ro, str):
-        print(f'  read-only install: {ro}')
-    else:
-        print(f'  read-only install, no writable home (private TMPDIR cache): first process '
-              f'import {ro[0][0]:.2f} s + compile {ro[0][1]:.2f} s; next process import '
-              f'{ro[1][0]:.2f} s + first call {ro[1][1]:.2f} s')
+    w = kf['warm_cache']
+    print('  start-up of the compiled kernels in a fresh process, warm cache (solver.warm_up, '
+          'then a first batch of 64 on the threads):')
+    print(f'  import {w[0]:.2f} s, load serial {w[1]:.2f} s, parallel {w[2]:.2f} s (cold and '
+          'read-only starts: bench_faults.py)')
     print()
 
 
@@ -548,7 +495,7 @@ def run_set(layout, name, prob, sizes, rng):
         lambda i: estimate_pose(layout, d[i], SIGMA, initial=(warm[0][i], warm[1][i])), n1)
     # Batched, all K at once. Batches this large run on numba's threads: a first batch of the
     # threshold's size loads (or, in a fresh cache, compiles) those kernels before the clock.
-    n_par = lm_kernel.PARALLEL_MIN_PROBLEMS
+    n_par = PARALLEL_MIN_PROBLEMS
     estimate_pose_batch(layout, d[:n_par], SIGMA)
     estimate_pose_batch(layout, d[:n_par], SIGMA, initial=(warm[0][:n_par], warm[1][:n_par]))
     # BATCH_PASSES passes of each, interleaved; the best is the figure (a slow spell of a
@@ -700,8 +647,7 @@ def figures_table(results, hexa, start, kf):
     rows.append(('start-up: import + first solve', '<= 3 s (node)',
                  f'{start[0] + start[1]:.2f} s (process {start[2]:.2f} s)'))
     rows.append(('kernels start-up, warm cache (import + warm-up)', '<= 3 s (node)',
-                 f'{kf["warm_cache"][0] + kf["warm_cache"][1]:.2f} s (cold cache: '
-                 f'{kf["cold"][0] + kf["cold"][1]:.1f} s)'))
+                 f'{kf["warm_cache"][0] + kf["warm_cache"][1]:.2f} s'))
     width = max(len(r[0]) for r in rows)
     print('=== figures vs targets ===')
     print(f'  {"figure":{width}s}  {"target":14s}  measured')
