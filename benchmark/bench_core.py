@@ -46,6 +46,7 @@ import uwb_relpose
 from uwb_relpose import (crlb_covariance, estimate_pose, estimate_pose_batch, Layout,
                          predict_ranges, ranges_and_jacobian)
 from uwb_relpose.core import geometry, solver
+from uwb_relpose.core.stats import chi2_quantile
 from uwb_relpose.data.sim import Motion, MotionConfig, RangeSimulator
 from uwb_relpose.kernels import lm as lm_kernel
 from uwb_relpose.kernels.compile import PARALLEL_MIN_PROBLEMS
@@ -483,6 +484,20 @@ def efficiency(layout, prob, pos, rot):
     return np.sqrt(et.mean() / pt.mean()), np.sqrt(er.mean() / pr.mean())
 
 
+def honesty(prob, res):
+    """
+    Return (share inside the chi-square(6) 95% bound, median NEES / chi-square(6) median).
+
+    The published covariance judged two-sided: too small gives a share under 0.95 and a
+    ratio over 1, too wide a share over 0.95 and a ratio under 1.
+    """
+    e = np.concatenate([res.position - prob['pos'],
+                        geometry.so3_log(res.rotation @ np.swapaxes(prob['rot'], 1, 2))], -1)
+    nees = np.einsum('ki,ki->k', e, np.linalg.solve(res.covariance, e[..., None])[..., 0])
+    return float(np.mean(nees <= chi2_quantile(0.95, 6))), \
+        float(np.median(nees) / chi2_quantile(0.5, 6))
+
+
 def run_set(layout, name, prob, sizes, rng):
     """Measure one orientation set; return a dict of figures."""
     k_batch = len(prob['d'])
@@ -537,6 +552,7 @@ def run_set(layout, name, prob, sizes, rng):
     # Statistical efficiency (uninformed and warm) on all K epochs.
     out['eff_cold'] = efficiency(layout, prob, cold.position, cold.rotation)
     out['eff_warm'] = efficiency(layout, prob, warm_res.position, warm_res.rotation)
+    out['honest'] = honesty(prob, cold)
     out['converged'] = cold.converged.mean()
     if gtsam is not None:
         out['gtsam'] = compare_gtsam(layout, prob, n1)
@@ -594,6 +610,10 @@ def report(results, extra, sizes, elapsed):
               '   (target <= 1.05)')
         print(f'  warm 0.3 m/0.1 rad   translation {tw:6.3f}   rotation {rw:6.3f}')
         print(f'  converged (uninformed): {100 * r["converged"]:.2f}%')
+        inside, ratio = r['honest']
+        print(f'published covariance (uninformed), K = {r["k"]:,}: {100 * inside:.1f}% inside '
+              f'the chi-square(6) 95% bound (target 90-99%), median NEES / chi-square median '
+              f'{ratio:.2f} (target 0.5-1.5)')
         print()
     hexa = extra['hexagon']
     print('=== flat hexagon (6 tags, 6 anchors, 0.32 m radius, z = 0; 36 ranges) through the '
@@ -642,6 +662,8 @@ def figures_table(results, hexa, start, kf):
         rows.append((f'{tag} batched warm solves/s', '>= 100,000', f'{1 / r["batch_warm"]:,.0f}'))
         rows.append((f'{tag} batched uninformed solves/s', '>= 20,000',
                      f'{1 / r["batch_cold"]:,.0f}'))
+        rows.append((f'{tag} inside 95% / median NEES ratio', '0.90-0.99 / 0.5-1.5',
+                     f'{r["honest"][0]:.3f} / {r["honest"][1]:.2f}'))
     gt = f' (GTSAM one warm solve {1e3 * hexa["gtsam"]:.3f} ms)' if 'gtsam' in hexa else ''
     rows.append(('hexagon Tracker epochs/s', '>= 1,000', f'{hexa["rate"]:,.1f}{gt}'))
     rows.append(('start-up: import + first solve', '<= 3 s (node)',
@@ -650,9 +672,9 @@ def figures_table(results, hexa, start, kf):
                  f'{kf["warm_cache"][0] + kf["warm_cache"][1]:.2f} s'))
     width = max(len(r[0]) for r in rows)
     print('=== figures vs targets ===')
-    print(f'  {"figure":{width}s}  {"target":14s}  measured')
+    print(f'  {"figure":{width}s}  {"target":19s}  measured')
     for name, target, value in rows:
-        print(f'  {name:{width}s}  {target:14s}  {value}')
+        print(f'  {name:{width}s}  {target:19s}  {value}')
 
 
 def main(argv: Optional[List[str]] = None):

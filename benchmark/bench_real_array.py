@@ -20,12 +20,16 @@ and scores the published poses against the truth:
 Printed per configuration: position median / mean, heading (relative yaw) mean, the share of
 published poses inside the chi-square 95% bound of their covariance and the median NEES over
 the chi-square median (two-sided honesty), the shares published, on the wrong mirror twin and
-flagged ambiguous, and the time per epoch through the Tracker. For the window: the learnt link
-biases against a calibration made from the truth of the same session (RMS, after 120 s and at
-the end), and GTSAM's batch LM on the same windows (pip install gtsam; the reference optimum
-and time: RangeFactorWithTransform3D, BetweenFactorPose3 at the window's linearisation,
-AttitudeFactorPose3, PoseTranslationPrior3D). The targets are printed beside; nothing is
-asserted.
+flagged ambiguous, and the time per epoch through the Tracker (the sensor messages made before
+the clock runs, after an untimed first pass that loads the kernels). For the window: the learnt
+link biases against a calibration made from the truth of the same session (RMS, after 120 s
+and at the end), and GTSAM's batch LM on the same windows (pip install gtsam; the reference
+optimum and time: RangeFactorWithTransform3D, BetweenFactorPose3 at the window's
+linearisation, AttitudeFactorPose3, PoseTranslationPrior3D). A between factor holds each
+odometry step's relative motion fixed at the start's poses, where ours moves it with the pose
+it starts from; where the start's rotations are poor (ranges only) the two graphs' optima
+differ, so each optimum is printed in its own graph and ours in GTSAM's too. The targets are
+printed beside; nothing is asserted.
 
     python benchmark/bench_real_array.py                # 600 epochs per configuration
     python benchmark/bench_real_array.py --epochs 1200 --seed 11
@@ -344,6 +348,7 @@ def compare_gtsam(tracker, repeats: int = 3):
     same.marg_at = None
     graph, values, keys = window_graph(tracker, start)
     t_g = t_s = t_o = math.inf
+    own = math.nan
     for _ in range(repeats):
         t0 = time.perf_counter()
         out = gtsam.LevenbergMarquardtOptimizer(graph, values,
@@ -351,7 +356,7 @@ def compare_gtsam(tracker, repeats: int = 3):
         t_g = min(t_g, time.perf_counter() - t0)
         ours = same.copy()
         t0 = time.perf_counter()
-        ours.solve(max_iterations=100)          # GTSAM's default budget: both to convergence
+        own = ours.solve(max_iterations=100)    # GTSAM's default budget: both to convergence
         t_s = min(t_s, time.perf_counter() - t0)
         full = start.copy()
         t0 = time.perf_counter()
@@ -364,8 +369,10 @@ def compare_gtsam(tracker, repeats: int = 3):
         theirs.insert(gtsam.symbol('a', j), tracker.layout.anchors[j])
     apart = max(float(np.linalg.norm(out.atPose3(key).translation() - ours.t[k]))
                 for k, key in enumerate(keys))
+    # GTSAM's error is half a chi-square, as our cost is one.
     return {'gtsam_s': t_g, 'ours_s': t_s, 'ours_full_s': t_o, 'gtsam_error': graph.error(out),
-            'ours_error_in_gtsam': graph.error(theirs), 'apart_m': apart}
+            'ours_error': 0.5 * own, 'ours_error_in_gtsam': graph.error(theirs),
+            'apart_m': apart}
 
 
 # ----------------------------------------------------------------------------- main
@@ -483,10 +490,10 @@ def print_targets(rows) -> None:
             ratio = g['ours_s'] / g['gtsam_s']
             print(f'      same window: ours {g["ours_s"] * 1e3:.2f} ms vs GTSAM batch LM '
                   f'{g["gtsam_s"] * 1e3:.2f} ms ({ratio:.2f}x; target <= '
-                  f'{t["gtsam_ratio"]}x), optimum (GTSAM\'s error) ours '
-                  f'{g["ours_error_in_gtsam"]:.2f} vs GTSAM {g["gtsam_error"]:.2f} (poses '
-                  f'{g["apart_m"]:.3f} m apart at most); our full problem '
-                  f'{g["ours_full_s"] * 1e3:.2f} ms')
+                  f'{t["gtsam_ratio"]}x); optimum, each in its own graph: ours '
+                  f'{g["ours_error"]:.2f}, GTSAM {g["gtsam_error"]:.2f}; ours in GTSAM\'s graph '
+                  f'{g["ours_error_in_gtsam"]:.2f}, poses {g["apart_m"]:.3f} m apart at most; '
+                  f'our full problem {g["ours_full_s"] * 1e3:.2f} ms')
 
 
 if __name__ == '__main__':

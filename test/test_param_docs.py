@@ -23,6 +23,10 @@ OVERRIDES = {
                                                'link_bias_sigma 0); 0.12 is for a real radio',
     ('sim_estimator.yaml', 'range_correlation_time'): 'simulated range noise is white',
     ('sim_estimator.yaml', 'link_bias_walk'): 'simulated links have no bias to drift',
+    ('sim_estimator.yaml', 'odom_translation_noise'): "the simulator's 2% per 20 Hz increment "
+                                                      'is 1.41% between 10 Hz epochs',
+    ('sim_estimator.yaml', 'odom_translation_floor'): 'the simulated odometry has no slip',
+    ('sim_estimator.yaml', 'odom_yaw_drift'): 'the simulated odometry has no yaw drift',
     ('sim_ranges.yaml', 'motion'): 'the demo shows a helix (altitude changes too)',
 }
 NODE_FILES = {'estimator.yaml': 'estimator', 'sim_estimator.yaml': 'estimator',
