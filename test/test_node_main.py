@@ -1,5 +1,6 @@
 """The executables' start: participant first (ros.node_main), a lazy package namespace."""
 
+import os
 from pathlib import Path
 import subprocess
 import sys
@@ -89,3 +90,36 @@ def test_a_signal_during_a_long_start_up_ends_the_node_at_once_and_cleanly():
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ['interrupted', '0', 'True'], out.stdout + out.stderr
     assert 'Traceback' not in out.stderr, out.stderr
+
+
+def test_a_home_without_a_writable_log_directory_logs_to_a_temporary_one(tmp_path):
+    # rcl refuses to start when its default log directory (~/.ros/log) cannot be made, as
+    # under a read-only home. Here HOME lies below a regular file, which no user (root
+    # included) can make a directory in; the node still starts, and says where it logs.
+    blocker = tmp_path / 'file'
+    blocker.write_text('')
+    code = """if True:
+        from rclpy.node import Node
+        from uwb_relpose.ros import node_main
+
+        class Once(Node):
+            NODE_NAME = 'log_dir_probe'
+
+            def __init__(self):
+                super().__init__(self.NODE_NAME)
+                self.get_logger().info('started')
+
+            def finished(self):
+                return True
+
+        print(node_main.run_node(Once, []))
+    """
+    env = {k: v for k, v in os.environ.items() if k not in ('ROS_LOG_DIR', 'ROS_HOME')}
+    env.update(HOME=str(blocker / 'home'), TMPDIR=str(tmp_path))
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=120, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ['0'], out.stdout + out.stderr
+    lines = [x for x in out.stderr.splitlines() if 'is not writable' in x]
+    assert len(lines) == 1 and str(tmp_path) in lines[0], out.stderr
+    assert list(tmp_path.glob('uwb_relpose_ros_log_*/*')), 'nothing was logged there'

@@ -16,6 +16,7 @@ import importlib
 import os
 import signal
 import sys
+import tempfile
 from typing import List, Optional, Union
 
 import rclpy
@@ -64,6 +65,35 @@ def load_class(spec: str):
     return getattr(importlib.import_module(module), name)
 
 
+def ensure_log_directory() -> Optional[str]:
+    """
+    Point ROS_LOG_DIR at a temporary directory if rcl's default one cannot be written.
+
+    rcl logs to ROS_LOG_DIR, else $ROS_HOME/log, else ~/.ros/log, and refuses to start when
+    that directory cannot be created: a read-only home (a service account, a sealed image)
+    would stop every node before its first line. Returns the directory chosen, or None where
+    the default works or ROS_LOG_DIR is set already (then rcl's own error stands).
+    """
+    if os.environ.get('ROS_LOG_DIR'):
+        return None
+    home = os.environ.get('ROS_HOME') or os.path.join(os.path.expanduser('~'), '.ros')
+    default = os.path.join(home, 'log')
+    try:
+        os.makedirs(default, exist_ok=True)
+        if os.access(default, os.W_OK | os.X_OK):
+            return None
+    except OSError:
+        pass
+    fallback = os.path.join(tempfile.gettempdir(), f'uwb_relpose_ros_log_{os.getuid()}')
+    os.makedirs(fallback, mode=0o700, exist_ok=True)
+    if os.stat(fallback).st_uid != os.getuid():        # another user's: make a private one
+        fallback = tempfile.mkdtemp(prefix='uwb_relpose_ros_log_')
+    os.environ['ROS_LOG_DIR'] = fallback
+    print(f'uwb_relpose: {default} is not writable; logging to {fallback} (set ROS_LOG_DIR '
+          'to choose)', file=sys.stderr)
+    return fallback
+
+
 def run_node(node_class: Union[type, str], args: Optional[List[str]] = None,
              restore_signals: bool = True) -> int:
     """
@@ -82,6 +112,7 @@ def run_node(node_class: Union[type, str], args: Optional[List[str]] = None,
     # flag, and the loop below, which wakes at least every 0.1 s, ends cleanly. Before that
     # (the imports, the node's construction with its kernel warm-up, up to a minute of JIT
     # compile on a cold cache) no callback runs, and a signal interrupts at once.
+    ensure_log_directory()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop = []
 
