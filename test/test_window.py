@@ -250,3 +250,18 @@ def test_the_warm_up_readies_the_very_versions_the_window_calls():
     # compiled a second version at run time: the cost a warm cache is there to avoid.
     for fn in (kernel_window.window_lm, linalg.spd_block, linalg.spd_inverse):
         assert len(fn.signatures) == 1, (fn.__name__, fn.signatures)
+
+
+def test_an_odometry_information_kept_for_another_epoch_object_is_not_reused():
+    # The window keeps each epoch's odometry information by the epoch's id. A copy whose
+    # newest epoch was replaced (the twin's reopening does this) kept an entry under the old
+    # object's id; once that object was freed, Python could place a new epoch at the same
+    # address, and the stale information was used for it: the twin's solve then depended on
+    # memory layout. Here the stale entry is planted directly under the new epoch's id.
+    win, *_ = make_window(4, seed=3)
+    expected = win.odometry_information(3).copy()
+    newest = win.epochs[3]
+    replaced = EpochFactors(**newest.__dict__)
+    win.epochs[3] = replaced
+    win._odom_w[id(replaced)] = (newest, np.full((6, 6), 7.0))
+    assert np.array_equal(win.odometry_information(3), expected)

@@ -92,7 +92,7 @@ class PoseWindow:
         self._info = None                 # the last linearisation's information (N, N)
         self._newest = None               # (that information, its newest pose's marginal)
         self._cost = None                 # and its cost
-        self._odom_w = {}                 # id(epoch) -> its odometry factor's information
+        self._odom_w = {}                 # id(epoch) -> (epoch, its odometry information)
         self._st = None                   # the stacked measurements (_stack)
         self._st_src = []                 # what they were stacked from
 
@@ -168,11 +168,15 @@ class PoseWindow:
     def odometry_information(self, k: int) -> np.ndarray:
         """Return the information of the odometry factor into epoch k (computed once)."""
         e = self.epochs[k]
-        w = self._odom_w.get(id(e))
-        if w is None:
-            tp, _ = predict(self.t[k - 1], self.c[k - 1], e.host, e.tracked)
-            _, cov = between_jacobians(tp, self.c[k - 1], e.host, e.tracked)
-            w = self._odom_w[id(e)] = np.linalg.inv(cov)
+        # Keyed by id, holding the epoch beside it: a key whose epoch has gone (replaced in a
+        # copy, dropped) could otherwise match a new epoch that Python placed at its address.
+        kept = self._odom_w.get(id(e))
+        if kept is not None and kept[0] is e:
+            return kept[1]
+        tp, _ = predict(self.t[k - 1], self.c[k - 1], e.host, e.tracked)
+        _, cov = between_jacobians(tp, self.c[k - 1], e.host, e.tracked)
+        w = np.linalg.inv(cov)
+        self._odom_w[id(e)] = (e, w)
         return w
 
     def _arguments(self, st, t, c, b):
@@ -311,8 +315,10 @@ class PoseWindow:
         self.marg_grad = grad
         self.marg_at = (t[1].copy(), c[1].copy())
         self.marg_b = b.copy()
-        self._odom_w.pop(id(self.epochs[0]), None)
-        self._odom_w.pop(id(self.epochs[1]), None)     # its factor left with pose 0
         self.epochs = self.epochs[1:]
+        # Epoch 1's odometry factor left with pose 0; entries of epochs no longer here (the
+        # oldest, one replaced in a copy) go too.
+        self._odom_w = {id(e): kept for e in self.epochs[1:]
+                        if (kept := self._odom_w.get(id(e))) is not None and kept[0] is e}
         self.t, self.c = self.t[1:], self.c[1:]
         self._info = self._cost = None
