@@ -47,6 +47,7 @@ COST_TOL = 1e-3
 MAX_ITERATIONS = 10
 
 _ZERO3, _EYE3 = np.zeros(3), np.eye(3)     # stand-ins for the marginal prior's pose
+_ZERO66 = np.zeros((6, 6))                 # and for an epoch without a pose prior
 
 
 @dataclass
@@ -95,6 +96,7 @@ class PoseWindow:
         self._odom_w = {}                 # id(epoch) -> (epoch, its odometry information)
         self._st = None                   # the stacked measurements (_stack)
         self._st_src = []                 # what they were stacked from
+        self._residuals = None            # the newest epoch's, and what they were made from
 
     # ------------------------------------------------------------------ building
     def __len__(self) -> int:
@@ -145,17 +147,21 @@ class PoseWindow:
             return
         self._st_src = src
         kk = len(ep)
-        st = {'d0': np.stack([e.d0 for e in ep]), 'sw': np.stack([e.sw for e in ep])}
-        grav = np.array([e.gravity is not None for e in ep])
-        up_g, up_b, gw = np.zeros((kk, 3)), np.zeros((kk, 3)), np.zeros(kk)
-        pose = np.array([e.prior is not None for e in ep])
-        t0, c0, info = np.zeros((kk, 3)), np.tile(np.eye(3), (kk, 1, 1)), np.zeros((kk, 6, 6))
-        for k, e in enumerate(ep):
-            if e.gravity is not None:
-                up_g[k], up_b[k], gw[k] = e.gravity
-            if e.prior is not None:
-                t0[k], c0[k], info[k] = e.prior
-        st['priors'] = (grav, up_g, up_b, gw, pose, t0, c0, info)
+        # np.array of a list, not np.stack or item assignments: a third of the time for
+        # lists of ten small arrays (about 3 against 11 us each).
+        st = {'d0': np.array([e.d0 for e in ep]), 'sw': np.array([e.sw for e in ep])}
+        grav = [e.gravity for e in ep]
+        pose = [e.prior for e in ep]
+        st['priors'] = (np.array([g is not None for g in grav]),
+                        np.array([_ZERO3 if g is None else g[0] for g in grav]).reshape(kk, 3),
+                        np.array([_ZERO3 if g is None else g[1] for g in grav]).reshape(kk, 3),
+                        np.array([0.0 if g is None else g[2] for g in grav], float),
+                        np.array([p is not None for p in pose]),
+                        np.array([_ZERO3 if p is None else p[0] for p in pose]).reshape(kk, 3),
+                        np.array([_EYE3 if p is None else p[1] for p in pose]
+                                 ).reshape(kk, 3, 3),
+                        np.array([_ZERO66 if p is None else p[2] for p in pose]
+                                 ).reshape(kk, 6, 6))
         odo = ep[1:]
         st['odom'] = (np.array([e.host.rotation.T for e in odo]).reshape(-1, 3, 3),
                       np.array([e.host.translation for e in odo]).reshape(-1, 3),
@@ -252,10 +258,17 @@ class PoseWindow:
     def newest_residuals(self) -> np.ndarray:
         """Return the newest epoch's range residuals in metres (m, n), NaN where not used."""
         k = len(self.epochs) - 1
-        f, _ = ranges_and_jacobian(self.tags, self.anchors, self.t[k], self.c[k])
         e = self.epochs[k]
-        r = e.d0 - self.b.reshape(self.m, self.n) - f
-        return np.where(e.sw > 0.0, r, np.nan)
+        # Kept for the state and ranges they were computed at (the gate, the integrity test
+        # and the published epoch ask for them at the same solution): compared by content.
+        key = (self.t[k].tobytes(), self.c[k].tobytes(), self.b.tobytes())
+        kept = self._residuals
+        if kept is not None and kept[0] is e.d0 and kept[1] is e.sw and kept[2] == key:
+            return kept[3].copy()
+        f, _ = ranges_and_jacobian(self.tags, self.anchors, self.t[k], self.c[k])
+        r = np.where(e.sw > 0.0, e.d0 - self.b.reshape(self.m, self.n) - f, np.nan)
+        self._residuals = (e.d0, e.sw, key, r)
+        return r.copy()
 
     # ------------------------------------------------------------------ marginalising
     def marginalize_oldest(self) -> None:
