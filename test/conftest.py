@@ -1,6 +1,9 @@
 """Shared fixtures for the core tests, and an independent reference for the CRLB; no rclpy."""
 
 import os
+from pathlib import Path
+import shutil
+import subprocess
 import sys
 from typing import Optional
 
@@ -69,6 +72,32 @@ def reference_crlb(layout: Layout, position, rotation, sigma,
 def paper_layout() -> Layout:
     """Return the paper's layout (section IV.C): 3 tags x 4 anchors, regular, 2.5 m edges."""
     return Layout.regular(2.5, 2.5)
+
+
+@pytest.fixture(scope='session')
+def colcon_install(tmp_path_factory) -> Path:
+    """
+    Build the package with colcon into a fresh folder, once per test run; return its prefix.
+
+    As tools/env.sh does after a build, the fresh install's kernels are then compiled into its
+    caches (a cold compile, a minute or two), so that no node compiles them while a test waits
+    for its first pose. The process and launch tests share it; none of them writes into it.
+    """
+    if shutil.which('colcon') is None:
+        pytest.skip('colcon not installed')
+    root = Path(__file__).resolve().parents[1]
+    base = tmp_path_factory.mktemp('colcon')
+    cmd = ['colcon', 'build', '--base-paths', str(root), '--build-base', str(base / 'build'),
+           '--install-base', str(base / 'install'), '--event-handlers', 'console_cohesion-']
+    env = dict(os.environ, COLCON_LOG_PATH=str(base / 'log'))
+    out = subprocess.run(cmd, cwd=base, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    prefix = base / 'install'
+    warm = subprocess.run(['bash', '-c', f'source {prefix}/setup.bash && cd / && exec python3 '
+                           '-m uwb_relpose.tools.compile_kernels'],
+                          capture_output=True, text=True, timeout=600)
+    assert warm.returncode == 0, warm.stderr
+    return prefix
 
 
 @pytest.fixture

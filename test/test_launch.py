@@ -14,7 +14,6 @@ import importlib.util
 import os
 from pathlib import Path
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -223,27 +222,13 @@ sys.exit(service.run())
 
 
 @pytest.fixture(scope='module')
-def install(tmp_path_factory):
-    """Build the package with colcon into a fresh folder; return its install prefix."""
+def install(request):
+    """Return the fresh colcon install's prefix (launch and /proc needed, checked first)."""
     require_launch()
     if not sys.platform.startswith('linux'):
         pytest.skip('the leftover-process check reads /proc')
-    if shutil.which('colcon') is None:
-        pytest.skip('colcon not installed')
-    base = tmp_path_factory.mktemp('colcon_launch')
-    cmd = ['colcon', 'build', '--base-paths', str(ROOT), '--build-base', str(base / 'build'),
-           '--install-base', str(base / 'install'), '--event-handlers', 'console_cohesion-']
-    env = dict(os.environ, COLCON_LOG_PATH=str(base / 'log'))
-    out = subprocess.run(cmd, cwd=base, env=env, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stdout + out.stderr
-    prefix = base / 'install'
+    prefix = request.getfixturevalue('colcon_install')
     assert (prefix / 'uwb_relpose/share/uwb_relpose/launch/demo_launch.py').exists()
-    # Compile the fresh install's kernels into their caches once (20-90 s cold), so that no
-    # node compiles them while a test waits for its first pose.
-    warm = subprocess.run(['bash', '-c', f'source {prefix}/setup.bash && cd / && exec "$0" -c '
-                           '"from uwb_relpose.core import solver; solver.warm_up()"',
-                           sys.executable], capture_output=True, text=True, timeout=300)
-    assert warm.returncode == 0, warm.stderr
     return prefix
 
 

@@ -27,15 +27,9 @@ pytestmark = pytest.mark.skipif(shutil.which('colcon') is None, reason='colcon n
 
 
 @pytest.fixture(scope='module')
-def install(tmp_path_factory):
-    """Build the package with colcon into a fresh folder; return its install prefix."""
-    base = tmp_path_factory.mktemp('colcon')
-    cmd = ['colcon', 'build', '--base-paths', str(ROOT), '--build-base', str(base / 'build'),
-           '--install-base', str(base / 'install'), '--event-handlers', 'console_cohesion-']
-    env = dict(os.environ, COLCON_LOG_PATH=str(base / 'log'))
-    out = subprocess.run(cmd, cwd=base, env=env, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stdout + out.stderr
-    prefix = base / 'install'
+def install(colcon_install):
+    """Return the fresh colcon install's prefix, checked for every executable and file."""
+    prefix = colcon_install
     assert (prefix / 'uwb_relpose/share/ament_index/resource_index/packages/uwb_relpose').exists()
     for exe in ('sim_ranges', 'estimator', 'plan', 'monitor'):
         assert os.access(prefix / 'uwb_relpose/lib/uwb_relpose' / exe, os.X_OK), exe
@@ -45,12 +39,6 @@ def install(tmp_path_factory):
               'config/sim_ranges_odometry.yaml',
               'config/uwb_relpose.rviz', 'launch/multi_robot_launch.py'):
         assert (prefix / 'uwb_relpose/share/uwb_relpose' / f).exists(), f
-    # As tools/env.sh does after a build: compile the fresh install's kernels into their caches
-    # once (20-60 s cold), so that no node here compiles them while a test waits.
-    warm = subprocess.run(['bash', '-c', f'source {prefix}/setup.bash && cd / && exec python3 '
-                           '-m uwb_relpose.tools.compile_kernels'],
-                          capture_output=True, text=True, timeout=300)
-    assert warm.returncode == 0, warm.stderr
     return prefix
 
 

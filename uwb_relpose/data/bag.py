@@ -263,15 +263,23 @@ def _truth(name: str, topic: Optional[str], rows, problems, strict: bool):
                           []), back
 
 
+def _per_robot(roles: Dict[str, str], rows):
+    """
+    Return ((stamp, robot, number, msg) of both robots' topics in time order, backward steps).
+
+    A stamp going back is counted within each robot's own topic (the two interleave freely).
+    """
+    items = [(_stamp(msg.header), robot, number, msg)
+             for role, robot in roles.items() for number, msg in rows[role]]
+    back = sum(_order([i[0] for i in items if i[1] == r])[1] for r in roles.values())
+    items.sort(key=lambda i: (i[0], i[2]))
+    return items, back
+
+
 def _imu(name: str, used: Dict[str, str], rows):
-    items = []
-    for role, robot in IMU_ROLES.items():
-        for number, msg in rows[role]:
-            items.append((_stamp(msg.header), robot, number, msg))
+    items, back = _per_robot(IMU_ROLES, rows)
     if not items:
         return None, 0
-    back = sum(_order([i[0] for i in items if i[1] == r])[1] for r in IMU_ROLES.values())
-    items.sort(key=lambda i: (i[0], i[2]))
     orient, accel = [], []
     for _, _, _, m in items:
         o, a = m.orientation, m.linear_acceleration
@@ -304,14 +312,9 @@ def _prior(name: str, topic: Optional[str], rows):
 
 
 def _odometry(name: str, used: Dict[str, str], rows, problems, strict: bool):
-    items = []
-    for role, robot in ODOM_ROLES.items():
-        for number, msg in rows[role]:
-            items.append((_stamp(msg.header), robot, number, msg))
+    items, back = _per_robot(ODOM_ROLES, rows)
     if not items:
         return None, 0
-    back = sum(_order([i[0] for i in items if i[1] == r])[1] for r in ODOM_ROLES.values())
-    items.sort(key=lambda i: (i[0], i[2]))
     keep = []
     for ns, robot, number, msg in items:
         p, o = msg.pose.pose.position, msg.pose.pose.orientation
