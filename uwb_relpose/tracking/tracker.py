@@ -430,10 +430,14 @@ class Tracker:
                 self._skip(epoch.stamp, 'residual_too_large', res, epoch)
         if self.fusion is not None:
             self.fusion.start(epoch, request.kw, res)
-        if res.ambiguous:
-            self.stats['ambiguous'] += 1
         if res.unobservable:
             self.stats['unobservable_published'] += 1
+        return self._publish(epoch, res)
+
+    def _publish(self, epoch: Epoch, res: PoseResult) -> TrackOutput:
+        """Count a pose as published, make it the track's last, and return it."""
+        if res.ambiguous:
+            self.stats['ambiguous'] += 1
         self.stats['published'] += 1
         self.last = (epoch.stamp, res.position, res.rotation)
         self._update_twin(res, epoch.stamp)
@@ -505,15 +509,8 @@ class Tracker:
                          int(used.sum()) - 6, 0.0)
         if res.residual_rms > c.max_residual_rms:
             return self._skip(epoch.stamp, 'residual_too_large', res, epoch)
-        if res.ambiguous:
-            self.stats['ambiguous'] += 1
-        self.stats['published'] += 1
         self.stats['fused'] += 1
-        self.last = (epoch.stamp, res.position, res.rotation)
-        self._update_twin(res, epoch.stamp)
-        open_ = self.has_twin and not self.twin_resolved
-        return TrackOutput(epoch.stamp, res, True, '', epoch,
-                           self.twin_unresolved_seconds(epoch.stamp) if open_ else float('nan'))
+        return self._publish(epoch, res)
 
     def learned_calibration(self) -> Optional[LinkCalibration]:
         """
