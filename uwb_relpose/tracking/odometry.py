@@ -182,11 +182,6 @@ def between_jacobians(t_next: np.ndarray, c: np.ndarray, host: Increment,
     return jk, 0.5 * (cov + cov.T)
 
 
-def relative_step_length(host: Increment, tracked: Increment) -> float:
-    """Return how far (m) the two robots moved between the epochs, together."""
-    return float(np.linalg.norm(host.translation) + np.linalg.norm(tracked.translation))
-
-
 def rotation_from_quaternion(q) -> Optional[np.ndarray]:
     """Return the rotation of an (x, y, z, w) quaternion, or None if it is not usable."""
     q = np.asarray(q, float)
