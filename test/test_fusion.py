@@ -300,3 +300,37 @@ def test_a_clock_reset_of_the_ranges_starts_the_odometry_over():
     out = tr.solve()
     assert out.publish and tr.stats['fused'] == 5          # solved alone, not in the window
     assert all(len(b) == 0 for b in tr.fusion.odometry.values())
+
+
+def test_each_open_hypothesis_gates_its_own_copy_of_the_epoch(monkeypatch):
+    # With the twin open both hypotheses take the same epoch. One gross range is gated by
+    # each hypothesis's own fit: every hypothesis must start from the whole epoch, never from
+    # what another hypothesis's gate left of it.
+    from uwb_relpose.tracking import fusion
+    pos, rot, odom, rng = session(12, 5)
+    tr = Tracker(LAYOUT, config())
+    run(tr, pos[:10], rot[:10], odom, rng, altitude=False)
+    assert len(tr.fusion.hypotheses) == 2                    # level and flat: the twin is open
+    seen = []
+    solve = fusion.Fusion._solve
+
+    def recording(self, win, f):
+        seen.append((id(f), int(np.count_nonzero(f.sw))))
+        return solve(self, win, f)
+
+    monkeypatch.setattr(fusion.Fusion, '_solve', recording)
+    k, stamp = 10, 11 * S
+    tr.add_gravity('host', UP, stamp)
+    tr.add_gravity('tracked', rot[k].T @ UP, stamp)
+    for robot, (p, r) in odom.items():
+        tr.add_odometry(robot, stamp, p[k], geometry.rotation_to_quaternion(r[k]))
+    d = predict_ranges(LAYOUT.tags, LAYOUT.anchors, pos[k], rot[k])
+    d[0, 0] += 1.5                                           # 30 sigma: gated by either fit
+    for i, tag in enumerate(LAYOUT.tag_ids):
+        for j, anc in enumerate(LAYOUT.anchor_ids):
+            tr.add_range(f'{tag}:{anc}', float(d[i, j]), 0.0, 0.0, 100.0, stamp, None)
+    before = tr.gated['t0:a0']
+    out = tr.solve()
+    assert out.publish and tr.gated['t0:a0'] == before + 1
+    assert len(seen) >= 2 and len({i for i, _ in seen[:2]}) == 2, seen
+    assert [n for _, n in seen[:2]] == [LAYOUT.m * LAYOUT.n] * 2, seen

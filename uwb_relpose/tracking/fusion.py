@@ -178,10 +178,13 @@ class Fusion:
         host, tracked = steps
         used = np.isfinite(epoch.ranges)
         prev = self.hypotheses[0].epochs[-1].stamp
+        first = self.factors(epoch, kw, used, prev)
+        first.host, first.tracked = host, tracked
+        # Made once; each hypothesis gets its own copy, made before any is solved: its gate
+        # and its prior check take ranges and the prior out of it.
+        factors = [first] + [replace(first) for _ in self.hypotheses[1:]]
         outs = []
-        for win in self.hypotheses:
-            f = self.factors(epoch, kw, used, prev)
-            f.host, f.tracked = host, tracked
+        for win, f in zip(self.hypotheses, factors):
             win.add(f)
             outs.append(self._solve(win, f))
         if not any(self._odometry_agrees(win) for win in self.hypotheses):
