@@ -12,11 +12,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 from uwb_relpose import Layout
 from uwb_relpose.tracking.odometry import Increment, OdometryNoise
+from uwb_relpose.tracking.tracker import TrackerConfig
 from uwb_relpose.tracking.window import EpochFactors, PoseWindow
 
 LAYOUT = Layout.regular(2.5, 2.5)           # 3 tags x 4 anchors: 12 links
 SIGMA = 0.05
-NOISE = OdometryNoise()
+NOISE = OdometryNoise.from_config(TrackerConfig())
 BIAS_SIGMA = np.full((LAYOUT.m, LAYOUT.n), 0.1)
 
 

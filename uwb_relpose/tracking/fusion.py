@@ -60,8 +60,7 @@ class Fusion:
         self.bias_sigma = np.asarray(bias_sigma, float)
         self.odometry = {robot: OdometryBuffer(timeout=config.odom_timeout)
                          for robot in ('host', 'tracked')}
-        self.noise = OdometryNoise(config.odom_translation_noise, config.odom_rotation_noise,
-                                   config.odom_yaw_drift, config.odom_translation_floor)
+        self.noise = OdometryNoise.from_config(config)
         self.hypotheses: List[PoseWindow] = []
         # The window's loss is Huber's (a redescending Cauchy loss would make its LM's cost
         # non-convex in the biases); 'linear' is the Gaussian likelihood, no knee at all.

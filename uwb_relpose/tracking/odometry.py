@@ -7,7 +7,7 @@ fixed W between the two odometry frames, so T(k+1) = dA^-1 T(k) dB with the body
 increments dA = A(k)^-1 A(k+1) and dB = B(k)^-1 B(k+1). The odometry frames themselves (and
 their drift) never enter. An OdometryBuffer holds one robot's poses and gives its pose at any
 stamp (linear in position, along the geodesic in rotation between samples, a constant-velocity
-extrapolation up to `timeout` past the last one); increment_noise gives the covariance of an
+extrapolation up to `timeout` past the last one); OdometryNoise gives the covariance of an
 increment from the noise parameters.
 """
 
@@ -33,17 +33,23 @@ class OdometryNoise:
     The error of one robot's odometry increments (the estimator's odom_* parameters).
 
     translation: std of each axis of an increment's position error as a fraction of the
-    distance travelled (0.02: 2 %, wheel or visual-inertial odometry); rotation: random walk
-    of its rotation error per axis (rad per sqrt(s); 0.0035 = 0.2 deg over 1 s); yaw_drift:
-    a slow yaw-rate error (rad/s) taken as a further std of yaw_drift * dt per increment;
-    floor: a random walk of the position error (m per sqrt(s)) that keeps a standing robot's
-    increment from claiming perfect knowledge (wheel slip, vibration).
+    distance travelled; rotation: random walk of its rotation error per axis (rad per
+    sqrt(s)); yaw_drift: a slow yaw-rate error (rad/s) taken as a further std of yaw_drift * dt
+    per increment; floor: a random walk of the position error (m per sqrt(s)) that keeps a
+    standing robot's increment from claiming perfect knowledge (wheel slip, vibration). The
+    defaults and their reasons are TrackerConfig's odom_* fields (from_config).
     """
 
-    translation: float = 0.02
-    rotation: float = 0.0035
-    yaw_drift: float = 0.002
-    floor: float = 0.005
+    translation: float
+    rotation: float
+    yaw_drift: float
+    floor: float
+
+    @classmethod
+    def from_config(cls, config) -> 'OdometryNoise':
+        """Return the noise a TrackerConfig's odom_* fields state."""
+        return cls(config.odom_translation_noise, config.odom_rotation_noise,
+                   config.odom_yaw_drift, config.odom_translation_floor)
 
     def covariance(self, dp: np.ndarray, dt: float) -> np.ndarray:
         """Return the (6, 6) covariance of an increment [dp, dtheta] over dt s (body frame)."""
