@@ -216,13 +216,22 @@ def fleet():
 
 def test_timer_mode_publishes_every_robots_pose(fleet):
     mr, ros = fleet
-    est, feeder = mr.start(ros, epoch_mode='timer', rate=20.0)
+    # The timer is held while the ranges arrive and started again once all are in: a tick
+    # between two of a robot's ranges would solve a part of its epoch, and on a loaded machine
+    # the rest could then age past max_range_age before the next tick (a timing-dependent
+    # pose). The ticks that follow are the timer's own; the ranges stay fresh for a minute
+    # however long the machine takes to deliver them.
+    est, feeder = mr.start(ros, epoch_mode='timer', rate=20.0, max_range_age=60.0,
+                           clock_reset=120.0)
+    est.solve_timer.cancel()
     for r in mr.ROBOTS:
         feeder.send_epoch(r)
-    # Every range taken by a tick (none fresh left), and a pose out for every robot.
     trackers = [t.tracker for t in est.tracks]
-    assert ros.spin_until(lambda: all(t.buffer.accepted == 12 and not t.buffer.any_fresh()
-                                      for t in trackers), 10.0)
+    assert ros.spin_until(lambda: all(t.buffer.accepted == 12 for t in trackers), 10.0)
+    assert not any(feeder.poses[r] for r in mr.ROBOTS)      # nothing solved while held
+    est.solve_timer.reset()
+    # Every range taken by a tick (none fresh left), and a pose out for every robot.
+    assert ros.spin_until(lambda: not any(t.buffer.any_fresh() for t in trackers), 10.0)
     assert ros.spin_until(lambda: all(feeder.poses[r] for r in mr.ROBOTS), 5.0), \
         {r: len(v) for r, v in feeder.poses.items()}
     for r in mr.ROBOTS:
