@@ -1,5 +1,6 @@
 """Shared fixtures for the core tests, and an independent reference for the CRLB; no rclpy."""
 
+import filecmp
 import os
 from pathlib import Path
 import shutil
@@ -11,7 +12,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 import pytest
 
-from uwb_relpose import Layout
+from uwb_relpose import kernels, Layout
+from uwb_relpose.kernels.compile import DIGEST_FILE
 
 # Central differences with step H on ranges of ~10 m: truncation ~H^2 |f'''| / 6 ~ 1e-12,
 # rounding ~eps * 10 m / H ~ 2e-9 per Jacobian entry (entries are O(1): unit vectors and lever
@@ -80,8 +82,11 @@ def colcon_install(tmp_path_factory) -> Path:
     Build the package with colcon into a fresh folder, once per test run; return its prefix.
 
     As tools/env.sh does after a build, the fresh install's kernels are then compiled into its
-    caches (a cold compile, a minute or two), so that no node compiles them while a test waits
-    for its first pose. The process and launch tests share it; none of them writes into it.
+    caches, so that no node compiles them while a test waits for its first pose. Where the
+    package this run imports has a compiled cache of the same kernel sources, the fresh
+    install starts from a copy of it (as a read-only install's per-user copy does), and the
+    compile step only loads and checks it: a cold compile takes a minute or two. The process
+    and launch tests share it; none of them writes into it.
     """
     if shutil.which('colcon') is None:
         pytest.skip('colcon not installed')
@@ -93,11 +98,27 @@ def colcon_install(tmp_path_factory) -> Path:
     out = subprocess.run(cmd, cwd=base, env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr
     prefix = base / 'install'
+    built = list(prefix.glob('uwb_relpose/lib/python3*/site-packages/uwb_relpose/kernels'))
+    assert len(built) == 1, built
+    _seed_kernel_cache(Path(kernels.__file__).parent, built[0])
     warm = subprocess.run(['bash', '-c', f'source {prefix}/setup.bash && cd / && exec python3 '
                            '-m uwb_relpose.tools.compile_kernels'],
                           capture_output=True, text=True, timeout=600)
     assert warm.returncode == 0, warm.stderr
     return prefix
+
+
+def _seed_kernel_cache(source: Path, target: Path) -> None:
+    """Copy source's compiled kernel cache to target if their kernel sources are the same."""
+    names = sorted(p.name for p in source.glob('*.py'))
+    if names != sorted(p.name for p in target.glob('*.py')) or not all(
+            filecmp.cmp(source / n, target / n, shallow=False) for n in names):
+        return
+    cache = target / '__pycache__'
+    cache.mkdir(exist_ok=True)
+    for f in list((source / '__pycache__').glob('*.nb[ic]')) + \
+            list((source / '__pycache__').glob(DIGEST_FILE)):
+        shutil.copy2(f, cache / f.name)
 
 
 @pytest.fixture
