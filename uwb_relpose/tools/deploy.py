@@ -13,7 +13,6 @@ import time
 from typing import Callable, Iterator, Optional, Sequence
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from uwb_relpose.core import geometry
 from uwb_relpose.core.crlb import (crlb_covariance, crlb_errors, orientation_error_approx,
@@ -94,6 +93,9 @@ def orientation_set(kind: str = 'random', count: int = DEFAULT_RANDOM_ORIENTATIO
         yaws = np.deg2rad([0.0, 90.0, 180.0, 270.0])
         return geometry.so3_exp(np.stack([0 * yaws, 0 * yaws, yaws], -1))
     if kind == 'random':
+        # Imported here: scipy.spatial takes about 0.6 s to import, and `evaluate` (which
+        # imports this module for its plots) never needs it.
+        from scipy.spatial.transform import Rotation
         rand = Rotation.random(count, random_state=ORIENTATION_SEED).as_matrix().reshape(-1, 3, 3)
         return np.concatenate([np.eye(3)[None], rand])
     raise ValueError(f"orientations: must be 'level' or 'random', got {kind!r}")
