@@ -20,7 +20,7 @@
     gate_sigma: 4.0          # drop ranges with |residual| > 4 sigma and re-solve
     max_residual_rms: 1.0    # m, worse fits are not published
     integrity_false_alarm: 0.001   # chi-square test of each fit; a failed one drops its worst range
-    min_redundancy: 1        # spare ranges beyond the DOF an epoch needs to be solved
+    min_redundancy: 2        # spare ranges beyond the DOF an epoch needs to be solved
     half_space: auto         # mirror ambiguity of flat anchors: auto | above | below
     gravity_sigma: 0.03      # rad, tilt noise of host/imu + tracked/imu gravity
     imu_timeout: 0.5         # s, older gravity is not used

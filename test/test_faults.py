@@ -6,6 +6,7 @@ poses per second and NEES; here each is fed to uwb_relpose.tracking.tracker.Trac
 (pure Python, no ROS, no clock): noise-free or fixed-seed ranges, integer-nanosecond stamps.
 """
 
+import itertools
 import math
 
 import numpy as np
@@ -349,6 +350,48 @@ def test_a_timer_tick_within_a_cycle_publishes_only_covered_poses(paper_layout, 
     if out.publish:
         n = nees(out.result, *at(out.stamp))
         assert n <= NEES_3SIGMA, (tick, n, tr.last_integrity)
+
+
+# Three poses 8-10 m from the host, turned every way (as test_batch's three robots).
+FIRST_TICK_POSES = [(np.array([9.0, 3.0, 1.5]), np.array([0.1, -0.2, 0.8])),
+                    (np.array([-6.0, 5.0, 0.5]), np.array([0.0, 0.1, 2.5])),
+                    (np.array([2.0, -8.0, 2.0]), np.array([-0.1, 0.0, -1.2]))]
+
+
+@pytest.mark.parametrize('count', range(1, 13))
+def test_a_first_timer_tick_that_sees_part_of_an_epoch_publishes_only_covered_poses(
+        paper_layout, count):
+    """
+    Fault: the node's first timer tick comes after `count` of an epoch's 12 ranges.
+
+    There is no previous cycle and no previous pose: the tick solves those ranges alone, from
+    the uninformed starts. Every subset of `count` pairs, at each of three poses, noise-free.
+    Must hold: the pose is withheld (too few spare ranges, or the fit fails its tests), or
+    covered by its covariance (NEES within the 3-sigma bound), or flagged ambiguous; and with
+    every range there, it is exact. A partial epoch's fit can have a second minimum that the
+    complete epoch has not (a tag with one or two ranges is met on both sides of the line
+    through two others): 10 of the 1,485 8-range subsets published such a pose, unflagged,
+    before the solver started from turns about that line (starts.quarter_turn_starts).
+    """
+    withheld = published = 0
+    for pos, phi in FIRST_TICK_POSES:
+        rot = geometry.so3_exp(phi)
+        d = predict_ranges(paper_layout.tags, paper_layout.anchors, pos, rot)
+        for subset in itertools.combinations(pairs(paper_layout), count):
+            tr = Tracker(paper_layout, TrackerConfig(link_bias_sigma=0.0))
+            for i, j, frame in subset:
+                assert tr.add_range(frame, float(d[i, j]), 0.0, 0.0, 100.0, T0, T0) is None
+            out = tr.solve(now=T0 + 1_000_000)
+            if not out.publish:
+                withheld += 1
+                continue
+            published += 1
+            n = nees(out.result, pos, rot)
+            assert n <= NEES_3SIGMA or out.result.ambiguous, ([f for _, _, f in subset], n)
+            if count == 12:
+                assert np.linalg.norm(out.result.position - pos) < EXACT
+    # Two spare ranges are needed (min_redundancy): 7 ranges or fewer are never solved.
+    assert (published == 0) == (count <= 7), (count, published, withheld)
 
 
 def test_a_prior_50_m_off_is_left_out_and_counted_the_epoch_still_published(paper_layout):

@@ -75,7 +75,10 @@ def kabsch_starts(layout: Layout, d: np.ndarray, w: np.ndarray, free, tilt: np.n
     Return start hypotheses (K, S, 3), (K, S, 3, 3) from multilateration + alignment.
 
     Order: the multilateration start, its mirror twin about the anchors' flattest direction,
-    then both again with the tag plane turned over (6-DOF) or the yaw turned by pi (4-DOF).
+    then both again with the tag plane turned over (6-DOF) or the yaw turned by pi (4-DOF);
+    in 6-DOF, where a tag has too few ranges to be multilaterated, those four turned by a
+    quarter, a half and three quarters about the line through the two best-ranged tags
+    (quarter_turn_starts).
     level: (K, 3, 3) rotations taking the host's up axis to +z (4-DOF yaw axis; None = +z).
     """
     point, mirror, ok = multilaterate(layout.anchors, d, w)
@@ -96,6 +99,12 @@ def kabsch_starts(layout: Layout, d: np.ndarray, w: np.ndarray, free, tilt: np.n
             c2 = c @ turn
             starts_t.append(t + (c - c2) @ cen)
             starts_c.append(c2)
+        partial = ~ok.all(-1)
+        if partial.any():
+            t_s, c_s = quarter_turn_starts(layout, np.stack(starts_t, 1), np.stack(starts_c, 1),
+                                           w, partial)
+            starts_t.extend(np.moveaxis(t_s, 1, 0))
+            starts_c.extend(np.moveaxis(c_s, 1, 0))
     else:
         half = _yaw_rotation(np.full(len(d), np.pi), level)
         for t, c in list(zip(starts_t, starts_c)):
@@ -103,6 +112,34 @@ def kabsch_starts(layout: Layout, d: np.ndarray, w: np.ndarray, free, tilt: np.n
             starts_t.append(t + (c - c2) @ cen)
             starts_c.append(c2)
     return np.stack(starts_t, 1), np.stack(starts_c, 1)
+
+
+def quarter_turn_starts(layout: Layout, t: np.ndarray, c: np.ndarray, w: np.ndarray,
+                        partial: np.ndarray):
+    """
+    Return more starts (K, 3 S, 3), (K, 3 S, 3, 3): each start turned about a line of two tags.
+
+    A tag with fewer than three ranges has no multilateration, so the alignment places the
+    tracked robot by the other tags alone: with two of them, its turn about the line through
+    them is a guess, and a partial epoch's fit can have several minima along that turn (a
+    tag's single range is met on both sides of the line). Each start (t, c) (K, S) is turned
+    by a quarter, a half and three quarters about the line through the two tags with the
+    most ranges (w (K, m, n) > 0), the first of them held in place. Epochs not `partial` (K,)
+    get copies of their first start instead, so that a batch keeps one shape; a copy ends
+    where that start does.
+    """
+    count = (w > 0).sum(-1)                                       # (K, m) ranges per tag
+    two = np.argsort(-count, axis=-1, kind='stable')[:, :2]
+    pa, pb = layout.tags[two[:, 0]], layout.tags[two[:, 1]]       # (K, 3) in the body frame
+    axis = (pb - pa) / np.linalg.norm(pb - pa, axis=-1, keepdims=True)
+    out_t, out_c = [], []
+    for s in range(t.shape[1]):
+        for quarter in (1, 2, 3):
+            c2 = c[:, s] @ geometry.so3_exp(0.5 * np.pi * quarter * axis)
+            t2 = t[:, s] + np.einsum('kij,kj->ki', c[:, s] - c2, pa)   # the tag at pa stays
+            out_t.append(np.where(partial[:, None], t2, t[:, 0]))
+            out_c.append(np.where(partial[:, None, None], c2, c[:, 0]))
+    return np.stack(out_t, 1), np.stack(out_c, 1)
 
 
 def _yaw_rotation(yaw: np.ndarray, level: Optional[np.ndarray]) -> np.ndarray:

@@ -106,7 +106,8 @@ TRACKER_PARAMETERS = {
                               'each fit; a failed fit has its worst range excluded, else it '
                               'is not published.', {'lo': 1e-12, 'hi': 0.5}),
     'min_redundancy': ('Spare ranges an epoch needs beyond its DOF to be solved (0: solve '
-                       'exactly determined epochs, which cannot be checked).',
+                       'exactly determined epochs, which cannot be checked; 1: a fault is '
+                       'detected, but cannot be excluded).',
                        {'lo': 0, 'hi': 1000, 'integer': True}),
     'fusion': ('"window": tie the last window_length epochs together with both robots\u2019 '
                'odometry (host/odom, tracked/odom) and learn the link biases (per epoch while '

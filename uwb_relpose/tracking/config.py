@@ -66,9 +66,13 @@ class TrackerConfig:
     # chi-square test at this false-alarm probability has its single worst range (Baarda's
     # w-test) excluded and is solved again; if it still fails it is not published.
     integrity_false_alarm: float = 1e-3
-    # Spare ranges an epoch needs beyond its DOF: with none, no fault can be detected and an
-    # exactly determined set may have several exact solutions (a partial epoch).
-    min_redundancy: int = 1
+    # Spare ranges an epoch needs beyond its DOF. With none, no fault can be detected and an
+    # exactly determined set may have several exact solutions. With one, a faulty range is
+    # detected but cannot be told from the others (excluding one leaves nothing to check the
+    # rest with), and a second minimum may fit the spare range as well: of every 7-range
+    # subset of the paper layout's 12, noise-free at three poses, 4 of 2,376 published a pose
+    # outside its 3-sigma bound unflagged; of the 8-range ones none (doc/solver.md).
+    min_redundancy: int = 2
     # Fusion over time (tracking.window): 'window' ties the last window_length epochs together
     # with both robots' odometry and estimates the link biases alongside (it runs per epoch,
     # and says so, while either robot's odometry is missing or stale, and in 4-DOF); 'epoch'
