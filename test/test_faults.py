@@ -13,9 +13,11 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from uwb_relpose import Layout
+from uwb_relpose import estimate_pose, Layout
 from uwb_relpose.core import geometry
 from uwb_relpose.core.model import predict_ranges
+from uwb_relpose.core.stats import detectable_noncentrality
+from uwb_relpose.tracking.integrity import DETECTION_POWER
 from uwb_relpose.tracking.tracker import STANDARD_GRAVITY, Tracker, TrackerConfig
 
 S = 1_000_000_000               # ns per second
@@ -392,6 +394,48 @@ def test_a_first_timer_tick_that_sees_part_of_an_epoch_publishes_only_covered_po
                 assert np.linalg.norm(out.result.position - pos) < EXACT
     # Two spare ranges are needed (min_redundancy): 7 ranges or fewer are never solved.
     assert (published == 0) == (count <= 7), (count, published, withheld)
+
+
+@pytest.mark.parametrize('pose', range(3))
+def test_undetected_fault_nees_is_what_a_fault_the_test_would_miss_does(paper_layout, pose):
+    """
+    The single-fault protection (Baarda's external reliability) against the solver itself.
+
+    A 1 mm fault on each link in turn, noise-free, fitted by plain least squares: its pose
+    shift's NEES in the clean pose's covariance and its test statistic (the sum of squared
+    standardised residuals: noise-free, exactly the fault's noncentrality) both grow with the
+    fault squared, so the fault the test detects with DETECTION_POWER gives NEES x
+    lambda0 / statistic. The worst link's must be the Tracker's figure, which is linear in
+    the fault: to 1%. The fit's own nonlinearity over a 1 mm fault bends the rotation's
+    shift by up to 0.4% (1.4-4% at 1 cm: it grows with the fault, measured at 9.5 m).
+    """
+    pos, phi = FIRST_TICK_POSES[pose]
+    rot = geometry.so3_exp(phi)
+    d = predict_ranges(paper_layout.tags, paper_layout.anchors, pos, rot)
+    tr = Tracker(paper_layout, TrackerConfig(link_bias_sigma=0.0, loss='linear'))
+    for i, j, frame in pairs(paper_layout):
+        assert tr.add_range(frame, float(d[i, j]), 0.0, 0.0, 100.0, T0, T0) is None
+    out = tr.solve()
+    assert out.publish and not out.result.ambiguous
+    sigma = tr.config.range_sigma
+    lam0 = detectable_noncentrality(tr.config.integrity_false_alarm, 12 - 6, DETECTION_POWER)
+    clean = out.result
+    worst = (0.0, '')
+    for i, j, frame in pairs(paper_layout):
+        faulty = d.copy()
+        faulty[i, j] += 0.001
+        res = estimate_pose(paper_layout, faulty, sigma, loss='linear',
+                            initial=(clean.position, clean.rotation))
+        statistic = float(np.sum((res.residuals / sigma) ** 2))
+        e = np.concatenate([res.position - clean.position,
+                            geometry.so3_log(res.rotation @ clean.rotation.T)])
+        shift = float(e @ np.linalg.solve(clean.covariance, e))
+        worst = max(worst, (shift * lam0 / statistic, frame))
+    assert out.undetected_fault_nees == pytest.approx(worst[0], rel=0.01)
+    assert tr.last_protection[1] == worst[1]
+    # The paper's 12 ranges leave every pose unprotected (its worst fault: NEES 97-455 from
+    # 1 to 12 m, doc/solver.md); counted as such.
+    assert out.undetected_fault_nees > NEES_3SIGMA and tr.stats['unprotected'] == 1
 
 
 def test_a_prior_50_m_off_is_left_out_and_counted_the_epoch_still_published(paper_layout):

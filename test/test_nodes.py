@@ -102,6 +102,11 @@ def test_each_bad_message_is_rejected_counted_and_the_node_keeps_publishing(ros)
     assert ros.spin_until(lambda: any(
         kv.key == 'rejected_nan_range' for d in feeder.diags for s in d.status
         for kv in s.values), 3.0)
+    # And the last pose's single-fault protection: the paper layout's 12 ranges leave a
+    # fault the test would miss that moves the pose far beyond 3 sigma (test_faults).
+    assert ros.spin_until(lambda: any(
+        kv.key == 'fault_protected' and kv.value == 'False' for d in feeder.diags
+        for s in d.status for kv in s.values), 3.0)
 
 
 def test_estimator_reinitialises_after_a_gap_and_a_clock_reset(ros):

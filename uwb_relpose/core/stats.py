@@ -134,3 +134,44 @@ def chi2_median(dof: int) -> float:
 def chi2_limit(false_alarm: float, dof: int) -> float:
     """Return the chi-square(dof) quantile at 1 - false_alarm (cached: tests reuse a few)."""
     return _chi2_quantile(1.0 - false_alarm, float(dof))
+
+
+def _noncentral_chi2_sf(x: float, dof: float, nc: float) -> float:
+    """Return P(chi'^2(dof, nc) > x): a Poisson(nc / 2) mixture of chi-square(dof + 2k) tails."""
+    half = 0.5 * nc
+    k = int(half)                        # the mixture's mode: sum outwards from it
+    total = 0.0
+    for step in (1, -1):
+        j = k if step == 1 else k - 1
+        while j >= 0:
+            weight = math.exp(-half + j * math.log(half) - math.lgamma(j + 1.0)) if half > 0 \
+                else float(j == 0)
+            total += weight * _gamma_regularized(0.5 * dof + j, 0.5 * x)[1]
+            if weight < 1e-17 and abs(j - k) > 3:
+                break
+            j += step
+    return min(total, 1.0)
+
+
+@lru_cache(maxsize=None)
+def detectable_noncentrality(false_alarm: float, dof: int, power: float) -> float:
+    """
+    Return the noncentrality a chi-square(dof) test at false_alarm detects with `power`.
+
+    The fit's test statistic under one faulty range is noncentral chi-square with
+    noncentrality lambda = b^2 (1 - h) / sigma^2 (b the fault, h the range's leverage); the
+    smallest fault the test detects with the given power is the one whose lambda is this
+    (Baarda's minimal detectable bias; his classical power is 0.8). Bisection: the tail is
+    increasing in lambda.
+    """
+    limit = chi2_limit(false_alarm, dof)
+    lo, hi = 0.0, 1.0
+    while _noncentral_chi2_sf(limit, dof, hi) < power:
+        lo, hi = hi, 2.0 * hi
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if _noncentral_chi2_sf(limit, dof, mid) < power:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)

@@ -14,6 +14,7 @@ robots' gravity when it is fresh (a tilted host included), else level robots are
 from collections import Counter, deque
 from dataclasses import fields
 from functools import partial
+import math
 from pathlib import Path
 import time
 from typing import List, Optional
@@ -33,6 +34,7 @@ from uwb_relpose.ros.tf_pose import pose_transform
 from uwb_relpose.tracking.batch import solve_trackers
 from uwb_relpose.tracking.calibration import calibration_yaml
 from uwb_relpose.tracking.fleet import Robot
+from uwb_relpose.tracking.integrity import NEES_3SIGMA
 from uwb_relpose.tracking.tracker import LOSSES, Tracker, TrackerConfig
 from visualization_msgs.msg import MarkerArray
 
@@ -163,6 +165,13 @@ def tracker_diagnostics(tracker: Tracker, pose_rate: float) -> tuple:
     for link, n in sorted(tracker.excluded.items()):
         values[f'excluded_{link}'] = n
     values['integrity'] = tracker.last_integrity or 'none yet'
+    nees, link = tracker.last_protection
+    if not math.isnan(nees):
+        # The worst single-range fault the integrity test would miss, as the NEES it would
+        # give the last pose (Tracker.protection); protected: within the 3-sigma bound.
+        values['undetected_fault_nees'] = nees
+        values['undetected_fault_link'] = link
+        values['fault_protected'] = bool(nees <= NEES_3SIGMA)
     values['priors_used'] = tracker.last_priors or 'none'
     values['fusion'] = tracker.fusion_state
     learned = tracker.learned_calibration()

@@ -15,7 +15,6 @@ import numpy as np
 
 from uwb_relpose.core import geometry
 from uwb_relpose.core.layout import Layout
-from uwb_relpose.core.model import ranges_and_jacobian
 from uwb_relpose.core.solver import (anchors_nearly_coplanar, estimate_pose,
                                      layout_twin_exact, PoseResult)
 from uwb_relpose.core.stats import chi2_limit, chi2_median
@@ -23,6 +22,7 @@ from uwb_relpose.tracking.calibration import LinkCalibration
 from uwb_relpose.tracking.config import FUSIONS, LOSSES, TrackerConfig  # noqa: F401 (public)
 from uwb_relpose.tracking.epoch import Epoch, RangeBuffer
 from uwb_relpose.tracking.fusion import Fusion
+from uwb_relpose.tracking.integrity import NEES_3SIGMA, undetected_fault, worst_range
 from uwb_relpose.tracking.odometry import MAX_POSITION
 
 STANDARD_GRAVITY = 9.80665      # m/s^2 (CGPM 1901): what an accelerometer at rest reads
@@ -92,6 +92,9 @@ class TrackOutput:
     reason: str = ''                    # why not, when publish is False
     epoch: Optional[Epoch] = field(default=None, repr=False)
     twin_unresolved: float = float('nan')   # s the mirror twin has been open (NaN: ruled out)
+    # NEES in the published covariance of the worst single-range fault the integrity test
+    # would miss (Tracker.protection); above NEES_3SIGMA the pose is not protected.
+    undetected_fault_nees: float = float('nan')
 
 
 @dataclass
@@ -137,6 +140,7 @@ class Tracker:
         self.gated = Counter()     # link id -> ranges dropped by the residual gate
         self.excluded = Counter()  # link id -> ranges excluded by the integrity test
         self.last_integrity = ''   # the last solve's integrity verdict
+        self.last_protection = (float('nan'), '')   # (NEES, link) of the last published pose
         self.rejected_inputs = Counter()   # imu_* / prior_* rejections
         self.last_priors = ''      # which priors the last solve used
         self._scale_samples = RunningMedian(self.config.adaptive_sigma_window)
@@ -432,18 +436,44 @@ class Tracker:
             self.fusion.start(epoch, request.kw, res)
         if res.unobservable:
             self.stats['unobservable_published'] += 1
-        return self._publish(epoch, res)
+        return self._publish(epoch, res, epoch.sigma ** 2 + self.bias_sigma ** 2)
 
-    def _publish(self, epoch: Epoch, res: PoseResult) -> TrackOutput:
-        """Count a pose as published, make it the track's last, and return it."""
+    def _publish(self, epoch: Epoch, res: PoseResult, test_var: np.ndarray) -> TrackOutput:
+        """
+        Count a pose as published, make it the track's last, and return it.
+
+        test_var: each range's error variance in the integrity test (for its protection).
+        """
         if res.ambiguous:
             self.stats['ambiguous'] += 1
         self.stats['published'] += 1
         self.last = (epoch.stamp, res.position, res.rotation)
         self._update_twin(res, epoch.stamp)
         open_ = self.has_twin and not self.twin_resolved
+        self.last_protection = self.protection(epoch, res, test_var)
+        if not self.last_protection[0] <= NEES_3SIGMA:
+            self.stats['unprotected'] += 1
         return TrackOutput(epoch.stamp, res, True, '', epoch,
-                           self.twin_unresolved_seconds(epoch.stamp) if open_ else float('nan'))
+                           self.twin_unresolved_seconds(epoch.stamp) if open_ else float('nan'),
+                           self.last_protection[0])
+
+    def protection(self, epoch: Epoch, res: PoseResult, test_var: np.ndarray):
+        """
+        Return (NEES, link) of the worst single-range fault the integrity test would miss.
+
+        Baarda's external reliability (integrity.undetected_fault): above NEES_3SIGMA the
+        pose is not protected against one faulty range, the geometry leaving the test blind
+        to a fault that matters. inf with no spare range (no test); NaN without a bound, and
+        for an ambiguous pose (flagged already: its covariance is the twins' mixture).
+        """
+        if res.ambiguous:
+            return math.nan, ''
+        nees, ij = undetected_fault(self.layout, res, epoch.sigma, test_var,
+                                    6 if self.config.dof == 6 else 4,
+                                    self.config.integrity_false_alarm)
+        if ij is None:
+            return nees, ''
+        return nees, f'{self.layout.tag_ids[ij[0]]}:{self.layout.anchor_ids[ij[1]]}'
 
     def _without_prior(self, request: 'SolveRequest') -> Optional[TrackOutput]:
         """
@@ -510,7 +540,8 @@ class Tracker:
         if res.residual_rms > c.max_residual_rms:
             return self._skip(epoch.stamp, 'residual_too_large', res, epoch)
         self.stats['fused'] += 1
-        return self._publish(epoch, res)
+        # The window tests the epoch's residuals with its biases estimated: the noise alone.
+        return self._publish(epoch, res, epoch.sigma ** 2)
 
     def learned_calibration(self) -> Optional[LinkCalibration]:
         """
@@ -656,19 +687,5 @@ class Tracker:
         return res
 
     def _worst_range(self, epoch: Epoch, res: PoseResult, var: np.ndarray):
-        """
-        Return (i, j, |w|) of the fit's range with the largest standardised residual.
-
-        w = r / sqrt(var (1 - h)): h is the range's leverage, J P J^T / sigma^2 with P the
-        fit's CRLB, so that a range the pose absorbs (small residual, large leverage) is not
-        missed. var: each range's error variance. The fit must use at least one range.
-        """
-        used = np.isfinite(res.residuals)
-        lever = 0.0
-        if res.crlb is not None and np.all(np.isfinite(res.crlb)):
-            _, jac = ranges_and_jacobian(self.layout.tags, self.layout.anchors, res.position,
-                                         res.rotation)
-            lever = np.einsum('mna,ab,mnb->mn', jac, res.crlb, jac) / epoch.sigma ** 2
-        w2 = np.where(used, res.residuals ** 2 / (var * np.maximum(1.0 - lever, 1e-12)), -1.0)
-        i, j = np.unravel_index(int(np.argmax(w2)), w2.shape)
-        return int(i), int(j), math.sqrt(max(float(w2[i, j]), 0.0))
+        """Return (i, j, |w|) of the fit's range with the largest standardised residual."""
+        return worst_range(self.layout, res, epoch.sigma, var)
