@@ -38,8 +38,8 @@ def range_shifts(layout: Layout, res: PoseResult, sigma: np.ndarray):
     if bound is None or not np.all(np.isfinite(bound)):
         return None
     _, jac = ranges_and_jacobian(layout.tags, layout.anchors, res.position, res.rotation)
-    shift = jac @ bound / (sigma ** 2)[..., None]
-    return shift, np.einsum('mna,mna->mn', shift, jac)
+    shift = (jac @ bound) / (sigma * sigma)[..., None]
+    return shift, np.sum(shift * jac, axis=-1)
 
 
 def undetected_fault(layout: Layout, res: PoseResult, sigma: np.ndarray,
@@ -55,25 +55,29 @@ def undetected_fault(layout: Layout, res: PoseResult, sigma: np.ndarray,
     ranges, and its (tag, anchor). inf with no spare range (no test), or where a range's
     fault would not show at all (h = 1); NaN without a bound or covariance.
     """
-    used = np.isfinite(res.residuals)
-    redundancy = int(used.sum()) - params
+    used = np.isfinite(res.residuals).ravel()
+    redundancy = int(np.count_nonzero(used)) - params
     if redundancy < 1:
         return math.inf, None
     shifts = range_shifts(layout, res, sigma)
-    if shifts is None or res.covariance is None or not np.all(np.isfinite(res.covariance)):
+    cov = res.covariance
+    if shifts is None or cov is None or not np.isfinite(cov).all():
         return math.nan, None
-    idx = np.nonzero(used)
-    shift, lever = shifts[0][idx], shifts[1][idx]
-    lam = detectable_noncentrality(false_alarm, redundancy, DETECTION_POWER)
-    with np.errstate(divide='ignore'):
-        fault2 = np.where(lever < 1.0, lam * test_var[idx] / (1.0 - lever), np.inf)
+    shift, lever = shifts[0].reshape(-1, 6), shifts[1].ravel()
     try:
-        per_metre = np.einsum('ra,ra->r', shift, np.linalg.solve(res.covariance, shift.T).T)
+        per_metre = np.sum((shift @ np.linalg.inv(cov)) * shift, axis=1)
     except np.linalg.LinAlgError:
         return math.nan, None
-    nees = np.where(np.isfinite(fault2), fault2 * np.maximum(per_metre, 0.0), np.inf)
-    worst = int(np.argmax(nees))
-    return float(nees[worst]), (int(idx[0][worst]), int(idx[1][worst]))
+    lam = detectable_noncentrality(false_alarm, redundancy, DETECTION_POWER)
+    blind = used & ~(lever < 1.0)
+    if blind.any():
+        k = int(np.argmax(blind))
+        return math.inf, divmod(k, res.residuals.shape[1])
+    # The missed fault's squared size times its NEES per square metre; -1 where not used.
+    nees = np.where(used, lam * test_var.ravel() / np.where(used, 1.0 - lever, 1.0)
+                    * np.maximum(per_metre, 0.0), -1.0)
+    k = int(np.argmax(nees))
+    return float(nees[k]), divmod(k, res.residuals.shape[1])
 
 
 def worst_range(layout: Layout, res: PoseResult, sigma: np.ndarray, var: np.ndarray):
