@@ -137,19 +137,26 @@ def chi2_limit(false_alarm: float, dof: int) -> float:
 
 
 def _noncentral_chi2_sf(x: float, dof: float, nc: float) -> float:
-    """Return P(chi'^2(dof, nc) > x): a Poisson(nc / 2) mixture of chi-square(dof + 2k) tails."""
-    half = 0.5 * nc
-    k = int(half)                        # the mixture's mode: sum outwards from it
+    """
+    Return P(chi'^2(dof, nc) > x): a Poisson(nc / 2) mixture of chi-square(dof + 2k) tails.
+
+    The tails Q(dof / 2 + k, x / 2) come by the upward recurrence Q(a + 1, y) = Q(a, y) +
+    y^a e^-y / Gamma(a + 1) (positive terms: stable) from one incomplete gamma, summed to
+    ten standard deviations of the Poisson weights past their mean.
+    """
+    if x <= 0.0:
+        return 1.0
+    half, a, y = 0.5 * nc, 0.5 * dof, 0.5 * x
+    q = _gamma_regularized(a, y)[1]
+    if half <= 0.0:
+        return q
+    log_half, log_y = math.log(half), math.log(y)
+    log_w = -half                                    # log Poisson weight of k = 0
     total = 0.0
-    for step in (1, -1):
-        j = k if step == 1 else k - 1
-        while j >= 0:
-            weight = math.exp(-half + j * math.log(half) - math.lgamma(j + 1.0)) if half > 0 \
-                else float(j == 0)
-            total += weight * _gamma_regularized(0.5 * dof + j, 0.5 * x)[1]
-            if weight < 1e-17 and abs(j - k) > 3:
-                break
-            j += step
+    for k in range(int(half + 10.0 * math.sqrt(half) + 10.0) + 1):
+        total += math.exp(log_w) * q
+        q += math.exp((a + k) * log_y - y - math.lgamma(a + k + 1.0))
+        log_w += log_half - math.log(k + 1.0)
     return min(total, 1.0)
 
 
@@ -161,17 +168,33 @@ def detectable_noncentrality(false_alarm: float, dof: int, power: float) -> floa
     The fit's test statistic under one faulty range is noncentral chi-square with
     noncentrality lambda = b^2 (1 - h) / sigma^2 (b the fault, h the range's leverage); the
     smallest fault the test detects with the given power is the one whose lambda is this
-    (Baarda's minimal detectable bias; his classical power is 0.8). Bisection: the tail is
-    increasing in lambda.
+    (Baarda's minimal detectable bias; his classical power is 0.8). The tail grows with
+    lambda: a bracket by doubling, then the Illinois variant of false position to 1e-12.
     """
     limit = chi2_limit(false_alarm, dof)
-    lo, hi = 0.0, 1.0
-    while _noncentral_chi2_sf(limit, dof, hi) < power:
-        lo, hi = hi, 2.0 * hi
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        if _noncentral_chi2_sf(limit, dof, mid) < power:
-            lo = mid
+
+    def excess(lam):
+        return _noncentral_chi2_sf(limit, dof, lam) - power
+
+    lo, hi = 0.0, 8.0
+    f_lo, f_hi = excess(lo), excess(hi)
+    while f_hi < 0.0:
+        lo, f_lo, hi = hi, f_hi, 2.0 * hi
+        f_hi = excess(hi)
+    side = 0
+    for _ in range(100):
+        mid = (lo * f_hi - hi * f_lo) / (f_hi - f_lo)
+        f_mid = excess(mid)
+        if abs(f_mid) < 1e-12 or hi - lo < 1e-12 * hi:
+            return mid
+        if f_mid < 0.0:
+            lo, f_lo = mid, f_mid
+            if side == -1:
+                f_hi *= 0.5
+            side = -1
         else:
-            hi = mid
-    return 0.5 * (lo + hi)
+            hi, f_hi = mid, f_mid
+            if side == 1:
+                f_lo *= 0.5
+            side = 1
+    return mid
