@@ -1,7 +1,7 @@
 """
 Partial epochs and single faulty ranges through the Tracker, per epoch: honesty and protection.
 
-    python benchmark/bench_partial_faults.py [--poses 150] [--seed 5]
+    python benchmark/bench_partial_faults.py [--poses 400] [--seed 5]
 
 The paper layout (3 tags x 4 anchors, 2.5 m edges) at random poses 4-12 m from the host,
 turned every way, ranges with 0.05 m of noise and the simulator's estimator settings
@@ -12,9 +12,9 @@ turned every way, ranges with 0.05 m of noise and the simulator's estimator sett
    published, inside the 95% bound, and beyond the 3-sigma bound (NEES > 20.06) without an
    `ambiguous` flag. min_redundancy is set to 1 here so that 7-range epochs are solved too.
 2. One faulty range: every epoch complete, one range off by a fixed amount. For each
-   amount: poses published, beyond the 3-sigma bound, and the share of poses flagged not
-   protected against one faulty range (Tracker.protection, Baarda's reliability), with the
-   median of its figure.
+   amount: poses published, beyond the 3-sigma bound, flagged ambiguous (no protection
+   figure), and the share of the others not protected against one faulty range
+   (Tracker.protection, Baarda's reliability), with the median of its figure.
 """
 
 import argparse
@@ -54,7 +54,7 @@ def nees(res, pos, rot) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
-    ap.add_argument('--poses', type=int, default=150)
+    ap.add_argument('--poses', type=int, default=400)
     ap.add_argument('--seed', type=int, default=5)
     args = ap.parse_args()
     layout = Layout.regular(2.5, 2.5)
@@ -102,14 +102,16 @@ def main() -> None:
               f'{np.mean(n2 <= CHI2_6_95):>11.3f} '
               f'{np.mean((n2 > NEES_3SIGMA) & ~amb):>19.3f} {n2.max():>13.0f}')
     print('\none faulty range in a complete epoch:')
-    print(f'{"fault m":>7} {"published":>10} {">3 sigma":>9} {"not protected":>14} '
-          f'{"median missed-fault NEES":>25}')
+    print(f'{"fault m":>7} {"published":>10} {">3 sigma":>9} {"ambiguous":>10} '
+          f'{"not protected":>14} {"median missed-fault NEES":>25}')
     for fault, rows in sorted(faulty.items()):
         pub = [r for r in rows if r is not None]
         n2 = np.array([r[0] for r in pub])
         prot = np.array([r[1] for r in pub])
+        known = prot[~np.isnan(prot)]
         print(f'{fault:>7.1f} {len(pub):>4} / {len(rows):<4} {np.mean(n2 > NEES_3SIGMA):>9.3f} '
-              f'{np.mean(~(prot <= NEES_3SIGMA)):>14.3f} {np.median(prot):>25.1f}')
+              f'{np.mean(np.isnan(prot)):>10.3f} {np.mean(known > NEES_3SIGMA):>14.3f} '
+              f'{np.median(known):>25.1f}')
 
 
 if __name__ == '__main__':

@@ -396,6 +396,38 @@ def test_a_first_timer_tick_that_sees_part_of_an_epoch_publishes_only_covered_po
     assert (published == 0) == (count <= 7), (count, published, withheld)
 
 
+def test_a_partial_epoch_warm_started_in_its_other_basin_still_finds_its_pose(paper_layout):
+    """
+    Fault: an epoch of 8 of 12 ranges, warm-started half a turn about its second minimum.
+
+    A partial epoch's second minimum lies about the line through its two best-ranged tags;
+    a warm start there (a track that took the wrong one, a fast turn) converges to it, and
+    its fit passes the plausibility test, so nothing would look further. Every 8-of-12
+    subset at three poses, noise-free. Must hold: the pose is covered by its covariance
+    (NEES within the 3-sigma bound) or flagged ambiguous (or, with a tag left without
+    ranges, its free turn declared unobservable). Measured: 194 of the 1,485 failed
+    before partial epochs tried every hypothesis (solver: the warm path), none since.
+    """
+    sigma = TrackerConfig().range_sigma
+    for pos, phi in FIRST_TICK_POSES:
+        rot = geometry.so3_exp(phi)
+        d = predict_ranges(paper_layout.tags, paper_layout.anchors, pos, rot)
+        for subset in itertools.combinations(np.ndindex(d.shape), 8):
+            ranges = np.full(d.shape, np.nan)
+            for ij in subset:
+                ranges[ij] = d[ij]
+            two = np.argsort(-np.isfinite(ranges).sum(1), kind='stable')[:2]
+            a, b = paper_layout.tags[two[0]], paper_layout.tags[two[1]]
+            turned = rot @ geometry.so3_exp(np.pi * (b - a) / np.linalg.norm(b - a))
+            res = estimate_pose(paper_layout, ranges, sigma,
+                                initial=(pos + (rot - turned) @ a, turned))
+            assert res.converged, subset
+            if res.covariance is None:          # a tag without ranges: a free turn, named
+                assert res.unobservable, subset
+                continue
+            assert nees(res, pos, rot) <= NEES_3SIGMA or res.ambiguous, subset
+
+
 @pytest.mark.parametrize('pose', range(3))
 def test_undetected_fault_nees_is_what_a_fault_the_test_would_miss_does(paper_layout, pose):
     """

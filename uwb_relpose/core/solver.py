@@ -375,6 +375,13 @@ def solve_arrays(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, 
         sols, image = _with_mirror_image(run, layout, sols, ar)
     if warm:
         retry = _lost(sols, used, len(free))
+        if len(free) == 6:
+            # A partial epoch (a tag with fewer than three ranges) may have a second minimum
+            # about the line of two other tags (starts.quarter_turn_starts), which a warm
+            # start near the last pose does not see: every hypothesis is tried as well.
+            partial = np.flatnonzero((np.count_nonzero(sw, axis=-1) < 3).any(-1))
+            if partial.size:
+                retry = np.union1d(retry, partial)
         if retry.size:
             t_more, c_more = kabsch_starts(layout, d0[retry], sw[retry] ** 2, free,
                                            None if tilt_k is None else tilt_k[retry],
