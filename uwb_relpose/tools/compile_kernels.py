@@ -6,7 +6,8 @@ Compile the package's numerical kernels into numba's cache, once, after installi
 
 A node finds its kernels compiled and starts in about a second; without this step its first
 start compiles what it needs (announced in its log, with the expected time). The groups
-compile in parallel processes, one per core. For a read-only install (a system package), run
+compile one at a time, each in a child process (side by side on a 2-core machine each took
+2.5x as long). For a read-only install (a system package), run
 it as the install's owner at install time; a user of such an install gets a copy of that cache
 (uwb_relpose.kernels.compile.shipped_cache_dir).
 """
