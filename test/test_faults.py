@@ -136,6 +136,44 @@ def test_a_stale_copy_each_cycle_is_rejected_and_never_shortens_an_epoch(
     assert_one_complete_pose_per_cycle(tr, outs)
 
 
+@pytest.mark.parametrize('fault', ['first range lost', 'started within a cycle'])
+def test_a_slow_cycle_that_loses_its_start_keeps_publishing_every_cycle(paper_layout, fault):
+    """
+    Fault: a 1 Hz radio (12 ranges 1 ms apart, then a gap) whose cycle start goes missing.
+
+    The first range of cycle 2 is lost, or the node starts at a cycle's 8th range. The epoch
+    then opens late in a cycle, and its older part would be a second old (beyond
+    max_range_age, 0.5 s) by the time the next cycle completes it: before, every later
+    epoch lost that part and was skipped (too few fresh ranges), one lost message stopping
+    the poses for good. Must hold: the short epoch is solved before the next cycle's first
+    range, and every later cycle gives one pose from its own 12 ranges, exact.
+    """
+    tr = Tracker(paper_layout)
+    per_cycle = {}
+    for c in range(6):
+        pos, rot = truth(c)
+        d = predict_ranges(paper_layout.tags, paper_layout.anchors, pos, rot)
+        for k, (i, j, frame) in enumerate(pairs(paper_layout)):
+            if (fault == 'first range lost' and (c, k) == (2, 0)) or \
+                    (fault == 'started within a cycle' and c == 0 and k < 7):
+                continue
+            stamp = T0 + c * S + k * 1_000_000
+            reason, outs = tr.add_range_all_pairs(frame, float(d[i, j]), 0.0, 0.0, 100.0,
+                                                  stamp, stamp + 2_000_000)
+            assert reason is None
+            for out in outs:
+                per_cycle.setdefault(c, []).append(out)
+    for c in range(3, 6):
+        # The cycle's last range completes it (the one before it was solved at its start).
+        done = [o for o in per_cycle[c] if o.epoch.used == 12]
+        assert len(done) == 1 and done[0].publish, (c, [(o.epoch.used, o.reason)
+                                                        for o in per_cycle[c]])
+        pos, rot = truth(c)
+        assert np.linalg.norm(done[0].result.position - pos) < EXACT, c
+    # Only the start's 5-range epoch is too short to solve (8 are needed).
+    assert tr.skips['too_few_fresh_ranges'] == (1 if fault == 'started within a cycle' else 0)
+
+
 def test_a_range_stamped_in_the_future_is_rejected_and_its_pair_carries_on(paper_layout):
     """
     Fault: once per cycle, a copy stamped 0.9 s ahead of the node's clock (max_future 0.2).

@@ -96,6 +96,7 @@ class RangeBuffer:
         self._newest = _NEVER
         self._fresh_count = 0
         self._burst_stamp = None
+        self._oldest_fresh = None             # the oldest stamp new in this epoch
 
     def observe_clock(self, now: Optional[int]) -> None:
         """Start over if the node's clock jumped back by more than clock_reset (ns)."""
@@ -171,6 +172,9 @@ class RangeBuffer:
             self._fresh_count += 1
             if self._fresh_count == 1:
                 self._burst_stamp = stamp
+                self._oldest_fresh = stamp
+            elif stamp < self._oldest_fresh:
+                self._oldest_fresh = stamp
         if self._burst_stamp is not None and stamp != self._burst_stamp:
             self._burst_stamp = None
         if stamp > self._newest:
@@ -233,6 +237,18 @@ class RangeBuffer:
         """
         return self._fresh_count >= 2 and self._burst_stamp is not None and \
             stamp > self._burst_stamp
+
+    def outlives_epoch(self, stamp: int) -> bool:
+        """
+        Return True if a range at stamp would leave this epoch's oldest new range stale.
+
+        Then the epoch so far must be solved first: taken with this range, its older part
+        would be older than max_range_age and left out. That happens when the epoch did
+        not open with the radio's first pair (that pair's message was lost, or the node
+        started within a cycle) and the cycle is longer than max_range_age: every later
+        epoch would straddle two cycles and lose the older one, one pose or none each time.
+        """
+        return self._fresh_count > 0 and stamp - self._oldest_fresh > self.max_range_age
 
     def starts_new_cycle(self, ij, stamp: int) -> bool:
         """

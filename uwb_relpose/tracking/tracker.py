@@ -302,16 +302,19 @@ class Tracker:
 
         An epoch is solved as soon as every pair has a new range, or, when a pair is measured
         again before that or a burst of ranges with one stamp is followed by a newer stamp (a
-        message was lost, or the node started within a burst), just before the new cycle's
-        first range, so one lost message does not leave every later epoch straddling two
-        cycles. Only an accepted range can do either: the range is checked first.
+        message was lost, or the node started within a burst), or when a range would make
+        the epoch's oldest one stale (a cycle longer than max_range_age that the epoch did
+        not open at its start), just before the new cycle's first range, so one lost
+        message does not leave every later epoch straddling two cycles. Only an accepted
+        range can do any of this: the range is checked first.
         """
         outputs = []
         buf = self.buffer
         buf.observe_clock(now)
         reason, ij = buf.check(frame_id, value, variance, min_range, max_range, stamp, now)
         if reason is None and buf.any_fresh() and (buf.starts_new_cycle(ij, stamp)
-                                                   or buf.starts_new_burst(stamp)):
+                                                   or buf.starts_new_burst(stamp)
+                                                   or buf.outlives_epoch(stamp)):
             outputs.append(self.solve(None, fresh_only=True))
             self.stats['incomplete_epochs'] += 1
         reason = buf.commit(reason, ij, value, variance, stamp)
