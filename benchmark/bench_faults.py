@@ -842,7 +842,7 @@ def numeric(values: dict) -> dict:
 COUNTER_PREFIXES = ('rejected_', 'skipped_', 'gated_', 'excluded_')
 COUNTERS = ('ranges_accepted', 'ranges_rejected', 'clock_resets', 'incomplete_epochs',
             'uninformed_starts', 'integrity_exclusions', 'gated_resolves', 'gravity_stale',
-            'prior_stale', 'published', 'solves', 'unprotected')
+            'prior_stale', 'published', 'solves')
 
 
 def counter_delta(before: dict, after: dict) -> dict:

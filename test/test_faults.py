@@ -504,8 +504,8 @@ def test_undetected_fault_nees_is_what_a_fault_the_test_would_miss_does(paper_la
     assert out.undetected_fault_nees == pytest.approx(worst[0], rel=0.01)
     assert tr.last_protection[1] == worst[1]
     # The paper's 12 ranges leave every pose unprotected (its worst fault: NEES 97-455 from
-    # 1 to 12 m, doc/solver.md); counted as such.
-    assert out.undetected_fault_nees > NEES_3SIGMA and tr.stats['unprotected'] == 1
+    # 1 to 12 m, doc/solver.md).
+    assert out.undetected_fault_nees > NEES_3SIGMA
 
 
 def test_a_prior_50_m_off_is_left_out_and_counted_the_epoch_still_published(paper_layout):

@@ -8,8 +8,9 @@ Tracker from CSV files, so a recorded session gives the same poses offline as li
 from bisect import bisect_left, insort
 from collections import Counter, deque
 from dataclasses import dataclass, field, replace
+from functools import cache, partial
 import math
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
@@ -22,7 +23,7 @@ from uwb_relpose.tracking.calibration import LinkCalibration
 from uwb_relpose.tracking.config import FUSIONS, LOSSES, TrackerConfig  # noqa: F401 (public)
 from uwb_relpose.tracking.epoch import Epoch, RangeBuffer
 from uwb_relpose.tracking.fusion import Fusion
-from uwb_relpose.tracking.integrity import NEES_3SIGMA, undetected_fault, worst_range
+from uwb_relpose.tracking.integrity import undetected_fault, worst_range
 from uwb_relpose.tracking.odometry import MAX_POSITION
 
 STANDARD_GRAVITY = 9.80665      # m/s^2 (CGPM 1901): what an accelerometer at rest reads
@@ -92,9 +93,14 @@ class TrackOutput:
     reason: str = ''                    # why not, when publish is False
     epoch: Optional[Epoch] = field(default=None, repr=False)
     twin_unresolved: float = float('nan')   # s the mirror twin has been open (NaN: ruled out)
-    # NEES in the published covariance of the worst single-range fault the integrity test
-    # would miss (Tracker.protection); above NEES_3SIGMA the pose is not protected.
-    undetected_fault_nees: float = float('nan')
+    # Tracker.protection of this pose, computed when first asked (a pose not asked pays
+    # nothing); None when nothing was published.
+    protection: Optional[Callable[[], tuple]] = field(default=None, repr=False, compare=False)
+
+    @property
+    def undetected_fault_nees(self) -> float:
+        """NEES of the worst single-range fault the test would miss (NaN: not published)."""
+        return self.protection()[0] if self.protection is not None else float('nan')
 
 
 @dataclass
@@ -140,7 +146,7 @@ class Tracker:
         self.gated = Counter()     # link id -> ranges dropped by the residual gate
         self.excluded = Counter()  # link id -> ranges excluded by the integrity test
         self.last_integrity = ''   # the last solve's integrity verdict
-        self.last_protection = (float('nan'), '')   # (NEES, link) of the last published pose
+        self._last_protection = None   # the last published pose's TrackOutput.protection
         self.rejected_inputs = Counter()   # imu_* / prior_* rejections
         self.last_priors = ''      # which priors the last solve used
         self._scale_samples = RunningMedian(self.config.adaptive_sigma_window)
@@ -453,21 +459,25 @@ class Tracker:
         self.last = (epoch.stamp, res.position, res.rotation)
         self._update_twin(res, epoch.stamp)
         open_ = self.has_twin and not self.twin_resolved
-        self.last_protection = self.protection(epoch, res, test_var)
-        if not self.last_protection[0] <= NEES_3SIGMA:
-            self.stats['unprotected'] += 1
+        self._last_protection = cache(partial(self.protection, epoch, res, test_var))
         return TrackOutput(epoch.stamp, res, True, '', epoch,
                            self.twin_unresolved_seconds(epoch.stamp) if open_ else float('nan'),
-                           self.last_protection[0])
+                           self._last_protection)
+
+    @property
+    def last_protection(self) -> tuple:
+        """Return protection() of the last published pose, (NaN, '') before any."""
+        return (math.nan, '') if self._last_protection is None else self._last_protection()
 
     def protection(self, epoch: Epoch, res: PoseResult, test_var: np.ndarray):
         """
         Return (NEES, link) of the worst single-range fault the integrity test would miss.
 
-        Baarda's external reliability (integrity.undetected_fault): above NEES_3SIGMA the
-        pose is not protected against one faulty range, the geometry leaving the test blind
-        to a fault that matters. inf with no spare range (no test); NaN without a bound, and
-        for an ambiguous pose (flagged already: its covariance is the twins' mixture).
+        Baarda's external reliability (integrity.undetected_fault): above
+        integrity.NEES_3SIGMA the pose is not protected against one faulty range, the
+        geometry leaving the test blind to a fault that matters. inf with no spare range (no
+        test); NaN without a bound, and for an ambiguous pose (flagged already: its
+        covariance is the twins' mixture).
         """
         if res.ambiguous:
             return math.nan, ''
@@ -645,7 +655,7 @@ class Tracker:
                 return res, ('ok' if excluded == 0 else 'excluded')
             if excluded or res.crlb is None or not np.all(np.isfinite(res.crlb)):
                 return res, 'failed'
-            i, j, _ = self._worst_range(epoch, res, var)
+            i, j, _ = worst_range(self.layout, res, epoch.sigma, var)
             self.excluded[f'{self.layout.tag_ids[i]}:{self.layout.anchor_ids[j]}'] += 1
             ranges = np.where(used, epoch.ranges, np.nan)
             ranges[i, j] = np.nan
@@ -665,13 +675,13 @@ class Tracker:
         and its CRLB those of the clean ranges. One at a time because one gross range pulls
         the first fit off, so that good ranges look bad beside it: dropping every range
         beyond the gate at once would drop those too and could leave a wrong fit that the
-        rest agree with. The worst by its standardised residual w (_worst_range) goes first,
+        rest agree with. The worst by its standardised residual w (worst_range) goes first,
         then the fit is judged again (Baarda's iterated data snooping). Dropped ranges are
         counted per link.
         """
         ranges = epoch.ranges
         while int(np.isfinite(res.residuals).sum()) > need:
-            i, j, w = self._worst_range(epoch, res, epoch.sigma ** 2)
+            i, j, w = worst_range(self.layout, res, epoch.sigma, epoch.sigma ** 2)
             if not w > self.config.gate_sigma:
                 break
             self.gated[f'{self.layout.tag_ids[i]}:{self.layout.anchor_ids[j]}'] += 1
@@ -688,7 +698,3 @@ class Tracker:
             if not res.converged:
                 break
         return res
-
-    def _worst_range(self, epoch: Epoch, res: PoseResult, var: np.ndarray):
-        """Return (i, j, |w|) of the fit's range with the largest standardised residual."""
-        return worst_range(self.layout, res, epoch.sigma, var)
