@@ -21,7 +21,7 @@ from uwb_relpose.core.crlb import broadcast_grid, sigma_grid
 from uwb_relpose.core.layout import Layout
 from uwb_relpose.core.priors import make_priors, Priors  # noqa: F401
 from uwb_relpose.core.starts import (kabsch_starts, level_rotations, mirror_image,  # noqa: F401
-                                     mirror_pose, multilaterate, project_yaw)
+                                     mirror_pose, multilaterate, partial_epochs, project_yaw)
 from uwb_relpose.core.twins import (AMBIGUITY_CHI2, anchors_nearly_coplanar,  # noqa: F401
                                     half_space_mask, layout_twin_exact)
 from uwb_relpose.kernels import checks
@@ -379,7 +379,7 @@ def solve_arrays(layout, d, sigma, initial, dof, tilt, loss, loss_scale, prior, 
             # A partial epoch (a tag with fewer than three ranges) may have a second minimum
             # about the line of two other tags (starts.quarter_turn_starts), which a warm
             # start near the last pose does not see: every hypothesis is tried as well.
-            partial = np.flatnonzero((np.count_nonzero(sw, axis=-1) < 3).any(-1))
+            partial = np.flatnonzero(partial_epochs(sw))
             if partial.size:
                 retry = np.union1d(retry, partial)
         if retry.size:

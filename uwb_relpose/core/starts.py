@@ -16,6 +16,15 @@ from uwb_relpose.core.layout import Layout
 from uwb_relpose.kernels.lm import FREE_6DOF
 
 
+# A tag needs ranges to three anchors to be multilaterated (placed up to its mirror image).
+PLACED_RANGES = 3
+
+
+def partial_epochs(w: np.ndarray) -> np.ndarray:
+    """Return (K,) True where a tag has too few ranges (w (K, m, n) > 0) to be placed."""
+    return ((w > 0).sum(-1) < PLACED_RANGES).any(-1)
+
+
 def multilaterate(anchors: np.ndarray, d: np.ndarray, w: np.ndarray):
     """
     Return per-tag positions in FG from ranges to the anchors (section III.C, eq. 2-8 start).
@@ -27,7 +36,7 @@ def multilaterate(anchors: np.ndarray, d: np.ndarray, w: np.ndarray):
     tell apart; ok is False for a tag with fewer than 3 ranges.
     """
     wsum = w.sum(-1)
-    ok = (w > 0).sum(-1) >= 3
+    ok = (w > 0).sum(-1) >= PLACED_RANGES
     wn = w / np.maximum(wsum, 1e-300)[..., None]
     centroid = np.einsum('kmn,na->kma', wn, anchors)
     b = anchors - centroid[..., None, :]                            # (K, m, n, 3)
