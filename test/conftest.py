@@ -1,6 +1,5 @@
 """Shared fixtures for the core tests, and an independent reference for the CRLB; no rclpy."""
 
-import filecmp
 import os
 from pathlib import Path
 import shutil
@@ -13,7 +12,7 @@ from numpy.typing import ArrayLike
 import pytest
 
 from uwb_relpose import kernels, Layout
-from uwb_relpose.kernels.compile import DIGEST_FILE
+from uwb_relpose.kernels.compile import copy_cache, sources_digest
 
 # Central differences with step H on ranges of ~10 m: truncation ~H^2 |f'''| / 6 ~ 1e-12,
 # rounding ~eps * 10 m / H ~ 2e-9 per Jacobian entry (entries are O(1): unit vectors and lever
@@ -100,25 +99,15 @@ def colcon_install(tmp_path_factory) -> Path:
     prefix = base / 'install'
     built = list(prefix.glob('uwb_relpose/lib/python3*/site-packages/uwb_relpose/kernels'))
     assert len(built) == 1, built
-    _seed_kernel_cache(Path(kernels.__file__).parent, built[0])
+    source = Path(kernels.__file__).parent
+    if sources_digest(str(source)) == sources_digest(str(built[0])):
+        (built[0] / '__pycache__').mkdir(exist_ok=True)
+        copy_cache(str(source / '__pycache__'), str(built[0] / '__pycache__'))
     warm = subprocess.run(['bash', '-c', f'source {prefix}/setup.bash && cd / && exec python3 '
                            '-m uwb_relpose.tools.compile_kernels'],
                           capture_output=True, text=True, timeout=600)
     assert warm.returncode == 0, warm.stderr
     return prefix
-
-
-def _seed_kernel_cache(source: Path, target: Path) -> None:
-    """Copy source's compiled kernel cache to target if their kernel sources are the same."""
-    names = sorted(p.name for p in source.glob('*.py'))
-    if names != sorted(p.name for p in target.glob('*.py')) or not all(
-            filecmp.cmp(source / n, target / n, shallow=False) for n in names):
-        return
-    cache = target / '__pycache__'
-    cache.mkdir(exist_ok=True)
-    for f in list((source / '__pycache__').glob('*.nb[ic]')) + \
-            list((source / '__pycache__').glob(DIGEST_FILE)):
-        shutil.copy2(f, cache / f.name)
 
 
 @pytest.fixture

@@ -94,14 +94,7 @@ def shipped_cache_dir():
     dest = os.path.join(root, Locator.get_suitable_cache_subpath(os.path.join(here, 'x.py')))
     try:
         os.makedirs(dest, exist_ok=True)
-        renew = _read(os.path.join(dest, DIGEST_FILE)) != _read(os.path.join(tree, DIGEST_FILE))
-        if renew:                    # the install changed since the copy: copy it all again
-            _remove_kernel_cache(dest)
-        for src in glob.glob(os.path.join(tree, '*.nb[ic]')) + \
-                glob.glob(os.path.join(tree, DIGEST_FILE)):
-            target = os.path.join(dest, os.path.basename(src))
-            if renew or not os.path.exists(target):
-                shutil.copy2(src, target)
+        copy_cache(tree, dest)
     except OSError:
         return None
     numba.config.CACHE_DIR = root
@@ -125,9 +118,26 @@ def _read(path: str) -> Optional[str]:
         return None
 
 
-def sources_digest() -> str:
-    """Return the SHA-256 of the kernel sources (every .py file of this folder)."""
-    here = os.path.dirname(os.path.abspath(__file__))
+def copy_cache(tree: str, dest: str) -> None:
+    """
+    Copy the compiled cache in the directory tree to dest (which must exist).
+
+    Made from other sources (its digest differs), dest is emptied and copied afresh;
+    otherwise only the files it lacks are copied (numba replaces stale ones itself).
+    """
+    renew = _read(os.path.join(dest, DIGEST_FILE)) != _read(os.path.join(tree, DIGEST_FILE))
+    if renew:
+        _remove_kernel_cache(dest)
+    for src in glob.glob(os.path.join(tree, '*.nb[ic]')) + \
+            glob.glob(os.path.join(tree, DIGEST_FILE)):
+        target = os.path.join(dest, os.path.basename(src))
+        if renew or not os.path.exists(target):
+            shutil.copy2(src, target)
+
+
+def sources_digest(folder: Optional[str] = None) -> str:
+    """Return the SHA-256 of the kernel sources (every .py file of folder, default this one)."""
+    here = folder or os.path.dirname(os.path.abspath(__file__))
     h = hashlib.sha256()
     for path in sorted(glob.glob(os.path.join(here, '*.py'))):
         with open(path, 'rb') as f:
