@@ -174,6 +174,50 @@ def test_a_slow_cycle_that_loses_its_start_keeps_publishing_every_cycle(paper_la
     assert tr.skips['too_few_fresh_ranges'] == (1 if fault == 'started within a cycle' else 0)
 
 
+@pytest.mark.parametrize('burst', [False, True], ids=['spread', 'burst'])
+def test_a_dead_link_costs_no_cycle_of_latency_and_is_reported(paper_layout, burst):
+    """
+    Fault: one tag-anchor link goes silent (a dead radio or antenna) from cycle 3 to 9.
+
+    Before, no epoch could be complete by count any more, so each waited for the next
+    cycle's first range (starts_new_cycle or starts_new_burst): one cycle late, every
+    time, and counted as incomplete. Must hold: after SILENT_AFTER epochs without it, every
+    cycle is solved by its own last range, from its 11 ranges, exact; the link is reported
+    silent while it is; and once it speaks again, epochs wait for it as before (12 ranges).
+    """
+    from uwb_relpose.tracking.epoch import SILENT_AFTER
+    # Ranges older than 1.5 cycles stale: the dead link's last range (of cycle 2, from
+    # another pose) is then out of every later epoch, which must be exact from 11 ranges.
+    tr = Tracker(paper_layout, TrackerConfig(max_range_age=0.15, max_future=0.1))
+    dead = pairs(paper_layout)[4]
+    solved_by, silent = {}, {}
+    for c in range(14):
+        pos, rot = truth(c)
+        d = predict_ranges(paper_layout.tags, paper_layout.anchors, pos, rot)
+        for k, (i, j, frame) in enumerate(pairs(paper_layout)):
+            if frame == dead[2] and 3 <= c < 10:
+                continue
+            stamp = T0 + c * PERIOD + (0 if burst else k * PERIOD // 12)
+            reason, outs = tr.add_range_all_pairs(frame, float(d[i, j]), 0.0, 0.0, 100.0,
+                                                  stamp, stamp + 2_000_000)
+            assert reason is None
+            for out in outs:
+                # Which cycle's range solved it, and at which range of that cycle.
+                solved_by[out.stamp // PERIOD - T0 // PERIOD] = (c, k, out)
+        silent[c] = tr.buffer.silent_links()
+    for c in range(3 + SILENT_AFTER, 10):
+        by_cycle, k, out = solved_by[c]
+        assert (by_cycle, k) == (c, 11), (c, by_cycle, k)      # its own last range
+        assert out.publish and out.epoch.used == 11, (c, out.reason, out.epoch.used)
+        assert np.linalg.norm(out.result.position - truth(c)[0]) < EXACT, c
+        assert silent[c] == [dead[2]], (c, silent[c])
+    for c in range(11, 14):                 # spoken again: waited for, 12 ranges each
+        by_cycle, k, out = solved_by[c]
+        assert (by_cycle, k) == (c, 11) and out.epoch.used == 12, (c, by_cycle, k)
+        assert silent[c] == [], c
+    assert silent[2] == []
+
+
 def test_a_range_stamped_in_the_future_is_rejected_and_its_pair_carries_on(paper_layout):
     """
     Fault: once per cycle, a copy stamped 0.9 s ahead of the node's clock (max_future 0.2).

@@ -269,3 +269,24 @@ def test_odometry_makes_the_window_and_the_service_saves_the_learnt_calibration(
     assert ros.spin_until(lambda: any(
         kv.key == 'fusion' and kv.value.startswith('window') for d in feeder.diags
         for s in d.status for kv in s.values), 5.0)
+
+
+def test_diagnostics_name_a_silent_link():
+    """A link missing from two epochs in a row is listed in /diagnostics' silent_links."""
+    from uwb_relpose.ros.estimator_node import tracker_diagnostics
+    from uwb_relpose.tracking.tracker import Tracker
+    tr = Tracker(LAYOUT)
+    d = predict_ranges(LAYOUT.tags, LAYOUT.anchors, TRUE_POS, TRUE_ROT)
+    frames = [(i, j, f'{t}:{a}') for i, t in enumerate(LAYOUT.tag_ids)
+              for j, a in enumerate(LAYOUT.anchor_ids)]
+    listed = []
+    for c in range(4):
+        for k, (i, j, frame) in enumerate(frames):
+            if k == 5 and c >= 1:                       # silent from the second cycle on
+                continue
+            stamp = 10**10 + c * 10**8 + k * 10**6
+            tr.add_range_all_pairs(frame, float(d[i, j]), 0.0, 0.0, 100.0, stamp, None)
+        level, message, values = tracker_diagnostics(tr, 10.0)
+        listed.append((values['silent_links'], level))
+    assert listed[0] == listed[1] == ('none', nc.OK), listed
+    assert listed[3] == (frames[5][2], nc.WARN), listed

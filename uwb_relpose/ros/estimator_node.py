@@ -153,7 +153,9 @@ def tracker_diagnostics(tracker: Tracker, pose_rate: float) -> tuple:
     buffer = tracker.buffer
     values = {'ranges_accepted': buffer.accepted,
               'ranges_rejected': sum(buffer.rejected.values()),
-              'clock_resets': buffer.clock_resets}
+              'clock_resets': buffer.clock_resets,
+              # Links missing from the last epochs (a dead radio): epochs no longer wait.
+              'silent_links': ','.join(buffer.silent_links()) or 'none'}
     for reason, n in sorted(buffer.rejected.items()):
         values[f'rejected_{reason}'] = n
     for why, n in sorted(tracker.skips.items()):
@@ -213,6 +215,9 @@ def tracker_diagnostics(tracker: Tracker, pose_rate: float) -> tuple:
             level, message = nc.WARN, ('mirror ambiguity unresolved: a twin pose fits as '
                                        'well (covariance covers both); set half_space or '
                                        'give a prior')
+    if values['silent_links'] != 'none' and level == nc.OK:
+        level, message = nc.WARN, (f'links silent (a dead radio?): {values["silent_links"]}; '
+                                   'solving without them')
     if pose_rate == 0.0:
         level = nc.WARN
         message = f'no pose published: {tracker.last_skip or "waiting for ranges"}'

@@ -19,6 +19,12 @@ from uwb_relpose.tracking.calibration import LinkCalibration
 
 _NEVER = np.iinfo(np.int64).min
 MIN_VARIANCE = 1e-8          # m^2: (0.1 mm)^2, the smallest range_sigma accepted too
+# A pair missing from this many epochs in a row is taken as silent (a dead radio, antenna or
+# link): an all_pairs epoch is then complete without it, instead of waiting a whole cycle for
+# the next one's first range every time. Two, not one: a single lost message (common on a
+# radio) must not change the policy, and two in a row from a live link at a loss rate p
+# happen with p^2. Its next accepted range makes it live again at once.
+SILENT_AFTER = 2
 
 REJECT_REASONS = (
     'malformed_frame_id', 'unknown_tag', 'unknown_anchor', 'nan_range', 'inf_range',
@@ -97,6 +103,10 @@ class RangeBuffer:
         self._fresh_count = 0
         self._burst_stamp = None
         self._oldest_fresh = None             # the oldest stamp new in this epoch
+        # Epochs in a row each pair was missing from, and how many pairs are live (missing
+        # from fewer than SILENT_AFTER): an epoch is complete when all of those are fresh.
+        self._missed = np.zeros(shape, np.int64)
+        self._live_count = self._fresh.size
 
     def observe_clock(self, now: Optional[int]) -> None:
         """Start over if the node's clock jumped back by more than clock_reset (ns)."""
@@ -167,6 +177,10 @@ class RangeBuffer:
         else:
             self._sigma[ij] = math.sqrt(variance) if variance > 0.0 else self.default_sigma
         self._stamp[ij] = stamp
+        if self._missed[ij]:
+            if self._missed[ij] >= SILENT_AFTER:
+                self._live_count += 1           # a silent link speaks again
+            self._missed[ij] = 0
         if not self._fresh[ij]:
             self._fresh[ij] = True
             self._fresh_count += 1
@@ -223,8 +237,14 @@ class RangeBuffer:
         return None, ij
 
     def complete(self) -> bool:
-        """Return True when every pair has a new range since the last take()."""
-        return self._fresh_count == self._fresh.size
+        """Return True when every live pair has a new range since the last take()."""
+        return self._fresh_count >= self._live_count
+
+    def silent_links(self) -> list:
+        """Return the frame ids of the pairs taken as silent (SILENT_AFTER), in pair order."""
+        lay = self.layout
+        return [f'{lay.tag_ids[i]}:{lay.anchor_ids[j]}'
+                for i, j in zip(*np.nonzero(self._missed >= SILENT_AFTER))]
 
     def starts_new_burst(self, stamp: int) -> bool:
         """
@@ -279,6 +299,9 @@ class RangeBuffer:
         # Young enough: ref - stamp <= max_range_age. A pair never set (stamp _NEVER) lies
         # below any such bound; with nothing stored (ref None) nothing is young enough.
         oldest = _NEVER if ref is None else max(ref - self.max_range_age, _NEVER + 1)
+        if self._fresh_count:                    # one epoch more for the pairs not in it
+            self._missed += ~self._fresh
+            self._live_count = int(np.count_nonzero(self._missed < SILENT_AFTER))
         ranges = np.empty(self._range.shape)
         n_ok, stored, base, last, total = take_usable(self._range, self._stamp, self._fresh,
                                                       ref is not None, oldest,
