@@ -45,7 +45,8 @@ Families (--only takes the names or the numbers):
   11 startup     first pose after start: warm cache writable install, read-only install
                  (private mount namespace) with HOME writable / read-only; cold compile
   12 probes      once a second: a uwb/prior 50 m off, or with a 1e-300 covariance; a
-                 tracked/odom with x = 1e30 m, or stamped 0.9 s ahead (sim odometry on)
+                 tracked/odom with x = 1e30 m, stamped 0.9 s ahead, or 5 m off in x
+                 (a copy of the latest, stamped now; sim odometry on)
 
 Simulator and estimator settings are changed by an extra params file, not `-p`: the shipped
 files key their sections /**/<node>, which outranks a `-p` override, so `-p imu_rate:=50.0`
@@ -1558,8 +1559,8 @@ def fam_startup(bench):
                 None, text)
 
 
-def odom_faults(robot, seconds, x=None, ahead=0.0):
-    """Return one copy of the simulator's latest odometry a second: x set, or stamped ahead."""
+def odom_faults(robot, seconds, x=None, ahead=0.0, dx=0.0):
+    """Return one copy of the latest odometry a second: x set, moved by dx, or stamped ahead."""
     def make(k, rec, now, rng):
         base = rec.latest_odom.get(robot)
         if base is None:
@@ -1568,6 +1569,7 @@ def odom_faults(robot, seconds, x=None, ahead=0.0):
         set_stamp(m.header, now + int(ahead * NS))
         if x is not None:
             m.pose.pose.position.x = x
+        m.pose.pose.position.x += dx
         return f'{robot}_odom', m, 'odom'
     return Faults(1.0, round(seconds), make, needs=('odom',))
 
@@ -1590,7 +1592,8 @@ def fam_probes(bench):
         add_row(bench, 'prior 50 m off 1/s' if 'offset' in kw else 'prior cov x 1e-300 1/s', r,
                 clean, extra)
     clean = clean_row(bench, 'clean_odom')
-    for label, kw in (('x = 1e30 m', {'x': 1e30}), ('stamped 0.9 s ahead', {'ahead': 0.9})):
+    for label, kw in (('x = 1e30 m', {'x': 1e30}), ('stamped 0.9 s ahead', {'ahead': 0.9}),
+                      ('5 m off in x, stamped now', {'dx': 5.0})):
         print(f'--- 12 probes: one tracked/odom a second (a copy of the latest), {label}; sim '
               'odometry on (the fusion window)', flush=True)
         r = bench.stream('odom_probe', a.seconds, odom_faults('tracked', a.seconds, **kw),
@@ -1602,8 +1605,8 @@ def fam_probes(bench):
             extra = (f'odometry rejected {rejected_total(d, "rejected_odom")}, callback errors '
                      f'{sum(numeric(r["callback_errors"]).values()) or 0}, unscored (bad '
                      f'covariance) {r["score"]["bad_cov"]}')
-        add_row(bench, 'odom x=1e30 1/s' if 'x' in kw else 'odom 0.9 s ahead 1/s', r, clean,
-                extra)
+        add_row(bench, {'x': 'odom x=1e30 1/s', 'ahead': 'odom 0.9 s ahead 1/s',
+                        'dx': 'odom 5 m off 1/s'}[next(iter(kw))], r, clean, extra)
 
 
 FAMILIES = [

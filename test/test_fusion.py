@@ -273,6 +273,123 @@ def test_one_odometry_jump_is_refused_by_the_window_and_the_epoch_still_publishe
     assert max(err) < 1.0, max(err)
 
 
+def circling(t, speed, rate, yaw0, centre):
+    """Return the (position, rotation) at times t of a robot driving a circle in the plane."""
+    yaw = yaw0 + rate * t
+    r = speed / rate
+    pos = np.stack([centre[0] + r * (np.sin(yaw) - np.sin(yaw0)),
+                    centre[1] - r * (np.cos(yaw) - np.cos(yaw0)), 0 * t + centre[2]], -1)
+    return pos, geometry.so3_exp(np.stack([0 * t, 0 * t, yaw], -1))
+
+
+def run_10hz_odometry(tr, poison=None, epochs=16):
+    """
+    Feed epochs 1 s apart with both robots' odometry at 10 Hz, between the epochs' stamps.
+
+    Both robots drive circles (smooth, so interpolating 10 Hz samples is exact to 0.1 mm);
+    every epoch's stamp lies half-way between two odometry samples. poison: (robot, sample
+    index, position offset, rotation) of one faulty sample. Returns the published outputs.
+    """
+    host = lambda t: circling(t, 0.5, 0.1, 0.0, (0.0, 0.0, 0.0))        # noqa: E731
+    tracked = lambda t: circling(t, 0.4, -0.05, 1.0, (6.0, 2.0, 1.0))   # noqa: E731
+    ts = np.arange(0, epochs * 10 + 1) * 0.1 + 0.05
+    samples = {'host': host(ts), 'tracked': tracked(ts)}
+    rng = np.random.default_rng(3)
+    outs, n = [], 0
+    for k in range(1, epochs):
+        while ts[n] < k + 0.5:                  # the samples up to half a second past it
+            for robot, (p, r) in samples.items():
+                pk, rk = p[n], r[n]
+                if poison is not None and (robot, n) == poison[:2]:
+                    pk, rk = pk + poison[2], poison[3] @ rk
+                tr.add_odometry(robot, int(round(ts[n] * S)), pk,
+                                geometry.rotation_to_quaternion(rk))
+            n += 1
+        (hp,), (hr,) = host(np.array([float(k)]))
+        (bp,), (br,) = tracked(np.array([float(k)]))
+        pos, rot = hr.T @ (bp - hp), hr.T @ br
+        tr.add_gravity('host', UP, k * S)
+        tr.add_gravity('tracked', rot.T @ UP, k * S)
+        tr.add_prior([0.0, 0.0, pos[2] + rng.normal() * 0.04], np.eye(3),
+                     np.diag([1e12, 1e12, 0.04 ** 2, 1e12, 1e12, 1e12]), k * S)
+        d = predict_ranges(LAYOUT.tags, LAYOUT.anchors, pos, rot) + \
+            rng.normal(0.0, SIGMA, (LAYOUT.m, LAYOUT.n))
+        for i, tag in enumerate(LAYOUT.tag_ids):
+            for j, anc in enumerate(LAYOUT.anchor_ids):
+                tr.add_range(f'{tag}:{anc}', float(d[i, j]), 0.0, 0.0, 100.0, k * S, None)
+        out = tr.solve()
+        outs.append((out.result.position.copy(), out.result.covariance.copy(), pos)
+                    if out.publish else None)
+    return outs
+
+
+@pytest.mark.parametrize('offset, turn', [(5.0, 0.0), (0.0, 1.0)], ids=['5 m', '1 rad'])
+def test_one_poisoned_odometry_sample_is_refused_and_changes_no_pose(offset, turn):
+    """
+    Fault: one tracked/odom sample 5 m or 1 rad off, next to an epoch's stamp (10 Hz odometry).
+
+    Without the jump test the epoch's odometry is interpolated half-way to it: its step
+    carries half the fault, and the window either refuses the step and starts over (here:
+    the track's information lost, poses 0.2 m apart) or, where the ranges see the pose less
+    well, publishes a pose far off with a confident covariance. Must hold: the sample is
+    refused as
+    'odom_jump', once, and every pose is the clean run's, up to the interpolation over the
+    0.2 s gap the refused sample leaves (a circle's sagitta over 8 cm of it: 1e-4 m, and the
+    window's stopping rule: 1e-3 m and 1% of a sigma are ample, 50x below the range noise);
+    with the test switched off (inf) the same sample does harm (so the scenario tests
+    something).
+    """
+    poison = ('tracked', 60, np.array([offset, 0.0, 0.0]),
+              geometry.so3_exp(np.array([0.0, 0.0, turn])))   # sample at 6.05 s
+    clean = run_10hz_odometry(Tracker(LAYOUT, config()))
+    tr = Tracker(LAYOUT, config())
+    faulty = run_10hz_odometry(tr, poison)
+    assert tr.rejected_inputs['odom_jump'] == 1 and tr.fusion.odometry['tracked'].restarts == 0
+    assert sum(o is not None for o in clean) == len(clean) == len(faulty)
+    for a, b in zip(clean, faulty):
+        assert np.linalg.norm(a[0] - b[0]) < 1e-3
+        assert np.allclose(np.sqrt(np.diag(a[1])), np.sqrt(np.diag(b[1])), rtol=1e-2)
+    off = Tracker(LAYOUT, config(odom_max_acceleration=math.inf,
+                                 odom_max_angular_acceleration=math.inf))
+    harmed = run_10hz_odometry(off, poison)
+    assert off.fusion.restarts >= 1          # the window lost its track over it
+    assert max(np.linalg.norm(a[0] - b[0]) for a, b in zip(clean, harmed)) > 0.1
+
+
+def test_odometry_that_starts_over_is_followed_after_three_samples():
+    """
+    A real jump: the odometry resets to its origin and drives on (a restarted driver).
+
+    Must hold: the first two samples of the new frame are refused ('odom_jump' votes), the
+    third agrees with them and the buffer starts over from those three (one restart); a
+    smooth drive at the acceleration bound's scale is never refused.
+    """
+    buf = OdometryBuffer(timeout=0.5, max_acceleration=20.0, max_angular_acceleration=50.0)
+    ts = 1.0 + np.arange(30) * 0.1
+    # Braking hard: 0.5 g from 3 m/s, and a turn rate changing by 4 rad/s^2: never refused.
+    x = 3.0 * (ts - 1.0) - 0.5 * 4.9 * (ts - 1.0) ** 2
+    yaw = 2.0 * (ts - 1.0) ** 2
+    for t, xi, y in zip(ts[:20], x, yaw):
+        assert buf.add(int(round(t * S)), [xi, 0.0, 0.0],
+                       geometry.so3_exp(np.array([0.0, 0.0, y]))) is None
+    # Reset: the next samples start again at the origin, moving on at 1 m/s.
+    reasons = [buf.add(int(round(t * S)), [1.0 * (t - ts[20]), 0.0, 0.0], np.eye(3))
+               for t in ts[20:25]]
+    assert reasons == ['odom_jump', 'odom_jump', None, None, None], reasons
+    assert buf.restarts == 1 and len(buf) == 5
+    p, _ = buf.pose_at(int(round(3.35 * S)))
+    assert np.allclose(p, [0.35, 0.0, 0.0], atol=1e-9)
+    # The bound itself: 0.1 s gaps allow 0.2 m + 20 m/s^2 x 0.01 s^2 = 0.4 m off the
+    # continuation, 0.1 rad + 50 rad/s^2 x 0.01 s^2 = 0.6 rad.
+    for off, rot, ok in [(0.39, 0.0, True), (0.41, 0.0, False), (0.0, 0.59, True),
+                         (0.0, 0.61, False)]:
+        b = OdometryBuffer(max_acceleration=20.0, max_angular_acceleration=50.0)
+        b.add(S, [0.0, 0.0, 0.0], np.eye(3))
+        b.add(int(1.1 * S), [0.1, 0.0, 0.0], np.eye(3))
+        got = b.add(int(1.2 * S), [0.2, off, 0.0], geometry.so3_exp(np.array([rot, 0, 0])))
+        assert (got is None) == ok, (off, rot, got)
+
+
 def test_odometry_refuses_absurd_future_and_backward_stamps_without_clearing():
     """Odometry x = 1e30, 0.9 s ahead of the clock, or 90 s back: refused; history kept."""
     tr = Tracker(LAYOUT, config())

@@ -128,6 +128,13 @@ TRACKER_PARAMETERS = {
     'odom_yaw_drift': ('Slow yaw-rate error of each odometry (rad/s).', {'lo': 0.0, 'hi': 1.0}),
     'odom_translation_floor': ("Random walk of an odometry increment's position error at "
                                'rest (m per sqrt(s)).', {'lo': 0.0, 'hi': 10.0}),
+    'odom_max_acceleration': ('An odometry sample leaving the constant-velocity continuation '
+                              'of the two before it by more than this acceleration allows '
+                              '(m/s^2, plus 0.2 m) is refused as a jump (odom_jump); a second '
+                              'one moving on from it restarts the odometry.',
+                              {'lo': 0.001, 'hi': 1e9}),
+    'odom_max_angular_acceleration': ('The same for the rotation (rad/s^2, plus 0.1 rad).',
+                                      {'lo': 0.001, 'hi': 1e9}),
     'link_bias_walk': ('Random walk of the learnt link biases (m per sqrt(s)).',
                        {'lo': 0.0, 'hi': 10.0}),
     'range_correlation_time': ("Correlation time (s) of one link's range errors: each range "
@@ -176,6 +183,9 @@ def tracker_diagnostics(tracker: Tracker, pose_rate: float) -> tuple:
         values['fault_protected'] = bool(nees <= NEES_3SIGMA)
     values['priors_used'] = tracker.last_priors or 'none'
     values['fusion'] = tracker.fusion_state
+    if tracker.fusion is not None:
+        # Jumps two odometry samples agreed on (a reset, a relocalisation): started over.
+        values['odometry_restarts'] = sum(b.restarts for b in tracker.fusion.odometry.values())
     learned = tracker.learned_calibration()
     if learned is not None:
         # The biases the window learnt, with their standard errors (mm are plenty).

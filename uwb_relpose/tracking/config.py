@@ -88,6 +88,12 @@ class TrackerConfig:
     odom_rotation_noise: float = 0.0035       # rad per sqrt(s): 0.2 deg over 1 s
     odom_yaw_drift: float = 0.002             # rad/s of slow yaw-rate error
     odom_translation_floor: float = 0.005     # m per sqrt(s): slip and vibration at rest
+    # An odometry sample that leaves the continuation of the two before it by more than these
+    # allow (tracking.odometry: a poisoned message, or the odometry starting over) is refused
+    # as 'odom_jump'. 2 g and 50 rad/s^2: beyond any wheeled robot's or multicopter's own
+    # motion, so only a sample no vehicle could make is refused; inf: no test.
+    odom_max_acceleration: float = 20.0       # m/s^2
+    odom_max_angular_acceleration: float = 50.0   # rad/s^2
     # The link biases' random walk (m per sqrt(s)): slow (antenna delays drift with
     # temperature), so that a bias learnt minutes ago is trusted a little less.
     link_bias_walk: float = 0.002
@@ -158,6 +164,10 @@ class TrackerConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0.0):
                 raise ValueError(f'{name}: must be a number >= 0, got {v!r}')
+        for name in ('odom_max_acceleration', 'odom_max_angular_acceleration'):
+            v = getattr(self, name)
+            if not v > 0.0:
+                raise ValueError(f'{name}: must be > 0 (inf: no test), got {v!r}')
         if self.odom_translation_floor == 0.0 and self.odom_rotation_noise == 0.0:
             raise ValueError('odom_translation_floor, odom_rotation_noise: not both 0 (a '
                              'standing robot would claim perfect odometry)')

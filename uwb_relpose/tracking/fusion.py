@@ -58,8 +58,10 @@ class Fusion:
         self.layout = layout
         self.config = config
         self.bias_sigma = np.asarray(bias_sigma, float)
-        self.odometry = {robot: OdometryBuffer(timeout=config.odom_timeout)
-                         for robot in ('host', 'tracked')}
+        self.odometry = {robot: OdometryBuffer(
+            timeout=config.odom_timeout, max_acceleration=config.odom_max_acceleration,
+            max_angular_acceleration=config.odom_max_angular_acceleration)
+            for robot in ('host', 'tracked')}
         self.noise = OdometryNoise.from_config(config)
         self.hypotheses: List[PoseWindow] = []
         # The window's loss is Huber's (a redescending Cauchy loss would make its LM's cost

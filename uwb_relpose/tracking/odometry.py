@@ -25,6 +25,16 @@ from uwb_relpose.core import geometry
 # of two robots (and their squares would overflow a cost): an odometry pose or a prior out
 # there is refused.
 MAX_POSITION = 1e6
+# A sample is a jump (one poisoned message, or the odometry starting over) when it leaves the
+# constant-velocity continuation of the two before it by more than any vehicle could: with
+# accelerations up to A, p(t2) - p(t1) - v dt lies within A dt (dt + dt0) / 2 (dt0, dt the two
+# gaps; v the mean velocity over the first: A dt^2 / 2 from the acceleration over the gap,
+# A dt0 / 2 between that mean and the velocity at t1), and the same for the rotation with the
+# angular acceleration. JUMP_FLOOR_* is added to both: a visual-inertial or wheel filter
+# corrects its output in steps of centimetres and a fraction of a degree, and such steps
+# belong to the odometry (its factor in the window judges them), with a wide margin.
+JUMP_FLOOR_POSITION = 0.2          # m
+JUMP_FLOOR_ROTATION = 0.1          # rad (5.7 deg)
 
 
 @dataclass
@@ -76,18 +86,29 @@ class Increment:
 class OdometryBuffer:
     """One robot's odometry poses in time order (stamps in ns), kept for `horizon` seconds."""
 
-    def __init__(self, horizon: float = 60.0, timeout: float = 0.5):
+    def __init__(self, horizon: float = 60.0, timeout: float = 0.5,
+                 max_acceleration: float = math.inf,
+                 max_angular_acceleration: float = math.inf):
         self.horizon = int(horizon * 1e9)
         self.timeout = int(timeout * 1e9)
+        self.max_acceleration = float(max_acceleration)
+        self.max_angular_acceleration = float(max_angular_acceleration)
         self._t = []                  # lists, not deques: bisect indexes them
         self._pos = []
         self._rot = []
+        self._jumps = []              # samples refused as jumps since the last accepted one
+        self.restarts = 0             # times three of them agreed: the odometry started over
 
     def __len__(self) -> int:
         return len(self._t)
 
     def add(self, stamp: int, position, rotation) -> Optional[str]:
-        """Store one pose; return None or why it was rejected (the state is then unchanged)."""
+        """
+        Store one pose; return None or why it was rejected.
+
+        A rejected pose changes no stored pose; a jump (_moves_on) is kept as a vote for the
+        odometry having started over (three such votes that agree start the buffer over).
+        """
         pos = np.asarray(position, float)
         rot = np.asarray(rotation, float)
         if stamp == 0:
@@ -103,6 +124,26 @@ class OdometryBuffer:
         # ranges' timeline too, and the Tracker then clears the odometry (Fusion.reset).
         if self._t and stamp <= self._t[-1]:
             return 'odom_stamp_backwards'
+        if len(self._t) >= 2 and not self._moves_on(self._t[-2], self._pos[-2],
+                                                    self._rot[-2], self._t[-1],
+                                                    self._pos[-1], self._rot[-1],
+                                                    stamp, pos, rot):
+            # Refused. Three refused in a row that move on from each other as a vehicle
+            # would are the odometry started over (a reset, a relocalisation, or a first
+            # pose that was itself wrong): so does the buffer, from those three.
+            self._jumps = self._jumps[-2:] + [(int(stamp), pos.copy(), rot.copy())]
+            if len(self._jumps) < 3 or not self._moves_on(*self._jumps[0], *self._jumps[1],
+                                                          *self._jumps[2]):
+                return 'odom_jump'
+            jumps = self._jumps
+            self.clear()
+            self.restarts += 1
+            for t, p, r in jumps:
+                self._t.append(t)
+                self._pos.append(p)
+                self._rot.append(r)
+            return None
+        self._jumps = []
         self._t.append(int(stamp))
         self._pos.append(pos.copy())
         self._rot.append(rot.copy())
@@ -116,6 +157,25 @@ class OdometryBuffer:
         self._t.clear()
         self._pos.clear()
         self._rot.clear()
+        self._jumps = []
+
+    def _moves_on(self, t0, p0, r0, t1, p1, r1, t2, p2, r2) -> bool:
+        """
+        Return True if sample 2 continues samples 0 and 1 as a vehicle could (JUMP_FLOOR_*).
+
+        The constant-velocity continuation of 0 -> 1 (world-frame velocity, body-frame turn
+        rate) to t2, against the bounds that max_acceleration and max_angular_acceleration
+        allow over the two gaps.
+        """
+        dt0, dt = (t1 - t0) * 1e-9, (t2 - t1) * 1e-9
+        if dt <= 0.0 or dt0 <= 0.0:
+            return False
+        span = dt * (dt + dt0) / 2.0
+        off = np.linalg.norm(p2 - p1 - (p1 - p0) * (dt / dt0))
+        turn = geometry.so3_log(r0.T @ r1) * (dt / dt0)
+        twist = np.linalg.norm(geometry.so3_log((r1 @ geometry.so3_exp(turn)).T @ r2))
+        return bool(off <= JUMP_FLOOR_POSITION + self.max_acceleration * span
+                    and twist <= JUMP_FLOOR_ROTATION + self.max_angular_acceleration * span)
 
     def newest_stamp(self) -> Optional[int]:
         """Return the newest stored stamp in ns, or None."""
