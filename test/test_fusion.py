@@ -55,8 +55,12 @@ def session(k: int, seed: int, height=lambda t: 1.0 + 0 * t):
 
 
 def run(tracker: Tracker, pos, rot, odom, rng, bias=0.0, gravity=True, altitude=True,
-        odom_until=math.inf):
-    """Feed a session epoch by epoch; return the published outputs (None where none)."""
+        odom_until=math.inf, altitude_fault=None):
+    """
+    Feed a session epoch by epoch; return the published outputs (None where none).
+
+    altitude_fault: (epoch, metres) added to that epoch's altitude prior.
+    """
     outs = []
     for k in range(len(pos)):
         stamp = (k + 1) * S
@@ -64,7 +68,8 @@ def run(tracker: Tracker, pos, rot, odom, rng, bias=0.0, gravity=True, altitude=
             tracker.add_gravity('host', UP, stamp)
             tracker.add_gravity('tracked', rot[k].T @ UP, stamp)
         if altitude:
-            tracker.add_prior([0.0, 0.0, pos[k, 2] + rng.normal() * 0.04], np.eye(3),
+            wrong = altitude_fault[1] if altitude_fault and altitude_fault[0] == k else 0.0
+            tracker.add_prior([0.0, 0.0, pos[k, 2] + wrong + rng.normal() * 0.04], np.eye(3),
                               np.diag([1e12, 1e12, 0.04 ** 2, 1e12, 1e12, 1e12]), stamp)
         if k < odom_until:
             for robot, (p, r) in odom.items():
@@ -388,6 +393,37 @@ def test_odometry_that_starts_over_is_followed_after_three_samples():
         b.add(int(1.1 * S), [0.1, 0.0, 0.0], np.eye(3))
         got = b.add(int(1.2 * S), [0.2, off, 0.0], geometry.so3_exp(np.array([rot, 0, 0])))
         assert (got is None) == ok, (off, rot, got)
+
+
+def test_one_wrong_altitude_prior_is_left_out_by_the_window(monkeypatch):
+    """
+    Fault: one altitude prior 0.5 m off (12 sigma of its stated 0.04 m) in the window.
+
+    Flat arrays see the relative height poorly, so the ranges' residuals do not show it: only
+    the prior's own residual against the track does. Without that test the epoch is
+    published 0.4 m too high, far beyond its sigma. Must hold: the prior is left out of that
+    epoch (counted prior_inconsistent, once), whose pose stays within its 3-sigma bound; the
+    clean run leaves none out.
+    """
+    from uwb_relpose.tracking.fusion import Fusion
+    bound = chi2.ppf(0.9973, 6)
+
+    def at_fault(check):
+        pos, rot, odom, rng = session(20, 8)
+        tr = Tracker(LAYOUT, config())
+        outs = run(tr, pos, rot, odom, rng, altitude_fault=(12, 0.5) if check != 'clean'
+                   else None)
+        e = np.concatenate([outs[12].result.position - pos[12],
+                            geometry.so3_log(outs[12].result.rotation @ rot[12].T)])
+        return tr, float(e @ np.linalg.solve(outs[12].result.covariance, e))
+
+    tr, nees12 = at_fault('clean')
+    assert tr.rejected_inputs['prior_inconsistent'] == 0
+    tr, nees12 = at_fault('fault')
+    assert tr.rejected_inputs['prior_inconsistent'] == 1 and nees12 < bound, nees12
+    monkeypatch.setattr(Fusion, '_prior_fits', lambda self, win, f: True)
+    tr, nees12 = at_fault('fault')
+    assert tr.rejected_inputs['prior_inconsistent'] == 0 and nees12 > bound, nees12
 
 
 def test_odometry_refuses_absurd_future_and_backward_stamps_without_clearing():

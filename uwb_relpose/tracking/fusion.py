@@ -184,10 +184,24 @@ class Fusion:
         # Made once; each hypothesis gets its own copy, made before any is solved: its gate
         # and its prior check take ranges and the prior out of it.
         factors = [first] + [replace(first) for _ in self.hypotheses[1:]]
+        before = [(w.t.copy(), w.c.copy(), w.b.copy(), f.sw, f.d0)
+                  for w, f in zip(self.hypotheses, factors)]
         outs = []
         for win, f in zip(self.hypotheses, factors):
             win.add(f)
             outs.append(self._solve(win, f))
+        if first.prior is not None and not any(
+                f.prior is None or self._prior_fits(win, f)
+                for win, f in zip(self.hypotheses, factors)):
+            # The pose prior fits no hypothesis: a faulty prior message (as a faulty range
+            # is). Every hypothesis takes the epoch again without it, from where it started.
+            for k, (win, f) in enumerate(zip(self.hypotheses, factors)):
+                win.drop_newest()
+                win.t, win.c, win.b, f.sw, f.d0 = before[k]
+                f.prior = None
+                win.add(f)
+                outs[k] = self._solve(win, f)
+            self.priors_dropped += 1
         if not any(self._odometry_agrees(win) for win in self.hypotheses):
             self.drop_newest()
             self.odometry_rejected += 1
@@ -241,6 +255,35 @@ class Fusion:
         h = float(normal @ (win.t[-1] - centroid))
         var = float(normal @ cov[:3, :3] @ normal)
         return h * h / var if var > 0.0 else math.inf
+
+    def _prior_fits(self, win: PoseWindow, f: EpochFactors) -> bool:
+        """
+        Return whether the newest epoch's pose prior fits the solved window (chi-square).
+
+        The prior's residual at the solution, in the directions it informs (U, information
+        diag(lam) there): z = U^T [t - t0, log(C C0^T)] has the covariance diag(1 / lam) -
+        U^T P U in a linear Gaussian model (P the newest pose's covariance, the prior in
+        it), and z^T (that)^-1 z is chi-square with as many degrees of freedom, tested at
+        integrity_false_alarm. A flat array sees the relative height poorly, so a wrong
+        altitude prior leaves the ranges' residuals as they were: only its own residual,
+        against what the window's other evidence (the epochs before, through the odometry)
+        says, shows it. Where the prior is all the window knows of a direction (its
+        residual's covariance not positive), it cannot be tested and fits.
+        """
+        t0, c0, info = f.prior
+        lam, vecs = np.linalg.eigh(info)
+        keep = lam > 1e-12 * max(float(lam[-1]), 1e-300)
+        if not keep.any():
+            return True
+        u, lam = vecs[:, keep], lam[keep]
+        z = u.T @ np.concatenate([win.t[-1] - t0, geometry.so3_log(win.c[-1] @ c0.T)])
+        cov = np.diag(1.0 / lam) - u.T @ win.newest_covariance() @ u
+        try:
+            chol = np.linalg.cholesky(0.5 * (cov + cov.T))
+        except np.linalg.LinAlgError:
+            return True
+        w = np.linalg.solve(chol, z)
+        return float(w @ w) <= chi2_limit(self.config.integrity_false_alarm, int(len(lam)))
 
     def _odometry_agrees(self, win: PoseWindow) -> bool:
         """
