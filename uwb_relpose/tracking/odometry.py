@@ -170,12 +170,18 @@ class OdometryBuffer:
         dt0, dt = (t1 - t0) * 1e-9, (t2 - t1) * 1e-9
         if dt <= 0.0 or dt0 <= 0.0:
             return False
-        span = dt * (dt + dt0) / 2.0
-        off = np.linalg.norm(p2 - p1 - (p1 - p0) * (dt / dt0))
-        turn = geometry.so3_log(r0.T @ r1) * (dt / dt0)
-        twist = np.linalg.norm(geometry.so3_log((r1 @ geometry.so3_exp(turn)).T @ r2))
-        return bool(off <= JUMP_FLOOR_POSITION + self.max_acceleration * span
-                    and twist <= JUMP_FLOOR_ROTATION + self.max_angular_acceleration * span)
+        ratio, span = dt / dt0, dt * (dt + dt0) / 2.0
+        off = p2 - p1 - (p1 - p0) * ratio
+        limit = JUMP_FLOOR_POSITION + self.max_acceleration * span
+        if not float(off @ off) <= limit * limit:
+            return False
+        limit = JUMP_FLOOR_ROTATION + self.max_angular_acceleration * span
+        # The angle from the continuation is at most the turn 1 -> 2 plus the continued one
+        # (the triangle inequality on SO(3)); that, from traces, settles nearly every sample.
+        if _angle(r1, r2) + ratio * _angle(r0, r1) <= limit:
+            return True
+        turn = geometry.so3_log(r0.T @ r1) * ratio
+        return _angle(r1 @ geometry.so3_exp(turn), r2) <= limit
 
     def newest_stamp(self) -> Optional[int]:
         """Return the newest stored stamp in ns, or None."""
@@ -210,6 +216,12 @@ class OdometryBuffer:
         dp = a[1].T @ (b[0] - a[0])
         dt = (t1 - t0) * 1e-9
         return Increment(dt, dp, a[1].T @ b[1], noise.covariance(dp, dt))
+
+
+def _angle(ra: np.ndarray, rb: np.ndarray) -> float:
+    """Return the angle of the rotation ra^T rb (rad), from its trace."""
+    cos = 0.5 * (float(np.vdot(ra, rb)) - 1.0)
+    return math.acos(min(1.0, max(-1.0, cos)))
 
 
 def predict(t: np.ndarray, c: np.ndarray, host: Increment, tracked: Increment):
