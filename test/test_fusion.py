@@ -55,18 +55,21 @@ def session(k: int, seed: int, height=lambda t: 1.0 + 0 * t):
 
 
 def run(tracker: Tracker, pos, rot, odom, rng, bias=0.0, gravity=True, altitude=True,
-        odom_until=math.inf, altitude_fault=None):
+        odom_until=math.inf, altitude_fault=None, gravity_fault=None):
     """
     Feed a session epoch by epoch; return the published outputs (None where none).
 
-    altitude_fault: (epoch, metres) added to that epoch's altitude prior.
+    altitude_fault: (epoch, metres) added to that epoch's altitude prior; gravity_fault:
+    (epoch, rad) of a tilt of that epoch's tracked gravity about x.
     """
     outs = []
     for k in range(len(pos)):
         stamp = (k + 1) * S
         if gravity:
+            tilt = gravity_fault[1] if gravity_fault and gravity_fault[0] == k else 0.0
             tracker.add_gravity('host', UP, stamp)
-            tracker.add_gravity('tracked', rot[k].T @ UP, stamp)
+            tracker.add_gravity('tracked', geometry.so3_exp(np.array([tilt, 0.0, 0.0]))
+                                @ rot[k].T @ UP, stamp)
         if altitude:
             wrong = altitude_fault[1] if altitude_fault and altitude_fault[0] == k else 0.0
             tracker.add_prior([0.0, 0.0, pos[k, 2] + wrong + rng.normal() * 0.04], np.eye(3),
@@ -395,35 +398,42 @@ def test_odometry_that_starts_over_is_followed_after_three_samples():
         assert (got is None) == ok, (off, rot, got)
 
 
-def test_one_wrong_altitude_prior_is_left_out_by_the_window(monkeypatch):
+@pytest.mark.parametrize('kind, fault, check', [
+    ('prior', {'altitude_fault': (12, 0.5)}, '_prior_fits'),
+    ('gravity', {'gravity_fault': (12, math.radians(30.0))}, '_gravity_fits')],
+    ids=['altitude 0.5 m off', 'gravity 30 deg off'])
+def test_one_wrong_altitude_prior_or_gravity_is_left_out_by_the_window(monkeypatch, kind,
+                                                                       fault, check):
     """
-    Fault: one altitude prior 0.5 m off (12 sigma of its stated 0.04 m) in the window.
+    Fault: one altitude prior 0.5 m off, or one tracked gravity 30 deg off, in the window.
 
-    Flat arrays see the relative height poorly, so the ranges' residuals do not show it: only
-    the prior's own residual against the track does. Without that test the epoch is
-    published 0.4 m too high, far beyond its sigma. Must hold: the prior is left out of that
-    epoch (counted prior_inconsistent, once), whose pose stays within its 3-sigma bound; the
-    clean run leaves none out.
+    That is 12 sigma of the prior's stated 0.04 m, 30 sigma of the gravity's 1 deg. Flat
+    arrays see the relative height and tilt poorly, so the ranges' residuals do not show it:
+    only its own residual against the track does. Without that test the epoch is published
+    far beyond its sigma. Must hold: it is left out of that epoch (counted
+    <kind>_inconsistent, once), whose pose stays within its 3-sigma bound; the clean run
+    leaves none out.
     """
     from uwb_relpose.tracking.fusion import Fusion
     bound = chi2.ppf(0.9973, 6)
+    reason = f'{kind}_inconsistent'
 
-    def at_fault(check):
+    def run_12(**kw):
         pos, rot, odom, rng = session(20, 8)
         tr = Tracker(LAYOUT, config())
-        outs = run(tr, pos, rot, odom, rng, altitude_fault=(12, 0.5) if check != 'clean'
-                   else None)
+        outs = run(tr, pos, rot, odom, rng, **kw)
         e = np.concatenate([outs[12].result.position - pos[12],
                             geometry.so3_log(outs[12].result.rotation @ rot[12].T)])
         return tr, float(e @ np.linalg.solve(outs[12].result.covariance, e))
 
-    tr, nees12 = at_fault('clean')
-    assert tr.rejected_inputs['prior_inconsistent'] == 0
-    tr, nees12 = at_fault('fault')
-    assert tr.rejected_inputs['prior_inconsistent'] == 1 and nees12 < bound, nees12
-    monkeypatch.setattr(Fusion, '_prior_fits', lambda self, win, f: True)
-    tr, nees12 = at_fault('fault')
-    assert tr.rejected_inputs['prior_inconsistent'] == 0 and nees12 > bound, nees12
+    tr, nees12 = run_12()
+    assert tr.rejected_inputs['prior_inconsistent'] == 0 == tr.rejected_inputs[
+        'gravity_inconsistent']
+    tr, nees12 = run_12(**fault)
+    assert tr.rejected_inputs[reason] == 1 and nees12 < bound, nees12
+    monkeypatch.setattr(Fusion, check, lambda self, win, f: True)
+    tr, nees12 = run_12(**fault)
+    assert tr.rejected_inputs[reason] == 0 and nees12 > bound, nees12
 
 
 def test_odometry_refuses_absurd_future_and_backward_stamps_without_clearing():

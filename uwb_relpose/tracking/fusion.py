@@ -19,6 +19,7 @@ close to the plane that its covariance does not establish the side is flagged am
 and is solved again from its mirror image (a distinct minimum there reopens the twin).
 """
 
+from collections import Counter
 from dataclasses import dataclass, replace
 import math
 from typing import List, Optional
@@ -72,7 +73,9 @@ class Fusion:
         self.restarts = 0
         self.reopened = 0             # times the twin was found again near the plane
         self.odometry_rejected = 0    # odometry steps that disagreed with the ranges
-        self.priors_dropped = 0       # epochs whose pose prior disagreed with their ranges
+        # Epochs that left out their pose prior or gravity (it fit no hypothesis), by the
+        # Tracker's reasons: prior_inconsistent, gravity_inconsistent.
+        self.dropped = Counter()
         self.merged = 0               # times both hypotheses ran into one minimum
 
     # ------------------------------------------------------------------ inputs
@@ -190,18 +193,22 @@ class Fusion:
         for win, f in zip(self.hypotheses, factors):
             win.add(f)
             outs.append(self._solve(win, f))
-        if first.prior is not None and not any(
-                f.prior is None or self._prior_fits(win, f)
-                for win, f in zip(self.hypotheses, factors)):
-            # The pose prior fits no hypothesis: a faulty prior message (as a faulty range
-            # is). Every hypothesis takes the epoch again without it, from where it started.
+        # A prior or gravity that fits no hypothesis is a faulty message (as a faulty range
+        # is): every hypothesis takes the epoch again without it, from where it started.
+        unfit = [name for name, fits in (('prior', self._prior_fits),
+                                         ('gravity', self._gravity_fits))
+                 if getattr(first, name) is not None and not any(
+                     getattr(f, name) is None or fits(win, f)
+                     for win, f in zip(self.hypotheses, factors))]
+        if unfit:
             for k, (win, f) in enumerate(zip(self.hypotheses, factors)):
                 win.drop_newest()
                 win.t, win.c, win.b, f.sw, f.d0 = before[k]
-                f.prior = None
+                for name in unfit:
+                    setattr(f, name, None)
                 win.add(f)
                 outs[k] = self._solve(win, f)
-            self.priors_dropped += 1
+            self.dropped.update(f'{name}_inconsistent' for name in unfit)
         if not any(self._odometry_agrees(win) for win in self.hypotheses):
             self.drop_newest()
             self.odometry_rejected += 1
@@ -256,19 +263,32 @@ class Fusion:
         var = float(normal @ cov[:3, :3] @ normal)
         return h * h / var if var > 0.0 else math.inf
 
+    def _fits(self, z: np.ndarray, noise: np.ndarray, h: np.ndarray, win: PoseWindow) -> bool:
+        """
+        Return whether a factor's residual z at the solution fits (chi-square, len(z) dof).
+
+        In a linear Gaussian model the residual of a factor z = y - H x (noise covariance
+        `noise`, H its Jacobian on the newest pose) at the solution has the covariance noise -
+        H P H^T (P the newest pose's covariance, the factor in it): z^T (that)^-1 z is tested
+        at integrity_false_alarm. Where the factor is all the window knows of a direction
+        (that covariance not positive) it cannot be tested, and fits.
+        """
+        cov = noise - h @ win.newest_covariance() @ h.T
+        try:
+            chol = np.linalg.cholesky(0.5 * (cov + cov.T))
+        except np.linalg.LinAlgError:
+            return True
+        w = np.linalg.solve(chol, z)
+        return float(w @ w) <= chi2_limit(self.config.integrity_false_alarm, len(z))
+
     def _prior_fits(self, win: PoseWindow, f: EpochFactors) -> bool:
         """
-        Return whether the newest epoch's pose prior fits the solved window (chi-square).
+        Return whether the newest epoch's pose prior fits the solved window (_fits).
 
-        The prior's residual at the solution, in the directions it informs (U, information
-        diag(lam) there): z = U^T [t - t0, log(C C0^T)] has the covariance diag(1 / lam) -
-        U^T P U in a linear Gaussian model (P the newest pose's covariance, the prior in
-        it), and z^T (that)^-1 z is chi-square with as many degrees of freedom, tested at
-        integrity_false_alarm. A flat array sees the relative height poorly, so a wrong
-        altitude prior leaves the ranges' residuals as they were: only its own residual,
-        against what the window's other evidence (the epochs before, through the odometry)
-        says, shows it. Where the prior is all the window knows of a direction (its
-        residual's covariance not positive), it cannot be tested and fits.
+        In the directions it informs (U, information diag(lam) there): z = U^T [t - t0,
+        log(C C0^T)], noise diag(1 / lam), H = U^T. A flat array sees the relative height
+        poorly, so a wrong altitude prior leaves the ranges' residuals as they were: only its
+        own residual, against what the earlier epochs say through the odometry, shows it.
         """
         t0, c0, info = f.prior
         lam, vecs = np.linalg.eigh(info)
@@ -277,13 +297,23 @@ class Fusion:
             return True
         u, lam = vecs[:, keep], lam[keep]
         z = u.T @ np.concatenate([win.t[-1] - t0, geometry.so3_log(win.c[-1] @ c0.T)])
-        cov = np.diag(1.0 / lam) - u.T @ win.newest_covariance() @ u
-        try:
-            chol = np.linalg.cholesky(0.5 * (cov + cov.T))
-        except np.linalg.LinAlgError:
-            return True
-        w = np.linalg.solve(chol, z)
-        return float(w @ w) <= chi2_limit(self.config.integrity_false_alarm, int(len(lam)))
+        return self._fits(z, np.diag(1.0 / lam), u.T, win)
+
+    def _gravity_fits(self, win: PoseWindow, f: EpochFactors) -> bool:
+        """
+        Return whether the newest epoch's gravity fits the solved window (_fits).
+
+        The factor's residual C u_B - u_G (sigma per tangent axis), in a basis B (3, 2) of
+        the plane normal to C u_B: z = B^T (C u_B - u_G), noise sigma^2 I, H = B^T [0, -[C
+        u_B]x] (a left turn dtheta moves C u_B by dtheta x C u_B). One IMU orientation a few
+        degrees off, believed at its 1 deg, would pull the track's roll and pitch.
+        """
+        up_g, up_b, inv_sigma = f.gravity
+        v = win.c[-1] @ up_b
+        basis = np.linalg.svd(v[None])[2][1:].T          # (3, 2), orthonormal, normal to v
+        h = np.zeros((2, 6))
+        h[:, 3:] = -basis.T @ geometry.skew(v)
+        return self._fits(basis.T @ (v - up_g), np.eye(2) / inv_sigma ** 2, h, win)
 
     def _odometry_agrees(self, win: PoseWindow) -> bool:
         """
@@ -395,7 +425,7 @@ class Fusion:
             win.t, win.c, win.b = state
             integrity, gated = self._solve_checked(win, f)
             if integrity != 'failed':
-                self.priors_dropped += 1
+                self.dropped['prior_inconsistent'] += 1
         return integrity, gated
 
     def _solve_checked(self, win: PoseWindow, f: EpochFactors):

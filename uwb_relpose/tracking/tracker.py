@@ -520,10 +520,9 @@ class Tracker:
         over from it if it passes).
         """
         c = self.config
-        dropped = self.fusion.priors_dropped
+        dropped = Counter(self.fusion.dropped)
         fused = self.fusion.update(epoch, kw, steps)
-        if self.fusion.priors_dropped != dropped:
-            self.rejected_inputs['prior_inconsistent'] += 1
+        self.rejected_inputs.update(self.fusion.dropped - dropped)   # priors it left out
         if fused is None:
             self.rejected_inputs['odom_inconsistent'] += 1
             return None
