@@ -6,8 +6,8 @@ from scipy.spatial.transform import Rotation
 
 from uwb_relpose.core import geometry, twins
 from uwb_relpose.core.crlb import AXIS_NAMES, describe_direction
+from uwb_relpose.core.stats import RunningMedian
 from uwb_relpose.kernels import checks, twins as twin_kernels
-from uwb_relpose.tracking.tracker import RunningMedian
 
 
 def test_prepare_ranges_splits_present_and_missing_pairs_and_counts_bad_values():

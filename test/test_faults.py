@@ -270,12 +270,50 @@ def test_a_poisoned_imu_sample_changes_no_state_and_the_next_good_one_is_used(ac
     assert tr._lowpass['tracked'].tobytes() != snapshot[2]
 
 
+@pytest.mark.parametrize('glitch_deg', [15.0, 90.0])
+def test_one_imu_orientation_glitch_is_never_the_gravity_an_epoch_uses(paper_layout,
+                                                                       glitch_deg):
+    """
+    Fault: of a 50 Hz IMU's orientations, the last before an epoch is 15 or 90 deg off.
+
+    A quaternion is taken as it comes (no low-pass), and a per-epoch fit believes its
+    gravity at 1 deg: the 12-range paper layout sees the tilt to about 6 deg only, so a 15 deg
+    glitch put every such pose beyond 3 sigma, unflagged. Must hold: the epoch's gravity is
+    the medoid of the last three fresh directions, so the pose is bit-identical to the clean
+    run's.
+    """
+    pos, rot = truth(0)
+    d = predict_ranges(paper_layout.tags, paper_layout.anchors, pos, rot)
+
+    def solve(glitch):
+        tr = Tracker(paper_layout)
+        for k in range(5):                      # 50 Hz, the last one 1 ms before the ranges
+            up_b = rot.T @ UP
+            if glitch and k == 4:
+                up_b = geometry.so3_exp(np.array([math.radians(glitch_deg), 0.0, 0.0])) @ up_b
+            q = geometry.rotation_to_quaternion(geometry.align_vectors(up_b, UP))
+            assert tr.add_imu('tracked', T0 - (4 - k) * 20_000_000 - 1_000_000, q) is None
+            assert tr.add_imu('host', T0 - (4 - k) * 20_000_000 - 1_000_000,
+                              [0.0, 0.0, 0.0, 1.0]) is None
+        for i, j, frame in pairs(paper_layout):
+            tr.add_range(frame, float(d[i, j]), 0.0, 0.0, 100.0, T0, None)
+        out = tr.solve()
+        assert out.publish and tr.last_priors == 'gravity'
+        return out.result
+
+    clean, faulty = solve(False), solve(True)
+    assert np.array_equal(clean.position, faulty.position)
+    assert np.array_equal(clean.rotation, faulty.rotation)
+    assert np.array_equal(clean.covariance, faulty.covariance)
+
+
 def test_poisoned_imu_samples_do_not_move_the_solved_rotation(paper_layout):
     """
     Fault: the four poisoned Imu samples, one per cycle, between good gravity of both robots.
 
     Must hold: every epoch's rotation equals (1e-9 rad) that of a twin tracker fed the same
-    good samples only. The control: gravity that did take a poisoned direction moves it.
+    good samples only. The control: gravity that did take a poisoned direction (three times
+    in a row, so that the epoch's medoid of the last three is it) moves it.
     """
     trackers = [Tracker(paper_layout) for _ in range(3)]    # clean, poisoned, control
     for c in range(8):
@@ -288,8 +326,9 @@ def test_poisoned_imu_samples_do_not_move_the_solved_rotation(paper_layout):
                 is None
             if 2 <= c < 6 and n == 1:
                 tr.add_imu('tracked', stamp + 1, acceleration=POISON[c - 2][0])
-            if c == 4 and n == 2:
-                tr.add_gravity('tracked', [1.0, 1.0, 1.0], stamp + 1)
+            if c == 4 and n == 2:               # three in a row: the medoid takes it
+                for late in (1, 2, 3):
+                    tr.add_gravity('tracked', [1.0, 1.0, 1.0], stamp + late)
             for i, j, frame in pairs(paper_layout):
                 assert tr.add_range(frame, float(d[i, j]), 0.0, 0.0, 100.0, stamp, stamp) \
                     is None

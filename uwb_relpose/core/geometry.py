@@ -120,6 +120,17 @@ def orthonormalize(rot: np.ndarray) -> np.ndarray:
     return (u * d[..., None, :]) @ vt
 
 
+def medoid_direction(units: np.ndarray) -> int:
+    """
+    Return the index of the unit vector (rows of units) nearest the others (the medoid).
+
+    The one whose summed angle to the rest is smallest; ties go to the last. Of three or more,
+    a single vector far from the rest is never chosen.
+    """
+    angles = np.arccos(np.clip(units @ units.T, -1.0, 1.0)).sum(axis=1)
+    return int(len(angles) - 1 - np.argmin(angles[::-1]))
+
+
 def rotation_error(rot_true: np.ndarray, rot_est: np.ndarray) -> np.ndarray:
     """Return the paper's orientation error |log(C^T C_hat)| in radians (eq. 4-2)."""
     rel = np.swapaxes(rot_true, -1, -2) @ rot_est

@@ -6,9 +6,12 @@ scipy.special 0.4 s, for a function of two numbers. The regularised incomplete g
 is its series below x = a + 1 and its complement's continued fraction above (Numerical
 Recipes, section 6.2), both to double precision; the quantile inverts the smaller tail by
 Newton's method on its logarithm, from the Wilson-Hilferty approximation, safeguarded by
-bisection. test_stats checks it against scipy.
+bisection. test_stats checks it against scipy. And a running median over a window
+(RunningMedian), for the Tracker's noise scale.
 """
 
+from bisect import bisect_left, insort
+from collections import deque
 from functools import lru_cache
 import math
 
@@ -198,3 +201,45 @@ def detectable_noncentrality(false_alarm: float, dof: int, power: float) -> floa
                 f_lo *= 0.5
             side = 1
     return mid
+
+
+class RunningMedian:
+    """
+    The median of the last `window` floats (np.median's value), kept as the values arrive.
+
+    A sorted copy of the window is updated by bisection instead of sorted again every epoch;
+    NaNs are counted apart (np.median of a window with one is NaN).
+    """
+
+    def __init__(self, window: int):
+        self._values = deque(maxlen=max(int(window), 1))
+        self._sorted = []
+        self._nans = 0
+
+    def append(self, value: float) -> None:
+        """Add a value, dropping the oldest when the window is full."""
+        if len(self._values) == self._values.maxlen:
+            old = self._values[0]
+            if old != old:
+                self._nans -= 1
+            else:
+                del self._sorted[bisect_left(self._sorted, old)]
+        self._values.append(value)
+        if value != value:
+            self._nans += 1
+        else:
+            insort(self._sorted, value)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def __iter__(self):
+        return iter(self._values)
+
+    def median(self) -> float:
+        """Return the median of the window (NaN if it holds a NaN or nothing)."""
+        s = self._sorted
+        if self._nans or not s:
+            return math.nan
+        half = len(s) // 2
+        return float(s[half]) if len(s) % 2 else 0.5 * (s[half - 1] + s[half])

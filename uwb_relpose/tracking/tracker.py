@@ -5,7 +5,6 @@ The estimator node feeds a Tracker from its subscriptions; the offline evaluator
 Tracker from CSV files, so a recorded session gives the same poses offline as live.
 """
 
-from bisect import bisect_left, insort
 from collections import Counter, deque
 from dataclasses import dataclass, field, replace
 from functools import cache, partial
@@ -18,7 +17,7 @@ from uwb_relpose.core import geometry
 from uwb_relpose.core.layout import Layout
 from uwb_relpose.core.solver import (anchors_nearly_coplanar, estimate_pose,
                                      layout_twin_exact, PoseResult)
-from uwb_relpose.core.stats import chi2_limit, chi2_median
+from uwb_relpose.core.stats import chi2_limit, chi2_median, RunningMedian
 from uwb_relpose.tracking.calibration import LinkCalibration
 from uwb_relpose.tracking.config import FUSIONS, LOSSES, TrackerConfig  # noqa: F401 (public)
 from uwb_relpose.tracking.epoch import Epoch, RangeBuffer
@@ -30,6 +29,9 @@ STANDARD_GRAVITY = 9.80665      # m/s^2 (CGPM 1901): what an accelerometer at re
 # A prior claiming a standard deviation below a micrometre (or microradian) in any direction
 # is no measurement a robot has: refused, so that one such message cannot pin a pose.
 MIN_PRIOR_VARIANCE = 1e-12
+# An epoch's gravity is, of each robot's last three directions within imu_timeout, the one
+# nearest the other two: one poisoned IMU sample (an orientation glitch) is never the one used.
+GRAVITY_VOTES = 3
 
 
 def _norm(v: np.ndarray) -> float:
@@ -39,48 +41,6 @@ def _norm(v: np.ndarray) -> float:
         return 0.0
     with np.errstate(over='ignore'):
         return scale * float(np.linalg.norm(v / scale))
-
-
-class RunningMedian:
-    """
-    The median of the last `window` floats (np.median's value), kept as the values arrive.
-
-    A sorted copy of the window is updated by bisection instead of sorted again every epoch;
-    NaNs are counted apart (np.median of a window with one is NaN).
-    """
-
-    def __init__(self, window: int):
-        self._values = deque(maxlen=max(int(window), 1))
-        self._sorted = []
-        self._nans = 0
-
-    def append(self, value: float) -> None:
-        """Add a value, dropping the oldest when the window is full."""
-        if len(self._values) == self._values.maxlen:
-            old = self._values[0]
-            if old != old:
-                self._nans -= 1
-            else:
-                del self._sorted[bisect_left(self._sorted, old)]
-        self._values.append(value)
-        if value != value:
-            self._nans += 1
-        else:
-            insort(self._sorted, value)
-
-    def __len__(self) -> int:
-        return len(self._values)
-
-    def __iter__(self):
-        return iter(self._values)
-
-    def median(self) -> float:
-        """Return the median of the window (NaN if it holds a NaN or nothing)."""
-        s = self._sorted
-        if self._nans or not s:
-            return math.nan
-        half = len(s) // 2
-        return float(s[half]) if len(s) % 2 else 0.5 * (s[half - 1] + s[half])
 
 
 @dataclass
@@ -142,6 +102,7 @@ class Tracker:
         self.last_result: Optional[PoseResult] = None
         self.last_skip = ''
         self.gravity = {}          # robot -> (stamp ns, unit up vector in its frame)
+        self._ups = {}             # robot -> the last GRAVITY_VOTES of those
         self.prior = None          # (stamp ns, position, rotation, covariance)
         self.gated = Counter()     # link id -> ranges dropped by the residual gate
         self.excluded = Counter()  # link id -> ranges excluded by the integrity test
@@ -217,6 +178,7 @@ class Tracker:
             reason = 'imu_zero_norm'
         else:
             self.gravity[robot] = (int(stamp), up / norm)
+            self._ups.setdefault(robot, deque(maxlen=GRAVITY_VOTES)).append(self.gravity[robot])
             return None
         self.rejected_inputs[reason] += 1
         return reason
@@ -252,8 +214,12 @@ class Tracker:
         used = []
         gravity = None
         if 'host' in self.gravity and 'tracked' in self.gravity:
-            (th, uh), (tt, ut) = self.gravity['host'], self.gravity['tracked']
-            if max(abs(stamp - th), abs(stamp - tt)) <= c.imu_timeout * 1e9:
+            fresh = {r: [u for t, u in self._ups[r] if abs(stamp - t) <= c.imu_timeout * 1e9]
+                     for r in ('host', 'tracked')}
+            if fresh['host'] and fresh['tracked']:
+                # Of the last GRAVITY_VOTES fresh samples, the one nearest the others.
+                uh, ut = (np.array(u)[geometry.medoid_direction(np.array(u))]
+                          for u in fresh.values())
                 gravity = (uh, ut, c.gravity_sigma)
                 used.append('gravity')
             else:
