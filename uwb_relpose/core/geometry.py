@@ -120,15 +120,17 @@ def orthonormalize(rot: np.ndarray) -> np.ndarray:
     return (u * d[..., None, :]) @ vt
 
 
-def medoid_direction(units: np.ndarray) -> int:
+def medoid_direction(units: np.ndarray, slack: float = 0.0) -> int:
     """
     Return the index of the unit vector (rows of units) nearest the others (the medoid).
 
-    The one whose summed angle to the rest is smallest; ties go to the last. Of three or more,
-    a single vector far from the rest is never chosen.
+    The one whose summed angle to the rest is smallest, except that the last is kept unless
+    its sum exceeds the smallest by more than slack (rad): of three or more, a single vector
+    more than slack from the rest is never chosen.
     """
     angles = np.arccos(np.clip(units @ units.T, -1.0, 1.0)).sum(axis=1)
-    return int(len(angles) - 1 - np.argmin(angles[::-1]))
+    best = int(np.argmin(angles))
+    return len(angles) - 1 if angles[-1] <= angles[best] + slack else best
 
 
 def rotation_error(rot_true: np.ndarray, rot_est: np.ndarray) -> np.ndarray:

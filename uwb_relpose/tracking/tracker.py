@@ -29,8 +29,10 @@ STANDARD_GRAVITY = 9.80665      # m/s^2 (CGPM 1901): what an accelerometer at re
 # A prior claiming a standard deviation below a micrometre (or microradian) in any direction
 # is no measurement a robot has: refused, so that one such message cannot pin a pose.
 MIN_PRIOR_VARIANCE = 1e-12
-# An epoch's gravity is, of each robot's last three directions within imu_timeout, the one
-# nearest the other two: one poisoned IMU sample (an orientation glitch) is never the one used.
+# An epoch's gravity is each robot's newest direction, unless, of its last three within
+# imu_timeout, the one nearest the other two (their medoid) is nearer by over gravity_sigma:
+# one poisoned IMU sample (an orientation glitch) is never the one used, and a smooth stream
+# (a low-pass, a steady orientation) gives its newest, as before, without lag.
 GRAVITY_VOTES = 3
 
 
@@ -217,8 +219,9 @@ class Tracker:
             fresh = {r: [u for t, u in self._ups[r] if abs(stamp - t) <= c.imu_timeout * 1e9]
                      for r in ('host', 'tracked')}
             if fresh['host'] and fresh['tracked']:
-                # Of the last GRAVITY_VOTES fresh samples, the one nearest the others.
-                uh, ut = (np.array(u)[geometry.medoid_direction(np.array(u))]
+                # The newest, unless it is over gravity_sigma further from the other fresh
+                # ones (of the last GRAVITY_VOTES) than their medoid.
+                uh, ut = (np.array(u)[geometry.medoid_direction(np.array(u), c.gravity_sigma)]
                           for u in fresh.values())
                 gravity = (uh, ut, c.gravity_sigma)
                 used.append('gravity')
