@@ -436,6 +436,44 @@ def test_one_wrong_altitude_prior_or_gravity_is_left_out_by_the_window(monkeypat
     assert tr.rejected_inputs[reason] == 0 and nees12 > bound, nees12
 
 
+def test_odometry_message_covariance_gives_the_steps_covariance_where_it_grows():
+    """
+    odom_covariance 'message': a step's covariance is the growth of the poses' covariances.
+
+    A robot driving along x with yaw 90 deg (its body x is the odometry frame's y): the
+    poses' covariance grows by diag(4, 1, 0, 0, 0, 9) e-4 per second. The step over 2 s must
+    be that growth turned into the body frame (x and y swap), plus the model's standing floor
+    (odom_translation_floor^2 dt, odom_rotation_noise^2 dt); a constant covariance (a driver
+    sending a fixed one) gives the parameters' model instead, counted.
+    """
+    from uwb_relpose.tracking.odometry import OdometryNoise
+    noise = OdometryNoise.from_config(config())
+    yaw = geometry.so3_exp(np.array([0.0, 0.0, np.pi / 2]))
+    rate = np.diag([4.0, 1.0, 0.0, 0.0, 0.0, 9.0]) * 1e-4
+    grown, fixed = OdometryBuffer(), OdometryBuffer()
+    for k in range(4):
+        pos = [0.0, 0.5 * k, 0.0]
+        assert grown.add((k + 1) * S, pos, yaw, (np.eye(6) * 1e-6 + rate * k).ravel()) is None
+        assert fixed.add((k + 1) * S, pos, yaw, np.eye(6) * 1e-3) is None
+    inc = grown.increment(S, 3 * S, noise, from_messages=True)
+    c = config()
+    want = np.diag([1.0, 4.0, 0.0, 0.0, 0.0, 9.0]) * 2e-4 + np.diag(
+        [c.odom_translation_floor ** 2] * 3 + [c.odom_rotation_noise ** 2] * 3) * 2.0
+    assert np.allclose(inc.covariance, want, rtol=1e-12, atol=1e-15)
+    assert grown.covariance_unusable == 0
+    model = fixed.increment(S, 3 * S, noise, from_messages=False)
+    assert np.array_equal(fixed.increment(S, 3 * S, noise, from_messages=True).covariance,
+                          model.covariance) and fixed.covariance_unusable == 1
+    # A covariance that is not finite makes the message unusable in that mode, refused;
+    # the parameters' mode never reads it.
+    tr = Tracker(LAYOUT, config(odom_covariance='message'))
+    bad = np.full(36, np.nan)
+    assert tr.add_odometry('host', S, [0.0, 0.0, 0.0], [0, 0, 0, 1.0], covariance=bad) == \
+        'odom_bad_covariance'
+    tr = Tracker(LAYOUT, config())
+    assert tr.add_odometry('host', S, [0.0, 0.0, 0.0], [0, 0, 0, 1.0], covariance=bad) is None
+
+
 def test_odometry_refuses_absurd_future_and_backward_stamps_without_clearing():
     """Odometry x = 1e30, 0.9 s ahead of the clock, or 90 s back: refused; history kept."""
     tr = Tracker(LAYOUT, config())

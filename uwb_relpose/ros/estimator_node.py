@@ -128,6 +128,10 @@ TRACKER_PARAMETERS = {
     'odom_yaw_drift': ('Slow yaw-rate error of each odometry (rad/s).', {'lo': 0.0, 'hi': 1.0}),
     'odom_translation_floor': ("Random walk of an odometry increment's position error at "
                                'rest (m per sqrt(s)).', {'lo': 0.0, 'hi': 10.0}),
+    'odom_covariance': ('"parameters": each odometry step\u2019s covariance from the odom_* noise '
+                        'parameters; "message": from the growth of the Odometry messages\u2019 '
+                        'pose covariances between its ends (plus the standing floor), where '
+                        'they grow (else the parameters\u2019, counted).', {}),
     'odom_max_acceleration': ('An odometry sample leaving the constant-velocity continuation '
                               'of the two before it by more than this acceleration allows '
                               '(m/s^2, plus 0.2 m) is refused as a jump (odom_jump); a second '
@@ -186,6 +190,9 @@ def tracker_diagnostics(tracker: Tracker, pose_rate: float) -> tuple:
     if tracker.fusion is not None:
         # Jumps two odometry samples agreed on (a reset, a relocalisation): started over.
         values['odometry_restarts'] = sum(b.restarts for b in tracker.fusion.odometry.values())
+        if tracker.config.odom_covariance == 'message':
+            values['odometry_covariance_unusable'] = sum(
+                b.covariance_unusable for b in tracker.fusion.odometry.values())
     learned = tracker.learned_calibration()
     if learned is not None:
         # The biases the window learnt, with their standard errors (mm are plenty).
@@ -464,7 +471,7 @@ class EstimatorNode(Node):
         now = self.get_clock().now().nanoseconds
         for track in tracks:                     # the host's odometry serves every robot
             track.tracker.add_odometry(robot, stamp, (o.x, o.y, o.z), (q.x, q.y, q.z, q.w),
-                                       now)
+                                       now, msg.pose.covariance)
 
     def save_calibration(self) -> str:
         """Write the learnt link calibration to calibration_output; return what was done."""

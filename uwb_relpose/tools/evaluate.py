@@ -229,8 +229,9 @@ def run_tracker(layout: Layout, ranges: RangeRecording, config: Optional[Tracker
                 inputs['imu_rejected' if reason else 'imu_accepted'] += 1
                 continue
             if kind[k] == ODOM:
-                reason = tracker.add_odometry(odometry.frame[i], ns, odometry.position[i],
-                                              odometry.quaternion[i])
+                reason = tracker.add_odometry(
+                    odometry.frame[i], ns, odometry.position[i], odometry.quaternion[i],
+                    covariance=None if odometry.covariance is None else odometry.covariance[i])
                 inputs['odom_rejected' if reason else 'odom_accepted'] += 1
                 continue
             if kind[k] == PRIOR:

@@ -13,6 +13,7 @@ from uwb_relpose.core.solver import HALF_SPACES
 
 LOSSES = ('linear', 'huber', 'cauchy')
 FUSIONS = ('window', 'epoch')
+ODOM_COVARIANCES = ('parameters', 'message')
 
 
 @dataclass
@@ -88,6 +89,9 @@ class TrackerConfig:
     odom_rotation_noise: float = 0.0035       # rad per sqrt(s): 0.2 deg over 1 s
     odom_yaw_drift: float = 0.002             # rad/s of slow yaw-rate error
     odom_translation_floor: float = 0.005     # m per sqrt(s): slip and vibration at rest
+    # 'parameters': the odom_* noise above; 'message': each step's covariance is the growth
+    # of the odometry messages' own pose covariances (tracking.odometry), where they grow.
+    odom_covariance: str = 'parameters'
     # An odometry sample that leaves the continuation of the two before it by more than these
     # allow (tracking.odometry: a poisoned message, or the odometry starting over) is refused
     # as 'odom_jump'. 2 g and 50 rad/s^2: beyond any wheeled robot's or multicopter's own
@@ -150,6 +154,9 @@ class TrackerConfig:
         if int(self.min_redundancy) != self.min_redundancy or self.min_redundancy < 0:
             raise ValueError('min_redundancy: must be a whole number of ranges >= 0, got '
                              f'{self.min_redundancy!r}')
+        if self.odom_covariance not in ODOM_COVARIANCES:
+            raise ValueError(f'odom_covariance: must be one of {ODOM_COVARIANCES}, got '
+                             f'{self.odom_covariance!r}')
         if self.fusion not in FUSIONS:
             raise ValueError(f'fusion: must be one of {FUSIONS}, got {self.fusion!r}')
         if int(self.window_length) != self.window_length or self.window_length < 2:

@@ -79,14 +79,17 @@ class Fusion:
         self.merged = 0               # times both hypotheses ran into one minimum
 
     # ------------------------------------------------------------------ inputs
-    def add_odometry(self, robot: str, stamp: int, position, orientation_xyzw) -> Optional[str]:
+    def add_odometry(self, robot: str, stamp: int, position, orientation_xyzw,
+                     covariance=None) -> Optional[str]:
         """Store a robot's odometry pose; return None or why it was rejected."""
         if robot not in self.odometry:
             return 'odom_unknown_robot'
         rot = rotation_from_quaternion(orientation_xyzw)
         if rot is None:
             return 'odom_bad_orientation'
-        return self.odometry[robot].add(int(stamp), position, rot)
+        if self.config.odom_covariance != 'message':
+            covariance = None                   # the parameters' model: never read
+        return self.odometry[robot].add(int(stamp), position, rot, covariance)
 
     def increments(self, stamp: int):
         """Return (host, tracked) increments from the window's last epoch to stamp, or None."""
@@ -95,8 +98,9 @@ class Fusion:
         prev = self.hypotheses[0].epochs[-1].stamp
         if not 0 < stamp - prev <= self.config.window_max_gap * 1e9:
             return None
-        host = self.odometry['host'].increment(prev, stamp, self.noise)
-        tracked = self.odometry['tracked'].increment(prev, stamp, self.noise)
+        own = self.config.odom_covariance == 'message'
+        host = self.odometry['host'].increment(prev, stamp, self.noise, own)
+        tracked = self.odometry['tracked'].increment(prev, stamp, self.noise, own)
         return None if host is None or tracked is None else (host, tracked)
 
     def factors(self, epoch, kw: dict, used: np.ndarray, prev: Optional[int]) -> EpochFactors:

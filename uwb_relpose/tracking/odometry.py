@@ -96,13 +96,15 @@ class OdometryBuffer:
         self._t = []                  # lists, not deques: bisect indexes them
         self._pos = []
         self._rot = []
+        self._cov = []                # each pose's covariance (6, 6) as sent, or None
         self._jumps = []              # samples refused as jumps since the last accepted one
         self.restarts = 0             # times three of them agreed: the odometry started over
+        self.covariance_unusable = 0  # increments whose poses' covariances did not grow
 
     def __len__(self) -> int:
         return len(self._t)
 
-    def add(self, stamp: int, position, rotation) -> Optional[str]:
+    def add(self, stamp: int, position, rotation, covariance=None) -> Optional[str]:
         """
         Store one pose; return None or why it was rejected.
 
@@ -120,6 +122,12 @@ class OdometryBuffer:
             return 'odom_out_of_range'
         if abs(np.linalg.det(rot) - 1.0) > 1e-3 or np.abs(rot @ rot.T - np.eye(3)).max() > 1e-3:
             return 'odom_bad_orientation'
+        if covariance is not None:
+            covariance = np.asarray(covariance, float)
+            if covariance.size != 36 or not np.all(np.isfinite(covariance)) or \
+                    np.abs(covariance).max() > 1e30:
+                return 'odom_bad_covariance'
+            covariance = covariance.reshape(6, 6)
         # Never started over by one message: a clock that really went back restarts the
         # ranges' timeline too, and the Tracker then clears the odometry (Fusion.reset).
         if self._t and stamp <= self._t[-1]:
@@ -131,25 +139,28 @@ class OdometryBuffer:
             # Refused. Three refused in a row that move on from each other as a vehicle
             # would are the odometry started over (a reset, a relocalisation, or a first
             # pose that was itself wrong): so does the buffer, from those three.
-            self._jumps = self._jumps[-2:] + [(int(stamp), pos.copy(), rot.copy())]
-            if len(self._jumps) < 3 or not self._moves_on(*self._jumps[0], *self._jumps[1],
-                                                          *self._jumps[2]):
+            self._jumps = self._jumps[-2:] + [(int(stamp), pos.copy(), rot.copy(), covariance)]
+            if len(self._jumps) < 3 or not self._moves_on(*self._jumps[0][:3],
+                                                          *self._jumps[1][:3],
+                                                          *self._jumps[2][:3]):
                 return 'odom_jump'
             jumps = self._jumps
             self.clear()
             self.restarts += 1
-            for t, p, r in jumps:
+            for t, p, r, cov in jumps:
                 self._t.append(t)
                 self._pos.append(p)
                 self._rot.append(r)
+                self._cov.append(cov)
             return None
         self._jumps = []
         self._t.append(int(stamp))
         self._pos.append(pos.copy())
         self._rot.append(rot.copy())
+        self._cov.append(covariance)
         if self._t[-1] - self._t[0] > 2 * self.horizon:     # trim now and then, in one go
             k = bisect_right(self._t, self._t[-1] - self.horizon)
-            del self._t[:k], self._pos[:k], self._rot[:k]
+            del self._t[:k], self._pos[:k], self._rot[:k], self._cov[:k]
         return None
 
     def clear(self) -> None:
@@ -157,6 +168,7 @@ class OdometryBuffer:
         self._t.clear()
         self._pos.clear()
         self._rot.clear()
+        self._cov.clear()
         self._jumps = []
 
     def _moves_on(self, t0, p0, r0, t1, p1, r1, t2, p2, r2) -> bool:
@@ -207,15 +219,57 @@ class OdometryBuffer:
         turn = geometry.so3_log(r0.T @ r1)
         return p0 + s * (p1 - p0), r0 @ geometry.so3_exp(s * turn)
 
-    def increment(self, t0: int, t1: int, noise: OdometryNoise) -> Optional[Increment]:
-        """Return the body-frame motion from stamp t0 to t1 (None if not covered)."""
+    def covariance_at(self, stamp: int) -> Optional[np.ndarray]:
+        """Return the poses' covariance at a covered stamp (linear between samples), or None."""
+        ts = self._t
+        if not ts or stamp < ts[0] or stamp > ts[-1] + self.timeout:
+            return None
+        i = min(bisect_right(ts, stamp) - 1, len(ts) - 1)
+        a = self._cov[i]
+        if i + 1 == len(ts) or a is None:
+            return a
+        b = self._cov[i + 1]
+        if b is None:
+            return None
+        s = (stamp - ts[i]) / (ts[i + 1] - ts[i])
+        return (1.0 - s) * a + s * b
+
+    def increment(self, t0: int, t1: int, noise: OdometryNoise,
+                  from_messages: bool = False) -> Optional[Increment]:
+        """
+        Return the body-frame motion from stamp t0 to t1 (None if not covered).
+
+        Its covariance is the noise model's; from_messages: the growth of the poses' own
+        covariances instead (as sent, nav_msgs order, in the odometry frame: a dead-reckoned
+        pose's covariance grows by each step's), turned into the body frame at t0, plus the
+        model's standing floor (odom_translation_floor, odom_rotation_noise over dt) so that
+        an axis the messages hold constant (z of a planar odometry) is not taken as exact.
+        Where the covariances did not grow (constant; or shrank, reset: not positive
+        semi-definite), or a pose has none, the model's, counted in covariance_unusable.
+        """
         a = self.pose_at(t0)
         b = self.pose_at(t1)
         if a is None or b is None:
             return None
         dp = a[1].T @ (b[0] - a[0])
         dt = (t1 - t0) * 1e-9
-        return Increment(dt, dp, a[1].T @ b[1], noise.covariance(dp, dt))
+        cov = None
+        if from_messages:
+            c0, c1 = self.covariance_at(t0), self.covariance_at(t1)
+            if c0 is not None and c1 is not None:
+                grow = c1 - c0
+                g = np.zeros((6, 6))
+                g[:3, :3] = g[3:, 3:] = a[1].T
+                grow = g @ (0.5 * (grow + grow.T)) @ g.T
+                scale = float(np.abs(grow).max())
+                grew = scale > 1e-12 * float(np.abs(c1).max())
+                if grew and np.linalg.eigvalsh(grow)[0] >= -1e-9 * scale:
+                    floor = noise.covariance(np.zeros(3), dt)
+                    floor[5, 5] = floor[3, 3]      # not the yaw drift: the messages state theirs
+                    cov = grow + floor
+            if cov is None:
+                self.covariance_unusable += 1
+        return Increment(dt, dp, a[1].T @ b[1], noise.covariance(dp, dt) if cov is None else cov)
 
 
 def _angle(ra: np.ndarray, rb: np.ndarray) -> float:

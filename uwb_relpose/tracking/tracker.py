@@ -239,12 +239,13 @@ class Tracker:
         return prior, gravity
 
     def add_odometry(self, robot: str, stamp: int, position, orientation_xyzw,
-                     now: Optional[int] = None):
+                     now: Optional[int] = None, covariance=None):
         """
         Store a robot's odometry pose (its body in its own odometry frame); None or why.
 
         now: the node's clock (ns; None offline): a pose stamped more than max_future ahead
-        of it is refused, as a range would be.
+        of it is refused, as a range would be. covariance: the message's (6, 6) pose
+        covariance, read where odom_covariance is 'message'.
         """
         if self.fusion is None:
             self.stats['odometry_unused'] += 1          # fusion 'epoch' does not use it
@@ -252,7 +253,8 @@ class Tracker:
         if stamp != 0 and now is not None and stamp > now + self.config.max_future * 1e9:
             reason = 'odom_future_stamp'
         else:
-            reason = self.fusion.add_odometry(robot, stamp, position, orientation_xyzw)
+            reason = self.fusion.add_odometry(robot, stamp, position, orientation_xyzw,
+                                              covariance)
         if reason is not None:
             self.rejected_inputs[reason] += 1
         return reason
