@@ -474,6 +474,30 @@ def test_odometry_message_covariance_gives_the_steps_covariance_where_it_grows()
     assert tr.add_odometry('host', S, [0.0, 0.0, 0.0], [0, 0, 0, 1.0], covariance=bad) is None
 
 
+def test_a_window_that_raises_starts_over_and_never_stays_broken(monkeypatch):
+    """
+    A window solve that raises (here forced: LinAlgError at epoch 10) must cost one epoch.
+
+    Must hold: that epoch is published all the same (solved alone), counted window_errors;
+    the window starts over from it and the later epochs come from the window again.
+    """
+    from uwb_relpose.tracking.window import PoseWindow
+    pos, rot, odom, rng = session(16, 8)
+    tr = Tracker(LAYOUT, config())
+    real = PoseWindow.solve
+
+    def flaky(self, *a, **kw):
+        if tr.stats['fused'] == 8 and not tr.stats['window_errors']:
+            raise np.linalg.LinAlgError('Singular matrix')
+        return real(self, *a, **kw)
+    monkeypatch.setattr(PoseWindow, 'solve', flaky)
+    outs = run(tr, pos, rot, odom, rng)
+    assert all(o is not None for o in outs)
+    assert tr.stats['window_errors'] == 1
+    assert tr.stats['fused'] == len(outs) - 2          # all but the first and the failed one
+    assert tr.learned_calibration() is not None
+
+
 def test_odometry_refuses_absurd_future_and_backward_stamps_without_clearing():
     """Odometry x = 1e30, 0.9 s ahead of the clock, or 90 s back: refused; history kept."""
     tr = Tracker(LAYOUT, config())

@@ -492,7 +492,15 @@ class Tracker:
         """
         c = self.config
         dropped = Counter(self.fusion.dropped)
-        fused = self.fusion.update(epoch, kw, steps)
+        try:
+            fused = self.fusion.update(epoch, kw, steps)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
+            # A window that cannot be solved (a state no check caught) must not stay broken,
+            # failing every later epoch: it starts over from this one, solved alone.
+            self.fusion.hypotheses = []
+            self.fusion.state = f'window: started over after {type(exc).__name__}: {exc}'
+            self.stats['window_errors'] += 1
+            return None
         self.rejected_inputs.update(self.fusion.dropped - dropped)   # priors it left out
         if fused is None:
             self.rejected_inputs['odom_inconsistent'] += 1
@@ -534,7 +542,10 @@ class Tracker:
         the window's marginal std; sigma: the calibration's, else the stated range_sigma
         scaled by the measured noise scale.
         """
-        learned = None if self.fusion is None else self.fusion.learned_biases()
+        try:
+            learned = None if self.fusion is None else self.fusion.learned_biases()
+        except np.linalg.LinAlgError:            # a broken window: started over at the next epoch
+            learned = None
         if learned is None:
             return None
         shape = (self.layout.m, self.layout.n)
