@@ -119,6 +119,45 @@ def test_nan_or_unset_stamp_mid_epoch_is_rejected_and_never_cuts_the_epoch(paper
     assert_one_complete_pose_per_cycle(tr, outs)
 
 
+@pytest.mark.parametrize('burst', [False, True], ids=['spread', 'burst'])
+@pytest.mark.parametrize('value', [-0.0, 1e6])
+def test_a_wild_second_range_of_a_pair_never_splits_the_epoch(paper_layout, value, burst):
+    """
+    Fault: once per cycle, a wild second range (-0.0 or 1e6 m) of a pair already measured.
+
+    It comes after the 7th range, inside the radio's interval [0, 1e7], stamped now. Before,
+    it was accepted as the pair's next measurement: it closed the epoch early (7 of 12
+    ranges), and the rest of the cycle plus the wild range made a second short epoch. Must
+    hold: it is refused ('range_jump': farther from the pair's first range than the
+    robots could move), and every cycle gives one pose from all its 12 ranges, exact.
+    """
+    def fault(d, c, now):
+        i, j, frame = pairs(paper_layout)[c % 7]
+        return frame, value, now
+    tr = Tracker(paper_layout, TrackerConfig(max_range_age=0.5))
+    layout_max = 1e7
+    outs, reasons = [], []
+    for c in range(20):
+        d = predict_ranges(paper_layout.tags, paper_layout.anchors, *truth(c))
+        cycle_outs = []
+        for k, (i, j, frame) in enumerate(pairs(paper_layout)):
+            stamp = T0 + c * PERIOD + (0 if burst else k * PERIOD // 12)
+            now = stamp + 2_000_000
+            reason, o = tr.add_range_all_pairs(frame, float(d[i, j]), 0.0, 0.0, layout_max,
+                                               stamp, now)
+            assert reason is None, (c, frame, reason)
+            cycle_outs += o
+            if k == 6:
+                f_frame, v, f_stamp = fault(d, c, now)
+                reason, o = tr.add_range_all_pairs(f_frame, v, 0.0, 0.0, layout_max,
+                                                   f_stamp, now)
+                reasons.append(reason)
+                cycle_outs += o
+        outs.append(cycle_outs)
+    assert reasons == ['range_jump'] * 20 and tr.buffer.rejected['range_jump'] == 20
+    assert_one_complete_pose_per_cycle(tr, outs)
+
+
 @pytest.mark.parametrize('age, reason', [(5.0, 'stamp_jump'), (1.0, 'stamp_backwards')])
 def test_a_stale_copy_each_cycle_is_rejected_and_never_shortens_an_epoch(
         paper_layout, age, reason):

@@ -25,11 +25,19 @@ MIN_VARIANCE = 1e-8          # m^2: (0.1 mm)^2, the smallest range_sigma accepte
 # radio) must not change the policy, and two in a row from a live link at a loss rate p
 # happen with p^2. Its next accepted range makes it live again at once.
 SILENT_AFTER = 2
+# A second range of a pair within one epoch that lies farther from the first than two robots
+# could move in between (RANGE_RATE_MAX: two robots at 10 m/s head on; RANGE_JUMP_FLOOR for a
+# link's noise and multipath excess, with margin) is no measurement of the next cycle, which
+# would close the epoch early and split it in two short ones: one of the two is wrong (a
+# radio's 0 or 1e6, valid for the interval). It is refused ('range_jump'); the fit's gate
+# then judges the first. A pair's ranges across epochs are never compared.
+RANGE_RATE_MAX = 20.0        # m/s
+RANGE_JUMP_FLOOR = 2.0       # m
 
 REJECT_REASONS = (
     'malformed_frame_id', 'unknown_tag', 'unknown_anchor', 'nan_range', 'inf_range',
     'negative_range', 'out_of_interval', 'bad_interval', 'bad_variance', 'unset_stamp',
-    'future_stamp', 'stamp_backwards', 'stamp_jump',
+    'future_stamp', 'stamp_backwards', 'stamp_jump', 'range_jump',
 )
 
 
@@ -139,6 +147,9 @@ class RangeBuffer:
         last = int(self._stamp[ij])
         if last != _NEVER and stamp <= last:
             return 'stamp_backwards', ij
+        if self._fresh[ij] and not abs(value - self.bias[ij] - self._range[ij]) <= \
+                RANGE_JUMP_FLOOR + RANGE_RATE_MAX * (stamp - last) * 1e-9:
+            return 'range_jump', ij
         return None, ij
 
     def commit(self, reason: Optional[str], ij, value: float, variance: float,
