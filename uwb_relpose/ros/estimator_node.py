@@ -134,8 +134,8 @@ TRACKER_PARAMETERS = {
                         'they grow (else the parameters\u2019, counted).', {}),
     'odom_max_acceleration': ('An odometry sample leaving the constant-velocity continuation '
                               'of the two before it by more than this acceleration allows '
-                              '(m/s^2, plus 0.2 m) is refused as a jump (odom_jump); a second '
-                              'one moving on from it restarts the odometry.',
+                              '(m/s^2, plus 0.2 m) is refused as a jump (odom_jump); three '
+                              'refused in a row that agree restart the odometry.',
                               {'lo': 0.001, 'hi': 1e9}),
     'odom_max_angular_acceleration': ('The same for the rotation (rad/s^2, plus 0.1 rad).',
                                       {'lo': 0.001, 'hi': 1e9}),
@@ -188,7 +188,7 @@ def tracker_diagnostics(tracker: Tracker, pose_rate: float) -> tuple:
     values['priors_used'] = tracker.last_priors or 'none'
     values['fusion'] = tracker.fusion_state
     if tracker.fusion is not None:
-        # Jumps two odometry samples agreed on (a reset, a relocalisation): started over.
+        # Jumps three refused odometry samples agreed on (a reset, a relocalisation).
         values['odometry_restarts'] = sum(b.restarts for b in tracker.fusion.odometry.values())
         if tracker.config.odom_covariance == 'message':
             values['odometry_covariance_unusable'] = sum(
