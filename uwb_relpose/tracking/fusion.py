@@ -191,12 +191,11 @@ class Fusion:
         # Made once; each hypothesis gets its own copy, made before any is solved: its gate
         # and its prior check take ranges and the prior out of it.
         factors = [first] + [replace(first) for _ in self.hypotheses[1:]]
-        before = [(w.t.copy(), w.c.copy(), w.b.copy(), f.sw, f.d0)
-                  for w, f in zip(self.hypotheses, factors)]
-        outs = []
+        outs, starts = [], []
         for win, f in zip(self.hypotheses, factors):
             win.add(f)
-            outs.append(self._solve(win, f))
+            starts.append(_start_of(win, f))
+            outs.append(self._solve(win, f, starts[-1]))
         # A prior or gravity that fits no hypothesis is a faulty message (as a faulty range
         # is): every hypothesis takes the epoch again without it, from where it started.
         unfit = [name for name, fits in (('prior', self._prior_fits),
@@ -206,12 +205,10 @@ class Fusion:
                      for win, f in zip(self.hypotheses, factors))]
         if unfit:
             for k, (win, f) in enumerate(zip(self.hypotheses, factors)):
-                win.drop_newest()
-                win.t, win.c, win.b, f.sw, f.d0 = before[k]
                 for name in unfit:
                     setattr(f, name, None)
-                win.add(f)
-                outs[k] = self._solve(win, f)
+                _restart(win, f, starts[k])
+                outs[k] = self._solve(win, f, starts[k])
             self.dropped.update(f'{name}_inconsistent' for name in unfit)
         if not any(self._odometry_agrees(win) for win in self.hypotheses):
             self.drop_newest()
@@ -365,7 +362,7 @@ class Fusion:
         alt = self._mirrored(best)
         f = replace(alt.epochs[-1])
         alt.epochs[-1] = f
-        out = self._solve(alt, f)
+        out = self._solve(alt, f, _start_of(alt, f))
         if self._apart(best, alt, cov) and alt.total_cost() - best.total_cost() <= MIRROR_CHI2:
             self.hypotheses.append(alt)
             outs.append(out)
@@ -412,21 +409,19 @@ class Fusion:
         pos, rot = mirror_pose(self.layout, best.t[-1], best.c[-1])
         return [{'position': pos[0], 'rotation': rot[0], 'cost': math.nan}]
 
-    def _solve(self, win: PoseWindow, f: EpochFactors):
+    def _solve(self, win: PoseWindow, f: EpochFactors, start: tuple):
         """
         Solve a hypothesis with its new epoch and check it; without its pose prior if need be.
 
         An epoch that fails the integrity test with a pose prior and passes without it had a
         faulty prior (a single bad message, as a faulty range is): the prior is dropped for
-        that epoch and counted.
+        that epoch and counted. start: where the solve starts (_start_of).
         """
-        sw, d0 = f.sw, f.d0
-        state = win.t.copy(), win.c.copy(), win.b.copy()
         integrity, gated = self._solve_checked(win, f)
         if integrity == 'failed' and f.prior is not None:
             # Again from where this epoch's solve started, not where the prior pulled it.
-            f.prior, f.sw, f.d0 = None, sw, d0
-            win.t, win.c, win.b = state
+            f.prior = None
+            _restart(win, f, start)
             integrity, gated = self._solve_checked(win, f)
             if integrity != 'failed':
                 self.dropped['prior_inconsistent'] += 1
@@ -490,6 +485,17 @@ class Fusion:
             return None
         win = self.hypotheses[0]
         return win.b.reshape(win.m, win.n).copy(), win.bias_sigma()
+
+
+def _start_of(win: PoseWindow, f: EpochFactors) -> tuple:
+    """Return where a hypothesis's solve of its new epoch f starts: its state and f's ranges."""
+    return win.t.copy(), win.c.copy(), win.b.copy(), f.sw, f.d0
+
+
+def _restart(win: PoseWindow, f: EpochFactors, start: tuple) -> None:
+    """Put a hypothesis and its new epoch's ranges back where its solve started (_start_of)."""
+    win.t, win.c, win.b = (a.copy() for a in start[:3])
+    f.sw, f.d0 = start[3:]
 
 
 def _mixture(best: PoseWindow, twin: PoseWindow, costs, cov_best) -> np.ndarray:
