@@ -539,9 +539,9 @@ def test_each_open_hypothesis_gates_its_own_copy_of_the_epoch(monkeypatch):
     seen = []
     solve = fusion.Fusion._solve
 
-    def recording(self, win, f):
+    def recording(self, win, f, start):
         seen.append((id(f), int(np.count_nonzero(f.sw))))
-        return solve(self, win, f)
+        return solve(self, win, f, start)
 
     monkeypatch.setattr(fusion.Fusion, '_solve', recording)
     k, stamp = 10, 11 * S
