@@ -158,6 +158,57 @@ def test_a_wild_second_range_of_a_pair_never_splits_the_epoch(paper_layout, valu
     assert_one_complete_pose_per_cycle(tr, outs)
 
 
+@pytest.mark.parametrize('burst', [False, True], ids=['spread', 'burst'])
+def test_a_resent_range_stamped_now_never_cuts_the_epoch(paper_layout, burst):
+    """
+    Fault: once per cycle, a re-sent range: a copy of a pair measured in this cycle.
+
+    It comes after the 7th range, stamped now, as from a driver re-sending its latest.
+    Before, the repeated pair was taken as the next cycle's start: it closed the epoch early
+    and left two short ones (9 of 10 poses through the node). Must hold: the repeat is held
+    until the epoch completes and then dropped ('repeated_range'), so every cycle gives one
+    pose from all 12 of its ranges, exact.
+    """
+    def fault(d, c, now):
+        i, j, frame = pairs(paper_layout)[c % 7]
+        return frame, float(d[i, j]), now
+    tr = Tracker(paper_layout)
+    outs, reasons = run_cycles(tr, fault, burst=burst)
+    assert reasons == [None] * 20
+    assert_one_complete_pose_per_cycle(tr, outs)
+    assert tr.buffer.rejected['repeated_range'] == 20
+
+
+def test_two_repeats_still_start_the_next_cycle_after_a_lost_range(paper_layout):
+    """
+    A lost message: cycle 2 misses its 5th range, so cycle 3's first two ranges repeat pairs.
+
+    Must hold: the first repeat is held, the second closes cycle 2 (11 ranges, counted
+    incomplete) and the held range opens cycle 3, which completes with all 12 of its own
+    ranges; every other cycle is whole. Exact poses throughout.
+    """
+    tr = Tracker(paper_layout)
+    per_cycle = {}
+    for c in range(6):
+        pos, rot = truth(c)
+        d = predict_ranges(paper_layout.tags, paper_layout.anchors, pos, rot)
+        for k, (i, j, frame) in enumerate(pairs(paper_layout)):
+            if (c, k) == (2, 4):
+                continue
+            stamp = T0 + c * PERIOD + k * PERIOD // 12
+            reason, o = tr.add_range_all_pairs(frame, float(d[i, j]), 0.0, 0.0, 100.0, stamp,
+                                               stamp + 2_000_000)
+            assert reason is None
+            for out in o:
+                per_cycle.setdefault((out.epoch.stamp - T0) // PERIOD, []).append(out)
+    assert sorted(per_cycle) == list(range(6)) and all(len(v) == 1 for v in per_cycle.values())
+    for c, (out,) in per_cycle.items():
+        assert out.publish and out.epoch.used == (11 if c == 2 else 12), c
+        pos, rot = truth(c)
+        assert np.linalg.norm(out.result.position - pos) < EXACT, c
+    assert tr.stats['incomplete_epochs'] == 1 and not tr.buffer.rejected
+
+
 @pytest.mark.parametrize('age, reason', [(5.0, 'stamp_jump'), (1.0, 'stamp_backwards')])
 def test_a_stale_copy_each_cycle_is_rejected_and_never_shortens_an_epoch(
         paper_layout, age, reason):
@@ -271,9 +322,14 @@ def test_a_range_stamped_in_the_future_is_rejected_and_its_pair_carries_on(paper
     assert reasons == ['future_stamp'] * 20
     assert_one_complete_pose_per_cycle(tr, outs)
     # The control: had it been accepted, its pair's next ranges would have been refused.
+    # (A copy of a pair not measured yet in the cycle: a repeat would be held and dropped.)
+
+    def ahead(d, c, now):
+        i, j, frame = pairs(paper_layout)[7 + c]
+        return frame, float(d[i, j]), now + 9 * S // 10
     lax = Tracker(paper_layout, TrackerConfig(max_future=1.0, max_range_age=1.0))
     with pytest.raises(AssertionError, match='stamp_backwards'):
-        run_cycles(lax, future, cycles=2)
+        run_cycles(lax, ahead, cycles=2)
 
 
 # (acceleration, reasons accepted): 3.4e38 (float32 max) is finite in float64, 5.9e38 m/s^2

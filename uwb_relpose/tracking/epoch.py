@@ -37,7 +37,7 @@ RANGE_JUMP_FLOOR = 2.0       # m
 REJECT_REASONS = (
     'malformed_frame_id', 'unknown_tag', 'unknown_anchor', 'nan_range', 'inf_range',
     'negative_range', 'out_of_interval', 'bad_interval', 'bad_variance', 'unset_stamp',
-    'future_stamp', 'stamp_backwards', 'stamp_jump', 'range_jump',
+    'future_stamp', 'stamp_backwards', 'stamp_jump', 'range_jump', 'repeated_range',
 )
 
 
@@ -115,6 +115,7 @@ class RangeBuffer:
         # from fewer than SILENT_AFTER): an epoch is complete when all of those are fresh.
         self._missed = np.zeros(shape, np.int64)
         self._live_count = self._fresh.size
+        self._held = None                     # a repeated pair's range on hold (hold())
 
     def observe_clock(self, now: Optional[int]) -> None:
         """Start over if the node's clock jumped back by more than clock_reset (ns)."""
@@ -289,6 +290,35 @@ class RangeBuffer:
         lost message): the epoch so far should be solved before this range joins the next.
         """
         return bool(self._fresh[ij]) and stamp > self._stamp[ij]
+
+    def hold(self, ij, value: float, variance: float, stamp: int) -> None:
+        """
+        Keep an accepted range that looks like the next cycle's first aside, unstored.
+
+        One range is no proof that the next cycle began (a pair measured again, or a newer
+        stamp within a burst): a driver that re-sends a range stamped now looks the same. If
+        a second such range follows, the next cycle is under way, and release() after
+        solving this epoch makes the held range its first. If the epoch completes instead,
+        it was a repeat within this cycle: release() drops it ('repeated_range'), and its
+        pair keeps its first range of the epoch.
+        """
+        self._held = (ij, value, variance, stamp)
+
+    def holds(self) -> bool:
+        """Return True if a range is on hold."""
+        return self._held is not None
+
+    def release(self) -> None:
+        """Store the range on hold, or count it as a repeat if its pair is new in the epoch."""
+        if self._held is None:
+            return
+        ij, value, variance, stamp = self._held
+        self._held = None
+        if self._fresh[ij]:
+            self.rejected['repeated_range'] += 1
+            return
+        self._votes.pop(ij, None)               # this pair carries on in the timeline
+        self._store(ij, value, variance, stamp)
 
     def any_fresh(self) -> bool:
         """Return True if some pair has a new range since the last take()."""

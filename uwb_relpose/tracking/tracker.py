@@ -277,25 +277,32 @@ class Tracker:
         """
         Add a range under the all_pairs epoch policy; return (reason, solved outputs).
 
-        An epoch is solved as soon as every pair has a new range, or, when a pair is measured
-        again before that or a burst of ranges with one stamp is followed by a newer stamp (a
-        message was lost, or the node started within a burst), or when a range would make
-        the epoch's oldest one stale (a cycle longer than max_range_age that the epoch did
-        not open at its start), just before the new cycle's first range, so one lost
-        message does not leave every later epoch straddling two cycles. Only an accepted
-        range can do any of this: the range is checked first.
+        An epoch is solved as soon as every pair has a new range, or, when two ranges show
+        the next cycle before that (a pair measured again, or a newer stamp after a burst of
+        ranges with one stamp: a message was lost, or the node started within a burst), or
+        when a range would make the epoch's oldest one stale (a cycle longer than
+        max_range_age that the epoch did not open at its start), just before the new cycle's
+        first range, so one lost message does not leave every later epoch straddling two
+        cycles. The first range that looks like a new cycle is held (RangeBuffer.hold): a
+        driver re-sending one range stamped now must not cut the epoch short. Only an
+        accepted range can do any of this: it is checked first.
         """
         outputs = []
         buf = self.buffer
         buf.observe_clock(now)
         reason, ij = buf.check(frame_id, value, variance, min_range, max_range, stamp, now)
-        if reason is None and buf.any_fresh() and (buf.starts_new_cycle(ij, stamp)
-                                                   or buf.starts_new_burst(stamp)
-                                                   or buf.outlives_epoch(stamp)):
-            outputs.append(self.solve(None, fresh_only=True))
-            self.stats['incomplete_epochs'] += 1
+        if reason is None and buf.any_fresh():
+            new_cycle = buf.starts_new_cycle(ij, stamp) or buf.starts_new_burst(stamp)
+            if buf.outlives_epoch(stamp) or (new_cycle and buf.holds()):
+                outputs.append(self.solve(None, fresh_only=True))
+                self.stats['incomplete_epochs'] += 1
+                buf.release()                 # the held range opens the next epoch
+            elif new_cycle:
+                buf.hold(ij, value, variance, stamp)
+                return None, outputs
         reason = buf.commit(reason, ij, value, variance, stamp)
         if reason is None and buf.complete():
+            buf.release()                     # a repeat within the cycle: dropped
             outputs.append(self.solve(None))
         return reason, outputs
 
