@@ -7,6 +7,7 @@ Run inside a built and sourced environment (the install whose setup.bash is sour
     python benchmark/bench_faults.py                  # every family: about 20 min on 2 cores
     python benchmark/bench_faults.py --quick          # 8 s windows, fewer messages: ~15 min
     python benchmark/bench_faults.py --only nan,imu   # some families (see --list)
+    python benchmark/bench_faults.py --odometry       # every run with both odometries on
 
 Both include one cold start (a fresh numba cache: 1.5-4 minutes of compiling on a 2-core
 machine). The read-only install of family 11 needs `unshare -m` and `mount` (root); without
@@ -47,6 +48,10 @@ Families (--only takes the names or the numbers):
   12 probes      once a second: a uwb/prior 50 m off, or with a 1e-300 covariance; a
                  tracked/odom with x = 1e30 m, stamped 0.9 s ahead, or 5 m off in x
                  (a copy of the latest, stamped now; sim odometry on)
+
+Without odometry the estimator solves each epoch alone (the window needs both robots'
+odometry); --odometry turns the simulator's odometry on in every run, clean ones included, so
+the families then test the window, the default fusion.
 
 Simulator and estimator settings are changed by an extra params file, not `-p`: the shipped
 files key their sections /**/<node>, which outranks a `-p` override, so `-p imu_rate:=50.0`
@@ -130,6 +135,7 @@ class Install:
         self.base = Path(base)
         self.prefix = self.base / 'uwb_relpose'
         self.config = self.prefix / 'share/uwb_relpose/config'
+        self.base_sim = {}          # sim_ranges parameters of every run (--odometry)
 
     def exe(self, name: str) -> str:
         """Return the path of an installed executable."""
@@ -154,7 +160,8 @@ class Install:
         """Return the sim_ranges command line (the paper layout, config/sim_ranges.yaml)."""
         return [self.exe('sim_ranges'), '--ros-args', '--params-file',
                 str(self.config / 'layout.yaml'), '--params-file',
-                str(self.config / 'sim_ranges.yaml')] + self.overrides('sim_ranges', params)
+                str(self.config / 'sim_ranges.yaml')] + self.overrides(
+                    'sim_ranges', {**self.base_sim, **(params or {})})
 
     def estimator_command(self, params: Optional[dict] = None) -> list:
         """Return the estimator command line (estimator.yaml + sim_estimator.yaml)."""
@@ -1673,6 +1680,9 @@ def main() -> int:
     ap.add_argument('--load-seconds', type=float, help='family 9 (default 60, quick 20)')
     ap.add_argument('--install', help='the colcon install to test (default: the sourced '
                     'one)')
+    ap.add_argument('--odometry', action='store_true',
+                    help='every run with both odometries (the estimator then runs its window, '
+                    'the default fusion, instead of solving each epoch alone)')
     ap.add_argument('--seed', type=int, default=1)
     args = ap.parse_args()
     if args.list:
@@ -1695,6 +1705,8 @@ def main() -> int:
             return 2
         chosen += [m for m in match if m not in chosen]
     install = Install(Path(args.install) if args.install else find_install())
+    if args.odometry:
+        install.base_sim = dict(ODOM_ON)
     if not Path(install.exe('estimator')).exists():
         print(f'error: no estimator under {install.base}; build and source an install',
               file=sys.stderr)
