@@ -1566,8 +1566,8 @@ def fam_startup(bench):
                 None, text)
 
 
-def odom_faults(robot, seconds, x=None, ahead=0.0, dx=0.0):
-    """Return one copy of the latest odometry a second: x set, moved by dx, or stamped ahead."""
+def odom_faults(robot, seconds, x=None, ahead=0.0, dx=0.0, dyaw=0.0):
+    """Return one copy of the latest odometry a second: x set, moved, turned or stamped ahead."""
     def make(k, rec, now, rng):
         base = rec.latest_odom.get(robot)
         if base is None:
@@ -1577,6 +1577,11 @@ def odom_faults(robot, seconds, x=None, ahead=0.0, dx=0.0):
         if x is not None:
             m.pose.pose.position.x = x
         m.pose.pose.position.x += dx
+        if dyaw:
+            o = m.pose.pose.orientation           # turned by dyaw about the odometry's z
+            c, s = math.cos(dyaw / 2.0), math.sin(dyaw / 2.0)
+            o.x, o.y, o.z, o.w = (c * o.x - s * o.y, c * o.y + s * o.x, c * o.z + s * o.w,
+                                  c * o.w - s * o.z)
         return f'{robot}_odom', m, 'odom'
     return Faults(1.0, round(seconds), make, needs=('odom',))
 
@@ -1600,7 +1605,9 @@ def fam_probes(bench):
                 clean, extra)
     clean = clean_row(bench, 'clean_odom')
     for label, kw in (('x = 1e30 m', {'x': 1e30}), ('stamped 0.9 s ahead', {'ahead': 0.9}),
-                      ('5 m off in x, stamped now', {'dx': 5.0})):
+                      ('5 m off in x, stamped now', {'dx': 5.0}),
+                      ('turned 0.15 rad, stamped now', {'dyaw': 0.15}),
+                      ('turned 0.4 rad, stamped now', {'dyaw': 0.4})):
         print(f'--- 12 probes: one tracked/odom a second (a copy of the latest), {label}; sim '
               'odometry on (the fusion window)', flush=True)
         r = bench.stream('odom_probe', a.seconds, odom_faults('tracked', a.seconds, **kw),
@@ -1613,7 +1620,9 @@ def fam_probes(bench):
                      f'{sum(numeric(r["callback_errors"]).values()) or 0}, unscored (bad '
                      f'covariance) {r["score"]["bad_cov"]}')
         add_row(bench, {'x': 'odom x=1e30 1/s', 'ahead': 'odom 0.9 s ahead 1/s',
-                        'dx': 'odom 5 m off 1/s'}[next(iter(kw))], r, clean, extra)
+                        'dx': 'odom 5 m off 1/s',
+                        'dyaw': f'odom turned {kw.get("dyaw")} rad 1/s'}[next(iter(kw))],
+                r, clean, extra)
 
 
 FAMILIES = [

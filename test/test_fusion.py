@@ -290,13 +290,14 @@ def circling(t, speed, rate, yaw0, centre):
     return pos, geometry.so3_exp(np.stack([0 * t, 0 * t, yaw], -1))
 
 
-def run_10hz_odometry(tr, poison=None, epochs=16):
+def run_10hz_odometry(tr, poison=None, epochs=16, lead=0.5):
     """
     Feed epochs 1 s apart with both robots' odometry at 10 Hz, between the epochs' stamps.
 
     Both robots drive circles (smooth, so interpolating 10 Hz samples is exact to 0.1 mm);
     every epoch's stamp lies half-way between two odometry samples. poison: (robot, sample
-    index, position offset, rotation) of one faulty sample. Returns the published outputs.
+    index, position offset, rotation) of one faulty sample. lead: the odometry fed before
+    each epoch reaches this far (s) past its stamp. Returns the published outputs.
     """
     host = lambda t: circling(t, 0.5, 0.1, 0.0, (0.0, 0.0, 0.0))        # noqa: E731
     tracked = lambda t: circling(t, 0.4, -0.05, 1.0, (6.0, 2.0, 1.0))   # noqa: E731
@@ -305,7 +306,7 @@ def run_10hz_odometry(tr, poison=None, epochs=16):
     rng = np.random.default_rng(3)
     outs, n = [], 0
     for k in range(1, epochs):
-        while ts[n] < k + 0.5:                  # the samples up to half a second past it
+        while ts[n] < k + lead:                 # the samples up to `lead` past it
             for robot, (p, r) in samples.items():
                 pk, rk = p[n], r[n]
                 if poison is not None and (robot, n) == poison[:2]:
@@ -331,10 +332,18 @@ def run_10hz_odometry(tr, poison=None, epochs=16):
     return outs
 
 
-@pytest.mark.parametrize('offset, turn', [(5.0, 0.0), (0.0, 1.0)], ids=['5 m', '1 rad'])
-def test_one_poisoned_odometry_sample_is_refused_and_changes_no_pose(offset, turn):
+@pytest.mark.parametrize('offset, turn, harm', [(5.0, 0.0, 0.1), (0.0, 1.0, 0.1),
+                                                (0.3, 0.0, 0.1), (0.0, 0.45, 0.02)],
+                         ids=['5 m', '1 rad', '0.3 m, within the bound', '0.45 rad, within'])
+def test_one_poisoned_odometry_sample_is_refused_and_changes_no_pose(offset, turn, harm):
     """
     Fault: one tracked/odom sample 5 m or 1 rad off, next to an epoch's stamp (10 Hz odometry).
+
+    0.3 m and 0.45 rad lie within the jump test's bounds (0.4 m, 0.6 rad at 10 Hz): such a
+    sample is stored, and the good one after it fails the test against the continuation
+    through it. Before, that good one was refused (and the faulty one used: 9-43 of 300
+    poses beyond 3 sigma in a flat-array session with ten of them); now the faulty one is
+    the odd one out and is taken back, counted as 'odom_jump' (OdometryBuffer._odd_one_out).
 
     Without the jump test the epoch's odometry is interpolated half-way to it: its step
     carries half the fault, and the window either refuses the step and starts over (here:
@@ -345,7 +354,8 @@ def test_one_poisoned_odometry_sample_is_refused_and_changes_no_pose(offset, tur
     0.2 s gap the refused sample leaves (a circle's sagitta over 8 cm of it: 1e-4 m, and the
     window's stopping rule: 1e-3 m and 1% of a sigma are ample, 50x below the range noise);
     with the test switched off (inf) the same sample does harm (so the scenario tests
-    something).
+    something): poses `harm` or more from the clean run's (0.45 rad: 0.05 m, this layout
+    sees the rotation well), 20x the tolerance above at least.
     """
     poison = ('tracked', 60, np.array([offset, 0.0, 0.0]),
               geometry.so3_exp(np.array([0.0, 0.0, turn])))   # sample at 6.05 s
@@ -360,8 +370,32 @@ def test_one_poisoned_odometry_sample_is_refused_and_changes_no_pose(offset, tur
     off = Tracker(LAYOUT, config(odom_max_acceleration=math.inf,
                                  odom_max_angular_acceleration=math.inf))
     harmed = run_10hz_odometry(off, poison)
-    assert off.fusion.restarts >= 1          # the window lost its track over it
-    assert max(np.linalg.norm(a[0] - b[0]) for a, b in zip(clean, harmed)) > 0.1
+    assert max(np.linalg.norm(a[0] - b[0]) for a, b in zip(clean, harmed)) > harm
+
+
+def test_a_sample_taken_back_after_an_epoch_used_it_is_taken_out_of_the_window():
+    """
+    A 0.45 rad tracked/odom sample within the jump bound is the newest when an epoch is solved.
+
+    Odometry fed only to 0.06 s past each epoch: the faulty sample at 6.05 s shapes epoch 6's
+    increment, and only the next one (6.15 s, fed before epoch 7) shows it was the odd one
+    out. Must hold: it is taken back ('odom_jump', once), and the window's increments into
+    its epochs after the sample before it are computed again (Fusion._redo_increments), so
+    from epoch 7 on every pose is within 0.02 m of the clean run's (the same feed without
+    the fault; position sigmas about 0.1 m), the gap shrinking. Not to 1e-3 m as above: the
+    epoch folded into the marginal prior at epoch 6 was linearised at the state the faulty
+    step had pulled (0.015 m at epoch 7, 0.003 m at 16, decaying as it fades). Without the
+    recomputation epoch 6 keeps the faulty step: 0.16-0.23 m off from epoch 7 to 16.
+    """
+    poison = ('tracked', 60, np.zeros(3), geometry.so3_exp(np.array([0.0, 0.0, 0.45])))
+    clean = run_10hz_odometry(Tracker(LAYOUT, config()), lead=0.06)
+    tr = Tracker(LAYOUT, config())
+    faulty = run_10hz_odometry(tr, poison, lead=0.06)
+    assert tr.rejected_inputs['odom_jump'] == 1
+    assert tr.fusion.odometry['tracked'].retracted == 1
+    assert sum(o is not None for o in clean) == len(clean) == len(faulty)
+    gap = [float(np.linalg.norm(a[0] - b[0])) for a, b in zip(clean, faulty)][6:]
+    assert max(gap) < 0.02 and gap[-1] < gap[0], gap
 
 
 def test_odometry_that_starts_over_is_followed_after_three_samples():

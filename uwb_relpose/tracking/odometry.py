@@ -100,6 +100,10 @@ class OdometryBuffer:
         self._jumps = []              # samples refused as jumps since the last accepted one
         self.restarts = 0             # times three of them agreed: the odometry started over
         self.covariance_unusable = 0  # increments whose poses' covariances did not grow
+        # Samples taken back after they were stored (_odd_one_out), and the span of stamps
+        # (ns) whose interpolated poses they had changed: (newest stored before, next one).
+        self.retracted = 0
+        self.retracted_spans = []
 
     def __len__(self) -> int:
         return len(self._t)
@@ -135,7 +139,8 @@ class OdometryBuffer:
         if len(self._t) >= 2 and not self._moves_on(self._t[-2], self._pos[-2],
                                                     self._rot[-2], self._t[-1],
                                                     self._pos[-1], self._rot[-1],
-                                                    stamp, pos, rot):
+                                                    stamp, pos, rot) \
+                and not self._odd_one_out(stamp, pos, rot):
             # Refused. Three refused in a row that move on from each other as a vehicle
             # would are the odometry started over (a reset, a relocalisation, or a first
             # pose that was itself wrong): so does the buffer, from those three.
@@ -171,6 +176,46 @@ class OdometryBuffer:
         self._cov.clear()
         self._jumps = []
 
+    def _odd_one_out(self, stamp: int, pos: np.ndarray, rot: np.ndarray) -> bool:
+        """
+        Take the newest stored sample back if it, not this refused one, is the odd one out.
+
+        A faulty sample within the bounds is stored, and the good one after it then fails
+        the test against the continuation through it: the forward test alone would blame the
+        wrong one. Of the two, the one farther (in units of its own bound) from the
+        continuation of the two samples before the newest is the faulty one. If that is the
+        newest stored sample and this one continues those two, the newest is removed (its
+        span kept in retracted_spans for the window) and this one is taken; returns True.
+        """
+        if len(self._t) < 3 or self._jumps:
+            return False
+        before = (self._t[-3], self._pos[-3], self._rot[-3], self._t[-2], self._pos[-2],
+                  self._rot[-2])
+        new = self._deviation(*before, stamp, pos, rot)
+        newest = self._deviation(*before, self._t[-1], self._pos[-1], self._rot[-1])
+        if not (new <= 1.0 and new < newest):
+            return False
+        self.retracted_spans.append((self._t[-2], int(stamp)))   # (before it, this one)
+        for a in (self._t, self._pos, self._rot, self._cov):
+            a.pop()
+        self.retracted += 1
+        return True
+
+    def _deviation(self, t0, p0, r0, t1, p1, r1, t2, p2, r2) -> float:
+        """
+        Return how far sample 2 lies from the continuation of samples 0 and 1 (_moves_on).
+
+        In units of the bounds: the larger of the position and the rotation offset, each
+        over its limit; <= 1 exactly where _moves_on is True.
+        """
+        cont = self._continuation(t0, p0, t1, p1, t2, p2)
+        if cont is None:
+            return math.inf
+        ratio, off, lim_p, lim_r = cont
+        turn = geometry.so3_log(r0.T @ r1) * ratio
+        return max(float(np.linalg.norm(off)) / lim_p,
+                   _angle(r1 @ geometry.so3_exp(turn), r2) / lim_r)
+
     def _moves_on(self, t0, p0, r0, t1, p1, r1, t2, p2, r2) -> bool:
         """
         Return True if sample 2 continues samples 0 and 1 as a vehicle could (JUMP_FLOOR_*).
@@ -179,21 +224,33 @@ class OdometryBuffer:
         rate) to t2, against the bounds that max_acceleration and max_angular_acceleration
         allow over the two gaps.
         """
-        dt0, dt = (t1 - t0) * 1e-9, (t2 - t1) * 1e-9
-        if dt <= 0.0 or dt0 <= 0.0:
+        cont = self._continuation(t0, p0, t1, p1, t2, p2)
+        if cont is None:
             return False
-        ratio, span = dt / dt0, dt * (dt + dt0) / 2.0
-        off = p2 - p1 - (p1 - p0) * ratio
-        limit = JUMP_FLOOR_POSITION + self.max_acceleration * span
-        if not float(off @ off) <= limit * limit:
+        ratio, off, lim_p, lim_r = cont
+        if not float(off @ off) <= lim_p * lim_p:
             return False
-        limit = JUMP_FLOOR_ROTATION + self.max_angular_acceleration * span
         # The angle from the continuation is at most the turn 1 -> 2 plus the continued one
         # (the triangle inequality on SO(3)); that, from traces, settles nearly every sample.
-        if _angle(r1, r2) + ratio * _angle(r0, r1) <= limit:
+        if _angle(r1, r2) + ratio * _angle(r0, r1) <= lim_r:
             return True
         turn = geometry.so3_log(r0.T @ r1) * ratio
-        return _angle(r1 @ geometry.so3_exp(turn), r2) <= limit
+        return _angle(r1 @ geometry.so3_exp(turn), r2) <= lim_r
+
+    def _continuation(self, t0, p0, t1, p1, t2, p2):
+        """
+        Return (dt / dt0, position offset, position limit, rotation limit), or None.
+
+        The offset of p2 from the constant-velocity continuation of p0 -> p1, and the bounds
+        A dt (dt + dt0) / 2 plus the floors over the two gaps; None for a gap <= 0.
+        """
+        dt0, dt = (t1 - t0) * 1e-9, (t2 - t1) * 1e-9
+        if dt <= 0.0 or dt0 <= 0.0:
+            return None
+        ratio, span = dt / dt0, dt * (dt + dt0) / 2.0
+        return (ratio, p2 - p1 - (p1 - p0) * ratio,
+                JUMP_FLOOR_POSITION + self.max_acceleration * span,
+                JUMP_FLOOR_ROTATION + self.max_angular_acceleration * span)
 
     def newest_stamp(self) -> Optional[int]:
         """Return the newest stored stamp in ns, or None."""

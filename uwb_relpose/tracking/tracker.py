@@ -253,8 +253,12 @@ class Tracker:
         if stamp != 0 and now is not None and stamp > now + self.config.max_future * 1e9:
             reason = 'odom_future_stamp'
         else:
+            buf = self.fusion.odometry.get(robot)
+            taken_back = buf.retracted if buf is not None else 0
             reason = self.fusion.add_odometry(robot, stamp, position, orientation_xyzw,
                                               covariance)
+            if buf is not None and buf.retracted != taken_back:
+                self.rejected_inputs['odom_jump'] += 1   # the sample before it, taken back
         if reason is not None:
             self.rejected_inputs[reason] += 1
         return reason

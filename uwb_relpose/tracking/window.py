@@ -123,6 +123,14 @@ class PoseWindow:
         self.c = np.concatenate([self.c, geometry.orthonormalize(np.asarray(c0, float))[None]])
         self._info = self._cost = None
 
+    def set_increment(self, k: int, robot: str, increment) -> None:
+        """Replace a robot's odometry increment into epoch k (its sample was taken back)."""
+        e = self.epochs[k]
+        setattr(e, robot, increment)
+        self._odom_w.pop(id(e), None)
+        self._st = None
+        self._info = self._cost = None
+
     def drop_newest(self) -> None:
         """Take the newest epoch back out (its pose and factors; the biases stay as solved)."""
         e = self.epochs.pop()
