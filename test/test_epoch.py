@@ -122,6 +122,21 @@ def test_variance_from_message_sets_sigma_and_zero_means_default(buf):
     assert ep.sigma[0, 0] == pytest.approx(0.1) and ep.sigma[0, 1] == pytest.approx(0.05)
 
 
+def test_a_variance_below_a_centimetre_is_taken_as_one(buf):
+    """
+    Fault: one message claims (1 mm)^2, a precision no UWB radio has (epoch.VARIANCE_FLOOR).
+
+    Believed, that one range would pin the fit. Must hold: it is accepted with sigma 1 cm and
+    counted (variance_floored); (2 cm)^2 is taken as sent; below (0.1 mm)^2 the claim is no
+    variance at all and the range is refused (bad_variance, as in the table above).
+    """
+    buf.add('t0:a0', 10.0, 1e-6, 0.0, 100.0, int(1.0 * S), int(1.0 * S))
+    buf.add('t0:a1', 10.0, 4e-4, 0.0, 100.0, int(1.0 * S), int(1.0 * S))
+    ep = buf.take()
+    assert ep.sigma[0, 0] == pytest.approx(0.01) and ep.sigma[0, 1] == pytest.approx(0.02)
+    assert buf.variance_floored == 1 and buf.accepted == 2
+
+
 def test_epoch_stamp_is_the_mean_measurement_time(buf):
     for k, anc in enumerate(buf.layout.anchor_ids):
         buf.add(f't0:{anc}', 10.0, 0.0, 0.0, 100.0, int((1.0 + 0.01 * k) * S), int(2.0 * S))

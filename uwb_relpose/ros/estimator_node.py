@@ -164,6 +164,7 @@ def tracker_diagnostics(tracker: Tracker, pose_rate: float) -> tuple:
     buffer = tracker.buffer
     values = {'ranges_accepted': buffer.accepted,
               'ranges_rejected': sum(buffer.rejected.values()),
+              'ranges_variance_floored': buffer.variance_floored,
               'clock_resets': buffer.clock_resets,
               # Links missing from the last epochs (a dead radio): epochs no longer wait.
               'silent_links': ','.join(buffer.silent_links()) or 'none'}

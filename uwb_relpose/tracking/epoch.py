@@ -19,6 +19,13 @@ from uwb_relpose.tracking.calibration import LinkCalibration
 
 _NEVER = np.iinfo(np.int64).min
 MIN_VARIANCE = 1e-8          # m^2: (0.1 mm)^2, the smallest range_sigma accepted too
+# A message's variance is taken as at least (1 cm)^2: no UWB two-way ranging is that precise
+# (the radios' datasheets state about 10 cm of accuracy; links measure 2-10 cm of noise). A
+# lower claim on one range, believed, pins the fit to it: ten messages stated at (1 mm)^2
+# or (0.1 mm)^2 in a flat-array window session put 3 poses beyond 3 sigma of their
+# covariance (1 of them not flagged by the single-fault protection), none at (1 cm)^2.
+# Floored ranges are counted (variance_floored).
+VARIANCE_FLOOR = 1e-4        # m^2
 # A pair missing from this many epochs in a row is taken as silent (a dead radio, antenna or
 # link): an all_pairs epoch is then complete without it, instead of waiting a whole cycle for
 # the next one's first range every time. Two, not one: a single lost message (common on a
@@ -92,6 +99,7 @@ class RangeBuffer:
         self.reset_votes_needed = max(2, layout.m * layout.n // 2 + 1)
         self.rejected = Counter()
         self.accepted = 0
+        self.variance_floored = 0       # accepted ranges whose variance was below the floor
         self.clock_resets = 0
         self._last_now = None
         self.clear()
@@ -187,7 +195,13 @@ class RangeBuffer:
         if math.isfinite(override):
             self._sigma[ij] = override
         else:
-            self._sigma[ij] = math.sqrt(variance) if variance > 0.0 else self.default_sigma
+            if variance <= 0.0:
+                self._sigma[ij] = self.default_sigma
+            elif variance < VARIANCE_FLOOR:
+                self._sigma[ij] = math.sqrt(VARIANCE_FLOOR)
+                self.variance_floored += 1
+            else:
+                self._sigma[ij] = math.sqrt(variance)
         self._stamp[ij] = stamp
         if self._missed[ij]:
             if self._missed[ij] >= SILENT_AFTER:
