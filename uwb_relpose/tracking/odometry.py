@@ -100,8 +100,8 @@ class OdometryBuffer:
         self._jumps = []              # samples refused as jumps since the last accepted one
         self.restarts = 0             # times three of them agreed: the odometry started over
         self.covariance_unusable = 0  # increments whose poses' covariances did not grow
-        # Samples taken back after they were stored (_odd_one_out), and the span of stamps
-        # (ns) whose interpolated poses they had changed: (newest stored before, next one).
+        # Samples taken back after they were stored (_odd_one_out), and for each the stamps
+        # (ns) of the samples before and after it: poses after the first had moved.
         self.retracted = 0
         self.retracted_spans = []
 
