@@ -81,6 +81,27 @@ def run_cycles(tr, fault, cycles=20, burst=False):
     return outs, reasons
 
 
+def feed_cycles(tr, cycles, lost=lambda c, k: False, cycle=PERIOD, spacing=PERIOD // 12):
+    """
+    Feed noise-free cycles under all_pairs, the ranges lost(c, k) left out; yield per range.
+
+    Cycle c starts at T0 + c cycle, its k-th range `spacing` ns after the one before (0: a
+    burst); the node receives each 2 ms later. Every range fed must be accepted. Yields
+    (cycle, index in it, the outputs that range solved).
+    """
+    layout = tr.layout
+    for c in range(cycles):
+        d = predict_ranges(layout.tags, layout.anchors, *truth(c))
+        for k, (i, j, frame) in enumerate(pairs(layout)):
+            if lost(c, k):
+                continue
+            stamp = T0 + c * cycle + k * spacing
+            reason, outs = tr.add_range_all_pairs(frame, float(d[i, j]), 0.0, 0.0, 100.0,
+                                                  stamp, stamp + 2_000_000)
+            assert reason is None, (c, frame, reason)
+            yield c, k, outs
+
+
 def assert_one_complete_pose_per_cycle(tr, outs):
     """Assert each cycle gave one pose, solved from all its pairs, exact, none cut short."""
     n = tr.layout.m * tr.layout.n
@@ -189,18 +210,9 @@ def test_two_repeats_still_start_the_next_cycle_after_a_lost_range(paper_layout)
     """
     tr = Tracker(paper_layout)
     per_cycle = {}
-    for c in range(6):
-        pos, rot = truth(c)
-        d = predict_ranges(paper_layout.tags, paper_layout.anchors, pos, rot)
-        for k, (i, j, frame) in enumerate(pairs(paper_layout)):
-            if (c, k) == (2, 4):
-                continue
-            stamp = T0 + c * PERIOD + k * PERIOD // 12
-            reason, o = tr.add_range_all_pairs(frame, float(d[i, j]), 0.0, 0.0, 100.0, stamp,
-                                               stamp + 2_000_000)
-            assert reason is None
-            for out in o:
-                per_cycle.setdefault((out.epoch.stamp - T0) // PERIOD, []).append(out)
+    for _, _, outs in feed_cycles(tr, 6, lambda c, k: (c, k) == (2, 4)):
+        for out in outs:
+            per_cycle.setdefault((out.epoch.stamp - T0) // PERIOD, []).append(out)
     assert sorted(per_cycle) == list(range(6)) and all(len(v) == 1 for v in per_cycle.values())
     for c, (out,) in per_cycle.items():
         assert out.publish and out.epoch.used == (11 if c == 2 else 12), c
@@ -238,21 +250,13 @@ def test_a_slow_cycle_that_loses_its_start_keeps_publishing_every_cycle(paper_la
     the poses for good. Must hold: the short epoch is solved before the next cycle's first
     range, and every later cycle gives one pose from its own 12 ranges, exact.
     """
+    def lost(c, k):
+        return (fault == 'first range lost' and (c, k) == (2, 0)) or \
+            (fault == 'started within a cycle' and c == 0 and k < 7)
     tr = Tracker(paper_layout)
     per_cycle = {}
-    for c in range(6):
-        pos, rot = truth(c)
-        d = predict_ranges(paper_layout.tags, paper_layout.anchors, pos, rot)
-        for k, (i, j, frame) in enumerate(pairs(paper_layout)):
-            if (fault == 'first range lost' and (c, k) == (2, 0)) or \
-                    (fault == 'started within a cycle' and c == 0 and k < 7):
-                continue
-            stamp = T0 + c * S + k * 1_000_000
-            reason, outs = tr.add_range_all_pairs(frame, float(d[i, j]), 0.0, 0.0, 100.0,
-                                                  stamp, stamp + 2_000_000)
-            assert reason is None
-            for out in outs:
-                per_cycle.setdefault(c, []).append(out)
+    for c, _, outs in feed_cycles(tr, 6, lost, cycle=S, spacing=1_000_000):
+        per_cycle.setdefault(c, []).extend(outs)
     for c in range(3, 6):
         # The cycle's last range completes it (the one before it was solved at its start).
         done = [o for o in per_cycle[c] if o.epoch.used == 12]
@@ -281,20 +285,14 @@ def test_a_dead_link_costs_no_cycle_of_latency_and_is_reported(paper_layout, bur
     tr = Tracker(paper_layout, TrackerConfig(max_range_age=0.15, max_future=0.1))
     dead = pairs(paper_layout)[4]
     solved_by, silent = {}, {}
-    for c in range(14):
-        pos, rot = truth(c)
-        d = predict_ranges(paper_layout.tags, paper_layout.anchors, pos, rot)
-        for k, (i, j, frame) in enumerate(pairs(paper_layout)):
-            if frame == dead[2] and 3 <= c < 10:
-                continue
-            stamp = T0 + c * PERIOD + (0 if burst else k * PERIOD // 12)
-            reason, outs = tr.add_range_all_pairs(frame, float(d[i, j]), 0.0, 0.0, 100.0,
-                                                  stamp, stamp + 2_000_000)
-            assert reason is None
-            for out in outs:
-                # Which cycle's range solved it, and at which range of that cycle.
-                solved_by[out.stamp // PERIOD - T0 // PERIOD] = (c, k, out)
-        silent[c] = tr.buffer.silent_links()
+    last = len(pairs(paper_layout)) - 1
+    for c, k, outs in feed_cycles(tr, 14, lambda c, k: k == 4 and 3 <= c < 10,
+                                  spacing=0 if burst else PERIOD // 12):
+        for out in outs:
+            # Which cycle's range solved it, and at which range of that cycle.
+            solved_by[out.stamp // PERIOD - T0 // PERIOD] = (c, k, out)
+        if k == last:
+            silent[c] = tr.buffer.silent_links()
     for c in range(3 + SILENT_AFTER, 10):
         by_cycle, k, out = solved_by[c]
         assert (by_cycle, k) == (c, 11), (c, by_cycle, k)      # its own last range
