@@ -103,8 +103,7 @@ class Tracker:
         self.skips = Counter()
         self.last_result: Optional[PoseResult] = None
         self.last_skip = ''
-        self.gravity = {}          # robot -> (stamp ns, unit up vector in its frame)
-        self._ups = {}             # robot -> the last GRAVITY_VOTES of those
+        self._ups = {}             # robot -> its last GRAVITY_VOTES (stamp ns, unit up)
         self.prior = None          # (stamp ns, position, rotation, covariance)
         self.gated = Counter()     # link id -> ranges dropped by the residual gate
         self.excluded = Counter()  # link id -> ranges excluded by the integrity test
@@ -179,8 +178,8 @@ class Tracker:
         elif norm < 1e-6:
             reason = 'imu_zero_norm'
         else:
-            self.gravity[robot] = (int(stamp), up / norm)
-            self._ups.setdefault(robot, deque(maxlen=GRAVITY_VOTES)).append(self.gravity[robot])
+            self._ups.setdefault(robot, deque(maxlen=GRAVITY_VOTES)).append(
+                (int(stamp), up / norm))
             return None
         self.rejected_inputs[reason] += 1
         return reason
@@ -215,7 +214,7 @@ class Tracker:
         c = self.config
         used = []
         gravity = None
-        if 'host' in self.gravity and 'tracked' in self.gravity:
+        if 'host' in self._ups and 'tracked' in self._ups:
             fresh = {r: [u for t, u in self._ups[r] if abs(stamp - t) <= c.imu_timeout * 1e9]
                      for r in ('host', 'tracked')}
             if fresh['host'] and fresh['tracked']:
@@ -262,6 +261,11 @@ class Tracker:
         if reason is not None:
             self.rejected_inputs[reason] += 1
         return reason
+
+    @property
+    def gravity(self) -> dict:
+        """Return each robot's newest accepted gravity: robot -> (stamp ns, unit up vector)."""
+        return {robot: ups[-1] for robot, ups in self._ups.items()}
 
     @property
     def fusion_state(self) -> str:
