@@ -91,24 +91,24 @@ class Fusion:
             covariance = None                   # the parameters' model: never read
         buf = self.odometry[robot]
         reason = buf.add(int(stamp), position, rot, covariance)
-        while buf.retracted_spans:
-            self._redo_increments(robot, buf.retracted_spans.pop())
+        while buf.moved_after:
+            self._redo_increments(robot, buf.moved_after.pop())
         return reason
 
-    def _redo_increments(self, robot: str, span) -> None:
+    def _redo_increments(self, robot: str, after: int) -> None:
         """
         Recompute a robot's increments into the window's epochs that a taken-back sample moved.
 
-        The sample lay after span[0] (the sample before it), so it changed the interpolated
-        or continued pose at every stamp after that: the increments into epochs stamped
-        later. Each window solves with the new ones from its next update on.
+        The sample lay after the stamp `after` (the sample before it), so it changed the
+        interpolated or continued pose at every stamp after that: the increments into epochs
+        stamped later. Each window solves with the new ones from its next update on.
         """
         own = self.config.odom_covariance == 'message'
         buf = self.odometry[robot]
         for win in self.hypotheses:
             for k in range(1, len(win.epochs)):
                 e0, e1 = win.epochs[k - 1], win.epochs[k]
-                if e1.stamp <= span[0]:
+                if e1.stamp <= after:
                     continue
                 inc = buf.increment(e0.stamp, e1.stamp, self.noise, own)
                 if inc is not None:

@@ -100,10 +100,10 @@ class OdometryBuffer:
         self._jumps = []              # samples refused as jumps since the last accepted one
         self.restarts = 0             # times three of them agreed: the odometry started over
         self.covariance_unusable = 0  # increments whose poses' covariances did not grow
-        # Samples taken back after they were stored (_odd_one_out), and for each the stamps
-        # (ns) of the samples before and after it: poses after the first had moved.
+        # Samples taken back after they were stored (_odd_one_out), and for each the stamp
+        # (ns) of the sample before it: the poses after that one have moved.
         self.retracted = 0
-        self.retracted_spans = []
+        self.moved_after = []
 
     def __len__(self) -> int:
         return len(self._t)
@@ -152,21 +152,22 @@ class OdometryBuffer:
             jumps = self._jumps
             self.clear()
             self.restarts += 1
-            for t, p, r, cov in jumps:
-                self._t.append(t)
-                self._pos.append(p)
-                self._rot.append(r)
-                self._cov.append(cov)
+            for sample in jumps:
+                self._push(*sample)
             return None
         self._jumps = []
-        self._t.append(int(stamp))
-        self._pos.append(pos.copy())
-        self._rot.append(rot.copy())
-        self._cov.append(covariance)
+        self._push(int(stamp), pos.copy(), rot.copy(), covariance)
         if self._t[-1] - self._t[0] > 2 * self.horizon:     # trim now and then, in one go
             k = bisect_right(self._t, self._t[-1] - self.horizon)
             del self._t[:k], self._pos[:k], self._rot[:k], self._cov[:k]
         return None
+
+    def _push(self, stamp: int, pos: np.ndarray, rot: np.ndarray, covariance) -> None:
+        """Store one sample at the end (its stamp newer than every stored one)."""
+        self._t.append(stamp)
+        self._pos.append(pos)
+        self._rot.append(rot)
+        self._cov.append(covariance)
 
     def clear(self) -> None:
         """Forget every pose."""
@@ -184,8 +185,9 @@ class OdometryBuffer:
         the test against the continuation through it: the forward test alone would blame the
         wrong one. Of the two, the one farther (in units of its own bound) from the
         continuation of the two samples before the newest is the faulty one. If that is the
-        newest stored sample and this one continues those two, the newest is removed (its
-        span kept in retracted_spans for the window) and this one is taken; returns True.
+        newest stored sample and this one continues those two, the newest is removed (the
+        stamp before it kept in moved_after, for the window) and this one is taken; returns
+        True.
         """
         if len(self._t) < 3 or self._jumps:
             return False
@@ -195,7 +197,7 @@ class OdometryBuffer:
         newest = self._deviation(*before, self._t[-1], self._pos[-1], self._rot[-1])
         if not (new <= 1.0 and new < newest):
             return False
-        self.retracted_spans.append((self._t[-2], int(stamp)))   # (before it, this one)
+        self.moved_after.append(self._t[-2])
         for a in (self._t, self._pos, self._rot, self._cov):
             a.pop()
         self.retracted += 1
