@@ -328,11 +328,7 @@ class RangeBuffer:
             return
         ij, value, variance, stamp = self._held
         self._held = None
-        if self._fresh[ij]:
-            self.rejected['repeated_range'] += 1
-            return
-        self._votes.pop(ij, None)               # this pair carries on in the timeline
-        self._store(ij, value, variance, stamp)
+        self.commit('repeated_range' if self._fresh[ij] else None, ij, value, variance, stamp)
 
     def any_fresh(self) -> bool:
         """Return True if some pair has a new range since the last take()."""
